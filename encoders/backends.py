@@ -1,0 +1,373 @@
+"""Solver backends behind one small interface: SCIP, HiGHS and CP-SAT through OR-Tools MathOpt.
+
+A backend takes a :class:`~encoders.milp.MilpModel` (sparse arrays) and returns a
+:class:`SolveResult`. The model is handed to MathOpt as a ``ModelProto`` filled from numpy
+arrays, so building it costs a few array copies, never a Python loop per coefficient.
+
+Capabilities are class attributes (cvxpy style): ``supports_hints``, ``supports_callbacks``,
+``exact_continuous`` (False for CP-SAT, which scales continuous variables to integers; its
+binaries are then fixed and the continuous part re-solved exactly as an LP, see
+:class:`CpSatBackend`).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from encoders.milp import MilpModel
+
+STATUSES = ("optimal", "feasible", "infeasible", "unknown")
+
+
+class BackendError(RuntimeError):
+    """The solver failed (crashed, rejected the model); the message says how."""
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One progress report while a solve runs."""
+
+    elapsed: float
+    incumbent: float | None
+    bound: float | None
+
+    @property
+    def gap(self) -> float | None:
+        return relative_gap(self.incumbent, self.bound)
+
+
+@dataclass
+class SolveSettings:
+    """What the caller asks of a solve.
+
+    ``relative_gap``: stop once (incumbent - bound) / |incumbent| <= relative_gap; the result
+    is then reported ``optimal``. ``threads``: solver threads (ignored where unsupported).
+    ``hint``: a full or partial point (NaN = no hint for that variable).
+    """
+
+    time_limit: float | None = None
+    relative_gap: float = 0.01
+    threads: int = 2
+    hint: np.ndarray | None = None
+    progress: Callable[[Progress], None] | None = None
+    log: Callable[[str], None] | None = None
+    stop_at_first: bool = False  # feasibility only: stop at the first incumbent
+    seed: int = 0
+
+
+@dataclass
+class SolveResult:
+    status: str
+    x: np.ndarray | None
+    objective: float | None
+    bound: float | None
+    solve_time: float
+    backend: str
+    message: str = ""
+    time_to_first: float | None = None
+    history: list[Progress] = field(default_factory=list)
+
+    @property
+    def gap(self) -> float | None:
+        return relative_gap(self.objective, self.bound)
+
+    @property
+    def has_solution(self) -> bool:
+        return self.x is not None and self.status in ("optimal", "feasible")
+
+
+def relative_gap(incumbent: float | None, bound: float | None) -> float | None:
+    """(incumbent - bound) / |incumbent|, 0 when both are 0, None when either is unknown."""
+    if incumbent is None or bound is None or not math.isfinite(incumbent) or not math.isfinite(bound):
+        return None
+    diff = max(incumbent - bound, 0.0)
+    if diff <= 1e-9:
+        return 0.0
+    return diff / max(abs(incumbent), 1e-9)
+
+
+# --------------------------------------------------------------------------- MathOpt glue
+def _mathopt():
+    from ortools.math_opt import (  # noqa: PLC0415 - heavy import, only when solving
+        callback_pb2,
+        model_parameters_pb2,
+        model_pb2,
+        parameters_pb2,
+        result_pb2,
+    )
+    from ortools.math_opt.core.python import solver as core_solver
+
+    return callback_pb2, model_parameters_pb2, model_pb2, parameters_pb2, result_pb2, core_solver
+
+
+def to_model_proto(model: MilpModel, integer: bool = True):
+    """The MathOpt ``ModelProto`` of ``model`` (integrality dropped when ``integer`` is False)."""
+    _, _, model_pb2, _, _, _ = _mathopt()
+    proto = model_pb2.ModelProto(name=model.name)
+    n = model.num_variables
+    v = proto.variables
+    v.ids.extend(range(n))
+    v.lower_bounds.extend(model.lower_bounds.tolist())
+    v.upper_bounds.extend(model.upper_bounds.tolist())
+    ints = model.integrality if integer else np.zeros(n, dtype=bool)
+    v.integers.extend(ints.tolist())
+    c = model.objective
+    nz = np.flatnonzero(c)
+    proto.objective.linear_coefficients.ids.extend(nz.tolist())
+    proto.objective.linear_coefficients.values.extend(c[nz].tolist())
+    proto.objective.offset = model.objective_offset
+    m = model.num_constraints
+    lc = proto.linear_constraints
+    lc.ids.extend(range(m))
+    lc.lower_bounds.extend(model.row_lower.tolist())
+    lc.upper_bounds.extend(model.row_upper.tolist())
+    a = model.matrix.tocoo()
+    # MathOpt wants entries sorted by (row, column): CSR order already is.
+    order = np.lexsort((a.col, a.row))
+    mat = proto.linear_constraint_matrix
+    mat.row_ids.extend(a.row[order].tolist())
+    mat.column_ids.extend(a.col[order].tolist())
+    mat.coefficients.extend(a.data[order].tolist())
+    return proto
+
+
+class Backend:
+    """A MILP solver. Subclasses set the class attributes and ``solver_type``."""
+
+    name: str = ""
+    supports_hints: bool = True
+    supports_callbacks: bool = True
+    supports_threads: bool = True
+    exact_continuous: bool = True
+    callback_events: tuple[str, ...] = ("MIP_SOLUTION",)
+    description: str = ""
+
+    def _solver_type(self):
+        raise NotImplementedError
+
+    def _specific_parameters(self, params, settings: SolveSettings) -> None:
+        """Solver-specific parameters (overridden)."""
+
+    def solve(self, model: MilpModel, settings: SolveSettings | None = None) -> SolveResult:
+        settings = settings or SolveSettings()
+        return self._solve_proto(model, to_model_proto(model), settings)
+
+    def _solve_proto(self, model: MilpModel, proto, settings: SolveSettings) -> SolveResult:
+        callback_pb2, model_parameters_pb2, _, parameters_pb2, result_pb2, core_solver = _mathopt()
+        params = parameters_pb2.SolveParametersProto()
+        if settings.time_limit is not None:
+            secs = max(float(settings.time_limit), 0.01)
+            params.time_limit.seconds = int(secs)
+            params.time_limit.nanos = int((secs - int(secs)) * 1e9)
+        params.relative_gap_tolerance = settings.relative_gap
+        params.absolute_gap_tolerance = 1e-6
+        params.random_seed = settings.seed
+        if self.supports_threads:
+            params.threads = max(1, int(settings.threads))
+        if settings.stop_at_first:
+            params.solution_limit = 1
+        params.enable_output = settings.log is not None
+        self._specific_parameters(params, settings)
+
+        model_params = model_parameters_pb2.ModelSolveParametersProto()
+        if settings.hint is not None and self.supports_hints:
+            hint = np.asarray(settings.hint, dtype=float)
+            ids = np.flatnonzero(np.isfinite(hint))
+            h = model_params.solution_hints.add()
+            h.variable_values.ids.extend(ids.tolist())
+            h.variable_values.values.extend(hint[ids].tolist())
+
+        start = time.perf_counter()
+        history: list[Progress] = []
+        first: list[float] = []
+        lock = threading.Lock()
+
+        def on_event(data):
+            stats = data.mip_stats
+            inc = stats.primal_bound if math.isfinite(stats.primal_bound) else None
+            bnd = stats.dual_bound if math.isfinite(stats.dual_bound) else None
+            if data.event == callback_pb2.CALLBACK_EVENT_MIP_SOLUTION and not first:
+                first.append(time.perf_counter() - start)
+            p = Progress(time.perf_counter() - start, inc, bnd)
+            with lock:
+                history.append(p)
+            if settings.progress is not None:
+                settings.progress(p)
+            return callback_pb2.CallbackResultProto()
+
+        reg = callback_pb2.CallbackRegistrationProto()
+        user_cb = None
+        if self.supports_callbacks:
+            reg.request_registration.extend(
+                [getattr(callback_pb2, 'CALLBACK_EVENT_' + e) for e in self.callback_events]
+            )
+            user_cb = on_event
+
+        def on_message(lines: list[str]) -> None:
+            if settings.log is not None:
+                for line in lines:
+                    settings.log(line)
+
+        try:
+            res = core_solver.solve(
+                proto,
+                self._solver_type(),
+                parameters_pb2.SolverInitializerProto(),
+                params,
+                model_params,
+                on_message,
+                reg,
+                user_cb,
+                None,
+            )
+        except Exception as exc:  # the C++ layer raises StatusNotOk subclasses
+            raise BackendError(f"{self.name}: solver failed: {exc}") from exc
+        elapsed = time.perf_counter() - start
+        return self._parse(model, res, elapsed, history, first[0] if first else None)
+
+    def _parse(self, model, res, elapsed, history, first) -> SolveResult:
+        _, _, _, _, result_pb2, _ = _mathopt()
+        reason = res.termination.reason
+        x = None
+        for sol in res.solutions:
+            ps = sol.primal_solution
+            if ps.feasibility_status == 2:  # SOLUTION_STATUS_FEASIBLE
+                vals = np.zeros(model.num_variables)
+                vals[np.asarray(ps.variable_values.ids, dtype=np.int64)] = np.asarray(
+                    ps.variable_values.values
+                )
+                x = vals
+                break
+        bounds = res.termination.objective_bounds
+        primal = bounds.primal_bound if x is not None else None
+        dual = bounds.dual_bound if math.isfinite(bounds.dual_bound) else None
+        if x is not None:
+            primal = model.objective_value(x)
+        if reason == result_pb2.TERMINATION_REASON_OPTIMAL:
+            status = "optimal"
+        elif reason in (result_pb2.TERMINATION_REASON_INFEASIBLE,):
+            status = "infeasible"
+        elif reason == result_pb2.TERMINATION_REASON_INFEASIBLE_OR_UNBOUNDED:
+            status = "infeasible"
+        elif x is not None:
+            status = "feasible"
+        else:
+            status = "unknown"
+        if status == "optimal" and x is None:
+            status = "unknown"
+        if first is None and x is not None:
+            first = elapsed
+        return SolveResult(
+            status=status,
+            x=x,
+            objective=primal,
+            bound=dual,
+            solve_time=elapsed,
+            backend=self.name,
+            message=res.termination.detail,
+            time_to_first=first,
+            history=history,
+        )
+
+
+class ScipBackend(Backend):
+    name = "scip"
+    # more than one thread puts SCIP in its concurrent mode, which runs two copies of the
+    # search and drops the callbacks; one thread is faster here
+    supports_threads = False
+    callback_events = ("MIP_SOLUTION", "MIP_NODE")
+    description = "SCIP through OR-Tools MathOpt (gSCIP): the default"
+
+    def _solver_type(self):
+        return _mathopt()[3].SOLVER_TYPE_GSCIP
+
+
+class HighsBackend(Backend):
+    name = "highs"
+    supports_threads = False  # HiGHS takes threads only as a global setting
+    supports_callbacks = False
+    description = "HiGHS through OR-Tools MathOpt"
+
+    def _solver_type(self):
+        return _mathopt()[3].SOLVER_TYPE_HIGHS
+
+
+class CpSatBackend(Backend):
+    """CP-SAT, OR-Tools' own solver.
+
+    CP-SAT solves integer programs. Continuous variables are scaled to integers by CP-SAT's
+    MIP front end, so its continuous values are approximate. To report an exact plan the
+    backend then fixes every integer variable to CP-SAT's value and re-solves the remaining
+    linear program with HiGHS: the plan is exact and feasible for the true model; optimality
+    is CP-SAT's (on its scaled model), and the bound is CP-SAT's bound.
+    """
+
+    name = "cpsat"
+    exact_continuous = False
+    description = "CP-SAT (integer models exact; continuous parts polished by an LP)"
+
+    def _solver_type(self):
+        return _mathopt()[3].SOLVER_TYPE_CP_SAT
+
+    def solve(self, model: MilpModel, settings: SolveSettings | None = None) -> SolveResult:
+        settings = settings or SolveSettings()
+        result = self._solve_proto(model, to_model_proto(model), settings)
+        ints = model.integrality
+        if result.x is None or np.all(ints):
+            return result
+        polished = polish_continuous(model, result.x)
+        if polished is None:
+            result.message += "; LP polish of CP-SAT's assignment failed"
+            result.status = "unknown" if result.status != "infeasible" else result.status
+            result.x = None
+            return result
+        result.x = polished
+        result.objective = model.objective_value(polished)
+        return result
+
+
+def polish_continuous(model: MilpModel, x: np.ndarray) -> np.ndarray | None:
+    """Fix the integer variables of ``x`` and re-solve the continuous rest as an LP (HiGHS)."""
+    ints = model.integrality
+    lb = model.lower_bounds.copy()
+    ub = model.upper_bounds.copy()
+    vals = np.round(x[ints])
+    model.set_bounds(np.flatnonzero(ints), vals, vals)
+    try:
+        res = HighsBackend()._solve_proto(model, to_model_proto(model, integer=False), SolveSettings())
+    finally:
+        model.set_bounds(np.arange(model.num_variables), lb, ub)
+    if res.x is None or res.status not in ("optimal", "feasible"):
+        return None
+    out = res.x
+    out[ints] = vals
+    return out
+
+
+BACKENDS: dict[str, type[Backend]] = {
+    "scip": ScipBackend,
+    "highs": HighsBackend,
+    "cpsat": CpSatBackend,
+}
+
+
+def get_backend(name: str) -> Backend:
+    """The backend called ``name`` (scip, highs, cpsat)."""
+    try:
+        return BACKENDS[name.lower()]()
+    except KeyError:
+        raise ValueError(
+            f"unknown backend {name!r}; choose one of {', '.join(sorted(BACKENDS))}"
+        ) from None
+
+
+def solve_lp_relaxation(model: MilpModel) -> float | None:
+    """The optimum of the LP relaxation (integrality dropped), or None when it has none."""
+    res = HighsBackend()._solve_proto(model, to_model_proto(model, integer=False), SolveSettings())
+    return res.objective if res.status == "optimal" else None

@@ -1,0 +1,132 @@
+"""Planning problem -> MILP, and MILP solution -> trajectory (cvxpy-style apply / invert).
+
+``encode(problem, options)`` builds the shared part (dynamics, cost, workspace, loop; see
+:mod:`encoders.core`), the inter-sample safety rows (:mod:`encoders.safety`) and the
+temporal part, either the default polarity encoding (:mod:`encoders.polarity`) or the seed
+paper's reference encoding (:mod:`encoders.paper`). ``Encoding.decode(x)`` inverts: it reads
+the states and inputs of the planned samples back out of a solution vector.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from encoders.core import ModelContext
+from encoders.milp import MilpModel
+from encoders.mtl.nnf import to_nnf
+from encoders.mtl.syntax import atoms
+from encoders.problem import EncoderOptions, EncodingError, PlanningProblem
+from encoders.safety import add_intersample_constraints, always_avoided
+from encoders.static import StaticTruth, literal_truth
+
+
+@dataclass
+class Trajectory:
+    """States x(s) and inputs u(s) of samples s = start..end (inputs one fewer)."""
+
+    start: int
+    dt: float
+    states: np.ndarray  # (W+1, n)
+    inputs: np.ndarray  # (W, m)
+    position_index: tuple[int, int]
+
+    @property
+    def times(self) -> np.ndarray:
+        return (self.start + np.arange(self.states.shape[0])) * self.dt
+
+    @property
+    def positions(self) -> np.ndarray:
+        ix, iy = self.position_index
+        return self.states[:, [ix, iy]]
+
+
+@dataclass
+class Encoding:
+    problem: PlanningProblem
+    options: EncoderOptions
+    model: MilpModel
+    states: np.ndarray  # variable indices (W+1, n)
+    inputs: np.ndarray  # variable indices (W, m)
+    build_time: float
+    infeasible_reasons: list[str] = field(default_factory=list)
+    avoided: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+    def decode(self, x: np.ndarray) -> Trajectory:
+        return Trajectory(
+            start=self.problem.start,
+            dt=self.problem.dt,
+            states=np.asarray(x)[self.states],
+            inputs=np.asarray(x)[self.inputs],
+            position_index=self.problem.vehicle.position_index,
+        )
+
+    def hint_from(self, trajectory_states: np.ndarray, trajectory_inputs: np.ndarray) -> np.ndarray:
+        """A partial solution hint: states and inputs given, everything else free (NaN)."""
+        hint = np.full(self.model.num_variables, np.nan)
+        w = min(len(trajectory_states), self.states.shape[0])
+        hint[self.states[:w].ravel()] = np.asarray(trajectory_states)[:w].ravel()
+        wu = min(len(trajectory_inputs), self.inputs.shape[0])
+        hint[self.inputs[:wu].ravel()] = np.asarray(trajectory_inputs)[:wu].ravel()
+        return hint
+
+
+def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> Encoding:
+    """Build the MILP of ``problem``; see the module docstring."""
+    options = options or EncoderOptions()
+    t0 = time.perf_counter()
+    missing = atoms(problem.spec) - set(problem.regions)
+    if missing:
+        raise EncodingError(f"the specification names unknown regions: {', '.join(sorted(missing))}")
+    ctx = ModelContext(problem, options, name=options.encoding)
+    spec = to_nnf(problem.spec)
+    avoided = always_avoided(spec, problem.dt, problem.horizon) if options.intersample else {}
+    covered = add_intersample_constraints(ctx, avoided) if avoided else {}
+    if options.encoding == "paper":
+        from encoders.paper import PaperEncoder
+
+        PaperEncoder(ctx).encode(problem.spec)
+    else:
+        from encoders.polarity import PolarityEncoder
+
+        static = static_truth(ctx, spec)
+        if not static.possible(spec)[0]:
+            ctx.infeasible_reasons.append(
+                "the specification cannot hold: some task is out of reach within the horizon "
+                "from the initial state (checked on the reachable boxes)"
+            )
+        PolarityEncoder(ctx, static, skip_literals=covered).encode(spec)
+    return Encoding(
+        problem=problem,
+        options=options,
+        model=ctx.model,
+        states=ctx.X,
+        inputs=ctx.U,
+        build_time=time.perf_counter() - t0,
+        infeasible_reasons=ctx.infeasible_reasons,
+        avoided=avoided,
+    )
+
+
+def static_truth(ctx: ModelContext, spec) -> StaticTruth:
+    """Possible / certain truth of the spec's literals, from history and reachable boxes."""
+    p = ctx.problem
+    ix, iy = p.vehicle.position_index
+    first = np.asarray(p.initial_state, dtype=float)[[ix, iy]]
+    boxes = (ctx.pos_lo, ctx.pos_hi)
+    possible, certain = literal_truth(
+        p.regions,
+        set(atoms(spec)),
+        p.horizon,
+        p.dt,
+        p.start,
+        p.end,
+        p.history,
+        boxes[0],
+        boxes[1],
+        first,
+        clearance=ctx.options.clearance,
+    )
+    return StaticTruth(possible, certain, p.dt)

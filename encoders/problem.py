@@ -1,0 +1,112 @@
+"""What the encoder is asked to solve: a planning problem and the encoding options."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from encoders.mtl.syntax import Formula
+from encoders.regions import Region
+from vehicles.base import VehicleModel
+
+ENCODINGS = ("default", "paper")
+
+
+class EncodingError(ValueError):
+    """The problem cannot be encoded as asked (the message says why)."""
+
+
+@dataclass
+class EncoderOptions:
+    """Choices of the encoding; each is a switch the benchmark can compare.
+
+    ``encoding``: ``default`` (polarity-based: one direction of every equivalence, binaries
+    only at disjunctions, shared enabling literals, reachability pruning) or ``paper`` (the
+    seed paper's encoding: a binary per halfspace and sample, both directions of every
+    operator, kept as the reference).
+    ``clearance``: the epsilon of the paper, metres: "outside a region" means at least this far
+    beyond one of its faces (the monitor counts the boundary as inside).
+    ``intersample``: for regions the spec always avoids, both ends of each segment lie beyond
+    the same face, so the straight segment misses the region too.
+    ``reachability``: prune binaries for regions the vehicle cannot reach at a step, and
+    tighten every big-M to the reachable box of that step.
+    """
+
+    encoding: str = "default"
+    clearance: float = 1e-3
+    intersample: bool = True
+    reachability: bool = True
+    mode_hull: bool = True  # car: convex-hull (disaggregated) selection of the linearization
+
+    def __post_init__(self) -> None:
+        if self.encoding not in ENCODINGS:
+            raise EncodingError(
+                f"unknown encoding {self.encoding!r}; choose one of {', '.join(ENCODINGS)}"
+            )
+        if not self.clearance >= 0:
+            raise EncodingError("clearance must be >= 0 metres")
+
+
+@dataclass
+class PlanningProblem:
+    """A finite-horizon MTL planning problem over samples t = 0..horizon.
+
+    Receding-horizon use: samples ``0 .. start-1`` are history (``history`` holds their
+    positions, fixed data); the state at ``start`` is ``initial_state``; samples
+    ``start .. window_end`` are decision variables; samples after ``window_end`` are not
+    planned: an atom there may be true or false (an optimistic tail), so obligations that fall
+    beyond the window keep a way to be met but are not forced.
+    """
+
+    vehicle: VehicleModel
+    horizon: int
+    initial_state: np.ndarray
+    spec: Formula
+    regions: Mapping[str, Region]
+    workspace: Region | None = None
+    cost_weights: np.ndarray | None = None
+    loop: bool = False
+    start: int = 0
+    history: np.ndarray | None = None
+    window_end: int | None = None
+    loop_position: np.ndarray | None = None  # where the loop must end (default: start position)
+
+    @property
+    def dt(self) -> float:
+        return self.vehicle.dt
+
+    @property
+    def end(self) -> int:
+        """Last planned sample."""
+        return self.horizon if self.window_end is None else min(self.window_end, self.horizon)
+
+    def validate(self) -> None:
+        n = self.vehicle.n_states
+        x0 = np.asarray(self.initial_state, dtype=float)
+        if x0.shape != (n,):
+            raise EncodingError(f"initial state has shape {x0.shape}, the model has {n} states")
+        if self.horizon < 1:
+            raise EncodingError("horizon must be at least 1 step")
+        if not 0 <= self.start <= self.end:
+            raise EncodingError(f"start step {self.start} outside 0..{self.end}")
+        if self.start > 0:
+            hist = np.asarray(self.history, dtype=float) if self.history is not None else None
+            if hist is None or hist.shape != (self.start, 2):
+                raise EncodingError(
+                    f"history must hold the {self.start} positions before the start step"
+                )
+        w = self.weights
+        if w.shape != (self.vehicle.n_inputs,):
+            raise EncodingError(
+                f"cost weights have shape {w.shape}, the model has {self.vehicle.n_inputs} inputs"
+            )
+
+    @property
+    def weights(self) -> np.ndarray:
+        if self.cost_weights is None:
+            return np.ones(self.vehicle.n_inputs)
+        return np.broadcast_to(
+            np.asarray(self.cost_weights, dtype=float), (self.vehicle.n_inputs,)
+        ).copy()

@@ -1,0 +1,129 @@
+"""Three-valued truth of every subformula at every sample, known before solving.
+
+For a formula in negation normal form every operator is monotone in its literals, so running
+the Boolean monitor on *possible* literal labels gives an over-approximation of where a
+subformula can hold, and on *certain* labels an under-approximation:
+
+    certain(phi)[t]  =>  phi holds at t on every trajectory the model allows
+    not possible(phi)[t]  =>  phi holds at t on no such trajectory
+
+Literal labels come from the reachable position boxes: region R is possibly entered at t when
+the box of t meets R(t) and certainly entered when the box lies inside R(t); samples in the
+history are known exactly; samples after the planned window are possible and never certain.
+The encoder emits nothing for certain subformulas and forbids impossible ones outright, which
+is how reachability pruning removes binaries.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import numpy as np
+import shapely
+
+from encoders.mtl.monitor import satisfaction
+from encoders.mtl.syntax import Atom, Formula, Not
+from encoders.regions import Region
+
+
+def map_literals(formula: Formula, fn: Callable[[Formula], Formula]) -> Formula:
+    """Replace every literal (Atom or Not(Atom)) of an NNF formula by fn(literal)."""
+    if isinstance(formula, Atom) or (isinstance(formula, Not) and isinstance(formula.arg, Atom)):
+        return fn(formula)
+    changes = {}
+    for f in dataclasses.fields(formula):
+        value = getattr(formula, f.name)
+        if isinstance(value, Formula):
+            changes[f.name] = map_literals(value, fn)
+        elif isinstance(value, tuple) and value and isinstance(value[0], Formula):
+            changes[f.name] = tuple(map_literals(v, fn) for v in value)
+    return dataclasses.replace(formula, **changes) if changes else formula
+
+
+def literal_key(literal: Formula) -> str:
+    """A label name for a literal: 'A' for Atom A, 'not_A' for Not(Atom A)."""
+    if isinstance(literal, Atom):
+        return literal.name
+    return "not_" + literal.arg.name
+
+
+@dataclass
+class StaticTruth:
+    """possible[t] / certain[t] for every subformula that was asked for."""
+
+    literal_possible: dict[str, np.ndarray]
+    literal_certain: dict[str, np.ndarray]
+    dt: float
+    _cache: dict = dataclasses.field(default_factory=dict)
+
+    def _relabel(self, formula: Formula, which: str) -> Formula:
+        return map_literals(formula, lambda lit: Atom(f"{which}_{literal_key(lit)}"))
+
+    def _labels(self) -> dict[str, np.ndarray]:
+        out = {f"p_{k}": v for k, v in self.literal_possible.items()}
+        out.update({f"c_{k}": v for k, v in self.literal_certain.items()})
+        return out
+
+    def possible(self, formula: Formula) -> np.ndarray:
+        key = ("p", formula)
+        if key not in self._cache:
+            self._cache[key] = satisfaction(self._relabel(formula, "p"), self._labels(), self.dt)
+        return self._cache[key]
+
+    def certain(self, formula: Formula) -> np.ndarray:
+        key = ("c", formula)
+        if key not in self._cache:
+            self._cache[key] = satisfaction(self._relabel(formula, "c"), self._labels(), self.dt)
+        return self._cache[key]
+
+
+def literal_truth(
+    regions: Mapping[str, Region],
+    names: set[str],
+    horizon: int,
+    dt: float,
+    start: int,
+    end: int,
+    history: np.ndarray | None,
+    box_lo: np.ndarray | None,
+    box_hi: np.ndarray | None,
+    first_position: np.ndarray,
+    clearance: float = 0.0,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """possible / certain labels of the literals A and !A for every region name in ``names``.
+
+    ``box_lo``/``box_hi`` (shape (end - start + 1, 2)) bound the position at samples
+    start..end; None means no box is known (everything in the window is possible).
+    ``clearance``: A counts as possible wherever the box comes within this distance of the
+    region, so that "certainly outside" always means outside by more than the clearance.
+    """
+    possible: dict[str, np.ndarray] = {}
+    certain: dict[str, np.ndarray] = {}
+    for name in names:
+        region = regions[name]
+        pin = np.ones(horizon + 1, dtype=bool)  # A possibly true
+        cin = np.zeros(horizon + 1, dtype=bool)  # A certainly true
+        if start > 0:
+            inside = region.contains(np.asarray(history), np.arange(start) * dt)
+            pin[:start] = inside
+            cin[:start] = inside
+        at_start = bool(region.contains(np.asarray(first_position)[None, :], start * dt)[0])
+        pin[start] = cin[start] = at_start
+        if box_lo is not None:
+            for t in range(start + 1, end + 1):
+                lo, hi = box_lo[t - start], box_hi[t - start]
+                poly = region.polygon_at(t * dt)
+                if hi[0] - lo[0] < 1e-12 and hi[1] - lo[1] < 1e-12:
+                    inside = bool(region.contains(lo[None, :], t * dt)[0])
+                    pin[t] = cin[t] = inside
+                    continue
+                box = shapely.box(lo[0], lo[1], hi[0], hi[1])
+                pin[t] = bool(poly.distance(box) <= clearance)
+                cin[t] = bool(poly.covers(box))
+        possible[name] = pin
+        certain[name] = cin
+        possible["not_" + name] = ~cin
+        certain["not_" + name] = ~pin
+    return possible, certain

@@ -1,0 +1,467 @@
+"""Mission items (the MISSION_ITEM_INT fields) and their validation per mission type.
+
+One :class:`MissionItem` is one MAVLink ``MISSION_ITEM_INT``: lat/lon as degE7 integers in
+``x``/``y``, altitude (or param 7) in ``z``. Three plans exist side by side, one per
+``MAV_MISSION_TYPE``: the flight plan (mission, 0), the geofence (fence, 1) and the rally
+points (rally, 2).
+
+Supported commands
+------------------
+mission (0)
+    ===  ======================  ========================================================
+    16   NAV_WAYPOINT            p1 hold time s >= 0, p2 acceptance radius m >= 0,
+                                 p3 pass radius m, p4 yaw deg (NaN: keep the yaw mode)
+    19   NAV_LOITER_TIME         p1 time s >= 0, p2 heading required 0/1, p3 radius m,
+                                 p4 xtrack (NaN: system default)
+    20   NAV_RETURN_TO_LAUNCH    no parameters, no position
+    21   NAV_LAND                p1 abort altitude m, p2 precision land mode 0..2,
+                                 p4 yaw deg (NaN allowed); lat/lon 0/0 = land where it is
+    22   NAV_TAKEOFF             p1 pitch deg, p4 yaw deg (NaN allowed), z = altitude
+    112  CONDITION_DELAY         p1 delay s >= 0, no position
+    178  DO_CHANGE_SPEED         p1 speed type 0..3 (integer), p2 speed m/s >= -2
+                                 (-1 no change, -2 default), p3 throttle %, no position
+    ===  ======================  ========================================================
+fence (1)
+    5001 / 5002 polygon vertex inclusion / exclusion (p1 vertex count, an integer >= 3;
+    5001 p2 inclusion group, an integer >= 0); 5003 / 5004 circle inclusion / exclusion
+    (p1 radius m > 0; 5003 p2 inclusion group).
+rally (2)
+    5100 NAV_RALLY_POINT.
+
+Frames
+------
+Commands with a position (16, 19, 21, 22, 5001-5004, 5100) must use a global frame with
+lat/lon in degE7: ``MAV_FRAME_GLOBAL_INT`` (5) or ``MAV_FRAME_GLOBAL_RELATIVE_ALT_INT`` (6).
+``MAV_FRAME_GLOBAL`` (0) and ``MAV_FRAME_GLOBAL_RELATIVE_ALT`` (3) are accepted as aliases of
+5 and 6 with degE7 coordinates, as PX4 does, because QGroundControl sends them inside
+MISSION_ITEM_INT. Terrain frames (10, 11) are refused: the planner has no terrain model.
+Commands without a position (20, 112, 178) use ``MAV_FRAME_MISSION`` (2); a global frame
+is also accepted for them, since their x/y/z are not coordinates.
+
+Parameters
+----------
+Every float parameter must be finite, except the ones the MAVLink spec lets be NaN to
+mean "default" (listed above: the yaw / xtrack param 4). Infinity is never accepted.
+Latitude must lie in [-90, 90] deg and longitude in [-180, 180] deg.
+
+Result codes (MAV_MISSION_RESULT)
+---------------------------------
+unknown command or a command of another mission type -> ``UNSUPPORTED`` (3);
+frame not allowed -> ``UNSUPPORTED_FRAME`` (2); bad param N -> ``INVALID_PARAM1`` ..
+``INVALID_PARAM4`` (6..9), bad latitude -> ``INVALID_PARAM5_X`` (10), bad longitude ->
+``INVALID_PARAM6_Y`` (11), bad z -> ``INVALID_PARAM7`` (12); a fence polygon whose vertex
+count is < 3, not an integer, or not matched by exactly that many consecutive vertices of
+the same kind and group -> ``INVALID_PARAM1`` (the vertex count is param 1); an item of
+another mission type than the transfer -> ``ERROR`` (1, as PX4).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import zlib
+from dataclasses import dataclass, field, replace
+from enum import IntEnum
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+__all__ = [
+    "MissionType",
+    "MissionResult",
+    "MissionItem",
+    "ItemError",
+    "CommandSpec",
+    "COMMANDS",
+    "SUPPORTED_COMMANDS",
+    "MAV_TYPE_ALL",
+    "validate_item",
+    "validate_plan",
+    "plan_crc32",
+]
+
+
+class MissionType(IntEnum):
+    """MAV_MISSION_TYPE: the three independent plans."""
+
+    MISSION = 0
+    FENCE = 1
+    RALLY = 2
+
+
+MAV_TYPE_ALL = 255
+"""MAV_MISSION_TYPE_ALL: only meaningful for MISSION_CLEAR_ALL."""
+
+
+class MissionResult(IntEnum):
+    """MAV_MISSION_RESULT, carried in MISSION_ACK.type."""
+
+    ACCEPTED = 0
+    ERROR = 1
+    UNSUPPORTED_FRAME = 2
+    UNSUPPORTED = 3
+    NO_SPACE = 4
+    INVALID = 5
+    INVALID_PARAM1 = 6
+    INVALID_PARAM2 = 7
+    INVALID_PARAM3 = 8
+    INVALID_PARAM4 = 9
+    INVALID_PARAM5_X = 10
+    INVALID_PARAM6_Y = 11
+    INVALID_PARAM7 = 12
+    INVALID_SEQUENCE = 13
+    DENIED = 14
+    OPERATION_CANCELLED = 15
+
+
+_PARAM_RESULT = {
+    1: MissionResult.INVALID_PARAM1,
+    2: MissionResult.INVALID_PARAM2,
+    3: MissionResult.INVALID_PARAM3,
+    4: MissionResult.INVALID_PARAM4,
+    5: MissionResult.INVALID_PARAM5_X,
+    6: MissionResult.INVALID_PARAM6_Y,
+    7: MissionResult.INVALID_PARAM7,
+}
+
+# MAV_FRAME values
+FRAME_GLOBAL = 0
+FRAME_MISSION = 2
+FRAME_GLOBAL_RELATIVE_ALT = 3
+FRAME_GLOBAL_INT = 5
+FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+GLOBAL_FRAMES = frozenset(
+    {FRAME_GLOBAL_INT, FRAME_GLOBAL_RELATIVE_ALT_INT, FRAME_GLOBAL, FRAME_GLOBAL_RELATIVE_ALT}
+)
+NON_POSITION_FRAMES = GLOBAL_FRAMES | {FRAME_MISSION}
+_ALL_LEGACY_GLOBAL = GLOBAL_FRAMES | {10, 11}  # frames whose float x/y are degrees
+
+# MAV_CMD values used here
+CMD_NAV_WAYPOINT = 16
+CMD_NAV_LOITER_TIME = 19
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_CONDITION_DELAY = 112
+CMD_DO_CHANGE_SPEED = 178
+CMD_FENCE_POLYGON_INCLUSION = 5001
+CMD_FENCE_POLYGON_EXCLUSION = 5002
+CMD_FENCE_CIRCLE_INCLUSION = 5003
+CMD_FENCE_CIRCLE_EXCLUSION = 5004
+CMD_RALLY_POINT = 5100
+
+_INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
+
+
+class ItemError(ValueError):
+    """An item or plan refused: ``result`` is the MAV_MISSION_RESULT for the MISSION_ACK."""
+
+    def __init__(self, result: MissionResult, message: str, seq: int | None = None) -> None:
+        where = f"item {seq}: " if seq is not None else ""
+        super().__init__(f"{where}{message} ({result.name})")
+        self.result = MissionResult(result)
+        self.seq = seq
+        self.reason = message
+
+
+@dataclass(frozen=True)
+class MissionItem:
+    """The fields of one MISSION_ITEM_INT (addressing excluded).
+
+    ``x``/``y`` are latitude/longitude in degE7 for global frames (param 5/6 otherwise),
+    ``z`` is the altitude in metres (param 7 otherwise).
+    """
+
+    seq: int
+    frame: int
+    command: int
+    current: int = 0
+    autocontinue: int = 1
+    param1: float = 0.0
+    param2: float = 0.0
+    param3: float = 0.0
+    param4: float = 0.0
+    x: int = 0
+    y: int = 0
+    z: float = 0.0
+    mission_type: int = 0
+
+    @classmethod
+    def from_mavlink(cls, msg: Any) -> "MissionItem":
+        """Build from a pymavlink MISSION_ITEM_INT, or a (deprecated) float MISSION_ITEM.
+
+        A float MISSION_ITEM in a global frame carries degrees; they are converted to degE7.
+        Raises :class:`ItemError` (INVALID_PARAM5_X / INVALID_PARAM6_Y) when x or y cannot
+        be represented as int32.
+        """
+        seq = int(msg.seq)
+        x, y = msg.x, msg.y
+        if msg.get_type() == "MISSION_ITEM":
+            scale = 1e7 if int(msg.frame) in _ALL_LEGACY_GLOBAL else 1.0
+            x = _float_to_int32(x, scale, 5, seq)
+            y = _float_to_int32(y, scale, 6, seq)
+        return cls(
+            seq=seq,
+            frame=int(msg.frame),
+            command=int(msg.command),
+            current=int(msg.current),
+            autocontinue=int(msg.autocontinue),
+            param1=float(msg.param1),
+            param2=float(msg.param2),
+            param3=float(msg.param3),
+            param4=float(msg.param4),
+            x=int(x),
+            y=int(y),
+            z=float(msg.z),
+            mission_type=int(getattr(msg, "mission_type", 0) or 0),
+        )
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "MissionItem":
+        """Inverse of :meth:`to_dict` (for storage); unknown keys are an error."""
+        names = {f for f in cls.__dataclass_fields__}
+        extra = set(data) - names
+        if extra:
+            raise ValueError(f"unknown mission item field(s): {sorted(extra)}")
+        return cls(**dict(data))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of the fields (JSON friendly except for NaN)."""
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+    def with_seq(self, seq: int) -> "MissionItem":
+        return replace(self, seq=seq)
+
+    def params(self) -> tuple[float, float, float, float]:
+        return (self.param1, self.param2, self.param3, self.param4)
+
+    @property
+    def latitude_deg(self) -> float:
+        return self.x * 1e-7
+
+    @property
+    def longitude_deg(self) -> float:
+        return self.y * 1e-7
+
+
+def _float_to_int32(value: float, scale: float, param: int, seq: int) -> int:
+    v = float(value) * scale
+    if not math.isfinite(v) or not (_INT32_MIN <= round(v) <= _INT32_MAX):
+        raise ItemError(_PARAM_RESULT[param], f"param {param} = {value!r} is not a valid coordinate", seq)
+    return int(round(v))
+
+
+# ---------------------------------------------------------------------------
+# command table
+
+Check = Callable[[float], bool]
+
+
+def _nonneg(v: float) -> bool:
+    return v >= 0.0
+
+
+def _positive(v: float) -> bool:
+    return v > 0.0
+
+
+def _zero_or_one(v: float) -> bool:
+    return v in (0.0, 1.0)
+
+
+def _int_range(lo: int, hi: int | None = None) -> Check:
+    def check(v: float) -> bool:
+        return float(v).is_integer() and v >= lo and (hi is None or v <= hi)
+
+    return check
+
+
+@dataclass(frozen=True)
+class CommandSpec:
+    """What one supported MAV_CMD may carry.
+
+    ``positional``: x/y are lat/lon (degE7) and the frame must be global.
+    ``nan_ok``: indices (1..4, 7) of params that may be NaN ("use the default").
+    ``checks``: param index -> predicate a finite value must satisfy, with a description.
+    """
+
+    name: str
+    mission_type: MissionType
+    positional: bool
+    nan_ok: frozenset[int] = frozenset()
+    checks: Mapping[int, tuple[Check, str]] = field(default_factory=dict)
+
+
+COMMANDS: dict[int, CommandSpec] = {
+    CMD_NAV_WAYPOINT: CommandSpec(
+        "NAV_WAYPOINT", MissionType.MISSION, True, frozenset({4}),
+        {1: (_nonneg, "hold time must be >= 0 s"), 2: (_nonneg, "acceptance radius must be >= 0 m")},
+    ),
+    CMD_NAV_LOITER_TIME: CommandSpec(
+        "NAV_LOITER_TIME", MissionType.MISSION, True, frozenset({4}),
+        {1: (_nonneg, "loiter time must be >= 0 s"), 2: (_zero_or_one, "heading required must be 0 or 1")},
+    ),
+    CMD_NAV_RETURN_TO_LAUNCH: CommandSpec("NAV_RETURN_TO_LAUNCH", MissionType.MISSION, False),
+    CMD_NAV_LAND: CommandSpec(
+        "NAV_LAND", MissionType.MISSION, True, frozenset({4}),
+        {2: (_int_range(0, 2), "precision land mode must be 0, 1 or 2")},
+    ),
+    CMD_NAV_TAKEOFF: CommandSpec("NAV_TAKEOFF", MissionType.MISSION, True, frozenset({4})),
+    CMD_CONDITION_DELAY: CommandSpec(
+        "CONDITION_DELAY", MissionType.MISSION, False, frozenset(),
+        {1: (_nonneg, "delay must be >= 0 s")},
+    ),
+    CMD_DO_CHANGE_SPEED: CommandSpec(
+        "DO_CHANGE_SPEED", MissionType.MISSION, False, frozenset(),
+        {1: (_int_range(0, 3), "speed type must be an integer 0..3"),
+         2: (lambda v: v >= -2.0, "speed must be >= 0 m/s (-1 no change, -2 default)")},
+    ),
+    CMD_FENCE_POLYGON_INCLUSION: CommandSpec(
+        "NAV_FENCE_POLYGON_VERTEX_INCLUSION", MissionType.FENCE, True, frozenset(),
+        {1: (_int_range(3), "polygon vertex count must be an integer >= 3"),
+         2: (_int_range(0), "inclusion group must be an integer >= 0")},
+    ),
+    CMD_FENCE_POLYGON_EXCLUSION: CommandSpec(
+        "NAV_FENCE_POLYGON_VERTEX_EXCLUSION", MissionType.FENCE, True, frozenset(),
+        {1: (_int_range(3), "polygon vertex count must be an integer >= 3")},
+    ),
+    CMD_FENCE_CIRCLE_INCLUSION: CommandSpec(
+        "NAV_FENCE_CIRCLE_INCLUSION", MissionType.FENCE, True, frozenset(),
+        {1: (_positive, "circle radius must be > 0 m"),
+         2: (_int_range(0), "inclusion group must be an integer >= 0")},
+    ),
+    CMD_FENCE_CIRCLE_EXCLUSION: CommandSpec(
+        "NAV_FENCE_CIRCLE_EXCLUSION", MissionType.FENCE, True, frozenset(),
+        {1: (_positive, "circle radius must be > 0 m")},
+    ),
+    CMD_RALLY_POINT: CommandSpec("NAV_RALLY_POINT", MissionType.RALLY, True),
+}
+
+SUPPORTED_COMMANDS: dict[MissionType, frozenset[int]] = {
+    t: frozenset(c for c, s in COMMANDS.items() if s.mission_type == t) for t in MissionType
+}
+
+
+def validate_item(item: MissionItem, mission_type: int) -> None:
+    """Check one item for a plan of ``mission_type``; raise :class:`ItemError` if refused.
+
+    Order of the checks: mission type of the item, command, frame, params 1-4, x, y, z.
+    """
+    seq = item.seq
+    if item.mission_type != int(mission_type):
+        raise ItemError(
+            MissionResult.ERROR,
+            f"mission_type {item.mission_type} in a transfer of mission_type {int(mission_type)}",
+            seq,
+        )
+    spec = COMMANDS.get(item.command)
+    if spec is None:
+        raise ItemError(MissionResult.UNSUPPORTED, f"command {item.command} is not supported", seq)
+    if spec.mission_type != mission_type:
+        raise ItemError(
+            MissionResult.UNSUPPORTED,
+            f"command {item.command} ({spec.name}) does not belong in a "
+            f"{_type_name(mission_type)} plan",
+            seq,
+        )
+    frames = GLOBAL_FRAMES if spec.positional else NON_POSITION_FRAMES
+    if item.frame not in frames:
+        raise ItemError(
+            MissionResult.UNSUPPORTED_FRAME,
+            f"frame {item.frame} is not supported for {spec.name} (use {sorted(frames)})",
+            seq,
+        )
+    for index, value in enumerate(item.params(), start=1):
+        _check_param(spec, index, value, seq)
+    if spec.positional:
+        if not -900_000_000 <= item.x <= 900_000_000:
+            raise ItemError(MissionResult.INVALID_PARAM5_X, f"latitude {item.x * 1e-7} deg out of range", seq)
+        if not -1_800_000_000 <= item.y <= 1_800_000_000:
+            raise ItemError(MissionResult.INVALID_PARAM6_Y, f"longitude {item.y * 1e-7} deg out of range", seq)
+    _check_param(spec, 7, item.z, seq)
+
+
+def _check_param(spec: CommandSpec, index: int, value: float, seq: int) -> None:
+    if math.isnan(value):
+        if index in spec.nan_ok:
+            return
+        raise ItemError(_PARAM_RESULT[index], f"param {index} of {spec.name} is NaN", seq)
+    if math.isinf(value):
+        raise ItemError(_PARAM_RESULT[index], f"param {index} of {spec.name} is infinite", seq)
+    rule = spec.checks.get(index)
+    if rule is not None and not rule[0](value):
+        raise ItemError(_PARAM_RESULT[index], f"param {index} = {value!r} of {spec.name}: {rule[1]}", seq)
+
+
+def _type_name(mission_type: int) -> str:
+    try:
+        return MissionType(mission_type).name.lower()
+    except ValueError:
+        return f"type {mission_type}"
+
+
+def validate_plan(items: Sequence[MissionItem], mission_type: int) -> None:
+    """Check a whole plan: every item, seq = index, and the fence polygon structure.
+
+    A fence polygon of n vertices is n consecutive items of the same command (5001 or 5002),
+    each with param1 = n (and, for inclusion polygons, the same inclusion group in param2).
+    """
+    for index, item in enumerate(items):
+        if item.seq != index:
+            raise ItemError(MissionResult.INVALID_SEQUENCE, f"seq {item.seq} at position {index}", index)
+        validate_item(item, mission_type)
+    if mission_type == MissionType.FENCE:
+        _check_polygons(items)
+
+
+def _check_polygons(items: Sequence[MissionItem]) -> None:
+    polygon_cmds = (CMD_FENCE_POLYGON_INCLUSION, CMD_FENCE_POLYGON_EXCLUSION)
+    i = 0
+    while i < len(items):
+        first = items[i]
+        if first.command not in polygon_cmds:
+            i += 1
+            continue
+        n = int(first.param1)  # integer >= 3 by validate_item
+        for k in range(1, n):
+            if i + k >= len(items):
+                raise ItemError(
+                    MissionResult.INVALID_PARAM1,
+                    f"fence polygon starting at item {i} declares {n} vertices but the plan ends "
+                    f"after {k}",
+                    first.seq,
+                )
+            v = items[i + k]
+            same = v.command == first.command and v.param1 == first.param1
+            if same and first.command == CMD_FENCE_POLYGON_INCLUSION:
+                same = v.param2 == first.param2
+            if not same:
+                raise ItemError(
+                    MissionResult.INVALID_PARAM1,
+                    f"fence polygon starting at item {i} declares {n} vertices but vertex {k} "
+                    f"(item {v.seq}) does not continue it",
+                    v.seq,
+                )
+        i += n
+
+
+_CRC_STRUCT = struct.Struct("<BHBffffiif")
+
+
+def plan_crc32(items: Iterable[MissionItem]) -> int:
+    """opaque_id of a plan: CRC32 over (frame, command, autocontinue, p1..p4, x, y, z) of
+    every item, as PX4 computes it. 0 means "no plan", so a non-empty plan whose CRC is 0
+    gets 1 instead."""
+    crc = 0
+    count = 0
+    for item in items:
+        count += 1
+        crc = zlib.crc32(
+            _CRC_STRUCT.pack(
+                item.frame & 0xFF, item.command & 0xFFFF, item.autocontinue & 0xFF,
+                item.param1, item.param2, item.param3, item.param4,
+                item.x, item.y, item.z,
+            ),
+            crc,
+        )
+    if count and crc == 0:
+        return 1
+    return crc & 0xFFFFFFFF
