@@ -129,4 +129,4 @@ def static_truth(ctx: ModelContext, spec) -> StaticTruth:
         first,
         clearance=ctx.options.clearance,
     )
-    return StaticTruth(possible, certain, p.dt)
+    return StaticTruth(possible, certain, p.dt, p.horizon)

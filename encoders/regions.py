@@ -203,8 +203,8 @@ def convex_decomposition(poly: Polygon, max_states: int = 500) -> tuple[ConvexPi
     when it reaches the lower bound ceil(r / 2) + 1 for r reflex vertices (each diagonal resolves
     at most two reflex vertices). Greedy alone is within four times the optimum.
     """
-    if _is_convex(poly):
-        return (ConvexPiece.from_vertices(np.asarray(poly.exterior.coords)),)
+    if _is_convex(poly):  # the hull, so that a vertex reflex within the tolerance is dropped
+        return (ConvexPiece.from_vertices(np.asarray(poly.convex_hull.exterior.coords)),)
     if not hasattr(shapely, "constrained_delaunay_triangles"):  # pragma: no cover - old shapely
         raise RegionError("non-convex regions need shapely >= 2.1 (constrained_delaunay_triangles)")
     tris = [t for t in shapely.get_parts(shapely.constrained_delaunay_triangles(poly)) if t.area > 0]

@@ -56,6 +56,7 @@ class StaticTruth:
     literal_possible: dict[str, np.ndarray]
     literal_certain: dict[str, np.ndarray]
     dt: float
+    horizon: int
     _cache: dict = dataclasses.field(default_factory=dict)
 
     def _relabel(self, formula: Formula, which: str) -> Formula:
@@ -69,13 +70,17 @@ class StaticTruth:
     def possible(self, formula: Formula) -> np.ndarray:
         key = ("p", formula)
         if key not in self._cache:
-            self._cache[key] = satisfaction(self._relabel(formula, "p"), self._labels(), self.dt)
+            self._cache[key] = satisfaction(
+                self._relabel(formula, "p"), self._labels(), self.dt, horizon=self.horizon
+            )
         return self._cache[key]
 
     def certain(self, formula: Formula) -> np.ndarray:
         key = ("c", formula)
         if key not in self._cache:
-            self._cache[key] = satisfaction(self._relabel(formula, "c"), self._labels(), self.dt)
+            self._cache[key] = satisfaction(
+                self._relabel(formula, "c"), self._labels(), self.dt, horizon=self.horizon
+            )
         return self._cache[key]
 
 

@@ -165,7 +165,11 @@ def extension_fields(msg: Any) -> dict[str, int]:
     if msg.get_type() not in _EXTENSIONS:
         return {name: getattr(msg, name) for name in msg.get_fieldnames()}
     unpacker, names = _EXTENSIONS[msg.get_type()]
+    if all(hasattr(msg, name) for name in names):  # built here, not received
+        return {name: getattr(msg, name) for name in names}
     buf = bytes(msg.get_msgbuf())
+    if len(buf) < 2:
+        return {name: getattr(msg, name, 0) for name in names}
     if buf[:1] == b"\xfd":
         payload = buf[10:10 + buf[1]]
     else:
@@ -211,14 +215,16 @@ class MavlinkLink:
     def recv(self, max_messages: int = 200) -> list[Any]:
         """Up to ``max_messages`` messages already received (BAD_DATA dropped), never blocks."""
         out: list[Any] = []
-        while len(out) < max_messages and not self.closed:
+        for _ in range(max_messages):  # bounded even if every frame fails to decode
+            if self.closed:
+                break
             try:
                 msg = self._conn.recv_msg()
-            except (OSError, ValueError, struct.error, IndexError, TypeError) as exc:
+            except OSError as exc:  # socket trouble: try again on the next call
                 log.debug("%s: receive error: %s", self.name, exc)
                 break
-            except Exception as exc:  # pymavlink's MAVError and anything odd in decoding
-                log.debug("%s: receive error: %s", self.name, exc)
+            except Exception as exc:  # a frame pymavlink fails to decode (already consumed)
+                log.debug("%s: undecodable frame: %s", self.name, exc)
                 continue
             if msg is None:
                 break

@@ -402,9 +402,6 @@ class MissionProtocol:
         seq = int(msg.seq)
         if t not in _VALID_TYPES:
             return [mission_ack(*src, MissionResult.INVALID, t)]
-        up = self._upload
-        if up is not None and up.partner == src and up.mission_type == t:
-            return []  # the uploader asking us for items: a confused client, ignore
         session = self._downloads.get((src, t))
         if session is not None:
             session.last_activity = now

@@ -519,9 +519,10 @@ def run_serve(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     done = threading.Event()
+    previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: done.set())
+            previous[sig] = signal.signal(sig, lambda *_: done.set())
     duration = getattr(args, "duration", None)
     deadline = None if duration is None else time.monotonic() + max(0.0, float(duration))
     try:
@@ -536,4 +537,6 @@ def run_serve(args: argparse.Namespace) -> int:
         pass
     finally:
         server.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0

@@ -369,8 +369,7 @@ class VehicleSim:
         if self.mode == FlightMode.TAKEOFF:
             target = self._mode_sp.position[2]
             if abs(self.x[2] - target) < 0.1 and abs(self.x[5]) < 0.3:
-                self.mode = FlightMode.HOLD
-                self._enter_hold()
+                self.mode = FlightMode.HOLD  # and keep holding the takeoff target
                 self._say(Severity.INFO, "Takeoff complete")
         elif self.mode == FlightMode.LAND:
             if self.on_ground:

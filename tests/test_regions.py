@@ -245,5 +245,5 @@ def test_region_survives_pickling():
     r = Region.from_coords("L", L_SHAPE, velocity=[0.5, 0.0])
     r2 = pickle.loads(pickle.dumps(r))
     assert r2.pieces == r.pieces and r2.name == "L"
-    pts = np.array([[0.5, 0.5], [2.6, 0.5]])
+    pts = np.array([[0.5, 0.5], [2.4, 0.5]])  # body frame at t = 1: (0, 0.5) and (1.9, 0.5)
     assert r2.contains(pts, 1.0).tolist() == r.contains(pts, 1.0).tolist() == [True, True]
