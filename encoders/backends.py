@@ -59,6 +59,8 @@ class SolveSettings:
     log: Callable[[str], None] | None = None
     stop_at_first: bool = False  # feasibility only: stop at the first incumbent
     seed: int = 0
+    heuristics: str | None = None  # None (solver default), "low", "medium", "high", "very_high"
+    objective_limit: float | None = None  # stop at the first solution at least this good
 
 
 @dataclass
@@ -146,6 +148,7 @@ class Backend:
     supports_threads: bool = True
     exact_continuous: bool = True
     callback_events: tuple[str, ...] = ("MIP_SOLUTION",)
+    supports_objective_limit: bool = True
     description: str = ""
 
     def _solver_type(self):
@@ -173,6 +176,10 @@ class Backend:
         if settings.stop_at_first:
             params.solution_limit = 1
         params.enable_output = settings.log is not None
+        if settings.objective_limit is not None and self.supports_objective_limit:
+            params.objective_limit = settings.objective_limit
+        if settings.heuristics is not None:
+            params.heuristics = getattr(parameters_pb2, "EMPHASIS_" + settings.heuristics.upper())
         self._specific_parameters(params, settings)
 
         model_params = model_parameters_pb2.ModelSolveParametersProto()
@@ -199,7 +206,13 @@ class Backend:
                 history.append(p)
             if settings.progress is not None:
                 settings.progress(p)
-            return callback_pb2.CallbackResultProto()
+            stop = (
+                settings.objective_limit is not None
+                and not self.supports_objective_limit
+                and inc is not None
+                and inc <= settings.objective_limit
+            )
+            return callback_pb2.CallbackResultProto(terminate=stop)
 
         reg = callback_pb2.CallbackRegistrationProto()
         user_cb = None
@@ -281,6 +294,9 @@ class ScipBackend(Backend):
     # more than one thread puts SCIP in its concurrent mode, which runs two copies of the
     # search and drops the callbacks; one thread is faster here
     supports_threads = False
+    # MathOpt's gSCIP rejects objective_limit (and SCIP's limits/primal status aborts gSCIP):
+    # the solution callback stops the search instead
+    supports_objective_limit = False
     callback_events = ("MIP_SOLUTION", "MIP_NODE")
     description = "SCIP through OR-Tools MathOpt (gSCIP): the default"
 
@@ -299,37 +315,131 @@ class HighsBackend(Backend):
 
 
 class CpSatBackend(Backend):
-    """CP-SAT, OR-Tools' own solver.
+    """CP-SAT, OR-Tools' own solver (through MathOpt); it solves integer programs.
 
-    CP-SAT solves integer programs. Continuous variables are scaled to integers by CP-SAT's
-    MIP front end, so its continuous values are approximate. To report an exact plan the
-    backend then fixes every integer variable to CP-SAT's value and re-solves the remaining
-    linear program with HiGHS: the plan is exact and feasible for the true model; optimality
-    is CP-SAT's (on its scaled model), and the bound is CP-SAT's bound.
+    *Exact path.* When every variable has a quantum (``MilpModel.quanta``: the double
+    integrator and integer ``linear`` models, see :mod:`vehicles.quanta`), the model is
+    rewritten by :func:`encoders.integerize.integerize` as a pure integer program on the grid
+    x = q X, CP-SAT solves that (``workers`` = ``settings.threads``) and the solution is mapped
+    back: the reported x is a grid point, exactly feasible for the model (checked with
+    ``model.violation(x) <= 1e-6``, the message says otherwise). Objective and bound are in
+    the original units; optimality, the bound and infeasibility refer to the model restricted
+    to the grid (the message says "on the quantum grid").
+
+    *Approximate path.* Otherwise (a variable without a quantum: quadrotor, car) CP-SAT's own
+    MIP front end scales the continuous variables to integers, so its continuous values are
+    approximate: every integer variable is then fixed to CP-SAT's value and the continuous rest
+    re-solved as an LP by HiGHS, so a reported plan is still exact for the true model. The
+    message starts with ``approximate:``; "infeasible" from the scaled model proves nothing
+    and is reported as ``unknown``. When CP-SAT rejects the scaled model (MODEL_INVALID) a
+    :class:`BackendError` says to use another backend.
     """
 
     name = "cpsat"
     exact_continuous = False
-    description = "CP-SAT (integer models exact; continuous parts polished by an LP)"
+    description = "CP-SAT (exact on quantised models: double integrator, integer linear; else approximate)"
+
+    #: largest violation of the original model tolerated on the exact path
+    feasibility_tolerance = 1e-6
 
     def _solver_type(self):
         return _mathopt()[3].SOLVER_TYPE_CP_SAT
 
     def solve(self, model: MilpModel, settings: SolveSettings | None = None) -> SolveResult:
+        from encoders.integerize import IntegerizeError, integerize  # noqa: PLC0415
+
         settings = settings or SolveSettings()
-        result = self._solve_proto(model, to_model_proto(model), settings)
-        ints = model.integrality
-        if result.x is None or np.all(ints):
-            return result
-        polished = polish_continuous(model, result.x)
-        if polished is None:
-            result.message += "; LP polish of CP-SAT's assignment failed"
-            result.status = "unknown" if result.status != "infeasible" else result.status
-            result.x = None
-            return result
-        result.x = polished
-        result.objective = model.objective_value(polished)
+        try:
+            im = integerize(model)
+        except IntegerizeError as exc:
+            return self._solve_approximate(model, settings, str(exc))
+        return self._solve_integer(model, im, settings)
+
+    # ------------------------------------------------------------------ exact path
+    def _solve_integer(self, model: MilpModel, im, settings: SolveSettings) -> SolveResult:
+        import dataclasses  # noqa: PLC0415
+
+        conv = im.objective_to_original
+        user = settings.progress
+
+        def progress(p: Progress) -> None:
+            user(Progress(p.elapsed, conv(p.incumbent), conv(p.bound)))
+
+        int_settings = dataclasses.replace(
+            settings,
+            progress=progress if user is not None else None,
+            hint=None if settings.hint is None else im.to_integer(settings.hint),
+        )
+        solver = _CpSatIntegerProgram()
+        result = solver._solve_proto(im.model, to_model_proto(im.model), int_settings)
+        result.backend = self.name
+        result.bound = conv(result.bound)
+        result.history = [Progress(p.elapsed, conv(p.incumbent), conv(p.bound)) for p in result.history]
+        notes = [result.message] if result.message else []
+        approx = im.approximate_rows.size
+        notes.append(
+            "exact: solved as an integer program on the variables' quanta"
+            + (f" ({approx} inequality rows approximated from inside)" if approx else "")
+        )
+        if result.status in ("optimal", "infeasible"):
+            notes.append(f"{result.status} on the quantum grid")
+        if result.x is not None:
+            x = im.invert(result.x)
+            result.x = x
+            result.objective = model.objective_value(x)
+            viol = model.violation(x)
+            if viol > self.feasibility_tolerance:
+                notes.append(f"warning: the plan violates the model by {viol:.3g}")
+        else:
+            result.objective = None
+        result.message = "; ".join(notes)
         return result
+
+    # ------------------------------------------------------------ approximate path
+    def _solve_approximate(self, model: MilpModel, settings: SolveSettings, reason: str) -> SolveResult:
+        advice = "use --backend scip or highs for this model"
+        try:
+            result = self._solve_proto(model, to_model_proto(model), settings)
+        except BackendError as exc:
+            if "MODEL_INVALID" in str(exc):
+                raise BackendError(
+                    f"cpsat: CP-SAT rejected this model (MODEL_INVALID) after scaling its "
+                    f"continuous variables to integers, which it must do because {reason}; "
+                    f"{advice}"
+                ) from exc
+            raise
+        if "MODEL_INVALID" in result.message:
+            raise BackendError(f"cpsat: CP-SAT rejected this model (MODEL_INVALID): {result.message}; {advice}")
+        notes = [f"approximate: {reason}; CP-SAT scaled the continuous variables itself"]
+        if result.message:
+            notes.append(result.message)
+        ints = model.integrality
+        if result.status == "infeasible" and not np.all(ints):
+            result.status = "unknown"
+            notes.append(f"CP-SAT found its scaled model infeasible, which does not prove this model infeasible; {advice}")
+        elif result.x is not None and not np.all(ints):
+            polished = polish_continuous(model, result.x)
+            if polished is None:
+                notes.append("LP polish of CP-SAT's assignment failed")
+                result.status = "unknown"
+                result.x = None
+                result.objective = None
+            else:
+                notes.append("continuous part re-solved exactly by an LP (HiGHS) with the integers fixed")
+                result.x = polished
+                result.objective = model.objective_value(polished)
+        result.message = "; ".join(notes)
+        return result
+
+
+class _CpSatIntegerProgram(CpSatBackend):
+    """CP-SAT on a pure integer program from :func:`encoders.integerize.integerize`."""
+
+    def _specific_parameters(self, params, settings: SolveSettings) -> None:
+        from encoders.integerize import MAX_BOUND  # noqa: PLC0415
+
+        # integer variables may be as large as integerize's cap (CP-SAT's default is 1e7)
+        params.cp_sat.mip_max_bound = float(MAX_BOUND)
 
 
 def polish_continuous(model: MilpModel, x: np.ndarray) -> np.ndarray | None:

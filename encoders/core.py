@@ -27,6 +27,7 @@ from encoders.linarray import LinArray
 from encoders.milp import INF, MilpModel
 from encoders.problem import EncoderOptions, PlanningProblem
 from encoders.reachability import reachable_boxes
+from vehicles.quanta import integer_quanta
 
 
 class ModelContext:
@@ -49,6 +50,7 @@ class ModelContext:
         self._add_cost()
         self._add_workspace()
         self._add_loop()
+        self._add_terminal()
 
     # ------------------------------------------------------------------ boxes
     def _setup_boxes(self) -> None:
@@ -85,6 +87,13 @@ class ModelContext:
         ul = np.tile(v.input_lower, (W, 1))
         uu = np.tile(v.input_upper, (W, 1))
         self.U = self.model.add_variables((W, v.n_inputs), ul, uu, name="u")
+        quanta = integer_quanta(v)
+        self.input_quanta = None
+        if quanta is not None:
+            q_x, q_u = quanta
+            self.model.set_quanta(self.X, np.tile(q_x, (W + 1, 1)))
+            self.model.set_quanta(self.U, np.tile(q_u, (W, 1)))
+            self.input_quanta = q_u
 
     def position_cols(self, times: np.ndarray) -> np.ndarray:
         """Variable indices (T, 2) of the position at the planned samples ``times``."""
@@ -113,35 +122,89 @@ class ModelContext:
         hi_t = self.state_hi[:-1, s]
         reachable = (v.mode_upper[None, :] >= lo_t[:, None]) & (v.mode_lower[None, :] <= hi_t[:, None])
         self.mode_vars = np.full((W, v.n_modes), -1, dtype=np.int64)
+        single = reachable.sum(axis=1) == 1
         for k, mode in enumerate(v.modes):
-            steps = np.flatnonzero(reachable[:, k])
-            if steps.size == 0:
-                continue
-            single = reachable[steps].sum(axis=1) == 1
-            if np.any(single):
-                self._affine_rows(steps[single], mode, None)
-            multi = steps[~single]
-            if multi.size:
-                mu = self.model.add_binaries(multi.size, name=f"mode{k}")
-                self.mode_vars[multi, k] = mu
-                self._affine_rows(multi, mode, mu)
-        # exactly one mode per step, and the selector state inside the chosen mode's interval
-        multi_steps = np.flatnonzero(np.any(self.mode_vars >= 0, axis=1))
-        if multi_steps.size:
-            mv = self.mode_vars[multi_steps]
-            has = mv >= 0
-            cols = np.where(has, mv, 0)
-            self.model.add_rows(cols, has.astype(float), 1.0, 1.0, name="mode_one")
-            lower = np.where(has, np.maximum(v.mode_lower[None, :], lo_t[multi_steps, None]), 0.0)
-            upper = np.where(has, np.minimum(v.mode_upper[None, :], hi_t[multi_steps, None]), 0.0)
-            theta = self.X[multi_steps, s][:, None]
-            self.model.add_rows(
-                np.hstack([theta, cols]), np.hstack([np.ones_like(theta, dtype=float), -lower]),
-                lo=0.0, name="mode_lower")
-            self.model.add_rows(
-                np.hstack([theta, cols]), np.hstack([np.ones_like(theta, dtype=float), -upper]),
-                hi=0.0, name="mode_upper")
-        del n
+            steps = np.flatnonzero(reachable[:, k] & single)
+            if steps.size:
+                self._affine_rows(steps, mode, None)
+        multi_steps = np.flatnonzero(~single)
+        if multi_steps.size == 0:
+            return
+        for k in range(v.n_modes):
+            steps = multi_steps[reachable[multi_steps, k]]
+            if steps.size:
+                self.mode_vars[steps, k] = self.model.add_binaries(steps.size, name=f"mode{k}")
+        mv = self.mode_vars[multi_steps]
+        has = mv >= 0
+        cols = np.where(has, mv, 0)
+        # exactly one mode per step
+        self.model.add_rows(cols, has.astype(float), 1.0, 1.0, name="mode_one")
+        lower = np.where(has, np.maximum(v.mode_lower[None, :], lo_t[multi_steps, None]), 0.0)
+        upper = np.where(has, np.minimum(v.mode_upper[None, :], hi_t[multi_steps, None]), 0.0)
+        if self.options.mode_hull and self.options.encoding != "paper":
+            self._hull_dynamics(multi_steps, has, cols, lower, upper)
+            return
+        # big-M: the selector state inside the chosen interval, the chosen mode's dynamics
+        theta = self.X[multi_steps, s][:, None]
+        ones = np.ones_like(theta, dtype=float)
+        self.model.add_rows(np.hstack([theta, cols]), np.hstack([ones, -lower]), lo=0.0, name="mode_lower")
+        self.model.add_rows(np.hstack([theta, cols]), np.hstack([ones, -upper]), hi=0.0, name="mode_upper")
+        for k, mode in enumerate(v.modes):
+            steps = multi_steps[has[:, k]]
+            if steps.size:
+                self._affine_rows(steps, mode, self.mode_vars[steps, k])
+
+    def _hull_dynamics(self, steps, has, mode_cols, lower, upper) -> None:
+        """Convex-hull (disaggregated) form of the piecewise-affine step at ``steps``.
+
+        Only the variables whose coefficients differ between modes (for the car: theta and the
+        speed) are split into one copy per mode, v = sum_k v^k, with v^k in mu_k [lo_k, hi_k]
+        (for the selector state, [lo_k, hi_k] is mode k's interval): then
+        x(s+1) = A0 x_rest + sum_k (A_k x^k + B_k u^k + c_k mu_k) describes exactly the convex
+        hull of the union of the modes' graphs, with no big-M at all.
+        """
+        v = self.vehicle
+        n, m = v.n_states, v.n_inputs
+        A = np.stack([md.A for md in v.modes])
+        B = np.stack([md.B for md in v.modes])
+        C = np.stack([md.c for md in v.modes])
+        var_x = np.flatnonzero(np.any(np.abs(A - A[:1]) > 1e-12, axis=(0, 1)))
+        var_u = np.flatnonzero(np.any(np.abs(B - B[:1]) > 1e-12, axis=(0, 1)))
+        if v.mode_state not in var_x:
+            var_x = np.union1d(var_x, [v.mode_state])
+        T, K = has.shape
+        cols_list = [self.X[steps + 1][:, :, None]]  # (T, n, 1)
+        coef_list = [np.ones((T, n, 1))]
+        fixed_x = np.setdiff1d(np.arange(n), var_x)
+        fixed_u = np.setdiff1d(np.arange(m), var_u)
+        cols_list.append(np.broadcast_to(self.X[steps][:, fixed_x][:, None, :], (T, n, fixed_x.size)))
+        coef_list.append(np.broadcast_to(-A[0][:, fixed_x][None], (T, n, fixed_x.size)))
+        cols_list.append(np.broadcast_to(self.U[steps][:, fixed_u][:, None, :], (T, n, fixed_u.size)))
+        coef_list.append(np.broadcast_to(-B[0][:, fixed_u][None], (T, n, fixed_u.size)))
+        hasf = has.astype(float)
+        for which, idx, base, Mat, lo_all, hi_all in (
+            ("x", var_x, self.X[steps], A, self.state_lo[steps], self.state_hi[steps]),
+            ("u", var_u, self.U[steps], B, np.broadcast_to(v.input_lower, (T, m)), np.broadcast_to(v.input_upper, (T, m))),
+        ):
+            for j in idx:
+                copies = self.model.add_variables((T, K), -INF, INF, name=f"hull_{which}{j}")
+                lo = np.broadcast_to(lo_all[:, j][:, None], (T, K)).copy()
+                hi = np.broadcast_to(hi_all[:, j][:, None], (T, K)).copy()
+                if which == "x" and j == v.mode_state:
+                    lo, hi = lower, upper
+                lo, hi = np.where(has, lo, 0.0), np.where(has, hi, 0.0)
+                # v = sum_k v^k
+                self.model.add_rows(np.hstack([base[:, [j]], copies]), np.hstack([np.ones((T, 1)), -hasf]), 0.0, 0.0, name="hull_sum")
+                # lo_k mu_k <= v^k <= hi_k mu_k
+                self.model.add_rows(np.stack([copies.ravel(), mode_cols.ravel()], 1), np.stack([np.ones(T * K), -lo.ravel()], 1), lo=0.0, name="hull_lo")
+                self.model.add_rows(np.stack([copies.ravel(), mode_cols.ravel()], 1), np.stack([np.ones(T * K), -hi.ravel()], 1), hi=0.0, name="hull_hi")
+                cols_list.append(np.broadcast_to(copies[:, None, :], (T, n, K)))
+                coef_list.append(-(Mat[:, :, j].T[None] * hasf[:, None, :]))
+        cols_list.append(np.broadcast_to(mode_cols[:, None, :], (T, n, K)))
+        coef_list.append(-(C.T[None] * hasf[:, None, :]))
+        cols = np.concatenate(cols_list, axis=2).reshape(T * n, -1)
+        coefs = np.concatenate(coef_list, axis=2).reshape(T * n, -1)
+        self.model.add_rows(cols, coefs, 0.0, 0.0, name="hull_dynamics")
 
     def _affine_rows(self, steps: np.ndarray, mode, mu: np.ndarray | None) -> None:
         """X[s+1] = A X[s] + B U[s] + c at the given relative steps, enabled by mu if given.
@@ -203,7 +266,10 @@ class ModelContext:
         need = np.flatnonzero(~nonneg & (w != 0))
         if need.size:
             bound = np.maximum(np.abs(v.input_lower[need]), np.abs(v.input_upper[need]))
-            S = self.model.add_variables((W, need.size), 0.0, np.tile(bound, (W, 1)), name="abs_u")
+            q = np.nan if self.input_quanta is None else self.input_quanta[need]
+            S = self.model.add_variables(
+                (W, need.size), 0.0, np.tile(bound, (W, 1)), name="abs_u", quantum=np.tile(q, (W, 1))
+            )
             u = self.U[:, need]
             self.model.add_rows(np.stack([S.ravel(), u.ravel()], 1), np.array([[1.0, -1.0]]), lo=0.0, name="abs_pos")
             self.model.add_rows(np.stack([S.ravel(), u.ravel()], 1), np.array([[1.0, 1.0]]), lo=0.0, name="abs_neg")
@@ -236,6 +302,13 @@ class ModelContext:
             target = np.asarray(p.initial_state, dtype=float)[[ix, iy]]
         P = self.position_cols(np.array([self.end]))[0]
         self.model.add_rows(P, np.ones(2), target, target, name="loop")
+
+    def _add_terminal(self) -> None:
+        p = self.problem
+        if p.terminal_state is None or self.end == self.start:
+            return
+        target = np.asarray(p.terminal_state, dtype=float)
+        self.model.add_rows(self.X[-1], np.ones(self.vehicle.n_states), target, target, name="terminal")
 
     # ---------------------------------------------------------- row helpers
     def enabled_halfspaces(

@@ -128,5 +128,6 @@ def static_truth(ctx: ModelContext, spec) -> StaticTruth:
         boxes[1],
         first,
         clearance=ctx.options.clearance,
+        tail=p.tail_positions,
     )
     return StaticTruth(possible, certain, p.dt, p.horizon)

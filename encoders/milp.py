@@ -24,6 +24,12 @@ import scipy.sparse as sp
 INF = float("inf")
 
 
+def _flat_like(values: float | np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Values given as a scalar or as an array of any shape with the right size, flattened."""
+    arr = np.asarray(values, dtype=float)
+    return np.broadcast_to(arr, shape) if arr.ndim == 0 else arr.reshape(shape)
+
+
 @dataclass
 class _VarBlock:
     name: str
@@ -47,6 +53,7 @@ class MilpModel:
     _lb: list[np.ndarray] = field(default_factory=list)
     _ub: list[np.ndarray] = field(default_factory=list)
     _int: list[np.ndarray] = field(default_factory=list)
+    _quantum: list[np.ndarray] = field(default_factory=list)
     _var_blocks: list[_VarBlock] = field(default_factory=list)
     _n_vars: int = 0
     _rows: list[np.ndarray] = field(default_factory=list)
@@ -69,8 +76,14 @@ class MilpModel:
         ub: float | np.ndarray = INF,
         integer: bool = False,
         name: str = "x",
+        quantum: float | np.ndarray = np.nan,
     ) -> np.ndarray:
-        """Add a block of variables; returns their indices as an int array of ``shape``."""
+        """Add a block of variables; returns their indices as an int array of ``shape``.
+
+        ``quantum``: for a continuous variable, a step q such that the model stays exact when
+        the variable is restricted to integer multiples of q (NaN: not known). Integer
+        variables have quantum 1. Integer-only backends (CP-SAT) use it; others ignore it.
+        """
         shape = (shape,) if isinstance(shape, int) else tuple(shape)
         n = int(np.prod(shape)) if shape else 1
         lb_arr = np.broadcast_to(np.asarray(lb, dtype=float), shape).reshape(-1).copy()
@@ -81,6 +94,8 @@ class MilpModel:
         self._lb.append(lb_arr)
         self._ub.append(ub_arr)
         self._int.append(np.full(n, integer, dtype=bool))
+        q = 1.0 if integer else quantum
+        self._quantum.append(np.broadcast_to(np.asarray(q, dtype=float), shape).reshape(-1).copy())
         self._var_blocks.append(_VarBlock(name, self._n_vars, shape, integer))
         self._n_vars += n
         self._cache.clear()
@@ -155,8 +170,8 @@ class MilpModel:
         lbs = self.lower_bounds
         ubs = self.upper_bounds
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
-        lbs[idx] = np.broadcast_to(np.asarray(lb, dtype=float), idx.shape)
-        ubs[idx] = np.broadcast_to(np.asarray(ub, dtype=float), idx.shape)
+        lbs[idx] = _flat_like(lb, idx.shape)
+        ubs[idx] = _flat_like(ub, idx.shape)
 
     def fix(self, idx: np.ndarray, values: np.ndarray | float) -> None:
         """Fix variables to values: lb = ub = value."""
@@ -182,6 +197,16 @@ class MilpModel:
     @property
     def integrality(self) -> np.ndarray:
         return self._flat("int", self._int, dtype=bool).astype(bool)
+
+    @property
+    def quanta(self) -> np.ndarray:
+        """Per variable: its quantum (see add_variables), NaN where unknown."""
+        return self._flat("quantum", self._quantum)
+
+    def set_quanta(self, idx: np.ndarray, quantum: float | np.ndarray) -> None:
+        q = self.quanta
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        q[idx] = _flat_like(quantum, idx.shape)
 
     @property
     def num_binaries(self) -> int:

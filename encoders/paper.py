@@ -90,10 +90,10 @@ class PaperEncoder:
         self._rows.clear()
 
     def _vars(self, name: str) -> np.ndarray:
-        return self.model.add_variables(self.N + 1, 0.0, 1.0, name=name)
+        return self.model.add_variables(self.N + 1, 0.0, 1.0, name=name, quantum=1.0)
 
     def _const(self, value: float) -> np.ndarray:
-        return self.model.add_variables(self.N + 1, value, value, name="const")
+        return self.model.add_variables(self.N + 1, value, value, name="const", quantum=1.0)
 
     # ----------------------------------------------------------------- truth
     def truth(self, f: Formula) -> np.ndarray:
@@ -199,7 +199,7 @@ class PaperEncoder:
             if not w:
                 self.model.set_bounds(P[[t]], 0.0, 0.0)
                 continue
-            A = self.model.add_variables(len(w), 0.0, 1.0, name="until_a")
+            A = self.model.add_variables(len(w), 0.0, 1.0, name="until_a", quantum=1.0)
             for idx, j in enumerate(w):
                 self._row([A[idx], Pq[j]], [1.0, -1.0], -np.inf, 0.0)
                 for k in range(t, j):

@@ -162,7 +162,7 @@ class PolarityEncoder:
         # create the merged z variables
         need_z = [u for u, (c, _) in enumerate(out_terms) if c == [-1]]
         if need_z:
-            z = self.model.add_variables(len(need_z), 0.0, 1.0, name="merge")
+            z = self.model.add_variables(len(need_z), 0.0, 1.0, name="merge", quantum=1.0)
             zmap = dict(zip(need_z, z.tolist()))
             for u in need_z:
                 out_terms[u] = ([zmap[u]], [1.0])

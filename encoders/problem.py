@@ -55,9 +55,11 @@ class PlanningProblem:
 
     Receding-horizon use: samples ``0 .. start-1`` are history (``history`` holds their
     positions, fixed data); the state at ``start`` is ``initial_state``; samples
-    ``start .. window_end`` are decision variables; samples after ``window_end`` are not
-    planned: an atom there may be true or false (an optimistic tail), so obligations that fall
-    beyond the window keep a way to be met but are not forced.
+    ``start .. window_end`` are decision variables. Samples after ``window_end`` are either
+    a fixed *reference tail* (``tail_positions``, with ``terminal_state`` the state the window
+    must end in, so the window rejoins a plan that is known to complete the mission), or,
+    without a tail, not planned at all: an atom there may be true or false (an optimistic
+    tail), so obligations beyond the window keep a way to be met but are not forced.
     """
 
     vehicle: VehicleModel
@@ -72,6 +74,8 @@ class PlanningProblem:
     history: np.ndarray | None = None
     window_end: int | None = None
     loop_position: np.ndarray | None = None  # where the loop must end (default: start position)
+    tail_positions: np.ndarray | None = None  # (horizon - end, 2): positions after the window
+    terminal_state: np.ndarray | None = None  # state at window_end when a tail is given
 
     @property
     def dt(self) -> float:
@@ -96,6 +100,13 @@ class PlanningProblem:
             if hist is None or hist.shape != (self.start, 2):
                 raise EncodingError(
                     f"history must hold the {self.start} positions before the start step"
+                )
+        if self.tail_positions is not None:
+            tail = np.asarray(self.tail_positions, dtype=float)
+            if tail.shape != (self.horizon - self.end, 2) or self.terminal_state is None:
+                raise EncodingError(
+                    f"a reference tail needs {self.horizon - self.end} positions after the window "
+                    "and the terminal state"
                 )
         w = self.weights
         if w.shape != (self.vehicle.n_inputs,):

@@ -96,11 +96,13 @@ def literal_truth(
     box_hi: np.ndarray | None,
     first_position: np.ndarray,
     clearance: float = 0.0,
+    tail: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """possible / certain labels of the literals A and !A for every region name in ``names``.
 
     ``box_lo``/``box_hi`` (shape (end - start + 1, 2)) bound the position at samples
     start..end; None means no box is known (everything in the window is possible).
+    ``tail``: known positions of the samples after ``end`` (a reference tail), if any.
     ``clearance``: A counts as possible wherever the box comes within this distance of the
     region, so that "certainly outside" always means outside by more than the clearance.
     """
@@ -114,6 +116,10 @@ def literal_truth(
             inside = region.contains(np.asarray(history), np.arange(start) * dt)
             pin[:start] = inside
             cin[:start] = inside
+        if tail is not None and end < horizon:
+            inside = region.contains(np.asarray(tail), np.arange(end + 1, horizon + 1) * dt)
+            pin[end + 1 :] = inside
+            cin[end + 1 :] = inside
         at_start = bool(region.contains(np.asarray(first_position)[None, :], start * dt)[0])
         pin[start] = cin[start] = at_start
         if box_lo is not None:

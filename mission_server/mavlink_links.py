@@ -194,17 +194,19 @@ class MavlinkLink:
 
     ``source_system``/``source_component`` are the ids of messages sent with :meth:`send`
     when no other source is given. Receiving never blocks; use :func:`wait_readable` to sleep
-    until data arrives.
+    until data arrives. A ``udpin`` link sends to every peer heard from in the last
+    ``udp_timeout`` seconds (the most recent one is always kept).
     """
 
-    def __init__(self, url: str, source_system: int, source_component: int, name: str = "") -> None:
+    def __init__(self, url: str, source_system: int, source_component: int, name: str = "",
+                 udp_timeout: float = 10.0) -> None:
         self.url = url
         self.name = name or url
         self.source = (int(source_system), int(source_component))
         try:
             self._conn = mavutil.mavlink_connection(
                 url, source_system=self.source[0], source_component=self.source[1],
-                autoreconnect=True,
+                autoreconnect=True, udp_timeout=udp_timeout,
             )
         except Exception as exc:  # pymavlink raises bare OSError / ValueError / SerialException
             raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from exc

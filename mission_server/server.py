@@ -101,6 +101,7 @@ _OWN_VEHICLE_SIDE = MISSION_PROTOCOL_TYPES | {"MISSION_CURRENT", "MISSION_ITEM_R
 MissionStartHook = Callable[[int, int], "int | None"]
 MissionModeHook = Callable[[int, int, int], "int | None"]
 VehicleMessageHook = Callable[[Any], None]
+"""Observer of received messages (vehicle side or ground station side)."""
 
 
 class ConfigError(ValueError):
@@ -201,7 +202,10 @@ class MissionServer:
         the ground station asks for the mission mode (MAVSDK ``start_mission``); same
         return convention as ``on_mission_start``.
     ``on_vehicle_message(msg)``
-        every message received from the vehicle (observer).
+        every message received from the vehicle (observer, e.g. telemetry for the manager).
+    ``on_gcs_message(msg)``
+        every message received from a ground station, before it is routed (observer, e.g.
+        to notice a mode change away from the mission that is relayed to the vehicle).
     """
 
     def __init__(
@@ -213,6 +217,7 @@ class MissionServer:
         on_mission_start: MissionStartHook | None = None,
         on_mission_mode: MissionModeHook | None = None,
         on_vehicle_message: VehicleMessageHook | None = None,
+        on_gcs_message: VehicleMessageHook | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = config or ServerConfig()
@@ -224,6 +229,7 @@ class MissionServer:
         self.on_mission_start = on_mission_start
         self.on_mission_mode = on_mission_mode
         self.on_vehicle_message = on_vehicle_message
+        self.on_gcs_message = on_gcs_message
         self._clock = clock
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -404,6 +410,11 @@ class MissionServer:
     def _from_gcs(self, msg: Any, now: float) -> None:
         assert self._vehicle is not None
         kind = msg.get_type()
+        if self.on_gcs_message is not None:
+            try:
+                self.on_gcs_message(msg)
+            except Exception:
+                log.exception("on_gcs_message hook failed")
         if kind in MISSION_PROTOCOL_TYPES and self.protocol.accepts(msg):
             self._to_gcs(self.protocol.handle(msg, now))
             return

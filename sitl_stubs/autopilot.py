@@ -556,7 +556,8 @@ class StubVehicle:
                     period = self._periods.get(name)
                     us = -1 if not period else int(period * 1e6)
                     mid = _int(p[0])
-                    after = lambda: self._send(self._conn.mav.message_interval_encode(mid, us))  # noqa: E731
+                    reply = self._conn.mav.message_interval_encode(mid, us)
+                    after = lambda: self._send(reply)  # noqa: E731
                     result = R.MAV_RESULT_ACCEPTED
             elif cmd == R.MAV_CMD_REQUEST_MESSAGE:
                 name = self._message_name(_int(p[0], -1))

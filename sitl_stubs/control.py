@@ -35,8 +35,8 @@ bound is hit (damping ratio sqrt(kv / (4 kp))). Then, per model:
       turn_rate = clip(kh wrap(theta_d - theta)),   speed = clip(|v_cmd| max(cos(err), 0)),
 
   so the car turns on the spot when the target is behind it and never reverses (the
-  planner's speed bound is [0, 3]). Within ``arrive_radius`` of a position-only target it
-  stops, turning to the requested yaw if one is given.
+  planner's speed bound is [0, 3]). Within ``arrive_radius`` of a position target with no
+  (or zero) velocity feed-forward it stops, turning to the requested yaw if one is given.
 """
 
 from __future__ import annotations
@@ -162,8 +162,8 @@ class CarController:
         vmax = np.full(2, self.speed_hi)
         vcmd = velocity_command(p, sp, self.kp, vmax, 2)
         vcmd = np.where(np.isfinite(vcmd), vcmd, 0.0)  # a unicycle takes no accelerations
-        pos_only = not np.any(np.isfinite(sp.velocity[0:2]))
-        at_target = (np.all(np.isfinite(sp.position[0:2])) and pos_only
+        vff = np.where(np.isfinite(sp.velocity[0:2]), sp.velocity[0:2], 0.0)
+        at_target = (np.all(np.isfinite(sp.position[0:2])) and not np.any(vff)
                      and math.hypot(*(sp.position[0:2] - p)) < self.arrive_radius)
         speed = math.hypot(vcmd[0], vcmd[1])
         if at_target or speed < 1e-3:
@@ -221,8 +221,9 @@ class QuadrotorController:
             self.yaw_target = wrap_pi(self.yaw_target + sp.yaw_rate * dt)
         c, s = math.cos(psi), math.sin(psi)
         ahx, ahy = c * a[0] + s * a[1], -s * a[0] + c * a[1]
-        ahx = min(max(ahx, -self.g * math.tan(self.angle_max[1])), self.g * math.tan(self.angle_max[1]))
-        ahy = min(max(ahy, -self.g * math.tan(self.angle_max[0])), self.g * math.tan(self.angle_max[0]))
+        ax_max = self.g * math.tan(self.angle_max[1])   # pitch tilts forward
+        ay_max = self.g * math.tan(self.angle_max[0])   # roll tilts sideways
+        ahx, ahy = min(max(ahx, -ax_max), ax_max), min(max(ahy, -ay_max), ay_max)
         az_max = self.thrust_max / self.m
         az = min(max(a[2], -min(az_max, 0.9 * self.g)), az_max)
         gz = self.g + az

@@ -113,7 +113,8 @@ def connect(port: int):
 def wait_msg(conn, kind, timeout: float = 5.0, cond=lambda m: True):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        m = conn.recv_match(type=kind, blocking=True, timeout=max(deadline - time.monotonic(), 0.01))
+        left = max(deadline - time.monotonic(), 0.01)
+        m = conn.recv_match(type=kind, blocking=True, timeout=left)
         if m is not None and m.get_srcSystem() == 1 and cond(m):
             return m
     raise AssertionError(f"no {kind} within {timeout} s")
@@ -194,11 +195,15 @@ def test_quadrotor_reaches_a_position_setpoint_within_its_bounds():
 
 
 def test_quadrotor_tracks_velocity_and_yaw_feedforward():
-    # climb first, then fly north at 1 m/s facing north
+    # climb and turn to face north, then fly north at 1 m/s
     sim = armed_offboard("quadrotor", Setpoint(position=(0.0, 0.0, 2.0)))
-    run_sim(sim, 5.0, Setpoint(position=(0.0, 0.0, 2.0)))
+    run_sim(sim, 5.0, Setpoint(position=(0.0, 0.0, 2.0), yaw=math.pi / 2))
+    assert yaw_enu_to_ned(sim.attitude[2]) == pytest.approx(0.0, abs=0.02)
     sp = Setpoint(position=(math.nan, math.nan, 2.0), velocity=(0.0, 1.0, math.nan),
                   yaw=math.pi / 2)
+    run_sim(sim, 0.3, sp)
+    roll, pitch, _ = attitude_enu_to_ned(*sim.attitude)
+    assert pitch < -0.05 and abs(roll) < 0.01   # accelerating forward: nose down in NED
     run_sim(sim, 6.0, sp)
     assert sim.velocity == pytest.approx((0.0, 1.0, 0.0), abs=0.02)
     assert sim.attitude[2] == pytest.approx(math.pi / 2, abs=0.02)
