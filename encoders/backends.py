@@ -332,11 +332,13 @@ class CpSatBackend(Backend):
     re-solved as an LP by HiGHS, so a reported plan is still exact for the true model. The
     message starts with ``approximate:``; "infeasible" from the scaled model proves nothing
     and is reported as ``unknown``. When CP-SAT rejects the scaled model (MODEL_INVALID) a
-    :class:`BackendError` says to use another backend.
+    :class:`BackendError` says to use another backend. ``settings.heuristics`` is ignored and
+    ``objective_limit`` is applied by the callback (MathOpt's CP-SAT supports neither).
     """
 
     name = "cpsat"
     exact_continuous = False
+    supports_objective_limit = False  # MathOpt's CP-SAT rejects it: the callback stops instead
     description = "CP-SAT (exact on quantised models: double integrator, integer linear; else approximate)"
 
     #: largest violation of the original model tolerated on the exact path
@@ -346,9 +348,13 @@ class CpSatBackend(Backend):
         return _mathopt()[3].SOLVER_TYPE_CP_SAT
 
     def solve(self, model: MilpModel, settings: SolveSettings | None = None) -> SolveResult:
+        import dataclasses  # noqa: PLC0415
+
         from encoders.integerize import IntegerizeError, integerize  # noqa: PLC0415
 
         settings = settings or SolveSettings()
+        if settings.heuristics is not None:  # MathOpt's CP-SAT rejects the emphasis: ignored
+            settings = dataclasses.replace(settings, heuristics=None)
         try:
             im = integerize(model)
         except IntegerizeError as exc:
@@ -369,6 +375,7 @@ class CpSatBackend(Backend):
             settings,
             progress=progress if user is not None else None,
             hint=None if settings.hint is None else im.to_integer(settings.hint),
+            objective_limit=im.objective_to_integer(settings.objective_limit),
         )
         solver = _CpSatIntegerProgram()
         result = solver._solve_proto(im.model, to_model_proto(im.model), int_settings)

@@ -129,5 +129,6 @@ def static_truth(ctx: ModelContext, spec) -> StaticTruth:
         first,
         clearance=ctx.options.clearance,
         tail=p.tail_positions,
+        inset=ctx.options.inset,
     )
     return StaticTruth(possible, certain, p.dt, p.horizon)

@@ -96,6 +96,12 @@ class IntegerModel:
         )
         return out
 
+    def objective_to_integer(self, value: float | None) -> float | None:
+        """An original-units objective value (e.g. a limit) in the integer model's units."""
+        if value is None or not math.isfinite(value):
+            return value
+        return (value - self.objective_offset) * self.objective_scale
+
     def objective_to_original(self, value: float | None) -> float | None:
         """An integer-model objective value (or bound) in the original units."""
         if value is None or not math.isfinite(value):
@@ -177,7 +183,7 @@ def smallest_integer_scale(
     k[nonempty] = np.lcm.reduceat(np.maximum(den, 1), starts)
     failed = np.zeros(n_rows, dtype=bool)
     failed[row_of[den == 0]] = True
-    failed |= k > max_denominator
+    failed |= (k > max_denominator) | (k <= 0)  # k <= 0: the lcm overflowed int64
     kk = np.where(failed, 1, k)
     bad = ~_near_int(kk[row_of] * ratio, tol)
     failed[row_of[bad]] = True
@@ -199,7 +205,6 @@ def integerize(
     Raises :class:`IntegerizeError` when a variable has no known quantum, a fixed value or a
     box misses the grid, an equality row cannot be made integral, or a row could overflow.
     """
-    n = model.num_variables
     var_blocks = model.variable_block_names()
     row_blocks = model.row_block_names()
     ints = model.integrality

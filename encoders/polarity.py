@@ -363,14 +363,14 @@ class PolarityEncoder:
         lo, hi = self.ctx.position_box(np.array([t]))
         # box meets the piece iff no face separates them
         low = np.where(piece.H > 0, piece.H * lo, piece.H * hi).sum(axis=1)
-        return bool(np.all(low <= piece.k + 1e-9))
+        return bool(np.all(low <= piece.k - self.ctx.options.inset + 1e-9))
 
     def _piece_rows(self, region, piece_idx: int, times: np.ndarray, en: LinArray) -> None:
         H = region.pieces[piece_idx].H
         k0 = region.pieces[piece_idx].k
         F = H.shape[0]
         off = (times[:, None] * self.dt) * region.velocity[None, :]  # (T, 2)
-        k = k0[None, :] + off @ H.T  # (T, F)
+        k = k0[None, :] + off @ H.T - self.ctx.options.inset  # (T, F)
         ts = np.repeat(times, F)
         a = np.tile(H, (times.size, 1))
         self.ctx.enabled_halfspaces(ts, a, k.reshape(-1), en.take(np.repeat(np.arange(times.size), F)), f"in_{region.name}")

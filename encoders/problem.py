@@ -28,6 +28,9 @@ class EncoderOptions:
     operator, kept as the reference).
     ``clearance``: the epsilon of the paper, metres: "outside a region" means at least this far
     beyond one of its faces (the monitor counts the boundary as inside).
+    ``inset``: metres; "inside a region" is planned at least this far inside each face of its
+    convex piece, so that a vehicle that strays a little from the plan is still inside (a
+    robustness margin for closed-loop flight; 0 plans on the boundary as the paper does).
     ``intersample``: for regions the spec always avoids, both ends of each segment lie beyond
     the same face, so the straight segment misses the region too.
     ``reachability``: prune binaries for regions the vehicle cannot reach at a step, and
@@ -36,6 +39,7 @@ class EncoderOptions:
 
     encoding: str = "default"
     clearance: float = 1e-3
+    inset: float = 0.0
     intersample: bool = True
     reachability: bool = True
     mode_hull: bool = True  # car: convex-hull (disaggregated) selection of the linearization
@@ -47,6 +51,8 @@ class EncoderOptions:
             )
         if not self.clearance >= 0:
             raise EncodingError("clearance must be >= 0 metres")
+        if not self.inset >= 0:
+            raise EncodingError("inset must be >= 0 metres")
 
 
 @dataclass

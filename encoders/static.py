@@ -97,6 +97,7 @@ def literal_truth(
     first_position: np.ndarray,
     clearance: float = 0.0,
     tail: np.ndarray | None = None,
+    inset: float = 0.0,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """possible / certain labels of the literals A and !A for every region name in ``names``.
 
@@ -131,8 +132,9 @@ def literal_truth(
                     pin[t] = cin[t] = inside
                     continue
                 box = shapely.box(lo[0], lo[1], hi[0], hi[1])
+                # "inside" is planned `inset` deep, "outside" `clearance` beyond
                 pin[t] = bool(poly.distance(box) <= clearance)
-                cin[t] = bool(poly.covers(box))
+                cin[t] = bool(poly.buffer(-inset).covers(box)) if inset > 0 else bool(poly.covers(box))
         possible[name] = pin
         certain[name] = cin
         possible["not_" + name] = ~cin

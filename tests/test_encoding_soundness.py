@@ -339,16 +339,30 @@ def _pick_trajectories(spec: Formula, dt: float, n: int, seed: int, per_value: i
     return found[True] + found[False], found
 
 
-@pytest.mark.parametrize("dt, n", [(1.0, 6), (0.5, 8)], ids=["dt1-N6", "dt0.5-N8"])
-@pytest.mark.parametrize("text", NAMED)
-def test_named_formula_matches_monitor(text, dt, n):
+# at dt = 0.5 too: the formulas whose meaning depends on dt (intervals, the moving region)
+NAMED_HALF_STEP = [t for t in NAMED if "[" in t or "M" in t]
+
+
+def _check_named(text: str, dt: float, n: int, per_value: int, backend: str) -> None:
     spec = parse(text)
-    trajs, found = _pick_trajectories(spec, dt, n, seed=zlib.crc32(text.encode()))
+    trajs, found = _pick_trajectories(spec, dt, n, seed=zlib.crc32(text.encode()), per_value=per_value)
     if text not in CONSTANT:  # the case must be decided both ways, or it shows nothing
         assert found[True] and found[False], f"{text}: no {'true' if not found[True] else 'false'} trajectory found"
     vehicle = integrator(dt)
     for pos in trajs:
-        assert_agrees(spec, vehicle, pos)
+        assert_agrees(spec, vehicle, pos, backend=backend)
+
+
+@pytest.mark.parametrize("text", NAMED)
+def test_named_formula_matches_monitor(text):
+    """N = 6, dt = 1; HiGHS (the faster of the two on these tiny fixed models)."""
+    _check_named(text, 1.0, 6, per_value=3, backend="highs")
+
+
+@pytest.mark.parametrize("text", NAMED_HALF_STEP)
+def test_named_formula_matches_monitor_half_step(text):
+    """N = 8, dt = 0.5; SCIP."""
+    _check_named(text, 0.5, 8, per_value=2, backend="scip")
 
 
 def test_reachability_off_on_named_formulas():
@@ -361,13 +375,13 @@ def test_reachability_off_on_named_formulas():
             assert_agrees(spec, vehicle, pos, reachability=False)
 
 
-def test_highs_backend_agrees_on_named_formulas():
-    dt, n = 0.5, 6
+def test_scip_agrees_on_named_formulas_at_dt1():
+    dt, n = 1.0, 6
     vehicle = integrator(dt)
-    for text in ("F[1,2] L", "!A U[1,3] L", "L R[0,2] !M", "G F[0,2] A", "!(X X A)"):
+    for text in ("F[1,2] L", "!A U[1,3] L", "L R[0,2] !M", "G F[0,2] A", "!(X X A)", "X (A -> M)"):
         spec = parse(text)
-        for pos in _pick_trajectories(spec, dt, n, seed=11, per_value=2)[0]:
-            assert_agrees(spec, vehicle, pos, backend="highs")
+        for pos in _pick_trajectories(spec, dt, n, seed=11, per_value=1)[0]:
+            assert_agrees(spec, vehicle, pos, backend="scip")
 
 
 # --------------------------------------------------------------------------- hand cases

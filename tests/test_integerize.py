@@ -28,7 +28,7 @@ from encoders.regions import labels
 from mission_server.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "mission_server" / "scenarios"
-SHARED = Path("/work/shared/scenarios")
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "scenarios"
 
 
 def scenario_path(name: str) -> Path:
@@ -69,6 +69,7 @@ def test_knapsack_with_quantised_continuous_part_round_trips():
         x = im.invert(X)
         assert np.all(row_ok(M, X)) == (m.violation(x) <= 1e-9)
         assert im.objective_to_original(M.objective_value(X)) == pytest.approx(m.objective_value(x))
+        assert im.objective_to_integer(m.objective_value(x)) == pytest.approx(M.objective_value(X))
     x = np.array([1.0, 0.0, 1.0, 1.25, 0.5])
     np.testing.assert_allclose(im.invert(im.to_integer(x)), x)
     # the backend solves it exactly: brute force over the grid gives the same optimum
@@ -231,6 +232,11 @@ def test_double_integrator_plan_on_cpsat_is_exact():
     if incumbents:
         assert min(incumbents) == pytest.approx(res.objective, rel=1e-6)
         assert len(seen) == len(res.history)
+    # an objective limit in the original units stops at the first plan at least that good
+    limited = get_backend("cpsat").solve(
+        enc.model, SolveSettings(time_limit=20, objective_limit=10.0, heuristics="high")
+    )
+    assert limited.has_solution and limited.objective <= 10.0 + 1e-9
     # the hint is mapped to the grid too: solving again from the plan finds it at once
     again = get_backend("cpsat").solve(enc.model, SolveSettings(time_limit=20, hint=res.x, stop_at_first=True))
     assert again.has_solution and enc.model.violation(again.x) <= 1e-6
