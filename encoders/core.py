@@ -24,8 +24,8 @@ from __future__ import annotations
 import numpy as np
 
 from encoders.linarray import LinArray
-from encoders.milp import INF, MilpModel
-from encoders.problem import EncoderOptions, PlanningProblem
+from encoders.milp import MilpModel
+from encoders.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.reachability import reachable_boxes
 from vehicles.quanta import integer_quanta
 
@@ -77,7 +77,10 @@ class ModelContext:
         self.pos_lo = lo[:, [ix, iy]]
         self.pos_hi = hi[:, [ix, iy]]
         if not np.all(np.isfinite(self.pos_lo[1:])) or not np.all(np.isfinite(self.pos_hi[1:])):
-            raise_unbounded()
+            raise EncodingError(
+                "the position is unbounded: give the scenario a workspace polygon (or state "
+                "bounds) so that big-M constants exist"
+            )
 
     # ------------------------------------------------------------- variables
     def _add_states(self) -> None:
@@ -187,12 +190,14 @@ class ModelContext:
             ("u", var_u, self.U[steps], B, np.broadcast_to(v.input_lower, (T, m)), np.broadcast_to(v.input_upper, (T, m))),
         ):
             for j in idx:
-                copies = self.model.add_variables((T, K), -INF, INF, name=f"hull_{which}{j}")
                 lo = np.broadcast_to(lo_all[:, j][:, None], (T, K)).copy()
                 hi = np.broadcast_to(hi_all[:, j][:, None], (T, K)).copy()
                 if which == "x" and j == v.mode_state:
                     lo, hi = lower, upper
                 lo, hi = np.where(has, lo, 0.0), np.where(has, hi, 0.0)
+                copies = self.model.add_variables(
+                    (T, K), np.minimum(lo, 0.0), np.maximum(hi, 0.0), name=f"hull_{which}{j}"
+                )
                 # v = sum_k v^k
                 self.model.add_rows(np.hstack([base[:, [j]], copies]), np.hstack([np.ones((T, 1)), -hasf]), 0.0, 0.0, name="hull_sum")
                 # lo_k mu_k <= v^k <= hi_k mu_k
@@ -376,14 +381,3 @@ class ModelContext:
         self.model.add_rows(np.hstack([cols, en.cols]), np.hstack([coefs, -en.coefs]), lo=en.const, name=name + "_cover")
         return d
 
-
-def raise_unbounded() -> None:
-    from encoders.problem import EncodingError
-
-    raise EncodingError(
-        "the position is unbounded: give the scenario a workspace polygon (or state bounds) so "
-        "that big-M constants exist"
-    )
-
-
-__all__ = ["ModelContext", "INF"]

@@ -66,7 +66,8 @@ class PaperEncoder:
 
     def encode(self, spec: Formula) -> None:
         P = self.truth(spec)
-        self.model.set_bounds(P[[0]], 1.0, 1.0)
+        # a row, not a bound: the bound of P_0 may already say the formula cannot hold
+        self._row([P[0]], [1.0], 1.0, np.inf)
         self._flush()
 
     # ------------------------------------------------------------------ rows

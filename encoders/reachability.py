@@ -32,8 +32,9 @@ def reachable_boxes(
     ru = np.where(np.isfinite(ul) & np.isfinite(uu), (uu - ul) / 2, np.inf)
     ix, iy = model.position_index
     for t in range(steps):
-        m = (lo[t] + hi[t]) / 2
-        r = (hi[t] - lo[t]) / 2
+        finite = np.isfinite(lo[t]) & np.isfinite(hi[t])
+        m = np.where(finite, (lo[t] + hi[t]) / 2, 0.0)
+        r = np.where(finite, (hi[t] - lo[t]) / 2, np.inf)
         new_lo = np.full(n, np.inf)
         new_hi = np.full(n, -np.inf)
         for k, mode in enumerate(model.modes):

@@ -59,6 +59,8 @@ class BenchSettings:
     threads: int = 2
     quiet: bool = False
     guard: float | None = None  # wall-clock seconds per cell; default 2 x limit + 120
+    receding: bool = False  # run the receding-horizon section instead (see its section below)
+    receding_windows: tuple[int, ...] = (10, 20, 30)
 
 
 @dataclass
@@ -268,6 +270,8 @@ def run_benchmark(settings: BenchSettings, json_path: str | None = None) -> int:
     """Run every cell, print the table; 0 when every cell ran and every plan verified, else 1.
 
     Raises ScenarioError for a bad scenario (before any solve)."""
+    if settings.receding:
+        return run_receding_benchmark(settings, json_path)
     paths = _scenario_paths(settings.scenarios)
     if json_path:
         try:
@@ -298,9 +302,10 @@ def run_benchmark(settings: BenchSettings, json_path: str | None = None) -> int:
         if json_path:
             _write(json_path, settings, cells, time.perf_counter() - t_start)
     print(format_table(cells, settings))
-    print(f"\ntime limit {settings.time_limit:g} s per solve, gap tolerance {settings.gap:g}; "
-          f"paper s: the seed paper's reported times (its machine and geometry); total "
-          f"{time.perf_counter() - t_start:.0f} s")
+    print(f"\ntimes in seconds, solve only (build s apart); time limit {settings.time_limit:g} s per "
+          f"solve, gap tolerance {settings.gap:g}; first verified plan: a solve stopping at the first "
+          f"incumbent, then checked; optimum: a fresh solve to the gap; paper s: the seed paper's "
+          f"reported times (its machine and geometry); total {time.perf_counter() - t_start:.0f} s")
     sys.stdout.flush()
     bad = [c for c in cells if c.error or c.verified is False or c.first_verified is False]
     return 1 if bad else 0
@@ -327,3 +332,185 @@ def _clean(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+# --------------------------------------------------------------------------- receding horizon
+# ``bench --receding``: the closed loop of :mod:`mission_server.simulate` per scenario, window
+# and plant configuration, instead of the full-horizon table. One spawned subprocess per
+# scenario: one initial full-horizon plan (with the closed-loop margins, ``time_limit``
+# seconds), then every window x configuration flown from it. Figures per run: satisfied,
+# robustness, replan latency p50 / p95 / max (build + solve of each tick), ticks accepted /
+# full replans / fallbacks, flown cost against the initial full-horizon plan's cost.
+
+#: (plant, disturbance sigma) flown per scenario and window
+RECEDING_CONFIGS: tuple[tuple[str, float], ...] = (("linear", 0.0), ("nonlinear", 0.02))
+#: the vehicle models of the default receding section (the car's full plan is too slow, see
+#: docs/receding_horizon.md; name a car scenario with --scenarios to run it anyway)
+RECEDING_MODELS = ("quadrotor", "double_integrator")
+
+
+def _measure_receding(path: str, windows: list[int], configs: list[tuple[str, float]],
+                      time_limit: float, backend: str) -> dict:
+    from mission_server.scenario import load_scenario
+    from mission_server.simulate import InitialPlanError, SimulateSettings, initial_plan, run_closed_loop
+
+    sc = load_scenario(path)
+    base = SimulateSettings(backend=backend, time_limit=time_limit)
+    plan = initial_plan(sc, base)
+    out: dict[str, Any] = {"plan_status": plan.status, "plan_objective": plan.objective,
+                           "plan_gap": plan.gap, "plan_solve_s": plan.solve_time,
+                           "plan_verified": plan.verified, "runs": []}
+    if not (plan.has_plan and plan.verified):
+        return out
+    for w in windows:
+        for plant, sigma in configs:
+            s = SimulateSettings(window=w, plant=plant, disturbance=sigma, backend=backend,
+                                 time_limit=time_limit)
+            try:
+                r = run_closed_loop(sc, s, plan=plan)
+            except InitialPlanError as exc:  # pragma: no cover - checked above
+                out["runs"].append({"window": w, "plant": plant, "disturbance": sigma, "error": str(exc)})
+                continue
+            out["runs"].append({
+                "window": w, "plant": plant, "disturbance": sigma, "satisfied": r.satisfied,
+                "robustness": r.robustness if math.isfinite(r.robustness) else None,
+                "inside_workspace": r.inside_workspace,
+                "latency_p50_s": r.latency["p50"], "latency_p95_s": r.latency["p95"],
+                "latency_max_s": r.latency["max"], "ticks": len(r.replans),
+                "accepted": r.accepted_replans,
+                "full": sum(1 for x in r.replans if "window:" in x.message or x.kind == "full"),
+                "fallback": sum(1 for x in r.replans if not x.accepted and not x.plan_still_valid),
+                "flown_cost": r.flown_cost, "reference_cost": r.reference_cost, "wall_s": r.wall_time,
+            })
+    return out
+
+
+def _receding_worker(conn, *args) -> None:
+    try:
+        conn.send(("ok", _measure_receding(*args)))
+    except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
+        conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+    finally:
+        conn.close()
+
+
+def _run_receding_scenario(path: str, name: str, settings: BenchSettings) -> dict:
+    windows = list(settings.receding_windows)
+    configs = list(RECEDING_CONFIGS)
+    backend = settings.backends[0] if settings.backends else "scip"
+    guard = settings.guard or (2 * settings.time_limit + 900.0 * len(windows) * len(configs))
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_receding_worker, name=f"bench-receding-{name}",
+                       args=(child, path, windows, configs, settings.time_limit, backend),
+                       daemon=True)
+    t0 = time.perf_counter()
+    proc.start()
+    child.close()
+    result: dict[str, Any] = {"scenario": name, "path": path, "backend": backend}
+    try:
+        if parent.poll(guard):
+            kind, payload = parent.recv()
+            if kind == "ok":
+                result.update(payload)
+            else:
+                result["error"] = payload.strip().splitlines()[0] if payload.strip() else "error"
+                result["traceback"] = payload
+        else:
+            result["error"] = f"no answer within the wall-clock guard of {guard:g} s (hang); killed"
+    except EOFError:
+        proc.join(5.0)
+        result["error"] = f"the subprocess died (exit code {proc.exitcode})"
+    finally:
+        proc.join(5.0)
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(5.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        parent.close()
+    result["wall_s"] = time.perf_counter() - t0
+    return result
+
+
+RECEDING_COLUMNS = ("scenario", "plant", "sigma m", "window", "satisfied", "robustness m",
+                    "latency p50 ms", "p95 ms", "max ms", "ticks accepted / full / fallback",
+                    "flown cost", "full-horizon plan cost", "flown / plan")
+
+
+def format_receding_table(results: list[dict]) -> str:
+    """The markdown table of the receding-horizon section."""
+    rows = ["| " + " | ".join(RECEDING_COLUMNS) + " |", "|" + "---|" * len(RECEDING_COLUMNS)]
+    ms = lambda s: f"{1000 * s:.0f}"  # noqa: E731
+    for res in results:
+        if res.get("error") or not res.get("runs"):
+            why = res.get("error") or f"initial plan: {res.get('plan_status')}"
+            rows.append("| " + " | ".join([res["scenario"], "-", "-", "-", f"no run: {why}"] + ["-"] * 8) + " |")
+            continue
+        ref = res.get("plan_objective")
+        ref_txt = "-" if ref is None else f"{ref:.4g} ({res.get('plan_status')})"
+        for r in res["runs"]:
+            if "error" in r:
+                rows.append("| " + " | ".join([res["scenario"], r["plant"], f"{r['disturbance']:g}",
+                                               str(r["window"]), f"error: {r['error']}"] + ["-"] * 8) + " |")
+                continue
+            rho = "-" if r["robustness"] is None else f"{r['robustness']:.3g}"
+            ratio = "-" if not ref else f"{r['flown_cost'] / ref:.3f}"
+            rows.append("| " + " | ".join([
+                res["scenario"], r["plant"], f"{r['disturbance']:g}", str(r["window"]),
+                "yes" if r["satisfied"] else "NO", rho, ms(r["latency_p50_s"]), ms(r["latency_p95_s"]),
+                ms(r["latency_max_s"]), f"{r['ticks']}: {r['accepted']} / {r['full']} / {r['fallback']}",
+                f"{r['flown_cost']:.4g}", ref_txt, ratio]) + " |")
+    return "\n".join(rows)
+
+
+def run_receding_benchmark(settings: BenchSettings, json_path: str | None = None) -> int:
+    """The receding-horizon section (``bench --receding``); 0 when every run satisfied its spec."""
+    from mission_server.scenario import load_scenario
+
+    paths = _scenario_paths(settings.scenarios)
+    if settings.scenarios is None:
+        paths = [(p, n) for p, n in paths if load_scenario(p).vehicle.name in RECEDING_MODELS]
+    if not settings.quiet:
+        print(f"bench --receding: {len(paths)} scenarios x windows {list(settings.receding_windows)} x "
+              f"{', '.join(f'{p} plant sigma {s:g} m' for p, s in RECEDING_CONFIGS)}; initial plan "
+              f"time limit {settings.time_limit:g} s", file=sys.stderr, flush=True)
+    results: list[dict] = []
+    t_start = time.perf_counter()
+
+    def dump() -> None:
+        if json_path:
+            data = {"settings": asdict(settings), "machine": _machine(),
+                    "total_s": time.perf_counter() - t_start, "receding": results}
+            out = Path(json_path)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.with_name(out.name + ".tmp")
+            tmp.write_text(json.dumps(_clean(data), indent=1, allow_nan=False) + "\n", encoding="utf-8")
+            tmp.replace(out)
+
+    try:
+        dump()
+    except OSError as exc:
+        raise BenchError(f"{json_path}: cannot write: {exc.strerror or exc}") from None
+    for i, (path, name) in enumerate(paths, 1):
+        res = _run_receding_scenario(path, name, settings)
+        results.append(res)
+        if not settings.quiet:
+            if res.get("error"):
+                what = f"ERROR {res['error']}"
+            else:
+                runs = res.get("runs", [])
+                what = (f"initial plan {res.get('plan_status')} ({res.get('plan_solve_s', 0):.1f} s), "
+                        f"{sum(1 for r in runs if r.get('satisfied'))}/{len(runs)} runs satisfied")
+            print(f"[{i}/{len(paths)}] {name}: {what} (wall {res['wall_s']:.1f} s)", file=sys.stderr, flush=True)
+        dump()
+    print(format_receding_table(results))
+    print(f"\nclosed loop (mission_server.simulate): margin 0.1 m, deadline 0.8 dt per window replan, "
+          f"full replan 10 s; latency = model build + solve per tick; full-horizon plan: one solve "
+          f"with the margins, time limit {settings.time_limit:g} s (its status in brackets); "
+          f"total {time.perf_counter() - t_start:.0f} s")
+    sys.stdout.flush()
+    ok = all(not r.get("error") and r.get("runs") and all(x.get("satisfied") for x in r["runs"])
+             for r in results)
+    return 0 if ok else 1

@@ -61,6 +61,8 @@ class LazyCommand:
 LAZY_COMMANDS: tuple[LazyCommand, ...] = (
     LazyCommand("serve", "run the MAVLink mission server (relay + mission protocol)",
                 "mission_server.server", "add_serve_arguments", "run_serve"),
+    LazyCommand("simulate", "fly a scenario in closed loop (receding horizon, tracking, plant)",
+                "mission_server.simulate", "add_simulate_arguments", "run_simulate"),
 )
 
 
@@ -100,9 +102,9 @@ def filtered_native_stderr(patterns: Sequence[bytes] = NATIVE_NOISE):
                 *lines, pending = pending.split(b"\n")
                 for line in lines:
                     if not any(p in line for p in patterns):
-                        os.write(saved, line + b"\n")
+                        _write_all(saved, line + b"\n")
             if pending and not any(p in pending for p in patterns):
-                os.write(saved, pending)
+                _write_all(saved, pending)
 
     thread = threading.Thread(target=pump, name="stderr-filter", daemon=True)
     thread.start()
@@ -116,6 +118,15 @@ def filtered_native_stderr(patterns: Sequence[bytes] = NATIVE_NOISE):
         os.dup2(saved, fd)  # closes the pipe's last write end: the pump sees EOF
         thread.join(timeout=5.0)
         os.close(saved)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    """Write to fd; a closed or broken stderr drops the data (the pump must keep draining)."""
+    try:
+        while data:
+            data = data[os.write(fd, data):]
+    except OSError:
+        pass
 
 
 def eprint(*parts: object) -> None:
@@ -205,6 +216,9 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=_positive_int, default=2, metavar="K",
                    help="solver threads where supported (default 2)")
     p.add_argument("--quiet", action="store_true", help="no per-run lines on stderr")
+    p.add_argument("--receding", action="store_true",
+                   help="run the receding-horizon section instead: closed-loop simulate per scenario "
+                        "(quadrotor, double integrator), window 10/20/30, linear and nonlinear plant")
 
 
 def _chosen_command(argv: Sequence[str]) -> str | None:
@@ -389,11 +403,20 @@ def run_plan(args: argparse.Namespace) -> int:
         probes = " ".join(f"{p.horizon}:{marks.get(p.outcome, '?')}" for p in search.probes)
         if search.horizon is None:
             lines.append(("horizon", f"no plan found for any N up to {search.max_horizon} "
-                                     f"(probes {probes}; {took:.1f} s)"))
+                                     f"(probes {probes}: yes = plan, no = proven infeasible, "
+                                     f"? = unknown; {took:.1f} s)"))
+            if args.out or args.plot:
+                lines.append(("files", "none written: no horizon with a plan"))
             _print_summary(lines)
-            return EXIT_NO_PLAN if search.unknown else EXIT_INFEASIBLE
+            if search.unknown:
+                eprint(f"no plan found: the probes at N = {', '.join(map(str, search.unknown))} "
+                       f"reached the time limit ({settings.time_limit:g} s) without a plan or a proof")
+                return EXIT_NO_PLAN
+            eprint(f"no plan: every horizon up to {search.max_horizon} is infeasible")
+            return EXIT_INFEASIBLE
+        below = [n for n in search.unknown if n < search.horizon]
         claim = ("the smallest" if search.proven
-                 else f"smallest found; not proven: N = {', '.join(map(str, search.unknown))} timed out")
+                 else f"smallest found, not proven: no answer at N = {', '.join(map(str, below))}")
         lines.append(("horizon", f"N = {search.horizon} ({search.horizon * scenario.dt:g} s), {claim}; "
                                  f"lower bound {search.lower_bound}, probes {probes} "
                                  f"(yes = plan, no = proven infeasible, ? = unknown); search {took:.1f} s"))
@@ -485,6 +508,7 @@ def run_bench(args: argparse.Namespace) -> int:
         gap=args.gap,
         threads=args.threads,
         quiet=args.quiet,
+        receding=args.receding,
     )
     return run_benchmark(settings, json_path=args.json)
 
@@ -516,7 +540,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                f"(plans {DEFAULT_SCENARIO})")
         return EXIT_BAD_INPUT
     try:
-        with filtered_native_stderr():
+        # plan and bench run solvers in this process or its children: drop gSCIP's noise
+        noisy = args.command in ("plan", "bench")
+        with filtered_native_stderr() if noisy else contextlib.nullcontext():
             return int(args.run(args) or 0)
     except KeyboardInterrupt:
         eprint("interrupted")

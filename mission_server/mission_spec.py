@@ -40,7 +40,9 @@ fence plan
       exclusion polygon instead); an inclusion circle (5003) becomes the ``circle_sides``-gon
       *inscribed* in it, so the vehicle stays inside the circle. Several inclusion fences of
       one inclusion group (p2) are intersected (MAVLink: inside all fences of a group);
-      several groups (inside any one group: a union, not convex) are refused.
+      several groups (inside any one group: a union, not convex) are refused. The result is
+      shrunk by ``fence_margin`` (1 mm), so that a sample the solver puts on a slanted edge
+      within its feasibility tolerance still lies inside the fence.
     * no inclusion fence: the workspace is the bounding box of home, the start, the tasks,
       the rally regions and the static obstacles, grown by ``workspace_margin`` metres.
     * 5000 (fence return point) is ignored (noted).
@@ -207,7 +209,9 @@ class MissionSpecSettings:
     shipped ``ws1-<vehicle>-phi1.yaml``); ``cost``: ``cost.input_l1`` (default: that file's, else
     1.0). ``dt`` (s). ``horizon``: steps N (None: :func:`estimate_horizon`). ``altitude``: the
     quadrotor's initial z (m above home; None: the vehicle block's). ``workspace_margin`` (m):
-    margin of the bounding-box workspace. ``task_sides`` / ``circle_sides``: polygon sides of
+    margin of the bounding-box workspace. ``fence_margin`` (m): the inclusion fence is shrunk by
+    this much (the solver's feasibility tolerance, ~1e-6 m, must not put a sample outside a
+    slanted fence edge). ``task_sides`` / ``circle_sides``: polygon sides of
     task / HOME / RALLY regions and of fence circles. ``waypoints_as_tasks``: waypoints without
     hold become pass-through tasks. ``speed_fraction``: fraction of the top speed assumed by
     :func:`estimate_horizon`. ``max_distance`` (m): farthest position from home accepted.
@@ -226,6 +230,7 @@ class MissionSpecSettings:
     horizon: int | None = None
     altitude: float | None = None
     workspace_margin: float = 2.0
+    fence_margin: float = 1e-3
     task_sides: int = 8
     circle_sides: int = 16
     waypoints_as_tasks: bool = False
@@ -246,6 +251,7 @@ class MissionSpecSettings:
         for name in ("default_radius", "home_radius", "dt", "max_distance"):
             positive(name)
         positive("workspace_margin", allow_zero=True)
+        positive("fence_margin", allow_zero=True)
         if not (isinstance(self.speed_fraction, (int, float)) and 0 < self.speed_fraction <= 1):
             raise MissionSpecError(f"setting speed_fraction must be in (0, 1], got {self.speed_fraction!r}")
         for name in _BOOL_KEYS:
@@ -801,6 +807,12 @@ def mission_to_scenario(
         if ws_poly is None or ws_poly.is_empty or ws_poly.area <= 0 or not isinstance(ws_poly, Polygon):
             raise MissionSpecError("the inclusion fences do not overlap: the workspace (their intersection) is empty",
                                    inclusion[-1].seqs[0], MissionType.FENCE)
+        if s.fence_margin > 0:
+            inner = ws_poly.buffer(-s.fence_margin, join_style="mitre")
+            if not isinstance(inner, Polygon) or inner.is_empty:
+                raise MissionSpecError(f"the workspace (inclusion fence) is thinner than fence_margin = "
+                                       f"{_f(s.fence_margin)} m", inclusion[0].seqs[0], MissionType.FENCE)
+            ws_poly = inner
         ws_coords = [list(c) for c in shapely.get_coordinates(ws_poly.exterior)[:-1]]
         ws_label = ", ".join(fz.label for fz in inclusion)
     else:
@@ -954,12 +966,25 @@ def _expand_template(template: str, parts: Mapping[str, str]) -> str:
             raise MissionSpecError(f"spec_template: unknown placeholder {{{m.group(1)}}}; placeholders: "
                                    f"{', '.join('{' + p + '}' for p in PLACEHOLDERS)}")
         text = parts[key]
-        return text if text == "true" else f"({text})"
+        return text if text == "true" or _one_group(text) else f"({text})"
 
     out = _PLACEHOLDER_RE.sub(sub, template)
     if "{" in out or "}" in out:
         raise MissionSpecError("spec_template: unbalanced '{' or '}' (placeholders are written {tasks}, {avoid}, ...)")
     return out
+
+
+def _one_group(text: str) -> bool:
+    """True when ``text`` is one parenthesised group, e.g. ``(!T2 U T1)``."""
+    if not (text.startswith("(") and text.endswith(")")):
+        return False
+    depth = 0
+    for i, ch in enumerate(text):
+        depth += ch == "("
+        depth -= ch == ")"
+        if depth == 0 and i < len(text) - 1:
+            return False
+    return True
 
 
 def _plain(value: Any) -> Any:

@@ -4,7 +4,7 @@
 
     python -m mission_server plan-mission ws1.plan [--home LAT,LON,ALT] [--fence FENCEFILE]
         [--ordered] [--vehicle quadrotor|car|double_integrator] [--horizon N | --find-horizon]
-        [--time-limit S] [--backend scip|highs|cpsat] [--config server.yaml]
+        [--time-limit S] [--first-plan] [--backend scip|highs|cpsat] [--config server.yaml]
         [--out plan.json] [--plot plan.png] [--scenario-out mission.yaml] [--quiet]
 
 Loads the file (:mod:`mission_server.mission_files`: a QGroundControl .plan, or a QGC WPL 110
@@ -135,6 +135,8 @@ def add_plan_mission_arguments(p: argparse.ArgumentParser) -> None:
                        help="number of steps N (default: the config's, else an estimate from distances)")
     group.add_argument("--find-horizon", action="store_true",
                        help="search the smallest horizon with a plan, then plan with it")
+    p.add_argument("--first-plan", action="store_true",
+                   help="stop at the first (verified) plan instead of optimising (a feasibility solve)")
     p.add_argument("--backend", default="scip", choices=BACKENDS, help="MILP solver (default scip)")
     p.add_argument("--encoding", default="default", choices=("default", "paper"), help="MILP encoding")
     p.add_argument("--time-limit", type=_positive_float, default=300.0, metavar="S",
@@ -330,7 +332,8 @@ def _run(args: argparse.Namespace) -> int:
             printer.start()
 
         try:
-            result = plan_scenario(scenario, plan_settings, progress=printer.update, on_built=on_built, hint=hint)
+            result = plan_scenario(scenario, plan_settings, progress=printer.update, on_built=on_built, hint=hint,
+                                   stop_at_first=bool(args.first_plan))
         finally:
             printer.stop()
     except EncodingError as e:

@@ -52,9 +52,9 @@ def knapsack(n: int = 12, seed: int = 3) -> tuple[MilpModel, np.ndarray, float, 
     return model, x, float(-(best @ v)), best
 
 
-def market_split(m: int = 6, n: int = 50, seed: int = 0, slack: bool = True) -> MilpModel:
+def market_split(m: int = 7, n: int = 50, seed: int = 0, slack: bool = True) -> MilpModel:
     """Cornuejols-Dawande market split: A x = floor(sum A / 2), x binary; far too hard for a
-    fraction of a second. With ``slack`` the equalities get penalised slacks (x = 0 is then a
+    second of search. With ``slack`` the equalities get penalised slacks (x = 0 is then a
     solution, so an incumbent exists early but optimality is out of reach)."""
     rng = np.random.default_rng(seed)
     A = rng.integers(0, 100, (m, n)).astype(float)
@@ -222,7 +222,7 @@ def test_cpsat_pure_integer_model_is_not_polished():
 @pytest.mark.parametrize("name", NAMES)
 def test_time_limit_with_incumbent_is_feasible(name):
     model = market_split(slack=True)
-    res = get_backend(name).solve(model, SolveSettings(time_limit=0.3, relative_gap=0.0))
+    res = get_backend(name).solve(model, SolveSettings(time_limit=1.0, relative_gap=0.0))
     assert res.status == "feasible", (res.status, res.message)
     assert res.has_solution and model.violation(res.x) <= 1e-6
     assert res.objective == pytest.approx(model.objective_value(res.x))
@@ -235,7 +235,7 @@ def test_time_limit_with_incumbent_is_feasible(name):
 @pytest.mark.parametrize("name", NAMES)
 def test_time_limit_without_incumbent_is_unknown(name):
     model = market_split(slack=False)
-    res = get_backend(name).solve(model, SolveSettings(time_limit=0.3))
+    res = get_backend(name).solve(model, SolveSettings(time_limit=1.0))
     assert res.status == "unknown", (res.status, res.message)
     assert res.x is None and not res.has_solution and res.objective is None
     assert res.solve_time < 15.0

@@ -113,6 +113,7 @@ def test_find_horizon(tiny_file, tmp_path):
     assert r.returncode == 0, r.stderr
     assert f"N = {TINY_MIN_HORIZON} " in r.stdout and "the smallest" in r.stdout
     assert "probe" in r.stderr
+    assert "SCIPcatchEvent" not in r.stderr  # OR-Tools' harmless gSCIP message is filtered out
     plan = json.loads(out.read_text())
     assert plan["horizon"] == TINY_MIN_HORIZON and len(plan["positions"]) == TINY_MIN_HORIZON + 1
     assert plan["verified"] is True

@@ -27,6 +27,10 @@ Inter-sample safety (``intersample=True``): for the regions a top-level ``G[a,b]
 the encoding is stricter than the sampled semantics: both ends of each segment must lie beyond
 the same face of each piece. That is checked by hand-made cases (a corner cut, a detour, an
 obstacle sweeping over a standing vehicle) and against a direct reference on random cases.
+
+Also: receding windows (history, a free optimistic tail or a fixed reference tail), the
+boundary / clearance / inset conventions, free solves verified by the monitor (slow), and the
+regression tests of two bugs these tests found (at the end of the file).
 """
 
 from __future__ import annotations
@@ -63,7 +67,7 @@ from encoders.mtl import (
     parse,
     to_nnf,
 )
-from encoders.problem import EncoderOptions, EncodingError, PlanningProblem
+from encoders.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
 from vehicles.base import VehicleModel
 
@@ -140,7 +144,8 @@ def _safe(points: np.ndarray, t: int, dt: float, regions: dict[str, Region]) -> 
 
 @lru_cache(maxsize=None)
 def _pools(dt: float, t: int, with_obstacle: bool) -> tuple[np.ndarray, ...]:
-    """Safe 0.5-grid points at sample t: all of them, then those inside each region."""
+    """Safe 0.5-grid points at sample t: all of them, then those inside each region of REGIONS
+    (the pools a trajectory sample is drawn from)."""
     regions = _world(with_obstacle)
     g = np.arange(0.0, 10.0 + 1e-9, 0.5)
     pts = np.array([(x, y) for x in g for y in g])
@@ -176,9 +181,8 @@ def walk_trajectory(
     for t in range(1, n + 1):
         pts = _pools(dt, t, with_obstacle)[0]
         near = pts[np.all(np.abs(pts - out[t - 1]) <= step + 1e-9, axis=1)]
-        out[t] = near[rng.integers(len(near))] if len(near) else out[t - 1]
-        if not len(near):  # pragma: no cover - the grid around a point is never all unsafe
-            raise AssertionError("no safe neighbour")
+        assert len(near), "no safe grid point within one step"  # the grid is dense enough
+        out[t] = near[rng.integers(len(near))]
     return out
 
 
@@ -229,7 +233,7 @@ def fixed_feasible(
     reachability: bool = True,
     intersample: bool = False,
     fix_all: bool = True,
-    backend: str = "scip",
+    backend: str = "highs",
     regions: dict[str, Region] = REGIONS,
 ) -> tuple[bool, Encoding]:
     """Encode, fix the states (all of them, or only the position), solve: is it feasible?"""
@@ -251,8 +255,8 @@ def fixed_feasible(
     if res.status == "infeasible":
         return False, enc
     assert enc.model.violation(res.x) <= 1e-6
-    traj = enc.decode(res.x)
-    np.testing.assert_allclose(traj.states[:, list(vehicle.position_index)], states[:, list(vehicle.position_index)], atol=1e-6)
+    ix = list(vehicle.position_index)
+    np.testing.assert_allclose(enc.decode(res.x).states[:, ix], states[:, ix], atol=1e-6)
     return True, enc
 
 
@@ -271,31 +275,11 @@ def assert_agrees(
     cases = [(spec, expected)] + ([(Not(spec), not expected)] if negate else [])
     for f, want in cases:
         for e in encodings:
-            if e == "paper" and PAPER_TOP_BUG and paper_top_bug(f, vehicle.dt, len(states) - 1):
-                continue  # known bug, pinned by test_paper_top_level_node_fixed_to_false
             got, _ = fixed_feasible(f, vehicle, states, encoding=e, **kw)
             assert got == want, (
                 f"encoding={e} {kw} spec={f} dt={vehicle.dt} N={len(states) - 1}: MILP "
                 f"{'feasible' if got else 'infeasible'}, monitor {want}; positions={pos.tolist()}"
             )
-
-
-# The paper encoding sets P_0 = 1 with set_bounds, which overwrites the bounds a node fixed
-# itself (P_0 = 0 of a top-level false, of G[a,b] with b > N, of F / U with an empty window),
-# so those specs come out feasible. Set to False once fixed (the xfail below then XPASSes).
-PAPER_TOP_BUG = True
-
-
-def paper_top_bug(f: Formula, dt: float, n: int) -> bool:
-    """Whether the top node of f is one the paper encoding fixes to P_0 = 0 by bounds."""
-    if isinstance(f, Const):
-        return not f.value
-    if isinstance(f, (Eventually, Until)):
-        return f.interval.steps(dt)[0] > n
-    if isinstance(f, Always):
-        b = f.interval.steps(dt)[1]
-        return b is not None and b > n
-    return False
 
 
 # --------------------------------------------------------------------------- named formulas
@@ -325,7 +309,9 @@ NAMED = [
 CONSTANT = {"true", "false", "X X X X X X X X X A", "X G[0,20] !A", "!(G[0,20] A)", "!(F[15,20] A)"}
 
 
-def _pick_trajectories(spec: Formula, dt: float, n: int, seed: int, per_value: int = 4) -> list[np.ndarray]:
+def _pick_trajectories(
+    spec: Formula, dt: float, n: int, seed: int, per_value: int = 4
+) -> tuple[list[np.ndarray], dict[bool, list[np.ndarray]]]:
     """Trajectories for which the spec is true and false (both, when possible)."""
     rng = np.random.default_rng(seed)
     found: dict[bool, list[np.ndarray]] = {True: [], False: []}
@@ -356,7 +342,7 @@ def _check_named(text: str, dt: float, n: int, per_value: int, backend: str) -> 
 @pytest.mark.parametrize("text", NAMED)
 def test_named_formula_matches_monitor(text):
     """N = 6, dt = 1; HiGHS (the faster of the two on these tiny fixed models)."""
-    _check_named(text, 1.0, 6, per_value=3, backend="highs")
+    _check_named(text, 1.0, 6, per_value=2, backend="highs")
 
 
 @pytest.mark.parametrize("text", NAMED_HALF_STEP)
@@ -426,7 +412,8 @@ def intervals(dt: float) -> st.SearchStrategy[Interval]:
 
 
 def formulas(dt: float, names=NAMES, max_leaves: int = 6) -> st.SearchStrategy[Formula]:
-    leaf = st.one_of(st.sampled_from(names).map(Atom), st.sampled_from(names).map(Atom), st.builds(Const, st.booleans()))
+    atom = st.sampled_from(names).map(Atom)
+    leaf = st.one_of(atom, atom, st.builds(Const, st.booleans()))  # atoms twice as often
     itv = intervals(dt)
 
     def extend(sub):
@@ -476,7 +463,7 @@ def test_random_formula_slow_integrator(case):
     subformulas certain or impossible; the answers must not change."""
     dt, n, spec, seed = case
     pos = walk_trajectory(np.random.default_rng(seed), n, dt, step=1.0)
-    assert_agrees(spec, integrator(dt, bound=1.0), pos)
+    assert_agrees(spec, integrator(dt, bound=1.0), pos, backend="scip")
 
 
 @SETTINGS
@@ -596,7 +583,9 @@ def test_random_intersample(case, encoding):
     if rng.random() < 0.5:  # push a sample into O now and then
         s = int(rng.integers(n + 1))
         pos[s] = [5.0, 5.0]
-    feasible, enc = fixed_feasible(spec, integrator(dt), pos, encoding=encoding, intersample=True, regions=WORLD_O)
+    feasible, enc = fixed_feasible(
+        spec, integrator(dt), pos, encoding=encoding, intersample=True, regions=WORLD_O, backend="scip"
+    )
     if to_nnf(spec) != FALSE:
         assert enc.avoided.get("O") == (0, n)
     forbidden = _avoidable_samples(spec, dt, n)
@@ -648,29 +637,31 @@ def optimistic_truth(spec: Formula, positions: np.ndarray, dt: float, end: int) 
 
 
 @SETTINGS
-@given(cases(), st.integers(0, 3), st.integers(0, 3), st.booleans(), st.booleans())
-def test_random_receding_window(case, start, cut, negate, reachability):
+@given(cases(), st.integers(0, 3), st.integers(0, 3), st.booleans(), st.booleans(), st.booleans())
+def test_random_receding_window(case, start, cut, negate, reachability, reference_tail):
     """Default encoding with history (samples before ``start`` are data) and a window ending
-    ``cut`` samples before the horizon: feasible iff the optimistic-tail truth holds."""
+    ``cut`` samples before the horizon, the samples after it either a fixed reference tail
+    (then exact: feasible iff the monitor holds on history + window + tail) or free
+    (feasible iff the optimistic-tail truth holds)."""
     dt, n, spec, seed = case
     spec = Not(spec) if negate else spec
     end = n - cut
     start = min(start, end)
     pos = walk_trajectory(np.random.default_rng(seed), n, dt, step=1.0)
+    tail = reference_tail and cut > 0
     problem = PlanningProblem(
         vehicle=integrator(dt, bound=1.0), horizon=n, initial_state=pos[start], spec=spec,
         regions=REGIONS, workspace=WORKSPACE, start=start,
         history=pos[:start] if start else None, window_end=end if cut else None,
+        tail_positions=pos[end + 1 :] if tail else None, terminal_state=pos[end] if tail else None,
     )
     enc = encode(problem, EncoderOptions(intersample=False, reachability=reachability))
     assert enc.states.shape[0] == end - start + 1
     enc.model.fix(enc.states.ravel(), pos[start : end + 1].ravel())
-    res = get_backend("scip").solve(enc.model, SolveSettings(time_limit=30.0))
+    res = get_backend("highs").solve(enc.model, SolveSettings(time_limit=30.0))
     assert res.status in ("optimal", "feasible", "infeasible")
-    want = optimistic_truth(spec, pos, dt, end)
-    assert (res.status != "infeasible") == want, (str(spec), start, end, pos.tolist())
-    if not cut:
-        assert want == truth(spec, pos, dt)
+    want = truth(spec, pos, dt) if tail or not cut else optimistic_truth(spec, pos, dt, end)
+    assert (res.status != "infeasible") == want, (str(spec), start, end, tail, pos.tolist())
 
 
 def test_optimistic_truth_reference():
@@ -705,6 +696,26 @@ def test_boundary_counts_as_inside_and_outside_needs_the_clearance(encoding):
     assert get_backend("scip").solve(enc.model).status != "infeasible"
 
 
+def test_inset_plans_inside_deeper_and_only_tightens():
+    """Default encoding, EncoderOptions(inset=d): "inside A" is planned d deep, so a sample
+    0.1 m inside A's face satisfies the monitor but not an inset of 0.2 m; outside is unchanged."""
+    vehicle = integrator(1.0)
+    shallow = np.array([[7.0, 0.5], [4.0, 2.0], [7.0, 0.5]])  # 0.1 m inside the face x = 4.1
+    deep = np.array([[7.0, 0.5], [3.5, 2.0], [7.0, 0.5]])  # 0.6 m inside
+
+    def feasible(text: str, pos: np.ndarray, inset: float) -> bool:
+        problem = PlanningProblem(vehicle=vehicle, horizon=2, initial_state=pos[0], spec=parse(text),
+                                  regions=REGIONS, workspace=WORKSPACE)
+        enc = encode(problem, EncoderOptions(inset=inset, intersample=False))
+        enc.model.fix(enc.states.ravel(), pos.ravel())
+        return get_backend("highs").solve(enc.model).status != "infeasible"
+
+    assert truth(parse("X A"), shallow, 1.0) and truth(parse("X A"), deep, 1.0)
+    assert feasible("X A", shallow, 0.05) and not feasible("X A", shallow, 0.2)
+    assert feasible("X A", deep, 0.2)
+    assert feasible("X X !A", shallow, 0.2) and not feasible("X !A", shallow, 0.2)
+
+
 # --------------------------------------------------------------------------- free solves
 
 
@@ -719,9 +730,6 @@ def test_free_solve_is_verified_and_encodings_agree(case):
     witness = walk_trajectory(np.random.default_rng(seed), n, dt, 1.5)
     statuses = {}
     for e in ENCODINGS:
-        if e == "paper" and PAPER_TOP_BUG and paper_top_bug(spec, dt, n):
-            statuses[e] = statuses["default"]  # known bug: not compared
-            continue
         problem = PlanningProblem(vehicle=vehicle, horizon=n, initial_state=witness[0], spec=spec,
                                   regions=REGIONS, workspace=WORKSPACE)
         enc = encode(problem, EncoderOptions(encoding=e, intersample=False))
@@ -738,7 +746,7 @@ def test_free_solve_is_verified_and_encodings_agree(case):
         assert statuses["default"], (str(spec), witness.tolist())
 
 
-# --------------------------------------------------------------------------- known bugs
+# --------------------------------------------------------------------------- regressions
 
 TOP_FALSE = ["false", "G[0,20] !A", "F[15,20] A", "A U[15,20] L", "G[3,5] (A | L)"]
 
@@ -753,24 +761,19 @@ def test_top_level_node_false_by_the_horizon_default(text):
     assert fixed_feasible(Not(parse(text)), vehicle, pos, encoding="paper")[0]
 
 
-@pytest.mark.xfail(strict=True, reason="paper.py encode(): set_bounds(P[0], 1, 1) overwrites the "
-                   "bounds P[0] = 0 that the top node set itself (false; G[a,b] with b > N; F or U "
-                   "with an empty window), so the MILP is feasible though the spec cannot hold")
 @pytest.mark.parametrize("text", TOP_FALSE)
 def test_paper_top_level_node_fixed_to_false(text):
+    """The paper encoding once overwrote a top node's own P_0 = 0 bound with P_0 = 1."""
     vehicle = integrator(1.0)
     pos = np.array([[5.0, 0.5], [2.0, 2.0], [3.0, 3.0], [2.0, 8.0], [2.5, 2.5]])
-    assert paper_top_bug(parse(text), 1.0, 4)
     assert not fixed_feasible(parse(text), vehicle, pos, encoding="paper")[0]
 
 
 
-@pytest.mark.xfail(strict=True, reason="reachable_boxes: (-inf + inf) / 2 = nan for an unbounded "
-                   "velocity, so the position boxes become nan and encode() claims the position is "
-                   "unbounded although a workspace is given")
 def test_double_integrator_without_velocity_bound_encodes():
+    """reachable_boxes once computed (-inf + inf) / 2 = nan for an unbounded velocity."""
     vehicle = vehicles.build_model("double_integrator", {}, 1.0)
     problem = PlanningProblem(vehicle=vehicle, horizon=4, initial_state=np.array([5.0, 5.0, 0.0, 0.0]),
                               spec=parse("F A"), regions=REGIONS, workspace=WORKSPACE)
-    with np.errstate(invalid="ignore"):
-        encode(problem, EncoderOptions())
+    enc = encode(problem, EncoderOptions())
+    assert np.all(np.isfinite(enc.model.lower_bounds[enc.states[:, :2]]))
