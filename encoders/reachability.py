@@ -27,14 +27,10 @@ def reachable_boxes(
     lo = np.empty((steps + 1, n))
     hi = np.empty((steps + 1, n))
     lo[0] = hi[0] = np.asarray(x0, dtype=float)
-    ul, uu = model.input_lower, model.input_upper
-    mu = np.where(np.isfinite(ul) & np.isfinite(uu), (ul + uu) / 2, 0.0)
-    ru = np.where(np.isfinite(ul) & np.isfinite(uu), (uu - ul) / 2, np.inf)
+    mu, ru = _centre_radius(model.input_lower, model.input_upper)
     ix, iy = model.position_index
     for t in range(steps):
-        finite = np.isfinite(lo[t]) & np.isfinite(hi[t])
-        m = np.where(finite, (lo[t] + hi[t]) / 2, 0.0)
-        r = np.where(finite, (hi[t] - lo[t]) / 2, np.inf)
+        m, r = _centre_radius(lo[t], hi[t])
         new_lo = np.full(n, np.inf)
         new_hi = np.full(n, -np.inf)
         for k, mode in enumerate(model.modes):
@@ -59,6 +55,13 @@ def reachable_boxes(
         new_hi = np.maximum(new_hi, new_lo)
         lo[t + 1], hi[t + 1] = new_lo, new_hi
     return lo, hi
+
+
+def _centre_radius(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and radius of a box; an unbounded side gives centre 0 and radius inf."""
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    safe_lo, safe_hi = np.where(finite, lo, 0.0), np.where(finite, hi, 0.0)
+    return (safe_lo + safe_hi) / 2, np.where(finite, (safe_hi - safe_lo) / 2, np.inf)
 
 
 def _abs_matvec(M: np.ndarray, r: np.ndarray) -> np.ndarray:
