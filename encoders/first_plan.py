@@ -151,3 +151,182 @@ def complete_hint(encoding: Encoding, backend: Backend, states: np.ndarray, inpu
     if not res.has_solution:
         return None
     return res.x, float(res.objective)
+
+
+# ------------------------------------------------------------------ windowed sequential plan
+def formula_reach(f: Formula, dt: float) -> float:
+    """Seconds after the evaluation time that the truth of ``f`` can depend on (inf if unbounded).
+
+    reach(atom) = reach(const) = 0, reach(!p) = reach(p), reach(p & q) = reach(p | q) = max,
+    reach(F[a,b] p) = reach(G[a,b] p) = b + reach(p), reach(X p) = dt + reach(p),
+    reach(p U[a,b] q) = reach(p R[a,b] q) = b + max(reach(p), reach(q)).
+    """
+    from encoders.mtl.syntax import (Always, Atom, Const, HorizonEnds, Next, Not, Or,
+                                     Release, Until)
+
+    if isinstance(f, (Atom, Const, HorizonEnds)):
+        return 0.0
+    if isinstance(f, Not):
+        return formula_reach(f.arg, dt)
+    if isinstance(f, (And, Or)):
+        return max(formula_reach(a, dt) for a in f.args)
+    if isinstance(f, (Eventually, Always)):
+        return f.interval.hi + formula_reach(f.arg, dt)
+    if isinstance(f, Next):
+        return dt + formula_reach(f.arg, dt)
+    if isinstance(f, (Until, Release)):
+        return f.interval.hi + max(formula_reach(f.left, dt), formula_reach(f.right, dt))
+    return float("inf")
+
+
+def _task_within(task: Eventually, last: int, dt: float) -> Eventually | None:
+    """``task`` = F[a,b] p restricted so that p is decided by sample ``last``: F[a,b'] p with
+    b' = min(b, last dt - reach(p)); None when that window is empty or unbounded."""
+    from encoders.mtl.syntax import Interval
+
+    r = formula_reach(task.arg, dt)
+    if not np.isfinite(r):
+        return None
+    hi_steps = last - int(round(r / dt))
+    hi = min(task.interval.hi, hi_steps * dt)
+    if hi < task.interval.lo:
+        return None
+    return Eventually(task.arg, Interval(task.interval.lo, hi))
+
+
+def _window_stage(problem, parts, s, window, states, backend, options, time_limit):
+    """Plan samples s .. s + window (optimistic beyond); (states, inputs) or None."""
+    ix, iy = problem.vehicle.position_index
+    sub = PlanningProblem(
+        vehicle=problem.vehicle,
+        horizon=problem.horizon,
+        initial_state=states[s],
+        spec=_conj(parts),
+        regions=problem.regions,
+        workspace=problem.workspace,
+        cost_weights=problem.cost_weights,
+        loop=problem.loop,
+        start=s,
+        history=states[:s, [ix, iy]] if s > 0 else None,
+        window_end=min(s + window, problem.horizon),
+        loop_position=states[0, [ix, iy]] if problem.loop else None,
+    )
+    enc = encode(sub, options)
+    if enc.infeasible_reasons or time_limit <= 0:
+        return None
+    res = backend.solve(enc.model, SolveSettings(time_limit=time_limit, stop_at_first=True, threads=1))
+    if not res.has_solution:
+        return None
+    tr = enc.decode(res.x)
+    return tr.states, tr.inputs
+
+
+def windowed_sequential_plan(
+    problem: PlanningProblem,
+    backend: Backend,
+    options: EncoderOptions,
+    time_budget: float = 60.0,
+    stage_time: float = 3.0,
+    log=None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Like :func:`sequential_plan`, but every stage MILP covers only the samples it needs.
+
+    Stage j plans from the sample s reached so far over a window s .. s + H only (samples
+    after it are the encoder's optimistic tail), with the task restricted to be decided
+    inside the window (:func:`_task_within`), so the stage MILP has the variables of H steps,
+    not of the whole rest of the horizon. H is the smallest window with a plan (doubling
+    4, 8, 16, ... then bisection; a stage that times out counts as "no plan"). Every open
+    task gets its smallest window, capped by the best one found so far, and the task that is
+    done earliest goes first (the others are tried in that order when the rest of the plan
+    fails: depth-first backtracking). The last stage plans s .. N with the specification
+    minus the tasks. Returns states (N+1, n) and inputs (N, m) for samples 0..N, or None.
+    Only full-horizon problems (start 0, no window end) are planned.
+    """
+    import time
+
+    if problem.start != 0 or problem.end != problem.horizon:
+        return None
+    deadline = time.perf_counter() + time_budget
+    left = lambda: deadline - time.perf_counter()  # noqa: E731
+    say = log or (lambda msg: None)
+    tasks, others = split_tasks(problem.spec)
+    N, dt = problem.horizon, problem.dt
+    model = problem.vehicle
+    states0 = np.zeros((N + 1, model.n_states))
+    inputs0 = np.zeros((N, model.n_inputs))
+    states0[0] = problem.initial_state
+
+    def probe(task, parts, s, H, states):
+        bt = _task_within(task, s + H, dt)
+        if bt is None:
+            return None
+        return _window_stage(problem, parts + [bt], s, H, states, backend, options, min(stage_time, left()))
+
+    def refine(task, parts, s, states, lo, best):
+        """Bisection on (lo, best window]: the smallest window with a plan."""
+        hi = best[0]
+        while hi - lo > 1 and left() > 0:
+            mid = (lo + hi) // 2
+            sol = probe(task, parts, s, mid, states)
+            if sol is not None:
+                hi, best = mid, (mid, sol)
+            else:
+                lo = mid
+        return best
+
+    def windows(tasks_, parts, s, states):
+        """Doubling in lockstep over the tasks: at the first H where some task has a plan,
+        the smallest window of each such task (bisection); the others are left out."""
+        found = {}
+        H, lo = 4, 0
+        while not found and left() > 0:
+            Hc = min(H, N - s)
+            for task in tasks_:
+                sol = probe(task, parts, s, Hc, states)
+                if sol is not None:
+                    found[task] = (Hc, sol)
+            if Hc >= N - s:
+                break
+            lo, H = Hc, 2 * H
+        return {task: refine(task, parts, s, states, lo, best) for task, best in found.items()}
+
+    def plan_from(states, inputs, s, done, todo):
+        if left() <= 0:
+            return None
+        if not todo:
+            sol = _window_stage(problem, others + done, s, N - s, states, backend, options,
+                                min(max(stage_time, 10.0), left()))
+            if sol is None:
+                say(f"last stage from t={s * dt:g} s failed")
+                return None
+            states, inputs = states.copy(), inputs.copy()
+            states[s:], inputs[s:] = sol
+            return states, inputs
+        pos = states[s, list(model.position_index)]
+        rest = sorted(todo, key=lambda f: _distance(problem, f, pos, s * dt))
+        while rest and left() > 0:
+            candidates = []
+            for task, (H, (st, inp)) in windows(rest, others + done, s, states).items():
+                trial = states.copy()
+                trial[s : s + st.shape[0]] = st
+                c = _completion(problem, task, trial[:s], trial[s : s + st.shape[0]], s)
+                if c is not None:
+                    candidates.append((c, task, st, inp))
+            if not candidates:
+                return None
+            candidates.sort(key=lambda z: z[0])
+            for c, task, st, inp in candidates:
+                say(f"task {task}: t={s * dt:g} s .. {c * dt:g} s")
+                S, I = states.copy(), inputs.copy()
+                S[s : c + 1] = st[: c - s + 1]
+                I[s:c] = inp[: c - s]
+                out = plan_from(S, I, c, done + [task], [t for t in todo if t is not task])
+                if out is not None:
+                    return out
+                say(f"backtrack: {task} at t={s * dt:g} s")
+            # every early task led to a dead end: try the tasks that needed longer windows
+            tried = {id(z[1]) for z in candidates}
+            rest = [t for t in rest if id(t) not in tried]
+        return None
+
+    return plan_from(states0, inputs0, 0, [], list(tasks))

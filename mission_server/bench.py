@@ -99,7 +99,8 @@ class Cell:
 
 def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: float, threads: int) -> dict:
     """One cell, in the current process (the subprocess's job)."""
-    from mission_server.planner import PlanSettings, encode_scenario, solve_encoding
+    from encoders.backends import BackendError
+    from mission_server.planner import PlanSettings, encode_scenario
     from mission_server.scenario import load_scenario
 
     sc = load_scenario(path)
@@ -108,6 +109,17 @@ def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: flo
     enc = encode_scenario(sc, settings)
     out: dict[str, Any] = {"horizon": enc.problem.horizon, "build_time_s": enc.build_time}
     out.update(enc.model.summary())
+    try:
+        _solve_both(sc, settings, enc, out)
+    except BackendError as exc:  # the solver refused or crashed: keep the sizes measured so far
+        out["error"] = str(exc)
+    return out
+
+
+def _solve_both(sc, settings, enc, out: dict) -> None:
+    """Steps 2 and 3 of the module docstring, filling ``out``."""
+    from mission_server.planner import solve_encoding
+
     first = solve_encoding(sc, settings, enc, stop_at_first=True)
     out["first_status"] = first.status
     out["first_solve_s"] = first.solve_time
@@ -120,7 +132,7 @@ def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: flo
     if first.status == "infeasible" or not first.has_plan:
         out["status"] = first.status
         out["solve_time_s"] = first.solve_time
-        return out
+        return
     full = solve_encoding(sc, settings, enc)
     out.update(status=full.status, solve_time_s=full.solve_time, time_to_first_s=full.time_to_first,
                objective=full.objective, bound=full.bound, gap=full.gap)
@@ -130,7 +142,6 @@ def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: flo
         out["verified"] = full.verified
         if not full.verified:
             out.setdefault("problems", []).extend(full.verification.problems)
-    return out
 
 
 def _worker(conn, *args) -> None:
@@ -204,6 +215,10 @@ def _ratio(paper: Cell, default: Cell, limit: float) -> str:
     return "-"
 
 
+def _n(x: int | None) -> str:
+    return "-" if x is None else str(x)
+
+
 COLUMNS = ("scenario", "backend", "encoding", "binaries", "continuous", "constraints", "build s",
            "first verified plan s", "optimum (gap <= tol) s", "status", "objective", "gap",
            "verified", "paper s", "paper enc / default")
@@ -216,9 +231,11 @@ def format_table(cells: list[Cell], settings: BenchSettings) -> str:
     rows = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for c in cells:
         if c.error:
-            cols = [c.scenario, c.backend, c.encoding] + ["-"] * 6 + [f"error: {c.error}"] + ["-"] * 3 + [
-                _t(c.paper_s, lim), "-"]
-            rows.append("| " + " | ".join(cols) + " |")
+            err = c.error if len(c.error) <= 90 else c.error[:87] + "..."
+            cols = [c.scenario, c.backend, c.encoding, _n(c.binaries), _n(c.continuous), _n(c.constraints),
+                    "-" if c.build_time_s is None else f"{c.build_time_s:.2f}", "-", "-",
+                    f"error: {err}", "-", "-", "-", _t(c.paper_s, lim), "-"]
+            rows.append("| " + " | ".join(cols).replace("\n", " ") + " |")
             continue
         first_reached = c.first_verified_plan_s is not None or c.first_status == "infeasible"
         if c.first_status == "infeasible":

@@ -437,8 +437,15 @@ def run_plan(args: argparse.Namespace) -> int:
                    f"(time limit {settings.time_limit:g} s, gap {settings.gap:g}) ...")
         printer.start()
 
+    from encoders.backends import BackendError
+
     try:
         result = plan_scenario(scenario, settings, progress=printer.update, on_built=on_built, hint=hint)
+    except BackendError as exc:  # the solver refused the model or crashed: no plan, exit 1
+        lines.append(("status", f"solver error ({settings.backend})"))
+        _print_summary(lines)
+        eprint(f"error: {exc}")
+        return EXIT_INTERNAL
     finally:
         printer.stop()
 
@@ -541,7 +548,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         # plan and bench run solvers in this process or its children: drop gSCIP's noise
-        noisy = args.command in ("plan", "bench")
+        noisy = args.command in ("plan", "bench", "simulate")
         with filtered_native_stderr() if noisy else contextlib.nullcontext():
             return int(args.run(args) or 0)
     except KeyboardInterrupt:

@@ -29,6 +29,7 @@ mission plan
     * ``NAV_TAKEOFF`` (22), ``NAV_LAND`` (21), ``NAV_RETURN_TO_LAUNCH`` (20) and the
       commands >= 100 without a path meaning (``DO_*``, ``CONDITION_*``) are ignored (noted).
       The end of the mission is the end condition below, whatever RTL / LAND say.
+      ``DO_JUMP`` (177) is refused (a loop over items has no translation).
     * any other ``NAV_*`` command (< 100) moves the vehicle in a way the specification
       cannot express: :class:`MissionSpecError`.
 fence plan
@@ -40,9 +41,7 @@ fence plan
       exclusion polygon instead); an inclusion circle (5003) becomes the ``circle_sides``-gon
       *inscribed* in it, so the vehicle stays inside the circle. Several inclusion fences of
       one inclusion group (p2) are intersected (MAVLink: inside all fences of a group);
-      several groups (inside any one group: a union, not convex) are refused. The result is
-      shrunk by ``fence_margin`` (1 mm), so that a sample the solver puts on a slanted edge
-      within its feasibility tolerance still lies inside the fence.
+      several groups (inside any one group: a union, not convex) are refused.
     * no inclusion fence: the workspace is the bounding box of home, the start, the tasks,
       the rally regions and the static obstacles, grown by ``workspace_margin`` metres.
     * 5000 (fence return point) is ignored (noted).
@@ -137,6 +136,7 @@ CMD_NAV_LOITER_TIME = 19
 CMD_NAV_RETURN_TO_LAUNCH = 20
 CMD_NAV_LAND = 21
 CMD_NAV_TAKEOFF = 22
+CMD_DO_JUMP = 177
 CMD_FENCE_RETURN_POINT = 5000
 CMD_FENCE_POLYGON_INCLUSION = 5001
 CMD_FENCE_POLYGON_EXCLUSION = 5002
@@ -209,9 +209,7 @@ class MissionSpecSettings:
     shipped ``ws1-<vehicle>-phi1.yaml``); ``cost``: ``cost.input_l1`` (default: that file's, else
     1.0). ``dt`` (s). ``horizon``: steps N (None: :func:`estimate_horizon`). ``altitude``: the
     quadrotor's initial z (m above home; None: the vehicle block's). ``workspace_margin`` (m):
-    margin of the bounding-box workspace. ``fence_margin`` (m): the inclusion fence is shrunk by
-    this much (the solver's feasibility tolerance, ~1e-6 m, must not put a sample outside a
-    slanted fence edge). ``task_sides`` / ``circle_sides``: polygon sides of
+    margin of the bounding-box workspace. ``task_sides`` / ``circle_sides``: polygon sides of
     task / HOME / RALLY regions and of fence circles. ``waypoints_as_tasks``: waypoints without
     hold become pass-through tasks. ``speed_fraction``: fraction of the top speed assumed by
     :func:`estimate_horizon`. ``max_distance`` (m): farthest position from home accepted.
@@ -230,11 +228,10 @@ class MissionSpecSettings:
     horizon: int | None = None
     altitude: float | None = None
     workspace_margin: float = 2.0
-    fence_margin: float = 1e-3
     task_sides: int = 8
     circle_sides: int = 16
     waypoints_as_tasks: bool = False
-    speed_fraction: float = 0.5
+    speed_fraction: float = 0.75
     max_distance: float = 20_000.0
     name: str = "mission"
 
@@ -251,7 +248,6 @@ class MissionSpecSettings:
         for name in ("default_radius", "home_radius", "dt", "max_distance"):
             positive(name)
         positive("workspace_margin", allow_zero=True)
-        positive("fence_margin", allow_zero=True)
         if not (isinstance(self.speed_fraction, (int, float)) and 0 < self.speed_fraction <= 1):
             raise MissionSpecError(f"setting speed_fraction must be in (0, 1], got {self.speed_fraction!r}")
         for name in _BOOL_KEYS:
@@ -603,6 +599,9 @@ class _Translator:
                 out.append(_Task(name, item.seq, cmd, center, radius, hold, dwell, coords))
             elif cmd in _IGNORED_NAV:
                 self.notes.append(f"mission item {item.seq}: {_command_name(cmd)} ignored ({_IGNORED_NAV[cmd]})")
+            elif cmd == CMD_DO_JUMP:
+                raise MissionSpecError("DO_JUMP (177) repeats part of the mission; the specification has no loops "
+                                       "over items: write the repeated tasks out", item.seq, mt)
             elif cmd < 100 or _command_name(cmd).startswith("NAV_"):
                 raise MissionSpecError(f"{_command_name(cmd)} ({cmd}) moves the vehicle in a way the mission-to-MTL "
                                        "translation cannot express; supported: NAV_WAYPOINT (16) with a hold time, "
@@ -678,12 +677,6 @@ def _inside(poly: Polygon, p: np.ndarray) -> bool:
 def _strictly_inside(poly: Polygon, p: np.ndarray) -> bool:
     pt = Point(float(p[0]), float(p[1]))
     return poly.contains(pt) and poly.exterior.distance(pt) > BOUNDARY_TOL
-
-
-def _paren(parts: Sequence[str]) -> str:
-    if not parts:
-        return "true"
-    return parts[0] if len(parts) == 1 else "(" + " & ".join(parts) + ")"
 
 
 def mission_to_scenario(
@@ -807,12 +800,6 @@ def mission_to_scenario(
         if ws_poly is None or ws_poly.is_empty or ws_poly.area <= 0 or not isinstance(ws_poly, Polygon):
             raise MissionSpecError("the inclusion fences do not overlap: the workspace (their intersection) is empty",
                                    inclusion[-1].seqs[0], MissionType.FENCE)
-        if s.fence_margin > 0:
-            inner = ws_poly.buffer(-s.fence_margin, join_style="mitre")
-            if not isinstance(inner, Polygon) or inner.is_empty:
-                raise MissionSpecError(f"the workspace (inclusion fence) is thinner than fence_margin = "
-                                       f"{_f(s.fence_margin)} m", inclusion[0].seqs[0], MissionType.FENCE)
-            ws_poly = inner
         ws_coords = [list(c) for c in shapely.get_coordinates(ws_poly.exterior)[:-1]]
         ws_label = ", ".join(fz.label for fz in inclusion)
     else:

@@ -24,8 +24,10 @@ the planner's extras, and
 them is needed. ``--config`` reads the ``mission_spec`` section of a YAML file (settings and
 ``moving_obstacles``, see :func:`~mission_server.mission_spec.parse_mission_config`); the
 options given on the command line win over it. Without ``--horizon`` the horizon is the
-config's, else :func:`~mission_server.mission_spec.estimate_horizon`'s; ``--find-horizon``
-searches the smallest one with a plan instead (several MILP solves).
+config's, else :func:`~mission_server.mission_spec.estimate_horizon`'s (when the solver proves an
+estimated horizon infeasible, it is doubled and the mission planned again, at most twice);
+``--find-horizon`` searches the smallest one with a plan instead (several MILP solves).
+``--first-plan`` stops at the first plan (a feasibility solve) instead of optimising.
 
 Exit codes (as ``plan``): 0 a verified plan; 1 internal error (a plan failed verification);
 2 bad input (file, home, mission, options); 3 proven infeasible; 4 no plan within the time limit.
@@ -47,6 +49,7 @@ __all__ = ["add_plan_mission_arguments", "run_plan_mission", "parse_home", "plan
 EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_INFEASIBLE, EXIT_NO_PLAN = 0, 1, 2, 3, 4
 VEHICLES = ("quadrotor", "car", "double_integrator")
 BACKENDS = ("scip", "highs", "cpsat")
+RETRIES = 2  # an estimated horizon proven infeasible is doubled at most this many times
 
 
 def _eprint(*parts: object) -> None:
@@ -321,21 +324,31 @@ def _run(args: argparse.Namespace) -> int:
         else:
             lines.append(("horizon", f"N = {scenario.horizon} steps ({scenario.duration:g} s, {horizon_source})"))
 
-        printer = ProgressPrinter(plan_settings.backend, enabled=not args.quiet)
+        retries = RETRIES if horizon_source == "estimate" else 0
+        while True:
+            printer = ProgressPrinter(plan_settings.backend, enabled=not args.quiet)
 
-        def on_built(enc) -> None:
-            s = enc.model.summary()
-            if not args.quiet:
-                _eprint(f"MILP (N = {enc.problem.horizon}): {s['binaries']} binaries, {s['continuous']} continuous, "
-                        f"{s['constraints']} constraints; solving with {plan_settings.backend} "
-                        f"(time limit {plan_settings.time_limit:g} s) ...")
-            printer.start()
+            def on_built(enc, printer=printer) -> None:
+                s = enc.model.summary()
+                if not args.quiet:
+                    _eprint(f"MILP (N = {enc.problem.horizon}): {s['binaries']} binaries, {s['continuous']} "
+                            f"continuous, {s['constraints']} constraints; solving with {plan_settings.backend} "
+                            f"(time limit {plan_settings.time_limit:g} s) ...")
+                printer.start()
 
-        try:
-            result = plan_scenario(scenario, plan_settings, progress=printer.update, on_built=on_built, hint=hint,
-                                   stop_at_first=bool(args.first_plan))
-        finally:
-            printer.stop()
+            try:
+                result = plan_scenario(scenario, plan_settings, progress=printer.update, on_built=on_built,
+                                       hint=hint, stop_at_first=bool(args.first_plan))
+            finally:
+                printer.stop()
+            if result.status != "infeasible" or retries == 0:
+                break
+            retries -= 1
+            longer = 2 * scenario.horizon
+            lines.append(("horizon", f"N = {scenario.horizon} is proven infeasible; the estimate was short, "
+                                     f"retrying with N = {longer}"))
+            scenario = scenario.with_horizon(longer)
+            plan_settings.horizon = longer
     except EncodingError as e:
         raise _BadInput(f"the mission cannot be encoded: {e}") from None
 

@@ -275,13 +275,6 @@ def test_no_inclusion_fence_gives_a_bounding_box_workspace():
     assert any("bounding box" in n for n in sc.notes)
 
 
-def test_inclusion_fence_is_shrunk_by_the_fence_margin():
-    sc, sc0 = simple(), simple(fence_margin=0.0)
-    assert sc0.workspace.polygon.bounds[0] == pytest.approx(-1.0, abs=0.006)
-    assert sc0.workspace.polygon.buffer(-1e-3, join_style="mitre").symmetric_difference(sc.workspace.polygon).area < 1e-4
-    assert sc.workspace.polygon.area < sc0.workspace.polygon.area
-
-
 def test_spec_template_placeholders_and_names():
     sc = simple(spec_template="{tasks} & {avoid} & F G[0,1] HOME & {end}")
     assert sc.spec_text == ("(F G[0,2] T1 & F G[0,2] T2) & (G !O1) & F G[0,1] HOME & (F G HOME)")

@@ -227,7 +227,7 @@ def write(tmp_path, text: str, **changes) -> str:
 
 
 def test_cli_simulate_writes_the_run_file_and_the_plot(tmp_path, capsys):
-    path = write(tmp_path, TINY)
+    path = write(tmp_path, CORRIDOR)
     out, png = tmp_path / "run.json", tmp_path / "run.png"
     rc = main(["simulate", path, "--window", "8", "--plant", "nonlinear", "--disturbance", "0.01",
                "--out", str(out), "--plot", str(png)])
