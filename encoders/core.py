@@ -30,6 +30,12 @@ from encoders.reachability import reachable_boxes
 from vehicles.quanta import integer_quanta
 
 
+#: metres: rows that keep the vehicle *inside* a polygon are tightened by this much, so that a
+#: solution within the solvers' feasibility tolerance (about 1e-6) is still inside by the
+#: monitor's boundary tolerance (1e-7)
+SOLVER_MARGIN = 1e-5
+
+
 class ModelContext:
     """Variables, dynamics, cost and workspace of a planning problem, plus row helpers."""
 
@@ -292,7 +298,7 @@ class ModelContext:
         F = piece.H.shape[0]
         cols = np.repeat(P, F, axis=0)
         coefs = np.tile(piece.H, (times.size, 1))
-        self.model.add_rows(cols, coefs, hi=np.tile(piece.k, times.size), name="workspace")
+        self.model.add_rows(cols, coefs, hi=np.tile(piece.k - SOLVER_MARGIN, times.size), name="workspace")
 
     def _add_loop(self) -> None:
         p = self.problem

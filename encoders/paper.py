@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from encoders.core import ModelContext
+from encoders.core import SOLVER_MARGIN, ModelContext
 from encoders.mtl.syntax import (
     Always,
     And,
@@ -233,8 +233,11 @@ class PaperEncoder:
         P = self.ctx.position_cols(times)  # (T, 2)
         cols = np.concatenate([np.repeat(P[:, None, :], F, axis=1), Z[:, :, None]], axis=2).reshape(-1, 3)
         Hr = np.broadcast_to(H[None], (self.N + 1, F, 2))
-        # h . p + M1 z <= k + M1
-        self.model.add_rows(cols, np.concatenate([Hr, M1[..., None]], axis=2).reshape(-1, 3), hi=(k + M1).ravel(), name="paper_in")
+        # h . p + M1 z <= k + M1 (k tightened by the solver margin, see encoders.core)
+        self.model.add_rows(
+            cols, np.concatenate([Hr, M1[..., None]], axis=2).reshape(-1, 3),
+            hi=(k - SOLVER_MARGIN + M1).ravel(), name="paper_in",
+        )
         # h . p + M2 z >= k + eps
         self.model.add_rows(cols, np.concatenate([Hr, M2[..., None]], axis=2).reshape(-1, 3), lo=(k + eps).ravel(), name="paper_out")
         return self._conj([Z[:, f] for f in range(F)])

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from encoders.core import ModelContext
+from encoders.core import SOLVER_MARGIN, ModelContext
 from encoders.linarray import LinArray
 from encoders.mtl.syntax import (
     Always,
@@ -370,7 +370,7 @@ class PolarityEncoder:
         k0 = region.pieces[piece_idx].k
         F = H.shape[0]
         off = (times[:, None] * self.dt) * region.velocity[None, :]  # (T, 2)
-        k = k0[None, :] + off @ H.T - self.ctx.options.inset  # (T, F)
+        k = k0[None, :] + off @ H.T - max(self.ctx.options.inset, SOLVER_MARGIN)  # (T, F)
         ts = np.repeat(times, F)
         a = np.tile(H, (times.size, 1))
         self.ctx.enabled_halfspaces(ts, a, k.reshape(-1), en.take(np.repeat(np.arange(times.size), F)), f"in_{region.name}")

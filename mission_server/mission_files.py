@@ -226,7 +226,7 @@ def load_plan_file(path: str | Path) -> MissionFile:
     """Read a QGroundControl .plan file (see the module docstring). Raises MissionFileError."""
     p = Path(path)
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
+        data = json.loads(p.read_text(encoding="utf-8-sig"))
     except OSError as e:
         raise MissionFileError(p, f"cannot read the file: {e.strerror or e}") from None
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -529,7 +529,7 @@ def save_wpl(path: str | Path, items: Sequence[MissionItem], home: Sequence[floa
 
 def _first_line(p: Path) -> str:
     try:
-        with p.open("r", encoding="utf-8") as f:
+        with p.open("r", encoding="utf-8-sig") as f:
             for line in f:
                 if line.strip():
                     return line.strip()

@@ -73,8 +73,10 @@ The default is ``{tasks} & {avoid} & {end}`` (``& {order}`` too when ``ordered``
 * ``{avoid}``: ``G !(O1 | O2 | ... | M1 | ...)`` (``true`` without obstacles)
 * ``{end}``: ``F G END`` as above (``true`` when ``end_at_home`` is false)
 * ``{order}``: ``(!T2 U T1) & (!T3 U T2) & ...``: T_{i+1} is not entered before T_i has
-  been entered (the paper's phi2 ``!B U A``; note: *entered*, not *dwell done*; the two
-  dwells may still overlap in time when the regions overlap).
+  been entered, exactly the paper's phi2 ``!B U A``. Note: *entered*, not *dwell done*: the
+  vehicle may touch T_i, visit T_{i+1} and come back to T_i for its dwell. A stricter order
+  (no T_{i+1} before T_i's dwell) can be written with ``spec_template``, e.g.
+  ``{tasks} & {avoid} & {end} & (!T2 U G[0,2] T1)``.
 
 Staying in the workspace is not a formula: the workspace constraint of FORMAT.md holds at
 every sample. ``spec_template`` replaces the default with any formula of the MTL grammar
@@ -151,6 +153,7 @@ _GLOBAL_FRAMES = frozenset({0, 3, 5, 6})  # float and *_INT global frames (lat/l
 #: The placeholders of ``spec_template``.
 PLACEHOLDERS = ("tasks", "avoid", "end", "order", "default")
 _PLACEHOLDER_RE = re.compile(r"\{([^{}]*)\}")
+_RESERVED_RE = re.compile(r"[TO][0-9]+|RALLY[0-9]*|HOME")
 
 _BOOL_KEYS = ("ordered", "end_at_home", "waypoints_as_tasks")
 
@@ -756,8 +759,9 @@ def mission_to_scenario(
         if isinstance(mo, Mapping):
             mo = MovingObstacle.from_mapping(mo, f"moving obstacle {k}")
         mname = mo.name or f"M{len(moving) + 1}"
-        if mname in regions:
-            raise MissionSpecError(f"moving obstacle name {mname!r} is already used (obstacles are O1.., tasks T1..)")
+        if mname in regions or _RESERVED_RE.fullmatch(mname):
+            raise MissionSpecError(f"moving obstacle name {mname!r} is already used or reserved (tasks are T1.., "
+                                   "obstacles O1.., rally regions RALLY / RALLY1.., and HOME)")
         try:
             local = frame.to_local_points(np.asarray(mo.polygon, dtype=float))
         except GeodesyError as e:
@@ -917,7 +921,6 @@ def mission_to_scenario(
     except ScenarioError as e:
         raise MissionSpecError(f"the scenario built from the mission is invalid: {e.key}: {e.message}") from None
     base = {f.name: getattr(sc, f.name) for f in dataclasses.fields(Scenario)}
-    # regions in the FORMAT mapping are rounded to 1 um; keep the validated ones
     return MissionScenario(
         **base,
         task_items={t.name: t.seq for t in tasks},

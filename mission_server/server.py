@@ -513,8 +513,12 @@ def config_from_args(args: argparse.Namespace) -> ServerConfig:
     return cfg
 
 
-def run_serve(args: argparse.Namespace) -> int:
-    """Run the server until SIGINT/SIGTERM (or --duration). Returns the exit status."""
+def run_serve(args: argparse.Namespace,
+              attach: Callable[["MissionServer"], Callable[[], None] | None] | None = None) -> int:
+    """Run the server until SIGINT/SIGTERM (or --duration). Returns the exit status.
+
+    ``attach(server)`` (e.g. the mission manager) is called once the server runs; the callable
+    it returns, if any, is called before the server stops."""
     level = getattr(logging, str(getattr(args, "log_level", "INFO")), logging.INFO)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
@@ -529,6 +533,11 @@ def run_serve(args: argparse.Namespace) -> int:
     except LinkError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    try:
+        detach = attach(server) if attach is not None else None
+    except BaseException:
+        server.stop()
+        raise
     done = threading.Event()
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
@@ -547,6 +556,8 @@ def run_serve(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass
     finally:
+        if detach is not None:
+            detach()
         server.stop()
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -149,7 +149,8 @@ def _pools(dt: float, t: int, with_obstacle: bool) -> tuple[np.ndarray, ...]:
     regions = _world(with_obstacle)
     g = np.arange(0.0, 10.0 + 1e-9, 0.5)
     pts = np.array([(x, y) for x in g for y in g])
-    pts = pts[_safe(pts, t, dt, regions)]
+    # the workspace too: the encoder keeps samples SOLVER_MARGIN inside its faces
+    pts = pts[_safe(pts, t, dt, {**regions, "workspace": WORKSPACE})]
     inside = [pts[r.contains(pts, t * dt)] for r in REGIONS.values()]
     return (pts, *[p for p in inside if len(p)])
 
@@ -200,7 +201,7 @@ def di_trajectory(rng: np.random.Generator, n: int, dt: float) -> np.ndarray:
             nxt = x[t] @ Ad.T + accs @ Bd.T
             ok = np.all((nxt[:, :2] >= 0) & (nxt[:, :2] <= 10), axis=1)
             ok &= np.all(np.abs(nxt[:, 2:]) <= DI_VMAX + 1e-9, axis=1)
-            ok &= _safe(nxt[:, :2], t + 1, dt, REGIONS)
+            ok &= _safe(nxt[:, :2], t + 1, dt, {**REGIONS, "workspace": WORKSPACE})
             if not np.any(ok):
                 break
             x[t + 1] = nxt[rng.choice(np.flatnonzero(ok))]
@@ -678,14 +679,18 @@ def test_optimistic_truth_reference():
 
 @pytest.mark.parametrize("encoding", ENCODINGS)
 def test_boundary_counts_as_inside_and_outside_needs_the_clearance(encoding):
-    """On A's face (x = 4.1) the monitor and both encodings say A. Just outside, within the
-    clearance (1e-3 m), the monitor says !A but the MILP grants neither A nor !A: the clearance
-    is the encoding's intended margin. With clearance 0 the sampled semantics is exact again."""
+    """On A's face (x = 4.1) the monitor says A; both encodings plan "inside" SOLVER_MARGIN
+    (1e-5 m) deep, so that a solution within the solvers' tolerance is still inside: 2e-5 m
+    inside is A for them, the face itself is not. Just outside, within the clearance (1e-3 m),
+    the monitor says !A but the MILP grants neither A nor !A: the clearance is the encoding's
+    intended margin. With clearance 0 the sampled semantics is exact again."""
     vehicle = integrator(1.0)
     on = np.array([[7.0, 0.5], [4.1, 2.0], [7.0, 0.5]])
+    inner = np.array([[7.0, 0.5], [4.1 - 2e-5, 2.0], [7.0, 0.5]])
     near = np.array([[7.0, 0.5], [4.1 + 4e-4, 2.0], [7.0, 0.5]])
     assert truth(parse("X A"), on, 1.0) and not truth(parse("X A"), near, 1.0)
-    assert fixed_feasible(parse("X A"), vehicle, on, encoding=encoding)[0]
+    assert fixed_feasible(parse("X A"), vehicle, inner, encoding=encoding)[0]
+    assert not fixed_feasible(parse("X A"), vehicle, on, encoding=encoding)[0]
     assert not fixed_feasible(parse("X !A"), vehicle, on, encoding=encoding)[0]
     assert not fixed_feasible(parse("X A"), vehicle, near, encoding=encoding)[0]
     assert not fixed_feasible(parse("X !A"), vehicle, near, encoding=encoding)[0]

@@ -300,6 +300,9 @@ def test_moving_obstacles_from_mappings_and_names():
     assert np.allclose(sc.regions["Truck"].velocity, [0.0, 0.3])
     assert sc.spec_parts["avoid"] == "G !(M1 | Truck)"
     assert sc.regions["M1"].polygon.hausdorff_distance(Polygon([(2, 6), (3, 6), (3, 7), (2, 7)])) < 1e-6
+    for bad in ("T1", "O2", "RALLY", "HOME"):
+        with pytest.raises(MissionSpecError, match="reserved"):
+            mission_to_scenario([wp(0, 3, 3)], [], [], HOME, None, [MovingObstacle(tuple(pts), (0.0, 0.1), bad)])
     with pytest.raises(MissionSpecError, match="velocity"):
         MovingObstacle.from_mapping({"polygon": [list(p) for p in pts], "velocity": [1.0]})
     with pytest.raises(MissionSpecError, match="at least 3"):

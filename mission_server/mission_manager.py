@@ -1,0 +1,1356 @@
+"""The mission manager: plan the uploaded mission, fly it with setpoints, report progress.
+
+:class:`MissionManager` hooks into a :class:`~mission_server.server.MissionServer` (its hooks
+``on_plan_changed``, ``on_mission_start``, ``on_mission_mode``, ``on_vehicle_message``,
+``on_gcs_message``) and does everything slow in its own worker thread; the server's protocol
+loop only ever takes a lock for a few microseconds.
+
+Life cycle
+----------
+1. **Planning, before the start.** Once the mission, fence and rally plans have been quiet
+   for ``preplan_delay`` seconds after an upload (and the home position is known), the worker
+   builds the scenario (:func:`~mission_server.mission_spec.mission_to_scenario`: the local
+   frame is centred on the vehicle's GPS_GLOBAL_ORIGIN, else its HOME_POSITION, else
+   ``home`` of the settings; the start is the vehicle's measured position, the height the
+   take-off altitude) and plans the full horizon with the flight margins (below) within
+   ``time_limit``. STATUSTEXT says ``plan found: cost C, N steps of dt s`` or why there is
+   none (``mission infeasible: ...``, ``mission refused: ...`` for a mission the translation
+   rejects, ``no plan: ...`` when the time limit ran out).
+2. **The start** (MAV_CMD_MISSION_START, or DO_SET_MODE to PX4's AUTO.MISSION as MAVSDK's
+   ``start_mission`` sends). The COMMAND_ACK comes from the planning result: ACCEPTED (a
+   verified plan of the current plans from about here), DENIED (infeasible / refused, with the
+   STATUSTEXT again), FAILED (no plan within the time limit, internal error), or
+   IN_PROGRESS (planning still runs: the final COMMAND_ACK follows when it ends, and the
+   mission starts then if it is ACCEPTED). A refused mission never arms the vehicle.
+3. **Flight.** Arm (MAV_CMD_COMPONENT_ARM_DISARM), take off to the plan's altitude
+   (quadrotor; MAV_CMD_NAV_TAKEOFF, altitude AMSL), stream the plan's first setpoint for
+   ``offboard_warmup`` vehicle seconds, switch to PX4's OFFBOARD (DO_SET_MODE, custom main
+   mode 6), then stream the plan (:mod:`mission_server.setpoints`: interpolated positions,
+   velocities and accelerations, ENU -> NED) at ``setpoint_rate`` per *vehicle* second (so
+   ``setpoint_rate * speedup`` per wall second, at least 10, at most 250), from a second
+   thread that never waits for the planner.
+4. **Every sample** t_k = t_start + k dt of vehicle time: the flown position at t_k
+   (LOCAL_POSITION_NED interpolated to t_k) joins the history; the MTL monitor on the
+   history decides whether each task's formula ``F G[0,d] T`` now holds (then
+   MISSION_ITEM_REACHED of its item and a STATUSTEXT); MISSION_CURRENT names the task the plan
+   does next (the server sends it at 1 Hz); and :class:`~mission_server.receding.
+   RecedingHorizonPlanner` replans from the measured state (LOCAL_POSITION_NED and ATTITUDE
+   back in the planner's ENU states; states telemetry does not give come from the plan),
+   with a deadline of 0.6 of the sample's wall time dt / speedup. A replan that takes longer
+   than the sample's wall time is *late* (STATUSTEXT ``replan late``, at most one per
+   ``late_report_period`` wall seconds); the samples it missed are recorded but not replanned
+   from, and the plan in flight stays the last verified one.
+5. **The end**: the horizon reached, or earlier when every task is done, the vehicle is in
+   the end region and the rest of the plan stays there. The monitor checks the whole
+   specification on the flown samples (true regions, no margins), STATUSTEXT ``mission
+   complete: ...``, MISSION_ITEM_REACHED of the last item, MISSION_CURRENT seq = total with
+   MISSION_STATE_COMPLETE, then LAND (``end_action: land``) or AUTO.LOITER (``hold``).
+
+The vehicle's time
+------------------
+Vehicle time is ``time_boot_ms`` of its LOCAL_POSITION_NED and ATTITUDE, extrapolated between
+messages with the speedup: ``speedup`` of the settings, or, when None, measured as the
+ratio of vehicle to wall time over the last seconds of telemetry (1 for a real vehicle; the
+stub's ``--speedup``). The manager asks the vehicle for LOCAL_POSITION_NED and ATTITUDE at 50
+wall Hz (MAV_CMD_SET_MESSAGE_INTERVAL).
+
+Flight margins
+--------------
+A real vehicle does not fly the plan exactly. Plans are made with ``margin`` metres of
+robustness: "inside a task region" is planned ``margin`` deep (``EncoderOptions.inset``),
+"outside an obstacle" ``margin`` clear (``clearance``) and the workspace (inclusion fence)
+is shrunk by ``margin``; and with the vehicle's velocity-type bounds (velocity, angle,
+acceleration, speed, turn rate) scaled by ``derate``, so that its position controller keeps
+authority to correct. The flown trajectory is judged on the true regions.
+
+Failures
+--------
+An exception while replanning or monitoring is reported (STATUSTEXT ``manager error: ...``)
+and the flight goes on with the last verified plan (the setpoint thread keeps streaming it).
+The vehicle leaving OFFBOARD (failsafe, a ground station's mode change) for
+``offboard_grace`` vehicle seconds aborts the mission (STATUSTEXT ``mission aborted: ...``,
+MISSION_STATE_PAUSED). A failed arm, take-off or mode switch aborts it too.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from encoders.mtl import holds, parse, robustness
+from encoders.regions import Region, labels, margins
+from mission_server.mavlink_links import mavlink
+from mission_server.mission_items import MissionItem, MissionType, plan_crc32
+from mission_server.mission_protocol import (
+    MISSION_STATE_ACTIVE,
+    MISSION_STATE_COMPLETE,
+    MISSION_STATE_NOT_STARTED,
+    MISSION_STATE_PAUSED,
+    PlanRejected,
+)
+from mission_server.setpoints import (
+    TYPE_MASK_POSITION_VELOCITY_ACCELERATION,
+    TYPE_MASKS,
+    PlanReference,
+    SetpointStreamer,
+    setpoint_message,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "ManagerSettings",
+    "ManagerSettingsError",
+    "MissionManager",
+    "PlannedMission",
+    "FlightRecord",
+    "VehicleTelemetry",
+    "statustext_messages",
+    "planner_state",
+    "add_serve_arguments",
+    "run_serve",
+]
+
+# MAVLink numbers used here
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_FAILED = 4
+MAV_RESULT_IN_PROGRESS = 5
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
+PX4_SUB_AUTO_LOITER = 3
+MAV_AUTOPILOT_INVALID = 8
+MAV_TYPE_GCS = 6
+MSG_ID_ATTITUDE = 30
+MSG_ID_LOCAL_POSITION_NED = 32
+SEVERITY_CRITICAL, SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 3, 4, 5, 6
+
+CMD_NAV_TAKEOFF = 22
+_RELATIVE_FRAMES = (3, 6)
+
+#: bound keys of the vehicle blocks that ``derate`` scales (vehicles/*.py)
+DERATED_BOUNDS = ("velocity", "angle", "acceleration", "speed", "turn_rate")
+
+
+class ManagerSettingsError(ValueError):
+    """A setting of the mission manager is out of range (the message names it)."""
+
+
+# ----------------------------------------------------------------------------- settings
+
+
+@dataclass
+class ManagerSettings:
+    """How the manager plans and flies (see the module docstring).
+
+    ``spec``: :class:`~mission_server.mission_spec.MissionSpecSettings` (None: defaults);
+    ``moving_obstacles``: :class:`~mission_server.mission_spec.MovingObstacle` list;
+    ``home``: (lat, lon, alt) used when the vehicle tells none. ``backend``, ``time_limit``
+    (s), ``gap``, ``threads``: the initial full-horizon plan. ``margin`` (m) and ``derate``
+    (factor in (0, 1]): the flight margins. ``replan`` with ``replan_backend`` and ``window``
+    (steps). ``speedup``: vehicle seconds per wall second (None: measured). ``setpoint_rate``:
+    setpoints per vehicle second. ``type_mask``: 3072 (position, velocity, acceleration; the
+    default: without the acceleration feed-forward a position controller lags a / (kp kv)
+    behind an accelerating reference), 3520 (position, velocity) or 3576 (position).
+    ``offboard_warmup``: vehicle seconds of setpoints before OFFBOARD. ``takeoff_altitude``
+    (m above home; None: the NAV_TAKEOFF item's relative altitude, else the first task's, else
+    the vehicle block's). ``end_action``: ``land`` or ``hold``. ``preplan_delay``: wall seconds
+    of quiet after an upload before planning. ``start_tolerance`` (m): a plan made from
+    farther away than this is made again at the start. ``command_timeout`` (wall s per try,
+    3 tries), ``takeoff_timeout`` (vehicle s), ``offboard_grace`` (vehicle s),
+    ``late_report_period`` (wall s).
+    """
+
+    spec: Any = None
+    moving_obstacles: tuple = ()
+    home: tuple[float, float, float] | None = None
+    backend: str = "highs"
+    time_limit: float = 30.0
+    gap: float = 0.05
+    threads: int = 1
+    margin: float = 0.2
+    derate: float = 0.75
+    replan: bool = True
+    replan_backend: str = "scip"
+    window: int = 10
+    speedup: float | None = None
+    setpoint_rate: float = 20.0
+    type_mask: int = TYPE_MASK_POSITION_VELOCITY_ACCELERATION
+    offboard_warmup: float = 1.0
+    takeoff_altitude: float | None = None
+    end_action: str = "land"
+    preplan_delay: float = 1.5
+    start_tolerance: float = 0.3
+    command_timeout: float = 1.0
+    takeoff_timeout: float = 30.0
+    offboard_grace: float = 0.5
+    late_report_period: float = 3.0
+
+    def __post_init__(self) -> None:
+        from encoders.backends import BACKENDS
+        from mission_server.mission_spec import MissionSpecSettings, MovingObstacle
+
+        if self.spec is None:
+            self.spec = MissionSpecSettings()
+        elif isinstance(self.spec, Mapping):
+            self.spec = MissionSpecSettings.from_mapping(self.spec)
+        obstacles = []
+        for i, o in enumerate(self.moving_obstacles or ()):
+            obstacles.append(o if isinstance(o, MovingObstacle)
+                             else MovingObstacle.from_mapping(o, f"moving_obstacles[{i}]"))
+        self.moving_obstacles = tuple(obstacles)
+        if self.home is not None:
+            if len(self.home) != 3 or not all(_finite(v) for v in self.home):
+                raise ManagerSettingsError(f"home must be [lat, lon, alt], got {self.home!r}")
+            self.home = tuple(float(v) for v in self.home)  # type: ignore[assignment]
+        for name in ("backend", "replan_backend"):
+            v = str(getattr(self, name)).lower()
+            if v not in BACKENDS:
+                raise ManagerSettingsError(f"{name}: unknown backend {v!r}; choose one of {', '.join(BACKENDS)}")
+            setattr(self, name, v)
+        for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout"):
+            if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ManagerSettingsError(f"{name} must be a positive number, got {getattr(self, name)!r}")
+        for name in ("margin", "offboard_warmup", "preplan_delay", "start_tolerance", "offboard_grace",
+                     "late_report_period"):
+            if not (_finite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ManagerSettingsError(f"{name} must be a number >= 0, got {getattr(self, name)!r}")
+        if not (_finite(self.gap) and 0 <= self.gap < 1):
+            raise ManagerSettingsError(f"gap must be a relative gap in [0, 1), got {self.gap!r}")
+        if not (_finite(self.derate) and 0 < self.derate <= 1):
+            raise ManagerSettingsError(f"derate must be a factor in (0, 1], got {self.derate!r}")
+        for name, lo in (("threads", 1), ("window", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ManagerSettingsError(f"{name} must be an integer >= {lo}, got {v!r}")
+        if self.speedup is not None and not (_finite(self.speedup) and self.speedup > 0):
+            raise ManagerSettingsError(f"speedup must be a positive number (or null: measured), got {self.speedup!r}")
+        if self.type_mask not in TYPE_MASKS:
+            raise ManagerSettingsError(f"type_mask must be one of {', '.join(map(str, TYPE_MASKS))}, "
+                                       f"got {self.type_mask!r}")
+        if self.takeoff_altitude is not None and not (_finite(self.takeoff_altitude) and self.takeoff_altitude > 0):
+            raise ManagerSettingsError(f"takeoff_altitude must be a positive number of metres, got "
+                                       f"{self.takeoff_altitude!r}")
+        if self.end_action not in ("land", "hold"):
+            raise ManagerSettingsError(f"end_action must be 'land' or 'hold', got {self.end_action!r}")
+        if not isinstance(self.replan, bool):
+            raise ManagerSettingsError(f"replan must be true or false, got {self.replan!r}")
+
+    @classmethod
+    def from_config(cls, data: Mapping[str, Any] | None, where: str = "config", **overrides: Any) -> "ManagerSettings":
+        """Settings from a configuration mapping: the ``mission_manager`` section (keys = the
+        field names, except ``spec`` and ``moving_obstacles``) and the ``mission_spec``
+        section (:func:`~mission_server.mission_spec.parse_mission_config`). ``overrides``
+        (e.g. from the command line) win; ``ordered=True`` sets ``spec.ordered``."""
+        from mission_server.mission_spec import MissionSpecError, parse_mission_config
+
+        data = data or {}
+        if not isinstance(data, Mapping):
+            raise ManagerSettingsError(f"{where}: expected a mapping at the top level")
+        try:
+            spec, obstacles = parse_mission_config(data, where)
+        except MissionSpecError as e:
+            raise ManagerSettingsError(str(e)) from None
+        section = data.get("mission_manager") or {}
+        if not isinstance(section, Mapping):
+            raise ManagerSettingsError(f"{where}: mission_manager must be a mapping of settings")
+        known = [f.name for f in dataclasses.fields(cls) if f.name not in ("spec", "moving_obstacles")]
+        unknown = sorted(str(k) for k in section if k not in known)
+        if unknown:
+            raise ManagerSettingsError(f"{where}: mission_manager: unknown setting(s) {', '.join(unknown)}; "
+                                       f"known: {', '.join(known)}")
+        values = dict(section)
+        ordered = overrides.pop("ordered", None)
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        if ordered:
+            spec = dataclasses.replace(spec, ordered=True)
+        try:
+            return cls(spec=spec, moving_obstacles=obstacles, **values)
+        except MissionSpecError as e:
+            raise ManagerSettingsError(str(e)) from None
+        except TypeError as e:
+            raise ManagerSettingsError(f"{where}: mission_manager: {e}") from None
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# ----------------------------------------------------------------------------- STATUSTEXT
+
+
+def statustext_messages(severity: int, text: str) -> list[Any]:
+    """STATUSTEXT message(s) for ``text``: one when it fits 50 bytes, else MAVLink 2 chunks of
+    50 bytes sharing an ``id`` (1..65535) with ``chunk_seq`` 0, 1, ... (MAVSDK and
+    QGroundControl reassemble them)."""
+    data = text.encode("utf-8", "replace")
+    if len(data) <= 50:
+        return [mavlink.MAVLink_statustext_message(int(severity), data)]
+    statustext_messages.counter = statustext_messages.counter % 65535 + 1  # type: ignore[attr-defined]
+    sid = statustext_messages.counter  # type: ignore[attr-defined]
+    chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
+    return [mavlink.MAVLink_statustext_message(int(severity), c, sid, n) for n, c in enumerate(chunks)]
+
+
+statustext_messages.counter = 0  # type: ignore[attr-defined]
+
+
+# ----------------------------------------------------------------------------- telemetry
+
+
+@dataclass(frozen=True)
+class _Sample:
+    t: float      # vehicle seconds (time_boot_ms)
+    wall: float   # monotonic wall time of receipt
+    pos: np.ndarray  # ENU
+    vel: np.ndarray  # ENU
+
+
+class VehicleTelemetry:
+    """What the vehicle tells, kept from the messages the server relays (thread-safe).
+
+    Vehicle time and its speedup (module docstring), LOCAL_POSITION_NED in ENU with its
+    times, the last ATTITUDE, armed state and PX4 custom mode from the HEARTBEAT, the home
+    (HOME_POSITION) and origin (GPS_GLOBAL_ORIGIN), and COMMAND_ACKs addressed to the
+    manager's ids.
+    """
+
+    def __init__(self, own_ids: tuple[int, int], speedup: float | None = None, keep: int = 20000) -> None:
+        self.own_ids = own_ids
+        self.fixed_speedup = speedup
+        self._lock = threading.Condition()
+        self._samples: deque[_Sample] = deque(maxlen=keep)
+        self._clock: deque[tuple[float, float]] = deque(maxlen=400)  # (wall, vehicle t)
+        self.attitude: tuple[float, float, float, float, float, float] | None = None  # NED roll pitch yaw, rates
+        self.armed = False
+        self.custom_main = -1
+        self.custom_sub = -1
+        self.heartbeat_wall = -math.inf
+        self.mav_type = -1
+        self.home: tuple[float, float, float] | None = None
+        self.origin: tuple[float, float, float] | None = None
+        self.landed_state = 0
+        self._acks: dict[int, int] = {}
+        self._ack_count = 0
+        self.recording: list[tuple[float, float, float, float]] | None = None  # (t, n, e, d) during a flight
+
+    # -- input (server thread)
+    def update(self, msg: Any) -> None:
+        kind = msg.get_type()
+        now = time.monotonic()
+        with self._lock:
+            if kind == "LOCAL_POSITION_NED":
+                t = float(msg.time_boot_ms) / 1000.0
+                pos = np.array([msg.y, msg.x, -msg.z], dtype=float)
+                vel = np.array([msg.vy, msg.vx, -msg.vz], dtype=float)
+                if self._samples and t < self._samples[-1].t - 1.0:  # the vehicle rebooted
+                    self._samples.clear()
+                    self._clock.clear()
+                if not self._samples or t > self._samples[-1].t:
+                    self._samples.append(_Sample(t, now, pos, vel))
+                self._tick(now, t)
+                if self.recording is not None:
+                    self.recording.append((t, float(msg.x), float(msg.y), float(msg.z)))
+            elif kind == "ATTITUDE":
+                self.attitude = (float(msg.roll), float(msg.pitch), float(msg.yaw),
+                                 float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
+                self._tick(now, float(msg.time_boot_ms) / 1000.0)
+            elif kind == "HEARTBEAT":
+                if int(msg.autopilot) != MAV_AUTOPILOT_INVALID and int(msg.type) != MAV_TYPE_GCS \
+                        and msg.get_srcComponent() == 1:
+                    self.armed = bool(int(msg.base_mode) & MAV_MODE_FLAG_SAFETY_ARMED)
+                    cm = int(msg.custom_mode)
+                    self.custom_main, self.custom_sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+                    self.heartbeat_wall = now
+                    self.mav_type = int(msg.type)
+            elif kind == "HOME_POSITION":
+                self.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+            elif kind == "GPS_GLOBAL_ORIGIN":
+                self.origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+            elif kind == "EXTENDED_SYS_STATE":
+                self.landed_state = int(msg.landed_state)
+            elif kind == "COMMAND_ACK":
+                ts, tc = int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0))
+                if ts in (0, self.own_ids[0]) and tc in (0, self.own_ids[1]):
+                    self._acks[int(msg.command)] = int(msg.result)
+                    self._ack_count += 1
+            else:
+                return
+            self._lock.notify_all()
+
+    def _tick(self, wall: float, t: float) -> None:
+        if not self._clock or t > self._clock[-1][1]:
+            self._clock.append((wall, t))
+
+    # -- queries
+    @property
+    def speedup(self) -> float:
+        """Vehicle seconds per wall second (fixed, or measured over the last few seconds)."""
+        if self.fixed_speedup is not None:
+            return float(self.fixed_speedup)
+        with self._lock:
+            if len(self._clock) < 2:
+                return 1.0
+            w1, t1 = self._clock[-1]
+            for w0, t0 in self._clock:
+                if w1 - w0 <= 4.0:
+                    break
+            if w1 - w0 < 0.5:
+                return 1.0
+            return min(max((t1 - t0) / (w1 - w0), 0.05), 200.0)
+
+    def now(self) -> float | None:
+        """The vehicle's time now (seconds since its boot), None before any telemetry."""
+        s = self.speedup
+        with self._lock:
+            if not self._clock:
+                return None
+            w, t = self._clock[-1]
+        return t + s * (time.monotonic() - w)
+
+    def has_position(self) -> bool:
+        with self._lock:
+            return bool(self._samples)
+
+    def position(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Latest ENU position and velocity."""
+        with self._lock:
+            if not self._samples:
+                return None
+            s = self._samples[-1]
+            return s.pos.copy(), s.vel.copy()
+
+    def latest_time(self) -> float:
+        with self._lock:
+            return self._samples[-1].t if self._samples else -math.inf
+
+    def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """ENU position and velocity at vehicle time ``t``: interpolated between the messages
+        around it, extrapolated with the last velocity after the last one."""
+        with self._lock:
+            if not self._samples:
+                return None
+            samples = self._samples
+            last = samples[-1]
+            if t >= last.t:
+                return last.pos + last.vel * (t - last.t), last.vel.copy()
+            # newest first: the sample times asked for are recent
+            after = last
+            for s in reversed(samples):
+                if s.t <= t:
+                    w = (t - s.t) / (after.t - s.t) if after.t > s.t else 0.0
+                    return s.pos + w * (after.pos - s.pos), s.vel + w * (after.vel - s.vel)
+                after = s
+            first = samples[0]
+            return first.pos.copy(), first.vel.copy()
+
+    def mode(self) -> tuple[int, int]:
+        with self._lock:
+            return self.custom_main, self.custom_sub
+
+    def in_offboard(self) -> bool:
+        with self._lock:
+            return self.custom_main == PX4_MAIN_OFFBOARD
+
+    def clear_ack(self, command: int) -> None:
+        with self._lock:
+            self._acks.pop(int(command), None)
+
+    def wait_ack(self, command: int, timeout: float) -> int | None:
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while int(command) not in self._acks:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._lock.wait(left)
+            return self._acks.pop(int(command))
+
+    def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Wait (wall seconds) until ``predicate()`` (called under the lock) is true."""
+        deadline = time.monotonic() + timeout
+        with self._lock:
+            while not predicate():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._lock.wait(min(left, 0.05))
+            return True
+
+
+def planner_state(model: Any, reference: np.ndarray, pos: np.ndarray, vel: np.ndarray,
+                  attitude: tuple[float, ...] | None) -> np.ndarray:
+    """The planner's state vector from telemetry; states telemetry does not give keep the
+    value of ``reference`` (the plan's state at that sample).
+
+    ``pos``/``vel``: ENU. ``attitude``: ATTITUDE's (roll, pitch, yaw, p, q, r) in NED /
+    forward-right-down. In ENU / forward-left-up: roll = roll, pitch = -pitch,
+    yaw = pi/2 - yaw, body rates (p, -q, -r). The quadrotor model's phi / theta / p / q are
+    tilts about the world axes (its yaw is 0: body x = east); for a vehicle with yaw psi the
+    small-angle tilt (theta, -phi) is rotated by psi into the world frame, rates likewise.
+    The car's heading theta is the ENU yaw.
+    """
+    x = np.array(reference, dtype=float)
+    names = list(model.state_names)
+    ix, iy = model.position_index
+    x[ix], x[iy] = pos[0], pos[1]
+    for i, n in enumerate(("vx", "vy", "vz")):
+        if n in names:
+            x[names.index(n)] = vel[i]
+    if "z" in names:
+        x[names.index("z")] = pos[2]
+    if attitude is not None:
+        roll, pitch, yaw, p, q, r = attitude
+        pitch, q = -pitch, -q
+        psi = math.pi / 2.0 - yaw
+        c, s = math.cos(psi), math.sin(psi)
+        if "phi" in names and "theta" in names:
+            # (theta_w, -phi_w) = Rz(psi) (theta, -phi)
+            theta_w = c * pitch + s * roll
+            phi_w = c * roll - s * pitch
+            x[names.index("phi")], x[names.index("theta")] = phi_w, theta_w
+            if "p" in names and "q" in names:
+                x[names.index("q")] = c * q + s * p
+                x[names.index("p")] = c * p - s * q
+        elif "theta" in names:  # car heading
+            ref = x[names.index("theta")]
+            x[names.index("theta")] = ref + math.remainder(psi - ref, 2 * math.pi)
+    lo, hi = np.asarray(model.state_lower, dtype=float), np.asarray(model.state_upper, dtype=float)
+    return np.clip(x, lo, hi)  # a measured state slightly beyond a bound would make the window infeasible
+
+
+# ----------------------------------------------------------------------------- results
+
+
+@dataclass
+class PlannedMission:
+    """The outcome of planning the current plans.
+
+    ``status``: ``ok`` (a verified plan), ``refused`` (the mission cannot be translated),
+    ``infeasible`` (proven, or found by the static analysis), ``failed`` (no plan within the
+    time limit, or an internal error). ``result`` MAV_RESULT for COMMAND_ACK; ``message`` the
+    STATUSTEXT; ``scenario`` the true scenario (monitor), ``planning`` the one with the margins
+    (planner); ``plan`` the :class:`~mission_server.planner.PlanResult`.
+    """
+
+    key: tuple
+    status: str
+    result: int
+    message: str
+    start: np.ndarray
+    scenario: Any = None
+    planning: Any = None
+    plan: Any = None
+    altitude: float = 0.0
+    items: tuple[tuple[MissionItem, ...], ...] = ((), (), ())
+    wall_time: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+@dataclass
+class FlightRecord:
+    """What happened in a flight (the demo prints it). Times are plan seconds (0 = the switch
+    to OFFBOARD); ``positions`` the flown samples (ENU x, y at k dt); ``telemetry`` every
+    LOCAL_POSITION_NED of the flight as (plan time, n, e, d); ``tasks_done`` task -> (item
+    seq, plan time the dwell was done); ``replans`` the planner's records; ``late`` the late
+    replans; ``satisfied`` / ``robustness`` the monitor on the flown samples (true regions)."""
+
+    dt: float
+    times: list[float] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)
+    telemetry: list[tuple[float, float, float, float]] = field(default_factory=list)
+    tasks_done: dict[str, tuple[int, float]] = field(default_factory=dict)
+    replans: list[Any] = field(default_factory=list)
+    late: int = 0
+    satisfied: bool | None = None
+    robustness: float | None = None
+    outcome: str = "flying"
+    message: str = ""
+    wall_start: float = 0.0
+    wall_end: float = 0.0
+    plan_positions: np.ndarray | None = None
+
+    @property
+    def flown(self) -> np.ndarray:
+        return np.array(self.positions, dtype=float).reshape(-1, 2)
+
+
+class _Abort(Exception):
+    """Ends a flight: the message goes to STATUSTEXT."""
+
+
+# ----------------------------------------------------------------------------- the manager
+
+
+class MissionManager:
+    """Plans and flies the missions of a :class:`~mission_server.server.MissionServer`.
+
+    ``MissionManager(server, settings).attach().start()``; ``stop()`` ends the worker (a
+    flight in progress is aborted: the vehicle is told to hold). ``state`` is one of
+    ``idle``, ``planning``, ``ready``, ``refused``, ``flying``, ``complete``, ``aborted``;
+    ``planned`` the last :class:`PlannedMission`, ``flight`` the last :class:`FlightRecord`.
+    ``on_event(text)`` (optional) receives every STATUSTEXT the manager sends.
+    """
+
+    def __init__(self, server: Any, settings: ManagerSettings | None = None, *,
+                 on_event: Callable[[str], None] | None = None) -> None:
+        self.server = server
+        self.settings = settings or ManagerSettings()
+        self.on_event = on_event
+        cfg = server.config
+        self.telemetry = VehicleTelemetry((cfg.server_system_id, cfg.server_component_id), self.settings.speedup)
+        self._lock = threading.RLock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._prev_hooks: dict[str, Any] = {}
+        self._dirty_since: float | None = None
+        self._pending_plans: dict[int, tuple[MissionItem, ...]] = {}
+        self._planning_key: tuple | None = None
+        self._start_request: dict[str, Any] | None = None
+        self._last_command_src: tuple[int, int] = (0, 0)
+        self._streamer: SetpointStreamer | None = None
+        self._reference: PlanReference | None = None
+        self._t_start: float | None = None
+        self._intervals_asked = 0.0
+        self.state = "idle"
+        self.planned: PlannedMission | None = None
+        self.flight: FlightRecord | None = None
+        self.events: list[str] = []
+
+    # ------------------------------------------------------------------ wiring
+    def attach(self) -> "MissionManager":
+        """Install the hooks on the server (chaining hooks already there)."""
+        s = self.server
+        self._prev_hooks = {"on_plan_changed": s.on_plan_changed, "on_vehicle_message": s.on_vehicle_message,
+                            "on_gcs_message": s.on_gcs_message}
+        s.on_plan_changed = self._on_plan_changed
+        s.on_vehicle_message = self._on_vehicle_message
+        s.on_gcs_message = self._on_gcs_message
+        s.on_mission_start = self._on_mission_start
+        s.on_mission_mode = self._on_mission_mode
+        return self
+
+    def start(self) -> "MissionManager":
+        if self._thread is not None:
+            raise RuntimeError("the mission manager is already running")
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="mission-manager", daemon=True)
+        self._thread.start()
+        if any(self.server.plan(t) for t in MissionType):
+            self._mark_dirty()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        self._stop_streaming()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------------ hooks (server thread)
+    def _on_plan_changed(self, mission_type: int, items: tuple[MissionItem, ...]) -> None:
+        prev = self._prev_hooks.get("on_plan_changed")
+        if prev is not None:
+            prev(mission_type, items)  # may veto (PlanRejected propagates)
+        if self.state == "flying" and int(mission_type) in (MissionType.MISSION, MissionType.FENCE):
+            raise PlanRejected(reason="a mission is flying: changing its plans is refused until it ends")
+        with self._lock:
+            self._pending_plans[int(mission_type)] = tuple(items)
+        self._mark_dirty()
+
+    def _mark_dirty(self) -> None:
+        with self._lock:
+            self._dirty_since = time.monotonic()
+            if self.state in ("ready", "refused", "complete", "aborted"):
+                self.state = "idle"
+        self._wake.set()
+
+    def _on_vehicle_message(self, msg: Any) -> None:
+        self.telemetry.update(msg)
+        prev = self._prev_hooks.get("on_vehicle_message")
+        if prev is not None:
+            prev(msg)
+
+    def _on_gcs_message(self, msg: Any) -> None:
+        if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+            self._last_command_src = (msg.get_srcSystem(), msg.get_srcComponent())
+        prev = self._prev_hooks.get("on_gcs_message")
+        if prev is not None:
+            prev(msg)
+
+    def _on_mission_start(self, first: int, last: int) -> int:
+        return self._start(300)
+
+    def _on_mission_mode(self, base: int, main: int, sub: int) -> int:
+        return self._start(MAV_CMD_DO_SET_MODE)
+
+    def _start(self, command: int) -> int:
+        """COMMAND_ACK result of a start request (module docstring); never blocks."""
+        with self._lock:
+            if self.state == "flying" or self._start_request is not None:
+                self._status(SEVERITY_WARNING, "mission start refused: a mission is already starting or flying")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            home = self._home()
+            if home is None:
+                self._status(SEVERITY_ERROR, "mission refused: no home position (the vehicle sent no "
+                                             "GPS_GLOBAL_ORIGIN / HOME_POSITION; set mission_manager.home)")
+                return MAV_RESULT_DENIED
+            items = self._current_plans()
+            start = self._start_position()
+            key = self._key(items, home)
+            pm = self.planned
+            if pm is not None and pm.key == key and self._near(pm.start, start):
+                if pm.ok:
+                    self._start_request = {"command": command, "src": None}
+                    self._wake.set()
+                    return MAV_RESULT_ACCEPTED
+                self._status(SEVERITY_ERROR, pm.message)
+                return pm.result
+            self._start_request = {"command": command, "src": self._last_command_src}
+            if self._planning_key != key:
+                self._dirty_since = -math.inf  # plan now
+            self._wake.set()
+            self._status(SEVERITY_INFO, "mission start: planning, the final COMMAND_ACK follows")
+            return MAV_RESULT_IN_PROGRESS
+
+    # ------------------------------------------------------------------ helpers
+    def _status(self, severity: int, text: str) -> None:
+        log.info("STATUSTEXT: %s", text)
+        self.events.append(text)
+        for m in statustext_messages(severity, text):
+            self.server.send_to_gcs(m)
+        if self.on_event is not None:
+            try:
+                self.on_event(text)
+            except Exception:  # noqa: BLE001 - a printing error must not stop the manager
+                log.exception("on_event failed")
+
+    def _home(self) -> tuple[float, float, float] | None:
+        t = self.telemetry
+        return t.origin or t.home or self.settings.home
+
+    def _current_plans(self) -> tuple[tuple[MissionItem, ...], ...]:
+        with self._lock:
+            return tuple(self._pending_plans.get(int(mt), self.server.plan(mt)) for mt in MissionType)
+
+    def _start_position(self) -> np.ndarray:
+        p = self.telemetry.position()
+        return np.zeros(2) if p is None else p[0][:2].copy()
+
+    def _near(self, a: np.ndarray, b: np.ndarray) -> bool:
+        return float(np.linalg.norm(np.asarray(a) - np.asarray(b))) <= self.settings.start_tolerance
+
+    @staticmethod
+    def _key(items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float]) -> tuple:
+        return tuple(plan_crc32(i) for i in items) + tuple(round(float(h), 7) for h in home)
+
+    def _target(self) -> tuple[int, int]:
+        return int(self.server.vehicle_system_id), 1
+
+    def _command(self, command: int, *params: float, tries: int = 3, what: str = "") -> int:
+        """COMMAND_LONG to the vehicle; returns the MAV_RESULT (raises _Abort on no answer)."""
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        ts, tc = self._target()
+        for attempt in range(tries):
+            self.telemetry.clear_ack(command)
+            self.server.send_to_vehicle(mavlink.MAVLink_command_long_message(ts, tc, command, attempt, *p))
+            result = self.telemetry.wait_ack(command, self.settings.command_timeout)
+            if result is not None:
+                return result
+            if self._stop.is_set():
+                break
+        raise _Abort(f"{what or f'command {command}'}: no COMMAND_ACK from the vehicle")
+
+    def _ask_streams(self) -> None:
+        """LOCAL_POSITION_NED and ATTITUDE at 50 wall Hz (fire and forget, every 10 s)."""
+        now = time.monotonic()
+        if now - self._intervals_asked < 10.0:
+            return
+        self._intervals_asked = now
+        ts, tc = self._target()
+        for mid in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
+            self.server.send_to_vehicle(mavlink.MAVLink_command_long_message(
+                ts, tc, MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), 20000.0, 0, 0, 0, 0, 0))
+
+    # ------------------------------------------------------------------ worker
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._wake.wait(0.1)
+            self._wake.clear()
+            try:
+                self._step()
+            except Exception as exc:  # noqa: BLE001 - the worker must survive
+                log.exception("mission manager step failed")
+                self._status(SEVERITY_ERROR, f"manager error: {type(exc).__name__}: {exc}")
+                with self._lock:
+                    self._start_request = None
+                    if self.state == "flying":
+                        self.state = "aborted"
+
+    def _step(self) -> None:
+        if self.telemetry.has_position():
+            self._ask_streams()
+        with self._lock:
+            request = self._start_request
+            dirty = self._dirty_since
+            home = self._home()
+        if home is None:
+            return
+        items = self._current_plans()
+        key = self._key(items, home)
+        pm = self.planned
+        fresh = pm is not None and pm.key == key and self._near(pm.start, self._start_position())
+        if request is not None:
+            if not fresh:
+                pm = self._plan(items, home, key)
+            self._answer(request, pm)
+            if pm.ok:
+                self._fly(pm)
+            return
+        if dirty is not None and time.monotonic() - dirty >= self.settings.preplan_delay and not fresh:
+            self._plan(items, home, key)
+
+    def _answer(self, request: dict[str, Any], pm: PlannedMission) -> None:
+        with self._lock:
+            self._start_request = None
+        src = request.get("src")
+        if src is not None:  # the start got IN_PROGRESS: the final COMMAND_ACK now
+            if not pm.ok:
+                self._status(SEVERITY_ERROR, pm.message)
+            self.server.send_to_gcs(mavlink.MAVLink_command_ack_message(
+                request["command"], pm.result, 100, 0, src[0], src[1]))
+
+    # ------------------------------------------------------------------ planning
+    def _plan(self, items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float],
+              key: tuple) -> PlannedMission:
+        with self._lock:
+            self._planning_key = key
+            self._dirty_since = None
+            self.state = "planning"
+        t0 = time.monotonic()
+        start = self._start_position()
+        try:
+            pm = self._plan_mission(items, home, key, start)
+        except Exception as exc:  # noqa: BLE001 - reported, never raised into the worker
+            log.exception("planning failed")
+            pm = PlannedMission(key, "failed", MAV_RESULT_FAILED, f"no plan: internal error: {type(exc).__name__}: {exc}",
+                                start, items=items)
+        pm.wall_time = time.monotonic() - t0
+        with self._lock:
+            self._planning_key = None
+            self.planned = pm
+            stale = self._dirty_since is not None
+            self.state = "ready" if pm.ok else "refused"
+        if pm.ok:
+            r = pm.plan
+            self._status(SEVERITY_INFO, f"plan found: cost {r.objective:.3g}, {pm.planning.horizon} steps of "
+                                        f"{pm.planning.dt:g} s ({pm.wall_time:.1f} s to plan); ready")
+        else:
+            self._status(SEVERITY_ERROR if pm.status != "failed" else SEVERITY_WARNING, pm.message)
+        if stale:
+            self._wake.set()
+        return pm
+
+    def _plan_mission(self, items, home, key, start) -> PlannedMission:
+        from encoders.encoder import encode
+        from encoders.problem import EncoderOptions, EncodingError, PlanningProblem
+        from mission_server.mission_spec import MissionSpecError, mission_to_scenario
+        from mission_server.planner import PlanSettings, solve_encoding
+
+        s = self.settings
+        mission, fence, rally = items
+        if not mission:
+            return PlannedMission(key, "refused", MAV_RESULT_DENIED, "mission refused: no mission uploaded", start,
+                                  items=items)
+        spec_settings = s.spec
+        altitude = self._altitude(mission, spec_settings)
+        if altitude is not None:
+            spec_settings = dataclasses.replace(spec_settings, altitude=altitude)
+        block, cost = self._vehicle_block(spec_settings)
+        try:
+            truth = mission_to_scenario(
+                mission, fence, rally, home, dataclasses.replace(spec_settings, vehicle_config=block, cost=cost),
+                s.moving_obstacles, initial_state={"x": float(start[0]), "y": float(start[1])})
+            derated = dataclasses.replace(spec_settings, vehicle_config=_derate(block, s.derate), cost=cost)
+            planning = mission_to_scenario(mission, fence, rally, home, derated, s.moving_obstacles,
+                                           initial_state={"x": float(start[0]), "y": float(start[1])})
+        except MissionSpecError as e:
+            return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, items=items)
+        z_names = list(truth.vehicle.state_names)
+        alt = float(truth.initial_state[z_names.index("z")]) if "z" in z_names else 0.0
+        try:
+            planning, check = _with_margin(planning, s.margin)
+        except ValueError as e:
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {e}", start, truth,
+                                  items=items)
+        if not planning.workspace.contains(np.atleast_2d(start), 0.0)[0]:
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
+                                  f"mission infeasible: the vehicle at ({start[0]:.2f}, {start[1]:.2f}) m is less "
+                                  f"than the flight margin {s.margin:g} m inside the inclusion fence", start,
+                                  truth, planning, items=items)
+        problem = PlanningProblem(
+            vehicle=planning.vehicle, horizon=planning.horizon, initial_state=np.asarray(planning.initial_state),
+            spec=planning.spec, regions=planning.regions, workspace=planning.workspace,
+            cost_weights=planning.cost_weights, loop=planning.loop)
+        try:
+            problem.validate()
+            enc = encode(problem, EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3)))
+        except EncodingError as e:
+            return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth, planning,
+                                  items=items)
+        if enc.infeasible_reasons:
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
+                                  "mission infeasible: " + "; ".join(enc.infeasible_reasons), start, truth, planning,
+                                  items=items)
+        settings = PlanSettings(backend=s.backend, time_limit=s.time_limit, gap=s.gap, threads=s.threads,
+                                clearance=max(s.margin, 1e-3))
+        result = solve_encoding(check, settings, enc)
+        if not result.has_plan:
+            if result.status == "infeasible":
+                why = "; ".join(result.infeasible_reasons) or (
+                    f"no trajectory of {planning.horizon} steps satisfies {planning.spec_text} with "
+                    f"{s.margin:g} m margins (proven by {s.backend})")
+                return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {why}", start,
+                                      truth, planning, result, items=items)
+            return PlannedMission(key, "failed", MAV_RESULT_FAILED,
+                                  f"no plan: none found within the time limit of {s.time_limit:g} s "
+                                  f"({result.status}); try a longer horizon or time limit", start, truth, planning,
+                                  result, items=items)
+        if not result.verified:
+            problems = "; ".join(result.verification.problems) if result.verification else "?"
+            return PlannedMission(key, "failed", MAV_RESULT_FAILED,
+                                  f"no plan: internal error, the plan failed its verification: {problems}", start,
+                                  truth, planning, result, items=items)
+        return PlannedMission(key, "ok", MAV_RESULT_ACCEPTED, "plan found", start, truth, planning, result, alt,
+                              items=items)
+
+    def _altitude(self, mission: Sequence[MissionItem], spec_settings: Any) -> float | None:
+        """Take-off altitude (m above home) for the quadrotor (see ManagerSettings)."""
+        if spec_settings.vehicle != "quadrotor":
+            return None
+        if self.settings.takeoff_altitude is not None:
+            alt = self.settings.takeoff_altitude
+        elif spec_settings.altitude is not None:
+            alt = spec_settings.altitude
+        else:
+            cands = [it.z for it in mission if it.command == CMD_NAV_TAKEOFF and it.frame in _RELATIVE_FRAMES]
+            cands += [it.z for it in mission if it.command in (16, 19) and it.frame in _RELATIVE_FRAMES]
+            alt = next((float(z) for z in cands if _finite(z) and z > 0), None)
+            if alt is None:
+                return None
+        return float(alt)
+
+    def _vehicle_block(self, spec_settings: Any) -> tuple[dict, Any]:
+        from mission_server.mission_spec import default_vehicle_block
+
+        if spec_settings.vehicle_config is not None:
+            return copy.deepcopy(dict(spec_settings.vehicle_config)), spec_settings.cost
+        block, cost, _ = default_vehicle_block(spec_settings.vehicle)
+        return copy.deepcopy(block), spec_settings.cost if spec_settings.cost is not None else cost
+
+    # ------------------------------------------------------------------ flight
+    def _fly(self, pm: PlannedMission) -> None:
+        sc = pm.planning
+        rec = FlightRecord(dt=sc.dt, wall_start=time.monotonic(), plan_positions=np.asarray(pm.plan.positions))
+        with self._lock:
+            self.state = "flying"
+            self.flight = rec
+        mission = pm.items[0]
+        tasks = dict(pm.scenario.task_items)
+        takeoff_seq = next((it.seq for it in mission if it.command == CMD_NAV_TAKEOFF), None)
+        first = takeoff_seq if takeoff_seq is not None else (min(tasks.values()) if tasks else 0)
+        self.server.set_progress(seq=first, state=MISSION_STATE_ACTIVE, mode=1)
+        try:
+            self._status(SEVERITY_INFO, f"mission start: {len(tasks)} tasks, {sc.horizon * sc.dt:g} s plan")
+            self._prepare(pm, takeoff_seq)
+            self._fly_plan(pm, rec)
+            self._finish(pm, rec)
+        except _Abort as exc:
+            rec.outcome, rec.message = "aborted", str(exc)
+            self._abort(str(exc))
+        except Exception as exc:  # noqa: BLE001
+            log.exception("flight failed")
+            rec.outcome, rec.message = "aborted", f"{type(exc).__name__}: {exc}"
+            self._abort(f"manager error: {type(exc).__name__}: {exc}")
+        finally:
+            recording, self.telemetry.recording = self.telemetry.recording, None
+            if recording and self._t_start is not None:
+                rec.telemetry = [(t - self._t_start, n, e, d) for (t, n, e, d) in recording]
+            rec.wall_end = time.monotonic()
+            with self._lock:
+                self.state = "complete" if rec.outcome == "complete" else "aborted"
+
+    def _prepare(self, pm: PlannedMission, takeoff_seq: int | None) -> None:
+        """Arm, take off (quadrotor), warm up the stream, switch to OFFBOARD."""
+        tel = self.telemetry
+        if not tel.wait_for(lambda: tel.custom_main >= 0 and bool(tel._samples), 5.0):
+            raise _Abort("no heartbeat or position from the vehicle")
+        if not tel.armed:
+            r = self._command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0, what="arm")
+            if r != MAV_RESULT_ACCEPTED:
+                raise _Abort(f"arming refused by the vehicle (MAV_RESULT {r})")
+            if not tel.wait_for(lambda: tel.armed, 3.0):
+                raise _Abort("the vehicle did not arm")
+        aerial = "z" in pm.planning.vehicle.state_names
+        if aerial:
+            alt = pm.altitude
+            pos = tel.position()
+            if pos is None or pos[0][2] < alt - 0.3:
+                home_alt = (self._home() or (0.0, 0.0, 0.0))[2]
+                r = self._command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, home_alt + alt,
+                                  what="takeoff")
+                if r != MAV_RESULT_ACCEPTED:
+                    raise _Abort(f"take-off refused by the vehicle (MAV_RESULT {r})")
+                self._status(SEVERITY_INFO, f"taking off to {alt:g} m")
+                wall_limit = self.settings.takeoff_timeout / max(tel.speedup, 0.05)
+                if not tel.wait_for(lambda: bool(tel._samples) and abs(tel._samples[-1].pos[2] - alt) < 0.15
+                                    and abs(tel._samples[-1].vel[2]) < 0.3, wall_limit):
+                    raise _Abort(f"take-off did not reach {alt:g} m within {self.settings.takeoff_timeout:g} s")
+            if takeoff_seq is not None:
+                self.server.item_reached(takeoff_seq)
+        # setpoint stream: plan time 0 until the switch
+        self._reference = PlanReference.from_plan(pm.planning.vehicle, pm.plan.states, pm.altitude)
+        self._t_start = None
+        self._start_streaming()
+        warm = self.settings.offboard_warmup
+        t_w = tel.now() or 0.0
+        tel.wait_for(lambda: False, max(0.2, warm / max(tel.speedup, 0.05)))
+        if (tel.now() or 0.0) - t_w < warm * 0.9:
+            tel.wait_for(lambda: False, 0.5)
+        r = self._command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_OFFBOARD, 0,
+                          what="offboard")
+        if r != MAV_RESULT_ACCEPTED:
+            raise _Abort(f"OFFBOARD refused by the vehicle (MAV_RESULT {r})")
+        if not tel.wait_for(lambda: tel.custom_main == PX4_MAIN_OFFBOARD, 3.0):
+            raise _Abort("the vehicle did not enter OFFBOARD")
+
+    def _start_streaming(self) -> None:
+        s = self.settings
+        ts, tc = self._target()
+        tel = self.telemetry
+
+        def make() -> Any:
+            ref, t_start = self._reference, self._t_start
+            now = tel.now()
+            if ref is None or now is None:
+                return None
+            t_plan = 0.0 if t_start is None else now - t_start
+            return setpoint_message(ref.sample(t_plan), int(now * 1000.0), ts, tc, s.type_mask)
+
+        def rate() -> float:
+            return min(max(s.setpoint_rate * tel.speedup, 10.0), 250.0)
+
+        self._stop_streaming()
+        self._streamer = SetpointStreamer(self.server.send_to_vehicle, make, rate).start()
+
+    def _stop_streaming(self) -> None:
+        if self._streamer is not None:
+            self._streamer.stop()
+            self._streamer = None
+
+    def _fly_plan(self, pm: PlannedMission, rec: FlightRecord) -> None:
+        from mission_server.receding import RecedingHorizonPlanner, RecedingSettings
+        from encoders.problem import EncoderOptions
+
+        s, tel = self.settings, self.telemetry
+        sc, truth = pm.planning, pm.scenario
+        model, dt, N = sc.vehicle, sc.dt, sc.horizon
+        t_start = tel.now()
+        if t_start is None:
+            raise _Abort("no vehicle time")
+        tel.recording = []
+        self._t_start = t_start
+        planner = None
+        if s.replan:
+            planner = RecedingHorizonPlanner(
+                sc, RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1,
+                                     full_replan_deadline=0.05, threads=1,
+                                     encoding=EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))),
+                pm.plan.states, pm.plan.inputs)
+        plan_states = np.asarray(pm.plan.states, dtype=float)
+        task_formulas = {n: parse(f"F G[0,{_num(d)}] {n}" if d > 0 else f"F {n}")
+                         for n, d in truth.task_dwell.items()}
+        end = truth.end_region
+        end_formula = parse(f"G {end}") if end else None
+        k_rec, k_replan = -1, -1
+        off_since: float | None = None
+        late_pending, last_late = 0, -math.inf
+        while True:
+            if self._stop.is_set():
+                raise _Abort("the mission server stops")
+            now = tel.now() or t_start
+            kv = int(math.floor((now - t_start) / dt + 1e-9))
+            # -- record the samples whose time has come and that telemetry covers
+            while k_rec < min(kv, N):
+                j = k_rec + 1
+                tj = t_start + j * dt
+                if tel.latest_time() < tj and now - tj < 0.1 * max(tel.speedup, 1.0):
+                    break  # wait a moment for the message after tj
+                st = tel.state_at(tj)
+                rec.times.append(j * dt)
+                rec.positions.append(st[0][:2].copy())
+                k_rec = j
+                try:
+                    self._monitor(pm, rec, task_formulas, plan_states, k_rec)
+                except Exception as exc:  # noqa: BLE001
+                    log.exception("monitor failed")
+                    self._status(SEVERITY_ERROR, f"manager error (monitor): {exc}; flying the last verified plan")
+            if k_rec >= N:
+                rec.outcome = "horizon"
+                break
+            if k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None:
+                rest = np.vstack([rec.flown[-1:], plan_states[k_rec + 1:, list(model.position_index)]])
+                if holds(end_formula, labels({end: truth.regions[end]}, rest, dt), dt):
+                    rec.outcome = "early"
+                    break
+            # -- the vehicle must stay in OFFBOARD
+            if tel.in_offboard():
+                off_since = None
+            else:
+                off_since = now if off_since is None else off_since
+                if now - off_since > s.offboard_grace:
+                    main, sub = tel.mode()
+                    raise _Abort(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
+            # -- replan from the newest recorded sample
+            if planner is not None and k_rec > k_replan and k_rec == kv and k_rec < N:
+                budget = dt / max(tel.speedup, 1e-3)
+                planner.settings.deadline = 0.6 * budget
+                planner.settings.full_replan_deadline = 0.2 * budget
+                w0 = time.monotonic()
+                try:
+                    st = tel.state_at(t_start + k_rec * dt)
+                    x = planner_state(model, planner.plan_states[k_rec], st[0], st[1], tel.attitude)
+                    r = planner.make_step(k_rec, x, rec.flown[:k_rec])
+                    rec.replans.append(r)
+                    if r.accepted:
+                        plan_states = planner.plan_states.copy()
+                        self._reference = PlanReference.from_plan(model, plan_states, pm.altitude)
+                except Exception as exc:  # noqa: BLE001 - keep flying the last verified plan
+                    log.exception("replan failed")
+                    self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc}; "
+                                                 "flying the last verified plan")
+                k_replan = k_rec
+                latency = time.monotonic() - w0
+                if latency > budget:
+                    rec.late += 1
+                    late_pending += 1
+                    if time.monotonic() - last_late >= s.late_report_period:
+                        self._status(SEVERITY_NOTICE, f"replan late: {latency:.2f} s > {budget:.2f} s per step "
+                                                      f"(x{late_pending}); flying the last verified plan")
+                        last_late, late_pending = time.monotonic(), 0
+                continue
+            # -- sleep until the next sample (or a short while)
+            wait = ((k_rec + 1) * dt + t_start - now) / max(tel.speedup, 1e-3)
+            self._stop.wait(min(max(wait, 0.002), 0.02))
+        if planner is not None:
+            rec.plan_positions = planner.plan_positions().copy()
+
+    def _monitor(self, pm: PlannedMission, rec: FlightRecord, task_formulas: Mapping[str, Any],
+                 plan_states: np.ndarray, k: int) -> None:
+        """Tasks done on the flown samples 0..k; MISSION_CURRENT = the task the plan does next."""
+        truth = pm.scenario
+        dt = truth.dt
+        flown = rec.flown
+        lab = labels(truth.regions, flown, dt)
+        for name, f in task_formulas.items():
+            if name not in rec.tasks_done and holds(f, lab, dt):
+                seq = truth.task_items[name]
+                rec.tasks_done[name] = (seq, k * dt)
+                self.server.item_reached(seq)
+                self._status(SEVERITY_INFO, f"task {name} (item {seq}) done at {k * dt:g} s "
+                                            f"[{len(rec.tasks_done)}/{len(task_formulas)}]")
+        todo = [n for n in task_formulas if n not in rec.tasks_done]
+        if not todo:
+            return
+        ix, iy = pm.planning.vehicle.position_index
+        full = np.vstack([flown, plan_states[k + 1:, [ix, iy]]])
+        lab_full = labels({n: truth.regions[n] for n in todo}, full, dt)
+        when = {n: _dwell_done(lab_full[n], int(round(truth.task_dwell[n] / dt))) for n in todo}
+        nxt = min(todo, key=lambda n: (when[n] if when[n] is not None else math.inf, truth.task_items[n]))
+        self.server.set_progress(seq=truth.task_items[nxt])
+
+    def _finish(self, pm: PlannedMission, rec: FlightRecord) -> None:
+        truth = pm.scenario
+        flown = rec.flown
+        dt = truth.dt
+        rec.satisfied = bool(holds(truth.spec, labels(truth.regions, flown, dt), dt))
+        rec.robustness = float(robustness(truth.spec, margins(truth.regions, flown, dt), dt)[0])
+        rec.outcome = "complete"
+        n_items = len(pm.items[0])
+        verdict = (f"spec satisfied (margin {rec.robustness:.2f} m)" if rec.satisfied
+                   else f"spec VIOLATED (by {-rec.robustness:.2f} m)")
+        rec.message = (f"mission complete: {len(rec.tasks_done)}/{len(truth.task_items)} tasks, {verdict}, "
+                       f"{rec.late} late replans")
+        self._status(SEVERITY_INFO if rec.satisfied else SEVERITY_WARNING, rec.message)
+        if n_items:
+            self.server.item_reached(n_items - 1)
+        self.server.set_progress(seq=n_items, state=MISSION_STATE_COMPLETE, mode=0)
+        tel = self.telemetry
+        try:
+            if self.settings.end_action == "land" and "z" in pm.planning.vehicle.state_names:
+                r = self._command(MAV_CMD_NAV_LAND, what="land")
+                what = "landing"
+            else:
+                r = self._command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_AUTO,
+                                  PX4_SUB_AUTO_LOITER, what="hold")
+                what = "holding"
+            if r == MAV_RESULT_ACCEPTED:
+                tel.wait_for(lambda: tel.custom_main != PX4_MAIN_OFFBOARD, 2.0)
+                self._status(SEVERITY_INFO, f"{what} at the end of the mission")
+            else:
+                self._status(SEVERITY_WARNING, f"{what} refused by the vehicle (MAV_RESULT {r})")
+        except _Abort as exc:
+            self._status(SEVERITY_WARNING, str(exc))
+        finally:
+            self._stop_streaming()
+
+    def _abort(self, reason: str) -> None:
+        self.server.set_progress(state=MISSION_STATE_PAUSED, mode=2)
+        self._status(SEVERITY_CRITICAL, f"mission aborted: {reason}")
+        try:
+            if self._streamer is not None and self.telemetry.in_offboard() and not self._stop.is_set():
+                self._command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_AUTO,
+                              PX4_SUB_AUTO_LOITER, tries=1, what="hold")
+        except _Abort:
+            pass
+        finally:
+            self._stop_streaming()
+
+    # ------------------------------------------------------------------ waiting (tests, demo)
+    def wait_state(self, states: Sequence[str], timeout: float) -> bool:
+        """Wait until ``state`` is one of ``states`` (wall seconds); True when it is."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.state in states:
+                return True
+            time.sleep(0.05)
+        return self.state in states
+
+
+# ----------------------------------------------------------------------------- pieces
+
+
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:.12g}"
+
+
+def _dwell_done(inside: np.ndarray, steps: int) -> int | None:
+    """First sample c with inside[c - steps .. c] all true (the dwell of F G[0,d] done at c)."""
+    run = 0
+    for c, v in enumerate(np.asarray(inside, dtype=bool)):
+        run = run + 1 if v else 0
+        if run >= steps + 1:
+            return c
+    return None
+
+
+def _derate(block: Mapping[str, Any], factor: float) -> dict:
+    """The vehicle block with the velocity-type bounds (DERATED_BOUNDS) scaled by ``factor``."""
+    out = copy.deepcopy(dict(block))
+    bounds = out.get("bounds")
+    if factor >= 1.0 or not isinstance(bounds, Mapping):
+        return out
+    bounds = dict(bounds)
+    for key in DERATED_BOUNDS:
+        v = bounds.get(key)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            bounds[key] = float(v) * factor
+        elif isinstance(v, (list, tuple)) and all(isinstance(c, (int, float)) for c in v):
+            bounds[key] = [float(c) * factor for c in v]
+    out["bounds"] = bounds
+    return out
+
+
+def _with_margin(scenario: Any, margin: float) -> tuple[Any, Any]:
+    """(planning scenario, checking scenario): the workspace shrunk by ``margin`` for the
+    encoder, and by ``margin`` less 1 mm for the plan's verification (the solver's feasibility
+    tolerance must not make a plan on the shrunk edge fail its check)."""
+    if margin <= 0:
+        return scenario, scenario
+    poly = scenario.workspace.polygon
+
+    def shrunk(m: float) -> Region:
+        inner = poly.buffer(-m, join_style="mitre")
+        if inner.is_empty or inner.geom_type != "Polygon":
+            raise ValueError(f"the workspace (inclusion fence) is thinner than twice the flight margin {margin:g} m")
+        return Region("workspace", inner)
+
+    plan = dataclasses.replace(scenario, workspace=shrunk(margin))
+    check = dataclasses.replace(scenario, workspace=shrunk(max(margin - 1e-3, 0.0))) if margin > 1e-3 else scenario
+    return plan, check
+
+
+# ----------------------------------------------------------------------------- serve
+
+
+def add_serve_arguments(parser: Any) -> Any:
+    """``serve`` with the mission manager: the server's options plus the manager's."""
+    from mission_server.server import add_serve_arguments as server_arguments
+
+    server_arguments(parser)
+    parser.add_argument("--ordered", action="store_true",
+                        help="fly the tasks in upload order (each task not entered before the previous one)")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="S",
+                        help="seconds for the initial full-horizon plan (default 30)")
+    parser.add_argument("--no-manager", action="store_true",
+                        help="relay and mission protocol only: MISSION_START is answered UNSUPPORTED")
+    return parser
+
+
+def run_serve(args: Any) -> int:
+    """``python -m mission_server serve``: the server with a mission manager attached."""
+    import sys
+
+    import yaml
+
+    from mission_server.server import run_serve as server_run
+
+    if getattr(args, "no_manager", False):
+        return server_run(args)
+    data: Mapping[str, Any] = {}
+    if getattr(args, "config", None):
+        try:
+            with open(args.config, encoding="utf-8") as fh:
+                data = yaml.safe_load(fh) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            print(f"error: {args.config}: {exc}", file=sys.stderr)
+            return 2
+    try:
+        settings = ManagerSettings.from_config(data, str(getattr(args, "config", None) or "config"),
+                                               ordered=bool(getattr(args, "ordered", False)),
+                                               time_limit=getattr(args, "time_limit", None))
+    except ManagerSettingsError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    holder: dict[str, MissionManager] = {}
+
+    def attach(server: Any) -> Callable[[], None]:
+        holder["m"] = MissionManager(server, settings).attach().start()
+        return holder["m"].stop
+
+    return server_run(args, attach=attach)
