@@ -5,9 +5,12 @@ its LP relaxation says almost nothing about either (the root bound is near 0): o
 spend minutes without a first solution (the car) or find a poor one. A plan that does the
 tasks in sequence is much easier: each stage is the same encoding with *one* task left open.
 
-Stage j plans from the state reached so far (earlier samples are history), with the
-specification made of every conjunct that is not a task (the safety ``G`` parts, orderings
-``U``...), the tasks already done (satisfied by the history, so free), and the next task. The
+Stage j plans a short window from the state reached so far (earlier samples are history),
+with the specification made of every conjunct that is not a task (the safety ``G`` parts,
+orderings ``U``...), the tasks already done (satisfied by the history, so free), and the next
+task ``F[a,b] phi`` with b cut so that phi is over by the end of the window (so the task must
+be done in it: the samples after the window are an optimistic tail). The window starts short
+and doubles until the stage is feasible, so tasks are done early and stages stay small. The
 next task is the nearest not-yet-done one (by the distance to its region) among those whose
 stage is feasible. The stage's trajectory is kept up to the first sample at which the task
 holds on the prefix (its dwell done), and the next stage starts there. A last stage with the
@@ -52,6 +55,7 @@ def sequential_plan(
     backend: Backend,
     options: EncoderOptions,
     stage_time: float = 5.0,
+    first_window: int = 8,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """States (N+1, n) and inputs (N, m) of a plan that does the tasks in sequence, or None."""
     tasks, others = split_tasks(problem.spec)
@@ -70,7 +74,14 @@ def sequential_plan(
         pos = states[s, [ix, iy]]
         todo.sort(key=lambda f: _distance(problem, f, pos, s * dt))
         for task in todo:
-            stage = _stage(problem, others + done + [task], s, states, backend, options, stage_time)
+            stage = None
+            length = first_window
+            while stage is None and length < 2 * (N - s):
+                end = min(s + length, N)
+                bounded = _within(task, end * dt, dt)
+                if bounded is not None:
+                    stage = _stage(problem, others + done + [bounded], s, end, states, backend, options, stage_time)
+                length *= 2
             if stage is None:
                 continue
             st, inp = stage
@@ -85,7 +96,7 @@ def sequential_plan(
             break
         else:
             return None
-    final = _stage(problem, others + done, s, states, backend, options, stage_time)
+    final = _stage(problem, others + done, s, N, states, backend, options, stage_time)
     if final is None:
         return None
     states[s:], inputs[s:] = final
@@ -102,7 +113,30 @@ def _distance(problem: PlanningProblem, task: Formula, pos: np.ndarray, t: float
     return min(problem.regions[n].polygon_at(t).distance(p) for n in names)
 
 
-def _stage(problem, parts, s, states, backend, options, stage_time):
+def _within(task: Eventually, end_time: float, dt: float) -> Eventually | None:
+    """``task`` with its window cut so that its argument is over by ``end_time``, or None."""
+    from encoders.mtl.syntax import Interval
+
+    last = end_time - formula_extent(task.arg, dt)
+    if last < task.interval.lo:
+        return None
+    return Eventually(task.arg, Interval(task.interval.lo, min(task.interval.hi, last)))
+
+
+def formula_extent(f: Formula, dt: float) -> float:
+    """How far into the future (seconds) the truth of f at t depends on the trajectory."""
+    from encoders.mtl.syntax import Always, Next, Release, Until, children
+
+    own = 0.0
+    if isinstance(f, (Eventually, Always, Until, Release)):
+        own = f.interval.hi
+    elif isinstance(f, Next):
+        own = dt
+    sub = max((formula_extent(c, dt) for c in children(f)), default=0.0)
+    return own + sub
+
+
+def _stage(problem, parts, s, end, states, backend, options, stage_time):
     ix, iy = problem.vehicle.position_index
     sub = PlanningProblem(
         vehicle=problem.vehicle,
@@ -114,6 +148,7 @@ def _stage(problem, parts, s, states, backend, options, stage_time):
         cost_weights=problem.cost_weights,
         loop=problem.loop,
         start=s,
+        window_end=end,
         history=states[:s, [ix, iy]] if s > 0 else None,
         loop_position=states[0, [ix, iy]] if problem.loop else None,
     )

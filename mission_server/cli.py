@@ -59,10 +59,14 @@ class LazyCommand:
 
 #: More commands (simulate, demo, plan-mission, ...) are added here.
 LAZY_COMMANDS: tuple[LazyCommand, ...] = (
-    LazyCommand("serve", "run the MAVLink mission server (relay + mission protocol)",
-                "mission_server.server", "add_serve_arguments", "run_serve"),
+    LazyCommand("serve", "run the MAVLink mission server (relay, mission protocol, mission manager)",
+                "mission_server.mission_manager", "add_serve_arguments", "run_serve"),
+    LazyCommand("demo", "fly the workspace 1 mission: stub vehicle, server, MAVSDK ground station",
+                "mission_server.demo", "add_demo_arguments", "run_demo"),
     LazyCommand("simulate", "fly a scenario in closed loop (receding horizon, tracking, plant)",
                 "mission_server.simulate", "add_simulate_arguments", "run_simulate"),
+    LazyCommand("plan-mission", "plan a mission file (.plan / QGC WPL) without flying it",
+                "mission_server.plan_mission", "add_plan_mission_arguments", "run_plan_mission"),
 )
 
 

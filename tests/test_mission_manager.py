@@ -1,0 +1,403 @@
+"""The mission manager and the setpoint stream.
+
+Unit parts (no sockets): the plan -> setpoint reference (Hermite interpolation, ENU -> NED,
+type_mask), the streamer's rate, telemetry -> planner state, STATUSTEXT chunks, settings.
+MAVLink parts on 127.0.0.1 with free ports, every wait bounded: the stub vehicle in a thread
+(:class:`sitl_stubs.StubVehicle`), a :class:`MissionServer` with the manager attached, and a
+pymavlink ground station: an infeasible mission is refused with COMMAND_ACK DENIED and a
+STATUSTEXT and the vehicle never arms; a one-task mission is flown to the end (arm, take-off,
+offboard, MISSION_ITEM_REACHED, MISSION_CURRENT seq = total with MISSION_STATE_COMPLETE,
+landed).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from mission_server.geodesy import LocalFrame  # noqa: E402
+from mission_server.mavlink_links import mavlink  # noqa: E402
+from mission_server.mission_items import MissionItem  # noqa: E402
+from mission_server.mission_manager import (  # noqa: E402
+    ManagerSettings,
+    ManagerSettingsError,
+    MissionManager,
+    VehicleTelemetry,
+    _derate,
+    _dwell_done,
+    planner_state,
+    statustext_messages,
+)
+from mission_server.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.setpoints import (  # noqa: E402
+    TYPE_MASK_POSITION,
+    TYPE_MASK_POSITION_VELOCITY,
+    TYPE_MASK_POSITION_VELOCITY_ACCELERATION,
+    PlanReference,
+    Setpoint,
+    SetpointStreamer,
+    plan_motion,
+    setpoint_message,
+)
+from vehicles import build_model  # noqa: E402
+
+HOME = (47.397742, 8.545594, 488.0)
+NAN = float("nan")
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def received(msg, src=(1, 1)):
+    """``msg`` as a receiver sees it (packed and parsed: header, source ids)."""
+    mav = mavlink.MAVLink(None, srcSystem=src[0], srcComponent=src[1])
+    return mav.decode(bytearray(msg.pack(mav)))
+
+
+# ----------------------------------------------------------------------------- setpoints
+
+
+def di_plan(n=12, dt=0.5, seed=1):
+    model = build_model("double_integrator", {"bounds": {"velocity": 5.0, "acceleration": 2.0}}, dt)
+    rng = np.random.default_rng(seed)
+    U = rng.uniform(-1.5, 1.5, size=(n, 2))
+    X = np.zeros((n + 1, 4))
+    X[0] = [1.0, -2.0, 0.3, 0.1]
+    for k in range(n):
+        X[k + 1] = model.step(X[k], U[k])
+    return model, X, U
+
+
+def test_hermite_reference_reproduces_the_double_integrator_between_samples():
+    model, X, U = di_plan()
+    ref = PlanReference.from_plan(model, X, altitude=2.0)
+    dt = model.dt
+    for k in (0, 3, 7, 11):
+        for s in (0.0, 0.25, 0.5, 0.9):
+            tau = s * dt
+            p = X[k, :2] + X[k, 2:] * tau + 0.5 * U[k] * tau**2
+            v = X[k, 2:] + U[k] * tau
+            sp = ref.sample(k * dt + tau)
+            np.testing.assert_allclose(sp.position[:2], p, atol=1e-9)
+            np.testing.assert_allclose(sp.velocity[:2], v, atol=1e-9)
+            np.testing.assert_allclose(sp.acceleration[:2], U[k], atol=1e-9)
+            assert sp.position[2] == 2.0 and sp.velocity[2] == 0.0
+    # before the start: the first point, at rest; after the end: hold the last one
+    assert np.allclose(ref.sample(-1.0).position[:2], X[0, :2]) and not ref.sample(-1.0).velocity.any()
+    end = ref.sample(100.0)
+    assert np.allclose(end.position[:2], X[-1, :2]) and not end.velocity.any() and not end.acceleration.any()
+
+
+def test_reference_without_velocity_states_is_linear_with_chord_velocity():
+    model = build_model("car", {"headings": 8, "nominal_speed": 1.0, "bounds": {"speed": [0, 3], "turn_rate": 1.5}},
+                        1.0)
+    X = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 2.0, 1.5]])
+    P, V, hermite = plan_motion(model, X, altitude=0.0)
+    assert not hermite
+    ref = PlanReference.from_plan(model, X)
+    sp = ref.sample(1.5)
+    np.testing.assert_allclose(sp.position, [1.0, 1.0, 0.0])
+    np.testing.assert_allclose(sp.velocity, [0.0, 2.0, 0.0])
+
+
+def test_setpoint_message_converts_enu_to_ned_and_sets_the_type_mask():
+    sp = Setpoint(1.0, np.array([1.0, 2.0, 3.0]), np.array([0.1, 0.2, 0.3]), np.array([0.01, 0.02, 0.03]))
+    m = received(setpoint_message(sp, 1234, 1, 1))
+    assert m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+    assert m.coordinate_frame == 1 and m.type_mask == TYPE_MASK_POSITION_VELOCITY == 3520
+    assert (m.x, m.y, m.z) == pytest.approx((2.0, 1.0, -3.0))       # north, east, down
+    assert (m.vx, m.vy, m.vz) == pytest.approx((0.2, 0.1, -0.3))
+    assert (m.afx, m.afy, m.afz) == (0.0, 0.0, 0.0)
+    assert m.time_boot_ms == 1234 and (m.target_system, m.target_component) == (1, 1)
+    a = received(setpoint_message(sp, 0, type_mask=TYPE_MASK_POSITION_VELOCITY_ACCELERATION))
+    assert a.type_mask == 3072 and (a.afx, a.afy, a.afz) == pytest.approx((0.02, 0.01, -0.03))
+    p = received(setpoint_message(sp, 0, type_mask=TYPE_MASK_POSITION))
+    assert p.type_mask == 3576 and (p.vx, p.vy, p.vz) == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="type_mask"):
+        setpoint_message(sp, 0, type_mask=0)
+
+
+def test_streamer_keeps_its_rate_and_survives_errors():
+    sent: list[float] = []
+    calls = {"n": 0}
+
+    def make():
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("boom")
+        return "msg"
+
+    rate = {"hz": 50.0}
+    s = SetpointStreamer(lambda m: sent.append(time.monotonic()), make, lambda: rate["hz"]).start()
+    try:
+        time.sleep(0.6)
+        n1 = len(sent)
+        rate["hz"] = 100.0
+        time.sleep(0.4)
+    finally:
+        s.stop()
+    assert s.errors == 1 and not s.running
+    assert 20 <= n1 <= 32, n1                      # 50 Hz for 0.6 s
+    assert 30 <= len(sent) - n1 <= 44, len(sent) - n1  # then 100 Hz for 0.4 s
+    assert max(np.diff(sent)) < 0.25  # a loaded machine may stall a thread for a while
+
+
+# ----------------------------------------------------------------------------- telemetry
+
+
+def quad():
+    return build_model("quadrotor", {"mass": 1.0, "inertia": [0.01, 0.01, 0.02],
+                                     "bounds": {"velocity": 2.0, "angle": 0.3, "angular_rate": 2.0}}, 0.5)
+
+
+def test_planner_state_from_telemetry_enu_and_attitude():
+    model = quad()
+    ref = np.arange(10, dtype=float) * 0.01
+    pos, vel = np.array([1.0, 2.0, 1.5]), np.array([0.5, -0.25, 0.1])
+    # facing east (NED yaw pi/2 = ENU yaw 0): roll = phi, pitch_ned = -theta
+    x = planner_state(model, ref, pos, vel, (0.1, -0.2, math.pi / 2, 0.3, -0.4, 0.0))
+    names = model.state_names
+    got = dict(zip(names, x))
+    assert (got["x"], got["y"], got["z"]) == (1.0, 2.0, 1.5)
+    assert (got["vx"], got["vy"], got["vz"]) == (0.5, -0.25, 0.1)
+    assert got["phi"] == pytest.approx(0.1) and got["theta"] == pytest.approx(0.2)
+    assert got["p"] == pytest.approx(0.3) and got["q"] == pytest.approx(0.4)
+    # facing north (ENU yaw pi/2): pitching forward accelerates north = the world's -phi
+    y = dict(zip(names, planner_state(model, ref, pos, vel, (0.0, -0.1, 0.0, 0.0, 0.0, 0.0))))
+    assert y["theta"] == pytest.approx(0.0, abs=1e-12) and y["phi"] == pytest.approx(-0.1)
+    # clipped to the model's bounds
+    z = dict(zip(names, planner_state(model, ref, pos, np.array([3.0, 0, 0]), None)))
+    assert z["vx"] == 2.0 and z["phi"] == ref[names.index("phi")]
+
+
+def test_telemetry_clock_interpolation_and_speedup():
+    tel = VehicleTelemetry((1, 191))
+    t0 = time.monotonic()
+    for i in range(60):  # 4 vehicle seconds per wall second, messages every 10 ms
+        m = received(mavlink.MAVLink_local_position_ned_message(int(1000 + i * 40), 2.0 * i * 0.04, 1.0, -1.5,
+                                                                2.0, 0.0, 0.0))
+        tel.update(m)
+        time.sleep(max(0.0, t0 + (i + 1) * 0.01 - time.monotonic()))
+    assert tel.speedup == pytest.approx(4.0, rel=0.25)
+    pos, vel = tel.state_at(1.02)  # between the messages at 1.00 and 1.04 s
+    np.testing.assert_allclose(pos, [1.0, 0.04, 1.5], atol=1e-9)  # ENU: east = y, north = x, up = -z
+    np.testing.assert_allclose(vel, [0.0, 2.0, 0.0])
+    hb = received(mavlink.MAVLink_heartbeat_message(2, 12, 1 | 128, 6 << 16, 4, 3))
+    tel.update(hb)
+    assert tel.armed and tel.in_offboard()
+    ack = received(mavlink.MAVLink_command_ack_message(400, 0, 0, 0, 1, 191))
+    tel.update(ack)
+    assert tel.wait_ack(400, 0.1) == 0 and tel.wait_ack(400, 0.05) is None
+
+
+def test_statustext_chunks():
+    text = "mission infeasible: " + "x" * 100
+    msgs = statustext_messages(3, text)
+    assert len(msgs) == 3 and len({m.id for m in msgs}) == 1 and msgs[0].id > 0
+    assert [m.chunk_seq for m in msgs] == [0, 1, 2]
+    joined = b"".join(m.text if isinstance(m.text, bytes) else m.text.encode() for m in msgs)
+    assert joined.decode() == text
+    assert len(statustext_messages(6, "plan found")) == 1
+
+
+def test_settings_and_small_pieces():
+    s = ManagerSettings.from_config({"mission_spec": {"dt": 1.0}, "mission_manager": {"window": 5}}, ordered=True)
+    assert s.spec.ordered and s.spec.dt == 1.0 and s.window == 5
+    with pytest.raises(ManagerSettingsError, match="unknown setting"):
+        ManagerSettings.from_config({"mission_manager": {"windw": 5}})
+    with pytest.raises(ManagerSettingsError, match="type_mask"):
+        ManagerSettings(type_mask=7)
+    with pytest.raises(ManagerSettingsError, match="derate"):
+        ManagerSettings(derate=0.0)
+    d = _derate({"bounds": {"velocity": 2.0, "angle": 0.3, "z": [0.5, 3.0], "speed": [0.0, 3.0]}}, 0.5)
+    assert d["bounds"] == {"velocity": 1.0, "angle": 0.15, "z": [0.5, 3.0], "speed": [0.0, 1.5]}
+    assert _dwell_done(np.array([0, 1, 1, 0, 1, 1, 1, 1], bool), 2) == 6
+    assert _dwell_done(np.array([1, 1], bool), 2) is None
+
+
+# ----------------------------------------------------------------------------- over MAVLink
+
+
+FRAME = LocalFrame(*HOME)
+
+
+def deg(x: float, y: float) -> tuple[int, int]:
+    lat, lon, _ = FRAME.to_global(x, y)
+    return int(round(lat * 1e7)), int(round(lon * 1e7))
+
+
+def one_task_mission(x: float, y: float) -> list[MissionItem]:
+    hx, hy = deg(0.0, 0.0)
+    tx, ty = deg(x, y)
+    return [MissionItem(0, 6, 22, param4=NAN, x=hx, y=hy, z=1.0),
+            MissionItem(1, 6, 19, param1=2.0, param3=0.75, param4=NAN, x=tx, y=ty, z=1.0),
+            MissionItem(2, 2, 20)]
+
+
+class Gcs:
+    """A pymavlink ground station on the server's GCS port that keeps everything it gets."""
+
+    def __init__(self, port: int) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=250, source_component=190)
+        self.msgs: list = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        last = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() - last > 0.5:
+                self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+                last = time.monotonic()
+            m = self.conn.recv_msg()
+            if m is None:
+                self.conn.select(0.01)
+            elif m.get_type() != "BAD_DATA":
+                self.msgs.append(m)
+
+    def wait(self, pred, timeout: float):
+        deadline = time.monotonic() + timeout
+        seen = 0
+        while time.monotonic() < deadline:
+            for m in self.msgs[seen:]:
+                if pred(m):
+                    return m
+            seen = len(self.msgs)
+            time.sleep(0.02)
+        return None
+
+    def texts(self) -> list[str]:
+        return [m.text for m in self.msgs if m.get_type() == "STATUSTEXT"]
+
+    def command(self, cmd: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.conn.mav.command_long_send(1, 1, cmd, 0, *p)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(2)
+        self.conn.close()
+
+
+class Rig:
+    def __init__(self, settings: ManagerSettings, speedup: float = 4.0) -> None:
+        from sitl_stubs import StubVehicle
+
+        vp, gp = free_udp_port(), free_udp_port()
+        self.stub = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
+        self.server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
+        self.server.start()
+        self.manager = MissionManager(self.server, settings).attach().start()
+        self.armed_ever = False
+        self._stop = threading.Event()
+        self._watch = threading.Thread(target=self._watch_arm, daemon=True)
+        self._watch.start()
+        assert self.server.vehicle_seen.wait(10), "no heartbeat from the stub through the server"
+        self.gcs = Gcs(gp)
+        assert self.gcs.wait(lambda m: m.get_type() == "HEARTBEAT", 10) is not None
+
+    def _watch_arm(self) -> None:
+        while not self._stop.is_set():
+            self.armed_ever |= self.stub.armed
+            time.sleep(0.02)
+
+    def upload(self, mission, fence=(), rally=()) -> None:
+        for mt, items in ((0, mission), (1, fence), (2, rally)):
+            self.server.set_plan(mt, [MissionItem(**{**it.to_dict(), "mission_type": mt}) for it in items],
+                                 notify=True)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.gcs.close()
+        self.manager.stop()
+        self.server.stop()
+        self.stub.stop()
+
+
+def test_infeasible_mission_is_refused_and_the_vehicle_never_arms():
+    settings = ManagerSettings(spec={"dt": 1.0, "horizon": 8}, time_limit=10, preplan_delay=0.2)
+    rig = Rig(settings)
+    try:
+        rig.upload(one_task_mission(30.0, 0.0))  # 30 m away, 8 s to get there and stay 2 s
+        assert rig.manager.wait_state(["refused", "ready"], 30) and rig.manager.state == "refused"
+        rig.gcs.command(300, 0, 0)  # MAV_CMD_MISSION_START
+        ack = rig.gcs.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 300, 5)
+        assert ack is not None and ack.result == 2  # DENIED
+        assert rig.gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("mission infeasible"), 3)
+        rig.gcs.command(176, 1, 4, 4)  # DO_SET_MODE AUTO.MISSION (MAVSDK's start_mission)
+        ack = rig.gcs.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 176, 5)
+        assert ack is not None and ack.result == 2
+        time.sleep(0.5)
+        assert not rig.armed_ever and not rig.stub.armed and rig.stub.mode == "HOLD"
+        assert not any(t.startswith("Armed") for t in rig.gcs.texts())
+    finally:
+        rig.close()
+
+
+def test_mission_the_translation_rejects_is_refused():
+    rig = Rig(ManagerSettings(spec={"dt": 1.0}, time_limit=10, preplan_delay=0.2))
+    try:
+        hx, hy = deg(0.0, 0.0)
+        fence = [MissionItem(i, 5, 5002, param1=4.0, x=deg(*v)[0], y=deg(*v)[1], mission_type=1)
+                 for i, v in enumerate([(1.0, -1.0), (4.0, -1.0), (4.0, 3.0), (1.0, 3.0)])]
+        rig.upload(one_task_mission(2.5, 1.0), fence)  # the task point lies in the exclusion fence
+        assert rig.manager.wait_state(["refused", "ready"], 30) and rig.manager.state == "refused"
+        rig.gcs.command(300, 0, 0)
+        ack = rig.gcs.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 300, 5)
+        assert ack is not None and ack.result == 2
+        text = rig.gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("mission refused"), 3)
+        assert text is not None and "O1" in "".join(rig.gcs.texts())
+        assert not rig.armed_ever
+    finally:
+        rig.close()
+
+
+def test_one_task_mission_is_flown_to_the_end():
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, preplan_delay=0.2, speedup=None)
+    rig = Rig(settings, speedup=4.0)
+    try:
+        rig.upload(one_task_mission(2.5, 1.0))
+        assert rig.manager.wait_state(["ready", "refused"], 40) and rig.manager.state == "ready", rig.manager.events
+        assert any(t.startswith("plan found") for t in rig.gcs.texts())
+        rig.gcs.command(300, 0, 0)
+        ack = rig.gcs.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 300, 5)
+        assert ack is not None and ack.result == 0
+        assert rig.manager.wait_state(["complete", "aborted"], 60), rig.manager.events
+        f = rig.manager.flight
+        assert rig.manager.state == "complete", (f.outcome, f.message, rig.manager.events)
+        assert f.satisfied and "T1" in f.tasks_done
+        reached = rig.gcs.wait(lambda m: m.get_type() == "MISSION_ITEM_REACHED" and m.seq == 1, 2)
+        assert reached is not None
+        done = rig.gcs.wait(lambda m: m.get_type() == "MISSION_CURRENT" and m.mission_state == 5, 3)
+        assert done is not None and done.seq == done.total == 3
+        texts = rig.gcs.texts()
+        assert any(t.startswith("mission complete") for t in texts)
+        # the flown LOCAL_POSITION_NED stayed in the task circle for 2 s
+        T = np.array(f.telemetry)
+        center = np.array([1.0, 2.5])  # north, east
+        inside = np.linalg.norm(T[:, 1:3] - center, axis=1) <= 0.75
+        t_in = T[inside, 0]
+        assert t_in.size and any(np.all(inside[(T[:, 0] >= s) & (T[:, 0] <= s + 2.0)]) for s in t_in)
+        # setpoints: at least 10 Hz of vehicle time, ENU -> NED (the stub flew to the task)
+        assert rig.stub.sim.failsafe is False
+        assert rig.manager.wait_state(["complete"], 1)
+        deadline = time.monotonic() + 10
+        while rig.stub.armed and time.monotonic() < deadline:  # landing, then disarmed
+            time.sleep(0.05)
+        assert not rig.stub.armed
+    finally:
+        rig.close()
