@@ -50,6 +50,7 @@ import numpy as np
 import shapely
 
 from encoders.backends import Backend, HighsBackend, SolveSettings
+from encoders.core import ModelContext
 from encoders.encoder import Encoding, encode
 from encoders.first_plan import complete_hint, windowed_sequential_plan
 from encoders.milp import INF, MilpModel
@@ -66,6 +67,8 @@ __all__ = [
     "GuideSettings",
     "car_first_plan",
     "guided_hint",
+    "improve_car_plan",
+    "mode_variables",
     "surrogate_problem",
     "heading_sequence",
     "tracking_lp",
@@ -524,3 +527,78 @@ def guided_hint(
         return None
     left = max(5.0, time_budget - (time.perf_counter() - t0))
     return complete_hint(encoding, backend, plan[0], plan[1], time_limit=left)
+
+
+# --------------------------------------------------------------------------- improvement
+def mode_variables(encoding: Encoding) -> np.ndarray:
+    """Indices (W, K) of the mode binaries of ``encoding`` (-1 where a step has none).
+
+    Taken from ``encoding.mode_vars`` when the encoder provides it; otherwise rebuilt: the
+    encoder creates a :class:`~encoders.core.ModelContext` before anything else, so a fresh
+    context of the same problem and options numbers its variables the same way (checked on
+    the variable blocks; RuntimeError when they differ)."""
+    mv = getattr(encoding, "mode_vars", None)
+    if mv is not None:
+        return np.asarray(mv, dtype=np.int64)
+    ctx = ModelContext(encoding.problem, encoding.options, name=encoding.options.encoding)
+    if ctx.mode_vars is None:
+        return np.zeros((encoding.problem.end - encoding.problem.start, 0), dtype=np.int64)
+    ours = ctx.model.variable_block_names()
+    theirs = encoding.model.variable_block_names()[: len(ours)]
+    if ours != theirs:
+        raise RuntimeError("mode_variables: the encoding's variable layout differs from a fresh "
+                           "ModelContext; expose ctx.mode_vars as Encoding.mode_vars")
+    return ctx.mode_vars
+
+
+def improve_car_plan(
+    encoding: Encoding,
+    backend: Backend,
+    x: np.ndarray,
+    time_budget: float,
+    *,
+    band: int = 1,
+    max_band: int = 3,
+    round_time: float = 30.0,
+    log: Callable[[str], None] | None = None,
+) -> tuple[np.ndarray, float]:
+    """Large-neighbourhood search on the mode binaries, from the complete solution ``x``.
+
+    A round restricts the mode of every step to within ``band`` modes of the incumbent's
+    (the other mode binaries fixed to 0; every other variable stays free) and lets the solver
+    improve the incumbent, handed over as a hint, for at most ``round_time`` seconds. An
+    improvement (by more than 0.1 %) is kept and the next round starts from it; a round
+    without one widens the band, up to ``max_band``, then the search stops. Every round's
+    model is the full MILP with some binaries fixed, so each incumbent is a feasible point of
+    the full MILP. Returns the best (x, objective).
+    """
+    say = log or (lambda msg: None)
+    model = encoding.model
+    x = np.asarray(x, dtype=float)
+    obj = model.objective_value(x)
+    mv = mode_variables(encoding)
+    if mv.size == 0:
+        return x, obj
+    deadline = time.perf_counter() + time_budget
+    K = mv.shape[1]
+    has = mv >= 0
+    lb, ub = model.lower_bounds.copy(), model.upper_bounds.copy()
+    while band <= max_band:
+        left = deadline - time.perf_counter()
+        if left < 1.0:
+            break
+        current = np.argmax(np.where(has, x[np.where(has, mv, 0)], -1.0), axis=1)
+        off = has & (np.abs(np.arange(K)[None, :] - current[:, None]) > band)
+        model.set_bounds(mv[off], 0.0, 0.0)
+        try:
+            res = backend.solve(model, SolveSettings(time_limit=min(round_time, left), relative_gap=1e-3,
+                                                     threads=1, hint=x))
+        finally:
+            model.set_bounds(np.arange(model.num_variables), lb, ub)
+        if res.has_solution and res.objective < obj - 1e-3 * max(1.0, abs(obj)):
+            x, obj = res.x, float(res.objective)
+            say(f"mode band {band}: {obj:.4g}")
+        else:
+            band += 1
+            say(f"mode band {band - 1}: no improvement ({res.status}), widening")
+    return x, obj

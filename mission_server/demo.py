@@ -71,10 +71,11 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def demo_config(vehicle: str = "quadrotor", time_limit: float = 20.0, ordered: bool = False) -> dict[str, Any]:
+def demo_config(vehicle: str = "quadrotor", time_limit: float = 20.0, ordered: bool = False,
+                name: str = "ws1") -> dict[str, Any]:
     """The configuration mapping of the demo's server (``mission_spec`` + ``mission_manager``)."""
     return {
-        "mission_spec": {"dt": 1.0, "vehicle": vehicle, "ordered": bool(ordered)},
+        "mission_spec": {"dt": 1.0, "vehicle": vehicle, "ordered": bool(ordered), "name": name},
         "mission_manager": {"backend": "highs", "time_limit": float(time_limit), "margin": 0.2, "derate": 0.75,
                             "replan_backend": "scip", "window": 10, "preplan_delay": 1.0},
     }
@@ -216,6 +217,12 @@ def _bounded(fn: Callable[..., Any], *args: Any, timeout: float = 20.0) -> Any:
     return box.get("value")
 
 
+def _mavsdk_log_default() -> None:
+    from mavsdk.logging import log_unsubscribe
+
+    log_unsubscribe()
+
+
 # ----------------------------------------------------------------------------- the run
 
 
@@ -271,7 +278,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         return EXIT_BAD_INPUT
     home = mf.home or (47.397742, 8.545594, 488.0)
     try:
-        settings = ManagerSettings.from_config(demo_config(args.vehicle, args.time_limit, args.ordered))
+        settings = ManagerSettings.from_config(demo_config(args.vehicle, args.time_limit, args.ordered,
+                                                           "ws1" if not args.mission else plan_path.stem))
         settings.moving_obstacles = tuple(mf.moving_obstacles)
         settings.home = tuple(home)  # type: ignore[assignment]
     except ManagerSettingsError as exc:
@@ -302,6 +310,9 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             raise DemoError("the mission server heard no heartbeat from the stub vehicle")
         say(f"mission server: vehicle udpout:127.0.0.1:{vport}, ground stations udpin:127.0.0.1:{gport}")
 
+        from mavsdk.logging import LogLevel, log_subscribe
+
+        log_subscribe(lambda level, _msg, _file, _line: level < LogLevel.WARN)  # MAVSDK's own chatter off
         sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
         sdk.add_any_connection(f"udpout://127.0.0.1:{gport}")
         system = _bounded(sdk.first_autopilot, 15.0)
@@ -355,6 +366,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     finally:
         for closer in (
             (lambda: sdk.destroy()) if sdk is not None else None,
+            _mavsdk_log_default if sdk is not None else None,
             (lambda: manager.stop()) if manager is not None else None,
             (lambda: server.stop()) if server is not None else None,
             (lambda: stub.stop()) if stub is not None else None,
@@ -376,8 +388,8 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
     lines: list[tuple[str, str]] = []
     lines.append(("mission", f"{plan_path.name}: {', '.join(f'{n} <- item {q}' for n, q in truth.task_items.items())}"))
     lines.append(("spec", truth.spec_text))
-    lines.append(("plan", f"{pm.plan.status} by {pm.plan.backend}, cost {pm.plan.objective:.3g}, {truth.horizon} steps "
-                          f"of {truth.dt:g} s, {pm.wall_time:.1f} s to plan, margins {manager.settings.margin:g} m"))
+    lines.append(("plan", f"{pm.plan.status} by {pm.plan.backend}, cost {pm.plan.objective:.3g}, {pm.planning.horizon} "
+                          f"steps of {truth.dt:g} s, {pm.wall_time:.1f} s to plan, margins {manager.settings.margin:g} m"))
     lines.append(("outcome", f"{f.outcome}: {f.message}"))
     for name, seq in truth.task_items.items():
         if name in f.tasks_done:

@@ -35,13 +35,15 @@ Life cycle
    MISSION_ITEM_REACHED of its item and a STATUSTEXT); MISSION_CURRENT names the task the plan
    does next (the server sends it at 1 Hz); and :class:`~mission_server.receding.
    RecedingHorizonPlanner` replans from the measured state (LOCAL_POSITION_NED and ATTITUDE
-   back in the planner's ENU states; states telemetry does not give come from the plan),
-   with a deadline of 0.6 of the sample's wall time dt / speedup. A replan that takes longer
-   than the sample's wall time is *late* (STATUSTEXT ``replan late``, at most one per
-   ``late_report_period`` wall seconds); the samples it missed are recorded but not replanned
-   from, and the plan in flight stays the last verified one.
+   back in the planner's ENU states; the other states come from the plan) for the *next*
+   sample k+1: its start state is the plan's state at k+1 plus the tracking error measured
+   at k, and it must be ready before t_k+1 (solver deadline 0.7 of the wall time left). A
+   replan that is not ready by then is *late* (STATUSTEXT ``replan late``, at most one per
+   ``late_report_period`` wall seconds) and is discarded, since the vehicle is past its
+   first sample; samples passed meanwhile are recorded but not replanned from, and the plan
+   in flight stays the last verified one.
 5. **The end**: the horizon reached, or earlier when every task is done, the vehicle is in
-   the end region and the rest of the plan stays there. The monitor checks the whole
+   the end region and the rest of the plan holds still there (below 0.1 m/s). The monitor checks the whole
    specification on the flown samples (true regions, no margins), STATUSTEXT ``mission
    complete: ...``, MISSION_ITEM_REACHED of the last item, MISSION_CURRENT seq = total with
    MISSION_STATE_COMPLETE, then LAND (``end_action: land``) or AUTO.LOITER (``hold``).
@@ -162,7 +164,10 @@ class ManagerSettings:
     ``spec``: :class:`~mission_server.mission_spec.MissionSpecSettings` (None: defaults);
     ``moving_obstacles``: :class:`~mission_server.mission_spec.MovingObstacle` list;
     ``home``: (lat, lon, alt) used when the vehicle tells none. ``backend``, ``time_limit``
-    (s), ``gap``, ``threads``: the initial full-horizon plan. ``margin`` (m) and ``derate``
+    (s, everything included), ``gap``, ``threads``: the initial full-horizon plan;
+    ``first_plan``: ``staged`` (:func:`staged_plan`, then the full MILP improves it with the
+    staged plan as hint for at most ``improve_time`` s with ``replan_backend``; stages of at
+    most ``stage_time`` s) or ``milp`` (the full MILP alone). ``margin`` (m) and ``derate``
     (factor in (0, 1]): the flight margins. ``replan`` with ``replan_backend`` and ``window``
     (steps). ``speedup``: vehicle seconds per wall second (None: measured). ``setpoint_rate``:
     setpoints per vehicle second. ``type_mask``: 3072 (position, velocity, acceleration; the
@@ -182,6 +187,9 @@ class ManagerSettings:
     home: tuple[float, float, float] | None = None
     backend: str = "highs"
     time_limit: float = 30.0
+    first_plan: str = "staged"
+    stage_time: float = 3.0
+    improve_time: float = 5.0
     gap: float = 0.05
     threads: int = 1
     margin: float = 0.2
@@ -189,6 +197,7 @@ class ManagerSettings:
     replan: bool = True
     replan_backend: str = "scip"
     window: int = 10
+    measured_attitude: bool = False
     speedup: float | None = None
     setpoint_rate: float = 20.0
     type_mask: int = TYPE_MASK_POSITION_VELOCITY_ACCELERATION
@@ -224,10 +233,12 @@ class ManagerSettings:
             if v not in BACKENDS:
                 raise ManagerSettingsError(f"{name}: unknown backend {v!r}; choose one of {', '.join(BACKENDS)}")
             setattr(self, name, v)
-        for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout"):
+        if self.first_plan not in ("staged", "milp"):
+            raise ManagerSettingsError(f"first_plan must be 'staged' or 'milp', got {self.first_plan!r}")
+        for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout", "stage_time"):
             if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ManagerSettingsError(f"{name} must be a positive number, got {getattr(self, name)!r}")
-        for name in ("margin", "offboard_warmup", "preplan_delay", "start_tolerance", "offboard_grace",
+        for name in ("margin", "improve_time", "offboard_warmup", "preplan_delay", "start_tolerance", "offboard_grace",
                      "late_report_period"):
             if not (_finite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ManagerSettingsError(f"{name} must be a number >= 0, got {getattr(self, name)!r}")
@@ -878,7 +889,7 @@ class MissionManager:
 
     def _plan_mission(self, items, home, key, start) -> PlannedMission:
         from encoders.encoder import encode
-        from encoders.problem import EncoderOptions, EncodingError, PlanningProblem
+        from encoders.problem import EncoderOptions, EncodingError
         from mission_server.mission_spec import MissionSpecError, mission_to_scenario
         from mission_server.planner import PlanSettings, solve_encoding
 
@@ -913,13 +924,10 @@ class MissionManager:
                                   f"mission infeasible: the vehicle at ({start[0]:.2f}, {start[1]:.2f}) m is less "
                                   f"than the flight margin {s.margin:g} m inside the inclusion fence", start,
                                   truth, planning, items=items)
-        problem = PlanningProblem(
-            vehicle=planning.vehicle, horizon=planning.horizon, initial_state=np.asarray(planning.initial_state),
-            spec=planning.spec, regions=planning.regions, workspace=planning.workspace,
-            cost_weights=planning.cost_weights, loop=planning.loop)
+        options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
+        t0 = time.monotonic()
         try:
-            problem.validate()
-            enc = encode(problem, EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3)))
+            enc = encode(_problem(planning), options)
         except EncodingError as e:
             return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth, planning,
                                   items=items)
@@ -927,9 +935,20 @@ class MissionManager:
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
                                   "mission infeasible: " + "; ".join(enc.infeasible_reasons), start, truth, planning,
                                   items=items)
-        settings = PlanSettings(backend=s.backend, time_limit=s.time_limit, gap=s.gap, threads=s.threads,
-                                clearance=max(s.margin, 1e-3))
-        result = solve_encoding(check, settings, enc)
+        result = None
+        if s.first_plan == "staged":
+            staged = staged_plan(planning, options, s.backend, stage_time=s.stage_time,
+                                 deadline=t0 + max(s.time_limit - s.improve_time, 0.5 * s.time_limit))
+            log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
+                     time.monotonic() - t0)
+            if staged is not None:
+                result, planning, check = self._improve(planning, check, options, staged,
+                                                        t0 + s.time_limit)
+        if result is None:
+            left = max(s.time_limit - (time.monotonic() - t0), 1.0)
+            settings = PlanSettings(backend=s.backend, time_limit=left, gap=s.gap, threads=s.threads,
+                                    clearance=max(s.margin, 1e-3))
+            result = solve_encoding(check, settings, enc)
         if not result.has_plan:
             if result.status == "infeasible":
                 why = "; ".join(result.infeasible_reasons) or (
@@ -948,6 +967,49 @@ class MissionManager:
                                   truth, planning, result, items=items)
         return PlannedMission(key, "ok", MAV_RESULT_ACCEPTED, "plan found", start, truth, planning, result, alt,
                               items=items)
+
+    def _improve(self, planning: Any, check: Any, options: Any, staged: tuple[np.ndarray, np.ndarray],
+                 deadline: float) -> tuple[Any, Any, Any]:
+        """(PlanResult, planning, check) at the staged plan's horizon: the staged plan itself
+        (verified by :func:`~mission_server.verification.check_plan`), or the full MILP's
+        better plan found with it as hint before ``deadline``."""
+        from encoders.encoder import encode
+        from mission_server.planner import PlanResult, PlanSettings, solve_encoding
+        from mission_server.verification import always_avoided_windows, check_plan
+
+        s = self.settings
+        X, U = staged
+        n = U.shape[0]
+        planning, check = planning.with_horizon(n), check.with_horizon(n)
+        t0 = time.monotonic()
+        enc = encode(_problem(planning), options)
+        model = planning.vehicle
+        ix, iy = model.position_index
+        windows = always_avoided_windows(check.spec, check.dt, n)
+        report = check_plan(check, X, U, avoided=windows)
+        w = np.broadcast_to(np.asarray(planning.cost_weights, dtype=float), (model.n_inputs,))
+        cost = float(np.sum(np.abs(U) @ w))
+        best = PlanResult(
+            scenario=planning.name, status="feasible", verified=report.ok, objective=cost, bound=None, gap=None,
+            backend=f"staged/{s.backend}", encoding=options.encoding, solve_time=0.0, build_time=enc.build_time,
+            time_to_first=0.0, time_limit=s.time_limit, dt=planning.dt, horizon=n, model=enc.model.summary(),
+            state_names=tuple(model.state_names), input_names=tuple(model.input_names),
+            times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
+            verification=report, obstacles=list(windows))
+        left = min(deadline - time.monotonic(), s.improve_time)
+        if left >= 1.0:
+            settings = PlanSettings(backend=s.replan_backend, time_limit=left, gap=s.gap, threads=s.threads,
+                                    clearance=max(s.margin, 1e-3))
+            try:
+                r = solve_encoding(check, settings, enc, hint=enc.hint_from(X, U))
+            except Exception:  # noqa: BLE001 - the staged plan stands
+                log.exception("improving the staged plan failed")
+                r = None
+            if r is not None and r.has_plan and r.verified and (not best.verified or r.objective < cost - 1e-9):
+                r.backend = f"staged/{s.backend} + {s.replan_backend}"
+                best = r
+        best.solve_time = time.monotonic() - t0 if best.solve_time == 0.0 else best.solve_time
+        return best, planning, check
 
     def _altitude(self, mission: Sequence[MissionItem], spec_settings: Any) -> float | None:
         """Take-off altitude (m above home) for the quadrotor (see ManagerSettings)."""
@@ -1093,6 +1155,7 @@ class MissionManager:
                                      encoding=EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))),
                 pm.plan.states, pm.plan.inputs)
         plan_states = np.asarray(pm.plan.states, dtype=float)
+        aerial = "z" in model.state_names
         task_formulas = {n: parse(f"F G[0,{_num(d)}] {n}" if d > 0 else f"F {n}")
                          for n, d in truth.task_dwell.items()}
         end = truth.end_region
@@ -1123,7 +1186,8 @@ class MissionManager:
             if k_rec >= N:
                 rec.outcome = "horizon"
                 break
-            if k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None:
+            if k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None \
+                    and _holding(model, plan_states[k_rec:]):
                 rest = np.vstack([rec.flown[-1:], plan_states[k_rec + 1:, list(model.position_index)]])
                 if holds(end_formula, labels({end: truth.regions[end]}, rest, dt), dt):
                     rec.outcome = "early"
@@ -1136,33 +1200,46 @@ class MissionManager:
                 if now - off_since > s.offboard_grace:
                     main, sub = tel.mode()
                     raise _Abort(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
-            # -- replan from the newest recorded sample
-            if planner is not None and k_rec > k_replan and k_rec == kv and k_rec < N:
-                budget = dt / max(tel.speedup, 1e-3)
-                planner.settings.deadline = 0.6 * budget
-                planner.settings.full_replan_deadline = 0.2 * budget
-                w0 = time.monotonic()
-                try:
-                    st = tel.state_at(t_start + k_rec * dt)
-                    x = planner_state(model, planner.plan_states[k_rec], st[0], st[1], tel.attitude)
-                    r = planner.make_step(k_rec, x, rec.flown[:k_rec])
-                    rec.replans.append(r)
-                    if r.accepted:
-                        plan_states = planner.plan_states.copy()
-                        self._reference = PlanReference.from_plan(model, plan_states, pm.altitude)
-                except Exception as exc:  # noqa: BLE001 - keep flying the last verified plan
-                    log.exception("replan failed")
-                    self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc}; "
-                                                 "flying the last verified plan")
+            # -- replan: from the state predicted at the next sample, due before that sample
+            if planner is not None and k_rec > k_replan and k_rec == kv and k_rec + 1 < N:
                 k_replan = k_rec
-                latency = time.monotonic() - w0
-                if latency > budget:
-                    rec.late += 1
-                    late_pending += 1
-                    if time.monotonic() - last_late >= s.late_report_period:
-                        self._status(SEVERITY_NOTICE, f"replan late: {latency:.2f} s > {budget:.2f} s per step "
-                                                      f"(x{late_pending}); flying the last verified plan")
-                        last_late, late_pending = time.monotonic(), 0
+                k1 = k_rec + 1
+                due = t_start + k1 * dt
+                budget = (due - now) / max(tel.speedup, 1e-3)  # wall seconds left
+                if budget > 0.02:
+                    planner.settings.deadline = 0.7 * budget
+                    planner.settings.full_replan_deadline = 0.15 * budget
+                    w0 = time.monotonic()
+                    saved = (planner.plan_states.copy(), planner.plan_inputs.copy())
+                    try:
+                        st = tel.state_at(t_start + k_rec * dt)
+                        att = tel.attitude if s.measured_attitude or not aerial else None
+                        ref_k = planner.plan_states[k_rec]
+                        x = planner_state(model, ref_k, st[0], st[1], att)
+                        # predicted state at k1: the plan's, with the tracking error of sample k
+                        x1 = np.clip(planner.plan_states[k1] + (x - ref_k), model.state_lower, model.state_upper)
+                        r = planner.make_step(k1, x1, rec.flown[:k1])
+                        rec.replans.append(r)
+                        in_time = (tel.now() or due) <= due
+                        if r.accepted and in_time:
+                            plan_states = planner.plan_states.copy()
+                            self._reference = PlanReference.from_plan(model, plan_states, pm.altitude)
+                        elif r.accepted:  # too late to fly: the vehicle is past its first sample
+                            planner.plan_states, planner.plan_inputs = saved
+                            r.accepted, r.message = False, "late: discarded"
+                        if not in_time:
+                            rec.late += 1
+                            late_pending += 1
+                            if time.monotonic() - last_late >= s.late_report_period:
+                                self._status(SEVERITY_NOTICE,
+                                             f"replan late: {time.monotonic() - w0:.2f} s > {budget:.2f} s "
+                                             f"(x{late_pending}); flying the last verified plan")
+                                last_late, late_pending = time.monotonic(), 0
+                    except Exception as exc:  # noqa: BLE001 - keep flying the last verified plan
+                        planner.plan_states, planner.plan_inputs = saved
+                        log.exception("replan failed")
+                        self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc}; "
+                                                     "flying the last verified plan")
                 continue
             # -- sleep until the next sample (or a short while)
             wait = ((k_rec + 1) * dt + t_start - now) / max(tel.speedup, 1e-3)
@@ -1252,11 +1329,194 @@ class MissionManager:
         return self.state in states
 
 
+# ----------------------------------------------------------------------------- first plan
+
+
+def _problem(scenario: Any, **kw: Any) -> Any:
+    from encoders.problem import PlanningProblem
+
+    p = PlanningProblem(vehicle=scenario.vehicle, horizon=kw.pop("horizon", scenario.horizon),
+                        initial_state=np.asarray(kw.pop("initial_state", scenario.initial_state), dtype=float),
+                        spec=kw.pop("spec", scenario.spec), regions=scenario.regions, workspace=scenario.workspace,
+                        cost_weights=scenario.cost_weights, loop=scenario.loop, **kw)
+    p.validate()
+    return p
+
+
+def _extent(f: Any) -> float:
+    """Seconds into the future the truth of ``f`` depends on (inf for unbounded operators)."""
+    from encoders.mtl.syntax import Always, Eventually, Next, Release, Until, children
+
+    own = 0.0
+    if isinstance(f, (Eventually, Always, Until, Release)):
+        own = f.interval.hi
+    elif isinstance(f, Next):
+        own = math.nan  # dt-dependent; not used by mission specs
+    sub = max((_extent(c) for c in children(f)), default=0.0)
+    return own + sub if not math.isnan(own) else math.inf
+
+
+def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float = 3.0,
+                deadline: float | None = None, speed_fraction: float = 0.5) -> tuple[np.ndarray, np.ndarray] | None:
+    """A plan that does the tasks one at a time: states (N+1, n) and inputs (N, m), N chosen here.
+
+    The specification's top-level conjuncts (negation normal form) are split into *tasks*
+    (``F[a,b] phi`` with phi of bounded extent e, e.g. ``F G[0,d] T``), *end conditions*
+    (``F`` of an unbounded phi, e.g. ``F G RALLY``) and the rest (``G !(O1 | ...)``,
+    orderings). Stage j starts at sample s with the state reached so far (earlier samples are
+    history, fixed data) and plans a window s..s+W for
+
+        rest & (tasks done so far) & F[a, min(b, (s+W) dt - e)] phi_j,
+
+    i.e. the nearest task not yet done (by the distance to its region at time s dt) must be
+    done inside the window; W starts at the straight-line estimate (distance / (speed_fraction
+    * top speed) + e, in steps, + 2) and grows by half until the stage is feasible. The stage's
+    trajectory is kept up to the first sample c at which the task holds on the prefix, and the
+    next stage starts at c + 1 (sample c stays history, so the next stage does not re-impose
+    the margins on a sample the solver put on their edge). Stage j's margins (inset and
+    clearance) are the options' plus (J - j) 1e-4 m, J the number of stages, so that each
+    stage's fixed first sample lies strictly inside the next stage's, smaller, margins. A last
+    stage plans ``rest & tasks & end conditions``, its window grown until feasible; N is its
+    end. None when a stage stays infeasible (window above 4 x the scenario's horizon) or the
+    ``deadline`` (time.monotonic()) passes. The plan satisfies the specification with the
+    options' margins (each stage's monitor-checked prefix does) -- the caller verifies it.
+    """
+    import shapely
+
+    from encoders.backends import SolveSettings, get_backend
+    from encoders.encoder import encode
+    from encoders.mtl.nnf import to_nnf
+    from encoders.mtl.syntax import And, Const, Eventually, Interval, atoms
+
+    be = get_backend(backend)
+    nnf = to_nnf(scenario.spec)
+    conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
+    tasks = [c for c in conjuncts if isinstance(c, Eventually) and math.isfinite(_extent(c.arg))]
+    ends = [c for c in conjuncts if isinstance(c, Eventually) and not math.isfinite(_extent(c.arg))]
+    rest = [c for c in conjuncts if not isinstance(c, Eventually)]
+    model, dt = scenario.vehicle, scenario.dt
+    ix, iy = model.position_index
+    n_stages = len(tasks) + 1
+    limit = 4 * scenario.horizon + 8
+    X = np.zeros((limit + 2, model.n_states))
+    U = np.zeros((limit + 1, model.n_inputs))
+    lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
+    X[0] = np.clip(np.asarray(scenario.initial_state, dtype=float), lo, hi)
+    speed = speed_fraction * _top_speed_of(model)
+
+    def conj(parts: list) -> Any:
+        return Const(True) if not parts else parts[0] if len(parts) == 1 else And(tuple(parts))
+
+    def distance(f: Any, s: int) -> float:
+        names = [n for n in atoms(f) if n in scenario.regions]
+        p = shapely.Point(X[s, [ix, iy]])
+        return min((scenario.regions[n].polygon_at(s * dt).distance(p) for n in names), default=0.0)
+
+    def solve(parts: list, s: int, end: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
+        bump = (n_stages - j) * 1e-4
+        opts = dataclasses.replace(options, inset=options.inset + bump, clearance=options.clearance + bump)
+        x0 = np.clip(X[s], lo, hi)
+        try:
+            enc = encode(_problem(scenario, horizon=end, initial_state=x0, spec=conj(parts), start=s,
+                                  history=X[:s, [ix, iy]] if s else None), opts)
+        except Exception:  # noqa: BLE001 - a stage that cannot be encoded is a failed stage
+            log.debug("stage encoding failed", exc_info=True)
+            return None
+        if enc.infeasible_reasons:
+            return None
+        tl = stage_time if deadline is None else min(stage_time, deadline - time.monotonic())
+        if tl <= 0.05:
+            return None
+        r = be.solve(enc.model, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1))
+        if r.x is None:
+            return None
+        tr = enc.decode(r.x)
+        return tr.states, tr.inputs
+
+    s, done, todo = 0, [], list(tasks)
+    j = 0
+    while todo:
+        todo.sort(key=lambda f: distance(f, s))
+        progressed = False
+        for task in todo:
+            e = _extent(task.arg)
+            w = int(math.ceil((distance(task, s) / speed + e) / dt)) + 2
+            stage = None
+            while stage is None and w <= limit - s:
+                if deadline is not None and time.monotonic() >= deadline:
+                    return None
+                end = s + w
+                last = end * dt - e
+                if last >= task.interval.lo:
+                    bounded = Eventually(task.arg, Interval(task.interval.lo, min(task.interval.hi, last)))
+                    stage = solve(rest + done + [bounded], s, end, j)
+                if stage is None:
+                    w = int(w * 1.5) + 1
+            if stage is None:
+                continue
+            st, inp = stage
+            full = np.vstack([X[:s, [ix, iy]], st[:, [ix, iy]]])
+            c = next((c for c in range(s, s + len(st))
+                      if holds(task, labels(scenario.regions, full[: c + 1], dt), dt)), None)
+            if c is None:
+                continue
+            c1 = min(c + 1, s + len(st) - 1)
+            X[s:c1 + 1] = st[: c1 - s + 1]
+            U[s:c1] = inp[: c1 - s]
+            s = c1
+            done.append(task)
+            todo.remove(task)
+            j += 1
+            progressed = True
+            break
+        if not progressed:
+            return None
+    # the last stage: every task done (history), the end conditions
+    target = [n for f in ends for n in atoms(f) if n in scenario.regions]
+    p = shapely.Point(X[s, [ix, iy]])
+    dist = min((scenario.regions[n].polygon.distance(p) for n in target), default=0.0)
+    w = int(math.ceil(dist / speed / dt)) + 3
+    while w <= limit - s:
+        if deadline is not None and time.monotonic() >= deadline:
+            return None
+        final = solve(rest + done + ends, s, s + w, n_stages)
+        if final is not None:
+            st, inp = final
+            X[s:s + w + 1], U[s:s + w] = st, inp
+            return X[:s + w + 1].copy(), U[:s + w].copy()
+        w = int(w * 1.5) + 1
+    return None
+
+
+def _top_speed_of(model: Any) -> float:
+    """Largest speed along one axis the model allows (m/s); 1 when unbounded."""
+    names = list(model.state_names)
+    speeds = [min(abs(model.state_lower[names.index(v)]), abs(model.state_upper[names.index(v)]))
+              for v in ("vx", "vy") if v in names]
+    if not speeds and "speed" in model.input_names:
+        speeds.append(abs(model.input_upper[list(model.input_names).index("speed")]))
+    v = min(speeds) if speeds else math.inf
+    return v if math.isfinite(v) and v > 0 else 1.0
+
+
 # ----------------------------------------------------------------------------- pieces
 
 
 def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else f"{x:.12g}"
+
+
+def _holding(model: Any, states: np.ndarray, speed: float = 0.1) -> bool:
+    """The plan from here on stays put: every planar speed (velocity states, else the step
+    displacement / dt) below ``speed`` m/s."""
+    X = np.asarray(states, dtype=float)
+    names = list(model.state_names)
+    if "vx" in names and "vy" in names:
+        v = np.hypot(X[:, names.index("vx")], X[:, names.index("vy")])
+    else:
+        ix, iy = model.position_index
+        v = np.hypot(np.diff(X[:, ix]), np.diff(X[:, iy])) / model.dt if len(X) > 1 else np.zeros(1)
+    return bool(np.all(v < speed))
 
 
 def _dwell_done(inside: np.ndarray, steps: int) -> int | None:

@@ -1,0 +1,251 @@
+"""End to end on 127.0.0.1: the stub vehicle process, the mission server with its manager, and
+the real ``mavsdk`` package as the ground station (MissionRaw), plus a pymavlink listener on
+the ground-station port that records what the vehicle reports (LOCAL_POSITION_NED,
+MISSION_ITEM_REACHED, STATUSTEXT). Then the ``demo`` command itself, and its clean-up on
+Ctrl-C. Free ports, bounded waits, every process stopped at the end.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import Point, Polygon
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+mavsdk = pytest.importorskip("mavsdk")
+from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.plugins.mission_raw import MissionRaw, MissionRawResult  # noqa: E402
+
+from mission_server.demo import _bounded, _raw_items, _Stub, demo_config, free_udp_port  # noqa: E402
+from mission_server.geodesy import LocalFrame  # noqa: E402
+from mission_server.mission_files import load_plan_file  # noqa: E402
+from mission_server.mission_manager import ManagerSettings, MissionManager  # noqa: E402
+from mission_server.server import MissionServer, ServerConfig  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PLAN = ROOT / "mission_server" / "missions" / "ws1.plan"
+SPEEDUP = 4.0
+
+
+def f32(v: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", v))[0]
+
+
+def assert_same_items(got, sent) -> None:
+    assert len(got) == len(sent)
+    for g, w in zip(got, sent):
+        for name in ("seq", "frame", "command", "current", "autocontinue", "param1", "param2", "param3", "param4",
+                     "x", "y", "z", "mission_type"):
+            a, b = getattr(g, name), getattr(w, name)
+            if isinstance(b, float):
+                assert (math.isnan(a) and math.isnan(b)) or a == f32(b), (name, g, w)
+            else:
+                assert a == b, (name, g, w)
+
+
+class Listener:
+    """pymavlink ground station on the server's GCS port: keeps what the vehicle side sends."""
+
+    def __init__(self, port: int) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=251, source_component=190)
+        self.positions: list[tuple[float, float, float, float]] = []  # (t s, north, east, down)
+        self.reached: list[int] = []
+        self.texts: list[str] = []
+        self.armed: list[tuple[float, bool]] = []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        last = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() - last > 0.5:
+                self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+                last = time.monotonic()
+            m = self.conn.recv_msg()
+            if m is None:
+                self.conn.select(0.01)
+                continue
+            kind = m.get_type()
+            if kind == "LOCAL_POSITION_NED":
+                self.positions.append((m.time_boot_ms / 1000.0, m.x, m.y, m.z))
+            elif kind == "MISSION_ITEM_REACHED":
+                self.reached.append(m.seq)
+            elif kind == "STATUSTEXT":
+                self.texts.append(m.text)
+            elif kind == "HEARTBEAT" and m.get_srcComponent() == 1 and m.autopilot != 8:
+                self.armed.append((time.monotonic(), bool(m.base_mode & 128)))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._t.join(2)
+        self.conn.close()
+
+
+def local_polygons(fence, frame: LocalFrame):
+    """(inclusion polygons, exclusion polygons) in local metres (east, north) from the items."""
+    incl, excl, i = [], [], 0
+    while i < len(fence):
+        n = int(fence[i].param1)
+        pts = [frame.to_local(it.x / 1e7, it.y / 1e7) for it in fence[i:i + n]]
+        (incl if fence[i].command == 5001 else excl).append(Polygon(pts))
+        i += n
+    return incl, excl
+
+
+@pytest.mark.slow
+def test_mavsdk_uploads_starts_and_follows_the_ws1_mission_to_the_end():
+    mf = load_plan_file(PLAN)
+    vport, gport = free_udp_port(), free_udp_port()
+    stub = _Stub("quadrotor", vport, mf.home, SPEEDUP)
+    server = manager = sdk = listener = None
+    try:
+        stub.wait_ready(20)
+        settings = ManagerSettings.from_config(demo_config())
+        settings.moving_obstacles = tuple(mf.moving_obstacles)
+        server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vport}", gcs=f"udpin:127.0.0.1:{gport}"))
+        server.start()
+        manager = MissionManager(server, settings).attach().start()
+        assert server.vehicle_seen.wait(15)
+        listener = Listener(gport)
+        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        sdk.add_any_connection(f"udpout://127.0.0.1:{gport}")
+        system = _bounded(sdk.first_autopilot, 15.0)
+        assert system is not None
+        raw = MissionRaw(system)
+        mission, fence, rally = _raw_items(mf.mission, True), _raw_items(mf.fence, False), _raw_items(mf.rally, False)
+        assert _bounded(raw.upload_mission, mission) == MissionRawResult.SUCCESS
+        assert _bounded(raw.upload_geofence, fence) == MissionRawResult.SUCCESS
+        assert _bounded(raw.upload_rally_points, rally) == MissionRawResult.SUCCESS
+        assert_same_items(_bounded(raw.download_mission), mission)
+        assert_same_items(_bounded(raw.download_geofence), fence)
+        assert_same_items(_bounded(raw.download_rallypoints), rally)
+
+        progress: list[tuple[int, int]] = []
+        raw.subscribe_mission_progress(lambda p, _ud: progress.append((p.current, p.total)))
+        assert manager.wait_state(["ready", "refused"], 90), manager.state
+        assert manager.state == "ready", manager.planned.message
+        assert _bounded(raw.start_mission) == MissionRawResult.SUCCESS
+        deadline = time.monotonic() + 120
+        while not (progress and progress[-1] == (5, 5)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert progress and progress[-1] == (5, 5), (progress[-5:], manager.state, manager.events[-5:])
+        assert manager.wait_state(["complete"], 5), manager.events
+        time.sleep(0.5)
+    finally:
+        for close in (lambda: sdk and sdk.destroy(), lambda: listener and listener.close(),
+                      lambda: manager and manager.stop(), lambda: server and server.stop(), stub.stop):
+            close()
+
+    # what the ground station saw
+    assert sorted(set(listener.reached) & {1, 2, 3}) == [1, 2, 3] and listener.reached[-1] == 4
+    assert any(t.startswith("plan found") for t in listener.texts)
+    assert any(t.startswith("mission complete") for t in listener.texts)
+    assert [c for c, _ in progress].count(5) >= 1 and all(t == 5 for _, t in progress)
+
+    # the flown LOCAL_POSITION_NED, checked on geometry built here from the uploaded items
+    frame = LocalFrame(*mf.home)
+    incl, excl = local_polygons(mf.fence, frame)
+    P = np.array(listener.positions)
+    flying = P[P[:, 3] < -0.3]  # above 0.3 m: after take-off, before touch-down
+    assert len(flying) > 100
+    pts = shapely.points(flying[:, 2], flying[:, 1])  # (east, north)
+    for k, poly in enumerate(excl):
+        d = shapely.distance(poly, pts)
+        assert d.min() > 0.05, f"flew into exclusion fence {k} ({d.min():.3f} m)"
+    for poly in incl:
+        assert np.all(shapely.contains(poly, pts)), "left the inclusion fence"
+    for it in mf.mission:
+        if it.command not in (16, 19):
+            continue
+        c = Point(*frame.to_local(it.x / 1e7, it.y / 1e7))
+        radius = it.param2 if it.command == 16 else abs(it.param3)
+        inside = shapely.distance(c, pts) <= radius
+        t = flying[:, 0]
+        ok = any(np.all(inside[(t >= s) & (t <= s + it.param1)]) and t[-1] >= s + it.param1 for s in t[inside])
+        assert ok, f"item {it.seq}: never {it.param1:g} s inside its {radius:g} m circle"
+    # the moving obstacle, in the manager's plan time
+    f = manager.flight
+    T = np.array(f.telemetry)
+    m1 = manager.planned.scenario.regions["M1"]
+    assert np.all(m1.signed_distance(T[:, [2, 1]], np.maximum(T[:, 0], 0.0)) < 0)
+    assert f.satisfied and f.late <= len(f.replans)
+
+
+def _port_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+@pytest.mark.slow
+def test_demo_command_completes_with_a_summary_and_a_plot(tmp_path):
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "mission_server", "demo", "--speedup", "4", "--out", str(out)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=170)
+    wall = time.monotonic() - t0
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    text = proc.stdout
+    assert "demo summary" in text and re.search(r"flown spec\s+satisfied", text), text[-2000:]
+    for name in ("task T1", "task T2", "task T3", "clearance O1", "clearance M1", "wall time"):
+        assert name in text
+    assert "NOT done" not in text
+    assert wall < 120, f"the demo took {wall:.0f} s"
+    png = (out / "demo.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    log = json.loads((out / "demo_flight.json").read_text())
+    assert log["satisfied"] is True and set(log["tasks_done"]) == {"T1", "T2", "T3"}
+    port = int(re.search(r"ready on udpin:127\.0\.0\.1:(\d+)", text).group(1))
+    assert _port_free(port), "the stub vehicle still holds its port"
+
+
+def test_demo_cleans_up_on_ctrl_c(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "mission_server", "demo", "--out", str(tmp_path)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    port = None
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            m = re.search(r"ready on udpin:127\.0\.0\.1:(\d+)", line)
+            if m:
+                port = int(m.group(1))
+            if "waiting for the server's plan" in line:
+                break
+        assert port is not None and any("waiting for the server's plan" in x for x in lines), "".join(lines)
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+    assert rc == 130, (rc, proc.stderr.read()[-2000:])
+    deadline = time.monotonic() + 5
+    while not _port_free(port) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _port_free(port), "the stub vehicle survived Ctrl-C"
