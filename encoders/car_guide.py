@@ -44,7 +44,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import shapely
@@ -66,6 +66,9 @@ __all__ = [
     "Surrogate",
     "GuideSettings",
     "car_first_plan",
+    "car_plans",
+    "plan_car",
+    "CarPlan",
     "guided_hint",
     "improve_car_plan",
     "mode_variables",
@@ -446,7 +449,7 @@ def plan_problems(problem: PlanningProblem, states: np.ndarray, inputs: np.ndarr
 
 
 # --------------------------------------------------------------------------------- entry
-def car_first_plan(
+def car_plans(
     problem: PlanningProblem,
     backend: Backend,
     options: EncoderOptions | None = None,
@@ -454,15 +457,10 @@ def car_first_plan(
     *,
     settings: GuideSettings | None = None,
     log: Callable[[str], None] | None = None,
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """States (N+1, n) and inputs (N, m) of a car plan that satisfies ``problem`` (checked:
-    :func:`plan_problems` is empty), or None when no surrogate led to one within
-    ``time_budget`` seconds. ``options`` are those of the full encoding that the plan will be
-    handed to (its inset and clearance are met). See the module docstring for the method.
-
-    Raises ValueError for a model without heading modes, or a receding-horizon window
-    (``start`` > 0 or ``window_end`` < horizon), which this planner does not cover.
-    """
+) -> Iterator[tuple[Surrogate, np.ndarray, np.ndarray]]:
+    """(surrogate, states (N+1, n), inputs (N, m)) of a checked car plan for each surrogate of
+    ``settings`` that leads to one within ``time_budget`` seconds, in the settings' order.
+    The full surrogate MILP fallback is used only until a first plan has been found."""
     options = options or EncoderOptions()
     settings = settings or GuideSettings()
     say = log or (lambda msg: None)
@@ -479,11 +477,13 @@ def car_first_plan(
     spec = to_nnf(problem.spec)
     relabelled = _relabelled(spec)
     theta0 = float(np.asarray(problem.initial_state, float)[model.mode_state])
+    found = False
     for sur in settings.surrogates:
         if time.perf_counter() >= deadline:
             break
         ts = time.perf_counter()
-        ref_states = _surrogate_plan(problem, sur, backend, options, settings, deadline, say)
+        sur_settings = settings if not found else dataclasses.replace(settings, full_fallback=False)
+        ref_states = _surrogate_plan(problem, sur, backend, options, sur_settings, deadline, say)
         if ref_states is None:
             say(f"surrogate {sur}: no plan ({time.perf_counter() - ts:.1f} s)")
             continue
@@ -507,7 +507,29 @@ def car_first_plan(
             continue
         say(f"surrogate {sur}: car plan after {time.perf_counter() - t0:.1f} s "
             f"(surrogate {time.perf_counter() - ts:.1f} s), cost {float(np.sum(np.abs(plan[1]) @ problem.weights)):.3f}")
-        return plan
+        found = True
+        yield sur, plan[0], plan[1]
+
+
+def car_first_plan(
+    problem: PlanningProblem,
+    backend: Backend,
+    options: EncoderOptions | None = None,
+    time_budget: float = 60.0,
+    *,
+    settings: GuideSettings | None = None,
+    log: Callable[[str], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """States (N+1, n) and inputs (N, m) of a car plan that satisfies ``problem`` (checked:
+    :func:`plan_problems` is empty), or None when no surrogate led to one within
+    ``time_budget`` seconds. ``options`` are those of the full encoding that the plan will be
+    handed to (its inset and clearance are met). See the module docstring for the method.
+
+    Raises ValueError for a model without heading modes, or a receding-horizon window
+    (``start`` > 0 or ``window_end`` < horizon), which this planner does not cover.
+    """
+    for _, states, inputs in car_plans(problem, backend, options, time_budget, settings=settings, log=log):
+        return states, inputs
     return None
 
 
@@ -602,3 +624,66 @@ def improve_car_plan(
             band += 1
             say(f"mode band {band - 1}: no improvement ({res.status}), widening")
     return x, obj
+
+
+@dataclass
+class CarPlan:
+    """Outcome of :func:`plan_car`: the best complete solution vector and how it was found."""
+
+    x: np.ndarray
+    objective: float
+    first_time: float  # seconds to the first complete solution
+    first_objective: float
+    starts: list[float]  # objective of the complete solution from each surrogate
+    history: list[tuple[float, float]]  # (seconds, best objective) after each phase
+
+
+def plan_car(
+    encoding: Encoding,
+    backend: Backend,
+    time_budget: float = 300.0,
+    *,
+    first_phase: float = 40.0,
+    settings: GuideSettings | None = None,
+    round_time: float = 20.0,
+    max_band: int = 2,
+    log: Callable[[str], None] | None = None,
+) -> CarPlan | None:
+    """First plans from every surrogate, then :func:`improve_car_plan` from each of them.
+
+    Phase 1 (at most ``first_phase`` s): :func:`car_plans`, each completed by
+    :func:`encoders.first_plan.complete_hint`. Phase 2: the starts, best first, each improved
+    with an equal share of the time left (the search from a start ends early when its
+    neighbourhoods are exhausted, and its time passes on). Returns the best, or None when
+    phase 1 found nothing."""
+    t0 = time.perf_counter()
+    elapsed = lambda: time.perf_counter() - t0  # noqa: E731
+    say = log or (lambda msg: None)
+    starts: list[tuple[np.ndarray, float]] = []
+    first_time = None
+    for _, states, inputs in car_plans(encoding.problem, backend, encoding.options,
+                                       min(first_phase, time_budget), settings=settings, log=log):
+        full = complete_hint(encoding, backend, states, inputs, time_limit=max(5.0, time_budget - elapsed()))
+        if full is None:
+            say("complete_hint failed on a checked plan (should not happen)")
+            continue
+        starts.append((full[0], float(full[1])))
+        if first_time is None:
+            first_time = elapsed()
+    if not starts:
+        return None
+    first_objective = starts[0][1]
+    starts.sort(key=lambda z: z[1])
+    best_x, best = starts[0]
+    history = [(elapsed(), best)]
+    for i, (x, obj) in enumerate(starts):
+        left = time_budget - elapsed()
+        if left < 2.0:
+            break
+        x2, o2 = improve_car_plan(encoding, backend, x, left / (len(starts) - i), round_time=round_time,
+                                  max_band=max_band, log=log)
+        if o2 < best:
+            best_x, best = x2, o2
+        history.append((elapsed(), best))
+        say(f"start {i}: {obj:.4g} -> {o2:.4g}; best {best:.4g} at {elapsed():.0f} s")
+    return CarPlan(best_x, best, first_time, first_objective, [o for _, o in starts], history)

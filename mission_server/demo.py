@@ -391,12 +391,17 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
     lines.append(("plan", f"{pm.plan.status} by {pm.plan.backend}, cost {pm.plan.objective:.3g}, {pm.planning.horizon} "
                           f"steps of {truth.dt:g} s, {pm.wall_time:.1f} s to plan, margins {manager.settings.margin:g} m"))
     lines.append(("outcome", f"{f.outcome}: {f.message}"))
-    for name, seq in truth.task_items.items():
+    commands = {16: "NAV_WAYPOINT", 19: "NAV_LOITER_TIME"}
+    for i, (name, seq) in enumerate(truth.task_items.items()):
+        item = pm.items[0][seq]
+        what = f"item {seq} {commands.get(item.command, item.command)}"
+        if not args.mission and i < 3:
+            what += f" (area {'ABC'[i]})"  # ws1.plan lists A, B, C in this order
         if name in f.tasks_done:
-            lines.append((f"task {name}", f"item {seq}: dwell of {truth.task_dwell[name]:g} s done at "
+            lines.append((f"task {name}", f"{what}: dwell of {truth.task_dwell[name]:g} s done at "
                                            f"t = {f.tasks_done[name][1]:g} s"))
         else:
-            lines.append((f"task {name}", f"item {seq}: NOT done"))
+            lines.append((f"task {name}", f"{what}: NOT done"))
     T = np.array(f.telemetry, dtype=float).reshape(-1, 4)
     obstacles = [n for n in truth.obstacle_items]
     if len(T):
@@ -405,9 +410,11 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
         for name in obstacles:
             d = -truth.regions[name].signed_distance(P, t)
             lines.append((f"clearance {name}", f"{d.min():.2f} m (closest at t = {t[int(np.argmin(d))]:.1f} s)"))
-        ws = truth.workspace.signed_distance(P, t) if hasattr(truth.workspace, "signed_distance") else None
-        if ws is not None:
-            lines.append(("inside fence", f"{ws.min():.2f} m from the inclusion fence at the closest"))
+        ws = truth.workspace.signed_distance(P, t)
+        if ws.min() >= 0:
+            lines.append(("inclusion fence", f"stayed inside, {ws.min():.2f} m from it at the closest"))
+        else:
+            lines.append(("inclusion fence", f"LEFT it by {-ws.min():.2f} m at t = {t[int(np.argmin(ws))]:.1f} s"))
     verdict = ("satisfied" if f.satisfied else "VIOLATED") if f.satisfied is not None else "not checked"
     if f.robustness is not None:
         verdict += f" (robustness {f.robustness:.2f} m)"

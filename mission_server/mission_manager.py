@@ -8,14 +8,21 @@ loop only ever takes a lock for a few microseconds.
 Life cycle
 ----------
 1. **Planning, before the start.** Once the mission, fence and rally plans have been quiet
-   for ``preplan_delay`` seconds after an upload (and the home position is known), the worker
-   builds the scenario (:func:`~mission_server.mission_spec.mission_to_scenario`: the local
-   frame is centred on the vehicle's GPS_GLOBAL_ORIGIN, else its HOME_POSITION, else
-   ``home`` of the settings; the start is the vehicle's measured position, the height the
-   take-off altitude) and plans the full horizon with the flight margins (below) within
-   ``time_limit``. STATUSTEXT says ``plan found: cost C, N steps of dt s`` or why there is
-   none (``mission infeasible: ...``, ``mission refused: ...`` for a mission the translation
-   rejects, ``no plan: ...`` when the time limit ran out).
+   for ``preplan_delay`` seconds after an upload (and the home position is known: the
+   manager asks the vehicle for HOME_POSITION and GPS_GLOBAL_ORIGIN), the worker builds the
+   scenario (:func:`~mission_server.mission_spec.mission_to_scenario`: the local frame is
+   centred on the vehicle's GPS_GLOBAL_ORIGIN, else its HOME_POSITION, else ``home`` of the
+   settings; the start is the vehicle's measured position, the height the take-off
+   altitude) and plans it with the flight margins (below) within ``time_limit`` seconds:
+   first :func:`staged_plan` (the tasks one at a time, nearest first, each a small MILP, then
+   a stop at rest in the end region; seconds where the whole MILP takes minutes to find any
+   plan), then the whole MILP at that horizon with the staged plan as hint for at most
+   ``improve_time`` s (kept when it is cheaper and verified); the whole MILP alone when the
+   staged plan fails. Every plan flown has passed :func:`~mission_server.verification.
+   check_plan`. STATUSTEXT says ``plan found: cost C, N steps of dt s`` or why there is none
+   (``mission infeasible: ...``, ``mission refused: ...`` for a mission the translation
+   rejects, ``no plan: ...`` when the time limit ran out). While a mission flies, uploads of
+   the mission and fence plans are refused (MISSION_ACK DENIED).
 2. **The start** (MAV_CMD_MISSION_START, or DO_SET_MODE to PX4's AUTO.MISSION as MAVSDK's
    ``start_mission`` sends). The COMMAND_ACK comes from the planning result: ACCEPTED (a
    verified plan of the current plans from about here), DENIED (infeasible / refused, with the
@@ -41,20 +48,25 @@ Life cycle
    replan that is not ready by then is *late* (STATUSTEXT ``replan late``, at most one per
    ``late_report_period`` wall seconds) and is discarded, since the vehicle is past its
    first sample; samples passed meanwhile are recorded but not replanned from, and the plan
-   in flight stays the last verified one.
+   in flight stays the last verified one. The last ``window`` steps are not replanned: a
+   window there has no verified tail to rejoin, and the plan's end (at rest in the end
+   region) is flown as planned.
 5. **The end**: the horizon reached, or earlier when every task is done, the vehicle is in
-   the end region and the rest of the plan holds still there (below 0.1 m/s). The monitor checks the whole
-   specification on the flown samples (true regions, no margins), STATUSTEXT ``mission
-   complete: ...``, MISSION_ITEM_REACHED of the last item, MISSION_CURRENT seq = total with
-   MISSION_STATE_COMPLETE, then LAND (``end_action: land``) or AUTO.LOITER (``hold``).
+   the end region and the rest of the plan holds still there (below 0.1 m/s). The monitor
+   checks the whole specification on the flown samples (true regions, no margins),
+   STATUSTEXT ``mission complete: ...``, MISSION_ITEM_REACHED of the last item,
+   MISSION_CURRENT seq = total with MISSION_STATE_COMPLETE (MAVSDK: progress current == total
+   is "finished"); once the vehicle has settled on the last setpoint, LAND (``end_action:
+   land``, aerial vehicles) or AUTO.LOITER (``hold``).
 
 The vehicle's time
 ------------------
 Vehicle time is ``time_boot_ms`` of its LOCAL_POSITION_NED and ATTITUDE, extrapolated between
 messages with the speedup: ``speedup`` of the settings, or, when None, measured as the
 ratio of vehicle to wall time over the last seconds of telemetry (1 for a real vehicle; the
-stub's ``--speedup``). The manager asks the vehicle for LOCAL_POSITION_NED and ATTITUDE at 50
-wall Hz (MAV_CMD_SET_MESSAGE_INTERVAL).
+stub's ``--speedup``). The manager asks the vehicle for LOCAL_POSITION_NED and ATTITUDE at
+``telemetry_rate`` wall Hz (MAV_CMD_SET_MESSAGE_INTERVAL) when that is set; between messages
+the flown position at a sample time is interpolated.
 
 Flight margins
 --------------
@@ -80,6 +92,7 @@ import copy
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -141,6 +154,9 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_TYPE_GCS = 6
 MSG_ID_ATTITUDE = 30
 MSG_ID_LOCAL_POSITION_NED = 32
+MSG_ID_GPS_GLOBAL_ORIGIN = 49
+MSG_ID_HOME_POSITION = 242
+MAV_CMD_REQUEST_MESSAGE = 512
 SEVERITY_CRITICAL, SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 3, 4, 5, 6
 
 CMD_NAV_TAKEOFF = 22
@@ -179,7 +195,11 @@ class ManagerSettings:
     of quiet after an upload before planning. ``start_tolerance`` (m): a plan made from
     farther away than this is made again at the start. ``command_timeout`` (wall s per try,
     3 tries), ``takeoff_timeout`` (vehicle s), ``offboard_grace`` (vehicle s),
-    ``late_report_period`` (wall s).
+    ``late_report_period`` (wall s). ``telemetry_rate``: wall Hz to ask of the vehicle for
+    LOCAL_POSITION_NED and ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL; None: its own rates).
+    ``replan_nice``: the flight loop (monitor and replans) runs in a thread this much nicer
+    than the setpoint stream (Linux; 0: same priority), so that a solver hogging the CPU does
+    not starve the stream into the vehicle's offboard failsafe.
     """
 
     spec: Any = None
@@ -210,6 +230,8 @@ class ManagerSettings:
     takeoff_timeout: float = 30.0
     offboard_grace: float = 0.5
     late_report_period: float = 3.0
+    telemetry_rate: float | None = None
+    replan_nice: int = 5
 
     def __post_init__(self) -> None:
         from encoders.backends import BACKENDS
@@ -246,7 +268,7 @@ class ManagerSettings:
             raise ManagerSettingsError(f"gap must be a relative gap in [0, 1), got {self.gap!r}")
         if not (_finite(self.derate) and 0 < self.derate <= 1):
             raise ManagerSettingsError(f"derate must be a factor in (0, 1], got {self.derate!r}")
-        for name, lo in (("threads", 1), ("window", 1)):
+        for name, lo in (("threads", 1), ("window", 1), ("replan_nice", 0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ManagerSettingsError(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -598,6 +620,7 @@ class FlightRecord:
     message: str = ""
     wall_start: float = 0.0
     wall_end: float = 0.0
+    stream_max_gap: float = 0.0  # longest wall interval between two setpoints
     plan_positions: np.ndarray | None = None
 
     @property
@@ -643,6 +666,7 @@ class MissionManager:
         self._reference: PlanReference | None = None
         self._t_start: float | None = None
         self._intervals_asked = 0.0
+        self._home_asked = -math.inf
         self.state = "idle"
         self.planned: PlannedMission | None = None
         self.flight: FlightRecord | None = None
@@ -798,15 +822,16 @@ class MissionManager:
         raise _Abort(f"{what or f'command {command}'}: no COMMAND_ACK from the vehicle")
 
     def _ask_streams(self) -> None:
-        """LOCAL_POSITION_NED and ATTITUDE at 50 wall Hz (fire and forget, every 10 s)."""
+        """LOCAL_POSITION_NED and ATTITUDE at ``telemetry_rate`` (fire and forget, every 10 s)."""
         now = time.monotonic()
-        if now - self._intervals_asked < 10.0:
+        if self.settings.telemetry_rate is None or now - self._intervals_asked < 10.0:
             return
         self._intervals_asked = now
         ts, tc = self._target()
         for mid in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
             self.server.send_to_vehicle(mavlink.MAVLink_command_long_message(
-                ts, tc, MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), 20000.0, 0, 0, 0, 0, 0))
+                ts, tc, MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), 1e6 / self.settings.telemetry_rate,
+                0, 0, 0, 0, 0))
 
     # ------------------------------------------------------------------ worker
     def _run(self) -> None:
@@ -823,7 +848,22 @@ class MissionManager:
                     if self.state == "flying":
                         self.state = "aborted"
 
+    def _ask_home(self) -> None:
+        """MAV_CMD_REQUEST_MESSAGE for HOME_POSITION and GPS_GLOBAL_ORIGIN, every 2 s until the
+        vehicle has told both (a vehicle streams them rarely, a ground station asks)."""
+        tel = self.telemetry
+        now = time.monotonic()
+        if (tel.home is not None and tel.origin is not None) or now - self._home_asked < 2.0 \
+                or tel.custom_main < 0:
+            return
+        self._home_asked = now
+        ts, tc = self._target()
+        for mid in (MSG_ID_HOME_POSITION, MSG_ID_GPS_GLOBAL_ORIGIN):
+            self.server.send_to_vehicle(mavlink.MAVLink_command_long_message(
+                ts, tc, MAV_CMD_REQUEST_MESSAGE, 0, float(mid), 0, 0, 0, 0, 0, 0))
+
     def _step(self) -> None:
+        self._ask_home()
         if self.telemetry.has_position():
             self._ask_streams()
         with self._lock:
@@ -936,18 +976,23 @@ class MissionManager:
                                   "mission infeasible: " + "; ".join(enc.infeasible_reasons), start, truth, planning,
                                   items=items)
         result = None
+        rest = _rest_at_end(planning, truth.end_region, alt)
         if s.first_plan == "staged":
             staged = staged_plan(planning, options, s.backend, stage_time=s.stage_time,
-                                 deadline=t0 + max(s.time_limit - s.improve_time, 0.5 * s.time_limit))
+                                 deadline=t0 + max(s.time_limit - s.improve_time, 0.5 * s.time_limit), rest=rest)
             log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
                      time.monotonic() - t0)
             if staged is not None:
-                result, planning, check = self._improve(planning, check, options, staged,
-                                                        t0 + s.time_limit)
+                ix, iy = planning.vehicle.position_index
+                result, planning, check = self._improve(planning, check, options, staged, t0 + s.time_limit,
+                                                        keep_end=rest(staged[0][-1, [ix, iy]]) is not None)
         if result is None:
             left = max(s.time_limit - (time.monotonic() - t0), 1.0)
             settings = PlanSettings(backend=s.backend, time_limit=left, gap=s.gap, threads=s.threads,
                                     clearance=max(s.margin, 1e-3))
+            term = rest(np.asarray(start, dtype=float))
+            if term is not None:
+                enc = encode(_problem(planning, tail_positions=np.zeros((0, 2)), terminal_state=term), options)
             result = solve_encoding(check, settings, enc)
         if not result.has_plan:
             if result.status == "infeasible":
@@ -969,10 +1014,11 @@ class MissionManager:
                               items=items)
 
     def _improve(self, planning: Any, check: Any, options: Any, staged: tuple[np.ndarray, np.ndarray],
-                 deadline: float) -> tuple[Any, Any, Any]:
+                 deadline: float, keep_end: bool = False) -> tuple[Any, Any, Any]:
         """(PlanResult, planning, check) at the staged plan's horizon: the staged plan itself
         (verified by :func:`~mission_server.verification.check_plan`), or the full MILP's
-        better plan found with it as hint before ``deadline``."""
+        better plan found with it as hint before ``deadline`` (ending in the staged plan's
+        final state, at rest, when ``keep_end``)."""
         from encoders.encoder import encode
         from mission_server.planner import PlanResult, PlanSettings, solve_encoding
         from mission_server.verification import always_avoided_windows, check_plan
@@ -982,8 +1028,11 @@ class MissionManager:
         n = U.shape[0]
         planning, check = planning.with_horizon(n), check.with_horizon(n)
         t0 = time.monotonic()
-        enc = encode(_problem(planning), options)
         model = planning.vehicle
+        extra = {}
+        if keep_end:  # keep the staged plan's stop at the end
+            extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
+        enc = encode(_problem(planning, **extra), options)
         ix, iy = model.position_index
         windows = always_avoided_windows(check.spec, check.dt, n)
         report = check_plan(check, X, U, avoided=windows)
@@ -1050,7 +1099,7 @@ class MissionManager:
         try:
             self._status(SEVERITY_INFO, f"mission start: {len(tasks)} tasks, {sc.horizon * sc.dt:g} s plan")
             self._prepare(pm, takeoff_seq)
-            self._fly_plan(pm, rec)
+            _run_niced(lambda: self._fly_plan(pm, rec), self.settings.replan_nice)
             self._finish(pm, rec)
         except _Abort as exc:
             rec.outcome, rec.message = "aborted", str(exc)
@@ -1133,6 +1182,8 @@ class MissionManager:
     def _stop_streaming(self) -> None:
         if self._streamer is not None:
             self._streamer.stop()
+            if self.flight is not None:
+                self.flight.stream_max_gap = max(self.flight.stream_max_gap, self._streamer.max_interval)
             self._streamer = None
 
     def _fly_plan(self, pm: PlannedMission, rec: FlightRecord) -> None:
@@ -1189,7 +1240,7 @@ class MissionManager:
             if k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None \
                     and _holding(model, plan_states[k_rec:]):
                 rest = np.vstack([rec.flown[-1:], plan_states[k_rec + 1:, list(model.position_index)]])
-                if holds(end_formula, labels({end: truth.regions[end]}, rest, dt), dt):
+                if holds(end_formula, labels(truth.regions, rest, dt), dt):
                     rec.outcome = "early"
                     break
             # -- the vehicle must stay in OFFBOARD
@@ -1201,7 +1252,7 @@ class MissionManager:
                     main, sub = tel.mode()
                     raise _Abort(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
             # -- replan: from the state predicted at the next sample, due before that sample
-            if planner is not None and k_rec > k_replan and k_rec == kv and k_rec + 1 < N:
+            if planner is not None and k_rec > k_replan and k_rec == kv and k_rec + 1 + s.window < N:
                 k_replan = k_rec
                 k1 = k_rec + 1
                 due = t_start + k1 * dt
@@ -1288,6 +1339,9 @@ class MissionManager:
             self.server.item_reached(n_items - 1)
         self.server.set_progress(seq=n_items, state=MISSION_STATE_COMPLETE, mode=0)
         tel = self.telemetry
+        # the reference now holds the last point: let the vehicle settle there before landing
+        tel.wait_for(lambda: bool(tel._samples) and float(np.hypot(*tel._samples[-1].vel[:2])) < 0.15,
+                     3.0 / max(tel.speedup, 0.05))
         try:
             if self.settings.end_action == "land" and "z" in pm.planning.vehicle.state_names:
                 r = self._command(MAV_CMD_NAV_LAND, what="land")
@@ -1357,7 +1411,8 @@ def _extent(f: Any) -> float:
 
 
 def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float = 3.0,
-                deadline: float | None = None, speed_fraction: float = 0.5) -> tuple[np.ndarray, np.ndarray] | None:
+                deadline: float | None = None, speed_fraction: float = 0.5,
+                rest: Callable[[np.ndarray], np.ndarray | None] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """A plan that does the tasks one at a time: states (N+1, n) and inputs (N, m), N chosen here.
 
     The specification's top-level conjuncts (negation normal form) are split into *tasks*
@@ -1376,8 +1431,9 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     the margins on a sample the solver put on their edge). Stage j's margins (inset and
     clearance) are the options' plus (J - j) 1e-4 m, J the number of stages, so that each
     stage's fixed first sample lies strictly inside the next stage's, smaller, margins. A last
-    stage plans ``rest & tasks & end conditions``, its window grown until feasible; N is its
-    end. None when a stage stays infeasible (window above 4 x the scenario's horizon) or the
+    stage plans ``rest & tasks & end conditions``, its window grown until feasible, and ends
+    in the state ``rest(position)`` when that gives one (e.g. at rest in the end region); N is
+    its end. None when a stage stays infeasible (window above 4 x the scenario's horizon) or the
     ``deadline`` (time.monotonic()) passes. The plan satisfies the specification with the
     options' margins (each stage's monitor-checked prefix does) -- the caller verifies it.
     """
@@ -1393,7 +1449,7 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
     tasks = [c for c in conjuncts if isinstance(c, Eventually) and math.isfinite(_extent(c.arg))]
     ends = [c for c in conjuncts if isinstance(c, Eventually) and not math.isfinite(_extent(c.arg))]
-    rest = [c for c in conjuncts if not isinstance(c, Eventually)]
+    rest_parts = [c for c in conjuncts if not isinstance(c, Eventually)]
     model, dt = scenario.vehicle, scenario.dt
     ix, iy = model.position_index
     n_stages = len(tasks) + 1
@@ -1412,13 +1468,15 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
         p = shapely.Point(X[s, [ix, iy]])
         return min((scenario.regions[n].polygon_at(s * dt).distance(p) for n in names), default=0.0)
 
-    def solve(parts: list, s: int, end: int, j: int) -> tuple[np.ndarray, np.ndarray] | None:
+    def solve(parts: list, s: int, end: int, j: int, terminal: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray] | None:
         bump = (n_stages - j) * 1e-4
         opts = dataclasses.replace(options, inset=options.inset + bump, clearance=options.clearance + bump)
         x0 = np.clip(X[s], lo, hi)
+        extra = {} if terminal is None else {"tail_positions": np.zeros((0, 2)), "terminal_state": terminal}
         try:
             enc = encode(_problem(scenario, horizon=end, initial_state=x0, spec=conj(parts), start=s,
-                                  history=X[:s, [ix, iy]] if s else None), opts)
+                                  history=X[:s, [ix, iy]] if s else None, **extra), opts)
         except Exception:  # noqa: BLE001 - a stage that cannot be encoded is a failed stage
             log.debug("stage encoding failed", exc_info=True)
             return None
@@ -1449,7 +1507,7 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
                 last = end * dt - e
                 if last >= task.interval.lo:
                     bounded = Eventually(task.arg, Interval(task.interval.lo, min(task.interval.hi, last)))
-                    stage = solve(rest + done + [bounded], s, end, j)
+                    stage = solve(rest_parts + done + [bounded], s, end, j)
                 if stage is None:
                     w = int(w * 1.5) + 1
             if stage is None:
@@ -1476,10 +1534,11 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     p = shapely.Point(X[s, [ix, iy]])
     dist = min((scenario.regions[n].polygon.distance(p) for n in target), default=0.0)
     w = int(math.ceil(dist / speed / dt)) + 3
+    terminal = rest(X[s, [ix, iy]]) if rest is not None else None
     while w <= limit - s:
         if deadline is not None and time.monotonic() >= deadline:
             return None
-        final = solve(rest + done + ends, s, s + w, n_stages)
+        final = solve(rest_parts + done + ends, s, s + w, n_stages, terminal)
         if final is not None:
             st, inp = final
             X[s:s + w + 1], U[s:s + w] = st, inp
@@ -1504,6 +1563,66 @@ def _top_speed_of(model: Any) -> float:
 
 def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else f"{x:.12g}"
+
+
+def _rest_at_end(scenario: Any, end_region: str | None, altitude: float
+                 ) -> Callable[[np.ndarray], np.ndarray | None]:
+    """``rest(position)``: the state at rest (velocities, tilts, rates 0) at the centroid of the
+    static end region nearest ``position``, at ``altitude`` (z); None for a model without
+    velocity states (the car stops by itself) or without an end region."""
+    from encoders.mtl import atoms
+    from shapely.geometry import Point
+
+    model = scenario.vehicle
+    names = list(model.state_names)
+    regions = []
+    if end_region and "vx" in names and "vy" in names:
+        try:
+            regions = [scenario.regions[n] for n in sorted(atoms(parse(end_region)))
+                       if n in scenario.regions and not scenario.regions[n].is_moving]
+        except Exception:  # noqa: BLE001 - no stop then
+            regions = []
+    ix, iy = model.position_index
+    lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
+
+    def rest(position: np.ndarray) -> np.ndarray | None:
+        if not regions:
+            return None
+        p = Point(float(position[0]), float(position[1]))
+        r = min(regions, key=lambda r: r.polygon.distance(p))
+        c = r.polygon.centroid
+        x = np.zeros(len(names))
+        x[ix], x[iy] = c.x, c.y
+        if "z" in names:
+            x[names.index("z")] = altitude
+        return np.clip(x, lo, hi)
+
+    return rest
+
+
+def _run_niced(fn: Callable[[], None], nice: int) -> None:
+    """Run ``fn`` in a thread whose scheduling priority is ``nice`` steps lower (Linux threads
+    are tasks: os.setpriority on the native thread id; threads it starts inherit it), wait
+    for it, and re-raise its exception here."""
+    box: dict[str, BaseException] = {}
+
+    def body() -> None:
+        if nice > 0 and hasattr(os, "setpriority"):
+            try:
+                tid = threading.get_native_id()
+                os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + int(nice))
+            except OSError:
+                pass
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+            box["error"] = exc
+
+    t = threading.Thread(target=body, name="mission-flight", daemon=True)
+    t.start()
+    t.join()
+    if "error" in box:
+        raise box["error"]
 
 
 def _holding(model: Any, states: np.ndarray, speed: float = 0.1) -> bool:

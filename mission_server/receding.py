@@ -173,7 +173,9 @@ class RecedingHorizonPlanner:
         hint = enc.hint_from(self.plan_states[k : end + 1], self.plan_inputs[k:end])
         # when the vehicle is on its plan, the plan is a solution of this window: only a
         # better one is worth taking, and the first one found is taken
-        on_plan = np.allclose(x_meas, self.plan_states[k], atol=1e-6)
+        # the current plan still counts only if it satisfies the spec under the current
+        # predictions (update_predictions may have moved an obstacle onto it)
+        on_plan = np.allclose(x_meas, self.plan_states[k], atol=1e-6) and self._plan_holds(k, history)
         current = float(np.sum(np.abs(self.plan_inputs[k:end]) @ sc.cost_weights.reshape(-1))) if on_plan else None
         settings = SolveSettings(
             time_limit=max(deadline - build, 0.02),
@@ -206,6 +208,10 @@ class RecedingHorizonPlanner:
             )
         self.plan_states, self.plan_inputs = states, inputs
         return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, True)
+
+    def _plan_holds(self, k: int, history: np.ndarray) -> bool:
+        positions = np.vstack([np.asarray(history).reshape(k, 2), self.plan_positions()[k:]])
+        return holds(self.scenario.spec, labels(self.regions, positions, self.dt), self.dt)
 
     # ---------------------------------------------------------------- figures
     def latency_stats(self) -> dict[str, float]:

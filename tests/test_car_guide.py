@@ -16,6 +16,8 @@ from encoders.car_guide import (
     car_first_plan,
     guided_hint,
     heading_sequence,
+    improve_car_plan,
+    mode_variables,
     plan_problems,
     robust_literals,
     surrogate_problem,
@@ -141,6 +143,24 @@ def test_car_first_plan_reduced_ws1():
     x, objective = full
     assert enc.model.violation(x) <= 1e-6
     assert objective == pytest.approx(enc.model.objective_value(x))
+    # the mode binaries: one per reachable mode and step, exactly one set, the plan's own mode
+    mv = mode_variables(enc)
+    assert mv.shape == (36, p.vehicle.n_modes)
+    multi = np.flatnonzero((mv >= 0).sum(axis=1) > 1)
+    assert multi.size > 20
+    for s in multi:
+        vals = x[mv[s][mv[s] >= 0]]
+        assert vals.sum() == pytest.approx(1.0)
+        chosen = mv[s][mv[s] >= 0][np.argmax(vals)]
+        k = int(np.flatnonzero(mv[s] == chosen)[0])
+        lo, hi = p.vehicle.mode_lower[k], p.vehicle.mode_upper[k]
+        assert lo - 1e-6 <= x[enc.states[s, 2]] <= hi + 1e-6
+    # the neighbourhood search never makes it worse and stays feasible for the full MILP
+    x2, obj2 = improve_car_plan(enc, get_backend("scip"), x, 8.0, round_time=4.0)
+    assert obj2 <= objective + 1e-9
+    assert enc.model.violation(x2) <= 1e-6
+    tr = enc.decode(x2)
+    assert check_plan(sc36, tr.states, tr.inputs).ok
 
 
 def test_car_first_plan_respects_an_inset():

@@ -146,7 +146,8 @@ def test_mavsdk_uploads_starts_and_follows_the_ws1_mission_to_the_end():
         deadline = time.monotonic() + 120
         while not (progress and progress[-1] == (5, 5)) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert progress and progress[-1] == (5, 5), (progress[-5:], manager.state, manager.events[-5:])
+        assert progress and progress[-1] == (5, 5), (progress[-5:], manager.state, manager.events[-5:],
+                                                    manager.flight and manager.flight.stream_max_gap)
         assert manager.wait_state(["complete"], 5), manager.events
         time.sleep(0.5)
     finally:

@@ -309,6 +309,10 @@ class Rig:
         assert self.server.vehicle_seen.wait(10), "no heartbeat from the stub through the server"
         self.gcs = Gcs(gp)
         assert self.gcs.wait(lambda m: m.get_type() == "HEARTBEAT", 10) is not None
+        deadline = time.monotonic() + 5  # the manager asks the vehicle for its home
+        while self.manager._home() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert self.manager._home() is not None
 
     def _watch_arm(self) -> None:
         while not self._stop.is_set():
@@ -367,15 +371,17 @@ def test_mission_the_translation_rejects_is_refused():
 
 
 def test_one_task_mission_is_flown_to_the_end():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, preplan_delay=0.2, speedup=None)
+    # a long preplan delay: the start arrives before any plan, gets IN_PROGRESS, then ACCEPTED
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, preplan_delay=60, speedup=None)
     rig = Rig(settings, speedup=4.0)
     try:
         rig.upload(one_task_mission(2.5, 1.0))
-        assert rig.manager.wait_state(["ready", "refused"], 40) and rig.manager.state == "ready", rig.manager.events
-        assert any(t.startswith("plan found") for t in rig.gcs.texts())
         rig.gcs.command(300, 0, 0)
         ack = rig.gcs.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 300, 5)
-        assert ack is not None and ack.result == 0
+        assert ack is not None and ack.result == 5  # IN_PROGRESS
+        final = rig.gcs.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == 300 and m.result != 5, 40)
+        assert final is not None and final.result == 0 and final.target_system == 250, rig.manager.events
+        assert any(t.startswith("plan found") for t in rig.gcs.texts())
         assert rig.manager.wait_state(["complete", "aborted"], 60), rig.manager.events
         f = rig.manager.flight
         assert rig.manager.state == "complete", (f.outcome, f.message, rig.manager.events)
@@ -399,5 +405,27 @@ def test_one_task_mission_is_flown_to_the_end():
         while rig.stub.armed and time.monotonic() < deadline:  # landing, then disarmed
             time.sleep(0.05)
         assert not rig.stub.armed
+    finally:
+        rig.close()
+
+
+def test_a_mode_change_by_the_ground_station_aborts_the_mission():
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, preplan_delay=0.2)
+    rig = Rig(settings, speedup=2.0)
+    try:
+        rig.upload(one_task_mission(2.5, 1.0))
+        assert rig.manager.wait_state(["ready", "refused"], 40) and rig.manager.state == "ready"
+        rig.gcs.command(300, 0, 0)
+        assert rig.manager.wait_state(["flying"], 5)
+        deadline = time.monotonic() + 20
+        while rig.stub.mode != "OFFBOARD" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert rig.stub.mode == "OFFBOARD"
+        rig.gcs.command(176, 1, 4, 3)  # the pilot asks for AUTO.LOITER: relayed to the vehicle
+        assert rig.manager.wait_state(["aborted"], 10), rig.manager.events
+        assert rig.gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("mission aborted"), 3)
+        paused = rig.gcs.wait(lambda m: m.get_type() == "MISSION_CURRENT" and m.mission_state == 4, 3)
+        assert paused is not None
+        assert rig.stub.mode == "HOLD" and rig.manager._streamer is None
     finally:
         rig.close()

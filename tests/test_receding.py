@@ -205,13 +205,8 @@ def test_new_prediction_whose_tail_collides_triggers_a_full_replan(corridor):
     assert holds(sc.spec, labels(regions, positions, sc.dt), sc.dt)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "receding.py: when x(k) equals the plan's state, _solve assumes the current plan is still "
-    "a solution and accepts only a cheaper one ('no better plan than the current one', "
-    "plan_still_valid=True), even after update_predictions made the current plan collide; the "
-    "colliding plan is kept. Fix: do not take the on-plan shortcut while the current plan has "
-    "not been re-checked against the current predictions."))
 def test_new_prediction_on_plan_is_not_ignored(corridor):
+    """On its plan, the vehicle still replans when a new prediction makes the plan collide."""
     sc, regions, planner, history, k, rec = _replan_after_new_prediction(corridor, dy=0.0)
     positions = flown_and_planned(planner, history, k)
     assert not labels(regions, positions, sc.dt)["M"].any(), rec
