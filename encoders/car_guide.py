@@ -36,6 +36,14 @@ binaries the same problem is easy, so :func:`car_first_plan` splits it:
 
 Hand the result to :func:`encoders.first_plan.complete_hint` (or use :func:`guided_hint`)
 to get a complete solution vector of the full MILP for the solver.
+
+**Improvement.** From a complete solution the solver alone improves slowly (its bound stays
+near 0, so no gap closes). :func:`improve_car_plan` is a large-neighbourhood search on the
+mode binaries: each round fixes to 0 the mode binaries more than ``band`` modes away from the
+incumbent's mode at every step and lets the solver improve the incumbent (given as a hint) in
+that restricted full MILP; an improvement re-centres the band. :func:`plan_car` strings it
+together for a time budget: first plans from every surrogate, the search from each (best
+first), then the solver on the full MILP from the best.
 """
 
 from __future__ import annotations
@@ -52,15 +60,15 @@ import shapely
 from encoders.backends import Backend, HighsBackend, SolveSettings
 from encoders.core import ModelContext
 from encoders.encoder import Encoding, encode
-from encoders.first_plan import complete_hint, windowed_sequential_plan
+from encoders.first_plan import (complete_hint, margin_labels, relabel_literals, spec_literals,
+                                 windowed_sequential_plan)
 from encoders.milp import INF, MilpModel
 from encoders.mtl import holds
 from encoders.mtl.nnf import to_nnf
-from encoders.mtl.syntax import Atom, Formula, Not, atoms, children
+from encoders.mtl.syntax import Formula, atoms
 from encoders.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
 from encoders.safety import always_avoided
-from encoders.static import literal_key, map_literals
 
 __all__ = [
     "Surrogate",
@@ -107,6 +115,7 @@ class GuideSettings:
     tracking_weight: float = 0.01  # per metre of |p - p_ref|_1, beside the scenario's cost
     stage_time: float = 3.0  # per stage MILP of the windowed sequential surrogate plan
     full_fallback: bool = True  # full surrogate MILP when the sequential plan fails
+    extra_surrogate_time: float = 10.0  # car_plans: at most this per surrogate after the first plan
 
     def __post_init__(self) -> None:
         if not self.surrogates:
@@ -155,23 +164,6 @@ def _surrogate_plan(problem, sur: Surrogate, backend, options, settings, deadlin
 
 
 # --------------------------------------------------------------------------- literals
-def _spec_literals(spec: Formula) -> set[tuple[bool, str]]:
-    """(positive, region) of every literal of an NNF formula."""
-    out: set[tuple[bool, str]] = set()
-
-    def visit(f: Formula) -> None:
-        if isinstance(f, Atom):
-            out.add((True, f.name))
-        elif isinstance(f, Not) and isinstance(f.arg, Atom):
-            out.add((False, f.arg.name))
-        else:
-            for c in children(f):
-                visit(c)
-
-    visit(spec)
-    return out
-
-
 def _piece_offsets(region: Region, piece, times: np.ndarray) -> np.ndarray:
     """k_f(t) (T, F): the piece's offsets at the given times (a moving region translates)."""
     return piece.k[None, :] + (times[:, None] * region.velocity[None, :]) @ piece.H.T
@@ -180,31 +172,9 @@ def _piece_offsets(region: Region, piece, times: np.ndarray) -> np.ndarray:
 def robust_literals(
     spec: Formula, regions, positions: np.ndarray, dt: float, inset: float, clearance: float
 ) -> dict[str, np.ndarray]:
-    """Labels of the literals of ``spec`` (NNF) that hold robustly on ``positions``.
-
-    Keys are ``in_<literal>`` (see :func:`encoders.static.literal_key`): ``in_R`` is True at
-    t when positions[t] is at least ``inset`` inside one convex piece of R(t), ``in_not_R``
-    when it is at least ``clearance`` beyond some face of every piece of R(t).
-    """
-    times = np.arange(positions.shape[0]) * dt
-    out: dict[str, np.ndarray] = {}
-    for positive, name in _spec_literals(spec):
-        region = regions[name]
-        deep = np.full(times.size, -np.inf)
-        beyond = np.full(times.size, np.inf)
-        for piece in region.pieces:
-            m = positions @ piece.H.T - _piece_offsets(region, piece, times)  # > 0 beyond face
-            deep = np.maximum(deep, (-m).min(axis=1))
-            beyond = np.minimum(beyond, m.max(axis=1))
-        if positive:
-            out["in_" + name] = deep >= inset
-        else:
-            out["in_not_" + name] = beyond >= clearance
-    return out
-
-
-def _relabelled(spec: Formula) -> Formula:
-    return map_literals(spec, lambda lit: Atom("in_" + literal_key(lit)))
+    """Labels ``in_<literal>`` of the literals of ``spec`` (NNF) that hold with margins on
+    ``positions``: :func:`encoders.first_plan.margin_labels`."""
+    return margin_labels(spec, regions, positions, dt, inset, clearance)
 
 
 # ---------------------------------------------------------------------------- headings
@@ -377,7 +347,7 @@ def _corridor(problem, ref, P, options, corridor_margin, rows: _Rows) -> bool:
     thr_in = options.inset + corridor_margin
     thr_out = options.clearance + corridor_margin
     avoided = always_avoided(spec, dt, N)
-    for positive, name in _spec_literals(spec):
+    for positive, name in spec_literals(spec):
         region = problem.regions[name]
         offsets = [_piece_offsets(region, pc, times) for pc in region.pieces]
         margins = [ref @ pc.H.T - k for pc, k in zip(region.pieces, offsets)]  # > 0 beyond
@@ -475,7 +445,7 @@ def car_plans(
     t0 = time.perf_counter()
     deadline = t0 + time_budget
     spec = to_nnf(problem.spec)
-    relabelled = _relabelled(spec)
+    relabelled = relabel_literals(spec)
     theta0 = float(np.asarray(problem.initial_state, float)[model.mode_state])
     found = False
     for sur in settings.surrogates:
@@ -483,7 +453,8 @@ def car_plans(
             break
         ts = time.perf_counter()
         sur_settings = settings if not found else dataclasses.replace(settings, full_fallback=False)
-        ref_states = _surrogate_plan(problem, sur, backend, options, sur_settings, deadline, say)
+        sur_deadline = deadline if not found else min(deadline, ts + settings.extra_surrogate_time)
+        ref_states = _surrogate_plan(problem, sur, backend, options, sur_settings, sur_deadline, say)
         if ref_states is None:
             say(f"surrogate {sur}: no plan ({time.perf_counter() - ts:.1f} s)")
             continue
@@ -580,8 +551,9 @@ def improve_car_plan(
     time_budget: float,
     *,
     band: int = 1,
-    max_band: int = 3,
+    max_band: int = 2,
     round_time: float = 30.0,
+    patience: int = 2,
     log: Callable[[str], None] | None = None,
 ) -> tuple[np.ndarray, float]:
     """Large-neighbourhood search on the mode binaries, from the complete solution ``x``.
@@ -589,8 +561,9 @@ def improve_car_plan(
     A round restricts the mode of every step to within ``band`` modes of the incumbent's
     (the other mode binaries fixed to 0; every other variable stays free) and lets the solver
     improve the incumbent, handed over as a hint, for at most ``round_time`` seconds. An
-    improvement (by more than 0.1 %) is kept and the next round starts from it; a round
-    without one widens the band, up to ``max_band``, then the search stops. Every round's
+    improvement (by more than 0.1 %) is kept and the next round starts from it (re-centred);
+    ``patience`` rounds in a row without one widen the band, up to ``max_band``, then the
+    search stops. Every round's
     model is the full MILP with some binaries fixed, so each incumbent is a feasible point of
     the full MILP. Returns the best (x, objective).
     """
@@ -605,6 +578,7 @@ def improve_car_plan(
     K = mv.shape[1]
     has = mv >= 0
     lb, ub = model.lower_bounds.copy(), model.upper_bounds.copy()
+    misses = 0
     while band <= max_band:
         left = deadline - time.perf_counter()
         if left < 1.0:
@@ -619,10 +593,13 @@ def improve_car_plan(
             model.set_bounds(np.arange(model.num_variables), lb, ub)
         if res.has_solution and res.objective < obj - 1e-3 * max(1.0, abs(obj)):
             x, obj = res.x, float(res.objective)
+            misses = 0
             say(f"mode band {band}: {obj:.4g}")
         else:
-            band += 1
-            say(f"mode band {band - 1}: no improvement ({res.status}), widening")
+            misses += 1
+            say(f"mode band {band}: no improvement ({res.status})")
+            if misses >= patience:
+                band, misses = band + 1, 0
     return x, obj
 
 
@@ -636,6 +613,7 @@ class CarPlan:
     first_objective: float
     starts: list[float]  # objective of the complete solution from each surrogate
     history: list[tuple[float, float]]  # (seconds, best objective) after each phase
+    bound: float | None = None  # the solver's bound from the last phase (full MILP), if run
 
 
 def plan_car(
@@ -645,8 +623,10 @@ def plan_car(
     *,
     first_phase: float = 40.0,
     settings: GuideSettings | None = None,
-    round_time: float = 20.0,
+    round_time: float = 30.0,
     max_band: int = 2,
+    patience: int = 2,
+    final_gap: float = 0.01,
     log: Callable[[str], None] | None = None,
 ) -> CarPlan | None:
     """First plans from every surrogate, then :func:`improve_car_plan` from each of them.
@@ -654,8 +634,9 @@ def plan_car(
     Phase 1 (at most ``first_phase`` s): :func:`car_plans`, each completed by
     :func:`encoders.first_plan.complete_hint`. Phase 2: the starts, best first, each improved
     with an equal share of the time left (the search from a start ends early when its
-    neighbourhoods are exhausted, and its time passes on). Returns the best, or None when
-    phase 1 found nothing."""
+    neighbourhoods are exhausted, and its time passes on). Phase 3, when time is left: the
+    solver on the full MILP from the best solution (relative gap ``final_gap``). Returns the
+    best, or None when phase 1 found nothing."""
     t0 = time.perf_counter()
     elapsed = lambda: time.perf_counter() - t0  # noqa: E731
     say = log or (lambda msg: None)
@@ -681,9 +662,19 @@ def plan_car(
         if left < 2.0:
             break
         x2, o2 = improve_car_plan(encoding, backend, x, left / (len(starts) - i), round_time=round_time,
-                                  max_band=max_band, log=log)
+                                  max_band=max_band, patience=patience, log=log)
         if o2 < best:
             best_x, best = x2, o2
         history.append((elapsed(), best))
         say(f"start {i}: {obj:.4g} -> {o2:.4g}; best {best:.4g} at {elapsed():.0f} s")
-    return CarPlan(best_x, best, first_time, first_objective, [o for _, o in starts], history)
+    bound = None
+    left = time_budget - elapsed()
+    if left >= 2.0:  # every neighbourhood exhausted early: the solver on the full MILP
+        res = backend.solve(encoding.model, SolveSettings(time_limit=left, relative_gap=final_gap,
+                                                          threads=1, hint=best_x))
+        bound = res.bound
+        if res.has_solution and res.objective < best:
+            best_x, best = res.x, float(res.objective)
+        history.append((elapsed(), best))
+        say(f"full MILP from the best: {best:.4g} (bound {bound}) at {elapsed():.0f} s")
+    return CarPlan(best_x, best, first_time, first_objective, [o for _, o in starts], history, bound)

@@ -85,7 +85,7 @@ def sequential_plan(
             if stage is None:
                 continue
             st, inp = stage
-            c = _completion(problem, task, states[:s], st, s)
+            c = _completion(problem, task, states[:s], st, s, options)
             if c is None:
                 continue
             states[s : c + 1] = st[: c - s + 1]
@@ -162,14 +162,85 @@ def _stage(problem, parts, s, end, states, backend, options, stage_time):
     return tr.states, tr.inputs
 
 
-def _completion(problem, task, history_states, stage_states, s) -> int | None:
-    """First sample c >= s at which ``task`` holds on the trajectory truncated at c."""
+def _completion(problem, task, history_states, stage_states, s, options: EncoderOptions | None = None) -> int | None:
+    """First sample c >= s at which ``task`` holds on the trajectory truncated at c.
+
+    "Holds" with the encoder's margins of ``options`` (see :func:`margin_labels`): with an
+    inset, a dwell counts only from the samples planned that deep inside, so the stage is not
+    cut before the dwell the MILP planned (the full encoding, with the same inset, would
+    reject a plan cut earlier)."""
     ix, iy = problem.vehicle.position_index
     full = np.vstack([history_states, stage_states])[:, [ix, iy]]
+    inset = options.inset if options is not None else 0.0
+    clearance = options.clearance if options is not None else 0.0
+    nnf = to_nnf(task)
+    relabelled = relabel_literals(nnf)
     for c in range(s, problem.horizon + 1):
-        if holds(task, labels(problem.regions, full[: c + 1], problem.dt), problem.dt):
+        if inset == 0.0 and clearance == 0.0:
+            ok = holds(task, labels(problem.regions, full[: c + 1], problem.dt), problem.dt)
+        else:
+            lab = margin_labels(nnf, problem.regions, full[: c + 1], problem.dt, inset - 1e-7,
+                                max(clearance - 1e-7, 1e-7))
+            ok = holds(relabelled, lab, problem.dt)
+        if ok:
             return c
     return None
+
+
+def spec_literals(spec: Formula) -> set[tuple[bool, str]]:
+    """(positive, region name) of every literal (A or !A) of an NNF formula."""
+    from encoders.mtl.syntax import Atom, Not, children
+
+    out: set[tuple[bool, str]] = set()
+
+    def visit(f: Formula) -> None:
+        if isinstance(f, Atom):
+            out.add((True, f.name))
+        elif isinstance(f, Not) and isinstance(f.arg, Atom):
+            out.add((False, f.arg.name))
+        else:
+            for c in children(f):
+                visit(c)
+
+    visit(spec)
+    return out
+
+
+def relabel_literals(spec: Formula) -> Formula:
+    """The NNF ``spec`` with every literal L replaced by the atom ``in_<L>`` (``in_A``,
+    ``in_not_A``), to be evaluated on :func:`margin_labels`."""
+    from encoders.mtl.syntax import Atom
+    from encoders.static import literal_key, map_literals
+
+    return map_literals(spec, lambda lit: Atom("in_" + literal_key(lit)))
+
+
+def margin_labels(spec: Formula, regions, positions: np.ndarray, dt: float, inset: float,
+                  clearance: float) -> dict[str, np.ndarray]:
+    """Labels of the literals of the NNF ``spec`` that hold with margins on ``positions``.
+
+    ``in_R`` is True at t when positions[t] is at least ``inset`` inside one convex piece of
+    R(t) (every face of the piece), ``in_not_R`` when it is at least ``clearance`` beyond some
+    face of every piece of R(t). An NNF formula is monotone in its literals, so if
+    :func:`relabel_literals` (spec) holds on these labels, the spec holds on every trajectory
+    on which each of these true literals holds (in particular on ``positions`` itself).
+    """
+    times = np.arange(positions.shape[0]) * dt
+    out: dict[str, np.ndarray] = {}
+    for positive, name in spec_literals(spec):
+        region = regions[name]
+        deep = np.full(times.size, -np.inf)
+        beyond = np.full(times.size, np.inf)
+        for piece in region.pieces:
+            k = piece.k[None, :] + (times[:, None] * region.velocity[None, :]) @ piece.H.T
+            m = positions @ piece.H.T - k  # > 0 beyond face
+            deep = np.maximum(deep, (-m).min(axis=1))
+            beyond = np.minimum(beyond, m.max(axis=1))
+        if positive:
+            out["in_" + name] = deep >= inset
+        else:
+            out["in_not_" + name] = beyond >= clearance
+    return out
 
 
 def complete_hint(encoding: Encoding, backend: Backend, states: np.ndarray, inputs: np.ndarray,
@@ -344,7 +415,7 @@ def windowed_sequential_plan(
             for task, (H, (st, inp)) in windows(rest, others + done, s, states).items():
                 trial = states.copy()
                 trial[s : s + st.shape[0]] = st
-                c = _completion(problem, task, trial[:s], trial[s : s + st.shape[0]], s)
+                c = _completion(problem, task, trial[:s], trial[s : s + st.shape[0]], s, options)
                 if c is not None:
                     candidates.append((c, task, st, inp))
             if not candidates:

@@ -235,11 +235,14 @@ def run_demo(args: argparse.Namespace) -> int:
         stop.set()
         raise KeyboardInterrupt
 
+    from mission_server.cli import filtered_native_stderr
+
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
     try:
-        return _run(args, stop)
+        with filtered_native_stderr():  # gSCIP's harmless callback noise
+            return _run(args, stop)
     except KeyboardInterrupt:
         print("interrupted: everything stopped", file=sys.stderr)
         return 130
@@ -253,7 +256,7 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     try:
-        import mavsdk  # noqa: F401
+        import mavsdk  # noqa: F401  (the ground station)
     except ImportError:
         print("error: the demo's ground station is the `mavsdk` package: pip install mavsdk", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -388,8 +391,9 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
     lines: list[tuple[str, str]] = []
     lines.append(("mission", f"{plan_path.name}: {', '.join(f'{n} <- item {q}' for n, q in truth.task_items.items())}"))
     lines.append(("spec", truth.spec_text))
-    lines.append(("plan", f"{pm.plan.status} by {pm.plan.backend}, cost {pm.plan.objective:.3g}, {pm.planning.horizon} "
-                          f"steps of {truth.dt:g} s, {pm.wall_time:.1f} s to plan, margins {manager.settings.margin:g} m"))
+    lines.append(("plan", f"{pm.plan.status} by {pm.plan.backend}, cost {pm.plan.objective:.3g}, "
+                          f"{pm.planning.horizon} steps of {truth.dt:g} s, {pm.wall_time:.1f} s to plan, "
+                          f"margins {manager.settings.margin:g} m"))
     lines.append(("outcome", f"{f.outcome}: {f.message}"))
     commands = {16: "NAV_WAYPOINT", 19: "NAV_LOITER_TIME"}
     for i, (name, seq) in enumerate(truth.task_items.items()):

@@ -108,7 +108,6 @@ from mission_server.mission_items import MissionItem, MissionType, plan_crc32
 from mission_server.mission_protocol import (
     MISSION_STATE_ACTIVE,
     MISSION_STATE_COMPLETE,
-    MISSION_STATE_NOT_STARTED,
     MISSION_STATE_PAUSED,
     PlanRejected,
 )
@@ -131,6 +130,7 @@ __all__ = [
     "VehicleTelemetry",
     "statustext_messages",
     "planner_state",
+    "staged_plan",
     "add_serve_arguments",
     "run_serve",
 ]
@@ -909,8 +909,8 @@ class MissionManager:
             pm = self._plan_mission(items, home, key, start)
         except Exception as exc:  # noqa: BLE001 - reported, never raised into the worker
             log.exception("planning failed")
-            pm = PlannedMission(key, "failed", MAV_RESULT_FAILED, f"no plan: internal error: {type(exc).__name__}: {exc}",
-                                start, items=items)
+            pm = PlannedMission(key, "failed", MAV_RESULT_FAILED,
+                                f"no plan: internal error: {type(exc).__name__}: {exc}", start, items=items)
         pm.wall_time = time.monotonic() - t0
         with self._lock:
             self._planning_key = None
@@ -971,21 +971,27 @@ class MissionManager:
         except EncodingError as e:
             return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth, planning,
                                   items=items)
-        if enc.infeasible_reasons:
+        fixed_horizon = s.spec.horizon is not None
+        reasons = list(enc.infeasible_reasons)
+        if reasons and fixed_horizon:  # a horizon the user set: proven for it
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
-                                  "mission infeasible: " + "; ".join(enc.infeasible_reasons), start, truth, planning,
-                                  items=items)
+                                  "mission infeasible: " + "; ".join(reasons), start, truth, planning, items=items)
         result = None
         rest = _rest_at_end(planning, truth.end_region, alt)
-        if s.first_plan == "staged":
+        if s.first_plan == "staged":  # it chooses the horizon (at most the user's)
             staged = staged_plan(planning, options, s.backend, stage_time=s.stage_time,
-                                 deadline=t0 + max(s.time_limit - s.improve_time, 0.5 * s.time_limit), rest=rest)
+                                 deadline=t0 + max(s.time_limit - s.improve_time, 0.5 * s.time_limit), rest=rest,
+                                 max_horizon=planning.horizon if fixed_horizon else None)
             log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
                      time.monotonic() - t0)
             if staged is not None:
                 ix, iy = planning.vehicle.position_index
                 result, planning, check = self._improve(planning, check, options, staged, t0 + s.time_limit,
                                                         keep_end=rest(staged[0][-1, [ix, iy]]) is not None)
+        if result is None and reasons:  # only an estimated horizon, but nothing better found
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
+                                  f"mission infeasible within the estimated {planning.horizon} steps: "
+                                  + "; ".join(reasons), start, truth, planning, items=items)
         if result is None:
             left = max(s.time_limit - (time.monotonic() - t0), 1.0)
             settings = PlanSettings(backend=s.backend, time_limit=left, gap=s.gap, threads=s.threads,
@@ -1412,7 +1418,8 @@ def _extent(f: Any) -> float:
 
 def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float = 3.0,
                 deadline: float | None = None, speed_fraction: float = 0.5,
-                rest: Callable[[np.ndarray], np.ndarray | None] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+                rest: Callable[[np.ndarray], np.ndarray | None] | None = None,
+                max_horizon: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """A plan that does the tasks one at a time: states (N+1, n) and inputs (N, m), N chosen here.
 
     The specification's top-level conjuncts (negation normal form) are split into *tasks*
@@ -1433,8 +1440,8 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     stage's fixed first sample lies strictly inside the next stage's, smaller, margins. A last
     stage plans ``rest & tasks & end conditions``, its window grown until feasible, and ends
     in the state ``rest(position)`` when that gives one (e.g. at rest in the end region); N is
-    its end. None when a stage stays infeasible (window above 4 x the scenario's horizon) or the
-    ``deadline`` (time.monotonic()) passes. The plan satisfies the specification with the
+    its end. None when a stage stays infeasible (its end beyond ``max_horizon``, default 4 x
+    the scenario's horizon + 8) or the ``deadline`` (time.monotonic()) passes. The plan satisfies the specification with the
     options' margins (each stage's monitor-checked prefix does) -- the caller verifies it.
     """
     import shapely
@@ -1453,7 +1460,7 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     model, dt = scenario.vehicle, scenario.dt
     ix, iy = model.position_index
     n_stages = len(tasks) + 1
-    limit = 4 * scenario.horizon + 8
+    limit = int(max_horizon) if max_horizon is not None else 4 * scenario.horizon + 8
     X = np.zeros((limit + 2, model.n_states))
     U = np.zeros((limit + 1, model.n_inputs))
     lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
@@ -1732,4 +1739,7 @@ def run_serve(args: Any) -> int:
         holder["m"] = MissionManager(server, settings).attach().start()
         return holder["m"].stop
 
-    return server_run(args, attach=attach)
+    from mission_server.cli import filtered_native_stderr
+
+    with filtered_native_stderr():  # gSCIP's harmless callback noise
+        return server_run(args, attach=attach)

@@ -194,3 +194,19 @@ def test_car_first_plan_shared_scenarios(name):
     _assert_exact_dynamics(p.vehicle, states, inputs)
     report = check_plan(sc, states, inputs)
     assert report.ok, report.summary()
+
+
+def test_completion_counts_a_dwell_only_from_the_inset():
+    """A stage is cut where its task holds with the encoder's inset, not at the plain label."""
+    from encoders.first_plan import _completion
+    from vehicles import build_model
+
+    di = build_model("double_integrator", {"bounds": {"velocity": 2.0, "acceleration": 2.0}}, 0.5)
+    regions = {"A": Region.from_coords("A", [[0, 0], [2, 0], [2, 2], [0, 2]])}
+    task = to_nnf(parse("F G[0,1] A"))
+    p = PlanningProblem(vehicle=di, horizon=8, initial_state=np.array([-1.0, 1.0, 0, 0]),
+                        spec=task, regions=regions)
+    xs = [-1.0, 0.05, 0.5, 1.0, 1.5, 1.5, 1.5, 1.5, 1.5]  # enters at t=1, 0.05 m deep only
+    states = np.array([[x, 1.0, 0.0, 0.0] for x in xs])
+    assert _completion(p, task, states[:0], states, 0) == 3
+    assert _completion(p, task, states[:0], states, 0, EncoderOptions(inset=0.1)) == 4

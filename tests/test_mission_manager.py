@@ -35,7 +35,9 @@ from mission_server.mission_manager import (  # noqa: E402
     VehicleTelemetry,
     _derate,
     _dwell_done,
+    _rest_at_end,
     planner_state,
+    staged_plan,
     statustext_messages,
 )
 from mission_server.server import MissionServer, ServerConfig  # noqa: E402
@@ -226,6 +228,29 @@ def test_settings_and_small_pieces():
     assert d["bounds"] == {"velocity": 1.0, "angle": 0.15, "z": [0.5, 3.0], "speed": [0.0, 1.5]}
     assert _dwell_done(np.array([0, 1, 1, 0, 1, 1, 1, 1], bool), 2) == 6
     assert _dwell_done(np.array([1, 1], bool), 2) is None
+
+
+def test_staged_plan_does_the_tasks_one_by_one_and_stops_in_the_end_region():
+    from encoders.mtl import holds
+    from encoders.problem import EncoderOptions
+    from encoders.regions import labels
+    from mission_server.mission_spec import MissionSpecSettings, mission_to_scenario
+
+    hx, hy = deg(0.0, 0.0)
+    mission = [MissionItem(0, 6, 16, param1=2.0, param2=0.75, x=deg(3.0, 0.0)[0], y=deg(3.0, 0.0)[1], z=1.0),
+               MissionItem(1, 6, 19, param1=1.0, param3=0.75, x=deg(3.0, 3.0)[0], y=deg(3.0, 3.0)[1], z=1.0)]
+    fence = [MissionItem(i, 5, 5002, param1=4.0, x=deg(*v)[0], y=deg(*v)[1], mission_type=1)
+             for i, v in enumerate([(1.0, 1.0), (2.0, 1.0), (2.0, 2.0), (1.0, 2.0)])]
+    sc = mission_to_scenario(mission, fence, (), HOME, MissionSpecSettings(vehicle="double_integrator", dt=1.0))
+    opts = EncoderOptions(inset=0.1, clearance=0.1)
+    rest = _rest_at_end(sc, sc.end_region, 0.0)
+    X, U = staged_plan(sc, opts, "highs", stage_time=3.0, rest=rest)
+    P = X[:, list(sc.vehicle.position_index)]
+    assert holds(sc.spec, labels(sc.regions, P, sc.dt), sc.dt)
+    np.testing.assert_allclose(X[-1], rest(P[-1]), atol=1e-5)  # at rest at HOME's centre
+    for k in range(len(U)):  # the model's own dynamics
+        np.testing.assert_allclose(sc.vehicle.step(X[k], U[k]), X[k + 1], atol=1e-6)
+    assert staged_plan(sc, opts, "highs", stage_time=3.0, rest=rest, max_horizon=4) is None  # too short
 
 
 # ----------------------------------------------------------------------------- over MAVLink
