@@ -58,7 +58,7 @@ import numpy as np
 import shapely
 
 from encoders.backends import Backend, HighsBackend, SolveSettings
-from encoders.core import ModelContext
+from encoders.core import SOLVER_MARGIN, ModelContext
 from encoders.encoder import Encoding, encode
 from encoders.first_plan import (complete_hint, margin_labels, relabel_literals, spec_literals,
                                  windowed_sequential_plan)
@@ -89,7 +89,7 @@ __all__ = [
 
 #: theta is kept this far (rad) inside the interval of its step's mode
 THETA_MARGIN = 1e-5
-#: extra metres on top of the encoder's inset / clearance in the LP's corridor rows
+#: extra metres on top of the encoder's inset / clearance (and its SOLVER_MARGIN) in the LP's rows
 ROW_MARGIN = 1e-4
 
 
@@ -319,7 +319,7 @@ def tracking_lp(
         (piece,) = problem.workspace.pieces
         for s in range(1, N + 1):
             for f in range(piece.H.shape[0]):
-                rows.add(P[s], piece.H[f], hi=piece.k[f] - 1e-6)
+                rows.add(P[s], piece.H[f], hi=piece.k[f] - ROW_MARGIN)  # > the encoder's SOLVER_MARGIN
     if problem.loop:
         goal = x0[[ix, iy]] if problem.loop_position is None else np.asarray(problem.loop_position, float)
         for j in range(2):
@@ -342,7 +342,7 @@ def _corridor(problem, ref, P, options, corridor_margin, rows: _Rows) -> bool:
     spec = to_nnf(problem.spec)
     N, dt = problem.horizon, problem.dt
     times = np.arange(N + 1) * dt
-    inset = options.inset + ROW_MARGIN
+    inset = max(options.inset, SOLVER_MARGIN) + ROW_MARGIN
     clear = options.clearance + ROW_MARGIN
     thr_in = options.inset + corridor_margin
     thr_out = options.clearance + corridor_margin

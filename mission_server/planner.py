@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -255,8 +256,26 @@ def plan_scenario(
     enc = encode_scenario(scenario, settings)
     if on_built is not None:
         on_built(enc)
+    if hint is None and not scenario.vehicle.is_lti:
+        # piecewise-affine models (the car): open solvers find no first solution of the full
+        # MILP within minutes; a guided first plan (encoders.car_guide) gives a complete hint
+        t0 = time.perf_counter()
+        hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
+        left = max(settings.time_limit - (time.perf_counter() - t0), 1.0)
+        settings = dataclasses.replace(settings, time_limit=left)
     return solve_encoding(scenario, settings, enc, progress, hint=hint, stop_at_first=stop_at_first,
                           progress_every=progress_every)
+
+
+def guided_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | None:
+    """A complete solution of ``enc``'s MILP from :func:`encoders.car_guide.guided_hint`, or None."""
+    from encoders.car_guide import guided_hint
+
+    try:
+        found = guided_hint(enc, get_backend(backend), budget)
+    except ValueError:
+        return None
+    return None if found is None else found[0]
 
 
 def solve_encoding(

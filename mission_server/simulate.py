@@ -5,7 +5,9 @@
 1. **Initial plan.** A full-horizon plan of the scenario, encoded with the closed-loop
    margins (``EncoderOptions(inset=margin, clearance=margin)``, default 0.1 m: "inside" a
    region is planned 0.1 m deep, "outside" 0.1 m clear), solved within ``time_limit`` and
-   checked by :func:`mission_server.verification.check_plan`. It is the first reference of
+   checked by :func:`mission_server.verification.check_plan`. For the car the solve is hinted
+   with :func:`encoders.car_guide.guided_hint` (computed first, at most min(60 s,
+   time_limit / 2) more). It is the first reference of
    the :class:`~mission_server.receding.RecedingHorizonPlanner` (whose window problems use the
    same margins) and its objective is the ``reference_cost``.
 2. **Loop** k = 0 .. N-1, with x(k) the plant's state at sample k:
@@ -276,7 +278,24 @@ def initial_plan(scenario, settings: SimulateSettings) -> PlanResult:
     enc = encode(problem, settings.encoder_options)
     plan_settings = PlanSettings(backend=settings.backend, time_limit=settings.time_limit,
                                  gap=0.01, threads=max(settings.threads, 1), clearance=settings.margin)
-    return solve_encoding(scenario, plan_settings, enc)
+    hint = _car_hint(enc, settings) if scenario.vehicle.name == "car" else None
+    return solve_encoding(scenario, plan_settings, enc, hint=hint)
+
+
+def _car_hint(enc, settings: SimulateSettings) -> np.ndarray | None:
+    """A complete solution of the car's MILP from :func:`encoders.car_guide.guided_hint`
+    (point-mass plan, headings, one LP; at most min(60 s, time_limit / 2)), or None. Without
+    it the solvers find no first solution of the car's full-horizon MILP within minutes."""
+    try:
+        from encoders.backends import get_backend
+        from encoders.car_guide import guided_hint
+    except ImportError:  # pragma: no cover - the guide is optional
+        return None
+    try:
+        found = guided_hint(enc, get_backend(settings.backend), min(60.0, settings.time_limit / 2))
+    except ValueError:
+        return None
+    return None if found is None else found[0]
 
 
 class _Plant:

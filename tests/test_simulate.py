@@ -186,11 +186,12 @@ def test_nonlinear_plant_with_disturbance_satisfies_the_spec(tiny):
     assert np.abs(again.positions - r.positions).max() < 0.05  # the noise is seeded
 
 
-def test_drifting_obstacle_is_avoided_once_the_planner_knows(corridor):
+@pytest.mark.parametrize("sigma", [0.0, 0.01])  # on the plan exactly, and off it
+def test_drifting_obstacle_is_avoided_once_the_planner_knows(corridor, sigma):
     sc, plan = corridor
     truth = true_regions(sc.regions, DRIFT)
     assert labels(truth, plan.positions, sc.dt)["M"].any(), "precondition: the plan meets the true M"
-    r = run_closed_loop(sc, SimulateSettings(window=8, obstacle_drift=DRIFT, disturbance=0.01), plan=plan)
+    r = run_closed_loop(sc, SimulateSettings(window=8, obstacle_drift=DRIFT, disturbance=sigma), plan=plan)
     assert r.prediction_update_step == 1
     assert r.satisfied and r.robustness > 0
     assert not labels(truth, r.positions, sc.dt)["M"].any()
