@@ -361,7 +361,8 @@ def _clean(x: Any) -> Any:
 
 #: (plant, disturbance sigma) flown per scenario and window
 RECEDING_CONFIGS: tuple[tuple[str, float], ...] = (("linear", 0.0), ("nonlinear", 0.02))
-#: the vehicle models of the default receding section (the car's full plan is too slow, see
+#: the vehicle models of the default receding section (the car's closed loop falls back on
+#: 10 s full replans at most ticks, about 10 min per run, and fails under disturbance: see
 #: docs/receding_horizon.md; name a car scenario with --scenarios to run it anyway)
 RECEDING_MODELS = ("quadrotor", "double_integrator")
 
@@ -395,8 +396,8 @@ def _measure_receding(path: str, windows: list[int], configs: list[tuple[str, fl
                 "latency_p50_s": r.latency["p50"], "latency_p95_s": r.latency["p95"],
                 "latency_max_s": r.latency["max"], "ticks": len(r.replans),
                 "accepted": r.accepted_replans,
-                "full": sum(1 for x in r.replans if "window:" in x.message or x.kind == "full"),
-                "fallback": sum(1 for x in r.replans if not x.accepted and not x.plan_still_valid),
+                "full": r.count("full_attempts"),
+                "fallback": r.count("fallback"),
                 "flown_cost": r.flown_cost, "reference_cost": r.reference_cost, "wall_s": r.wall_time,
             })
     return out

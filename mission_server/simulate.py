@@ -5,9 +5,9 @@
 1. **Initial plan.** A full-horizon plan of the scenario, encoded with the closed-loop
    margins (``EncoderOptions(inset=margin, clearance=margin)``, default 0.1 m: "inside" a
    region is planned 0.1 m deep, "outside" 0.1 m clear), solved within ``time_limit`` and
-   checked by :func:`mission_server.verification.check_plan`. For the car the solve is hinted
-   with :func:`encoders.car_guide.guided_hint` (computed first, at most min(60 s,
-   time_limit / 2) more). It is the first reference of
+   checked by :func:`mission_server.verification.check_plan`. For a piecewise-affine model
+   (the car) the solve is hinted with :func:`mission_server.planner.guided_first_hint`
+   (computed first, at most min(60 s, time_limit / 2) more). It is the first reference of
    the :class:`~mission_server.receding.RecedingHorizonPlanner` (whose window problems use the
    same margins) and its objective is the ``reference_cost``.
 2. **Loop** k = 0 .. N-1, with x(k) the plant's state at sample k:
@@ -61,7 +61,7 @@ from encoders.encoder import encode
 from encoders.mtl import holds, robustness
 from encoders.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels, margins
-from mission_server.planner import PlanResult, PlanSettings, solve_encoding
+from mission_server.planner import PlanResult, PlanSettings, guided_first_hint, solve_encoding
 from mission_server.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
 from mission_server.tracking import TrackingController
 
@@ -210,7 +210,16 @@ class SimulationResult:
         return sum(1 for r in self.replans if r.accepted)
 
     def count(self, kind: str) -> int:
-        return sum(1 for r in self.replans if r.kind == kind)
+        """Ticks of ``kind``: ``window`` / ``full`` (accepted plans of that kind), ``still_valid``
+        (on the plan, no cheaper one), ``fallback`` (no new plan: the last one is flown on),
+        ``full_attempts`` (ticks whose window failed, so the whole remainder was replanned)."""
+        if kind == "still_valid":
+            return sum(1 for r in self.replans if r.plan_still_valid)
+        if kind == "fallback":
+            return sum(1 for r in self.replans if not r.accepted and not r.plan_still_valid)
+        if kind == "full_attempts":
+            return sum(1 for r in self.replans if r.message.startswith("window:"))
+        return sum(1 for r in self.replans if r.accepted and r.kind == kind)
 
     def to_json(self) -> dict[str, Any]:
         s = dataclasses.asdict(self.settings)
@@ -236,7 +245,9 @@ class SimulationResult:
                 "accepted": self.accepted_replans,
                 "window": self.count("window"),
                 "full": self.count("full"),
-                "kept": self.count("kept"),
+                "still_valid": self.count("still_valid"),
+                "fallback": self.count("fallback"),
+                "full_attempts": self.count("full_attempts"),
             },
             "true_velocities": {n: r.velocity.tolist() for n, r in self.regions.items() if r.is_moving},
             "wall_time_s": self.wall_time,
@@ -278,24 +289,10 @@ def initial_plan(scenario, settings: SimulateSettings) -> PlanResult:
     enc = encode(problem, settings.encoder_options)
     plan_settings = PlanSettings(backend=settings.backend, time_limit=settings.time_limit,
                                  gap=0.01, threads=max(settings.threads, 1), clearance=settings.margin)
-    hint = _car_hint(enc, settings) if scenario.vehicle.name == "car" else None
+    hint = None
+    if not scenario.vehicle.is_lti:  # the car: see mission_server.planner.plan_scenario
+        hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
     return solve_encoding(scenario, plan_settings, enc, hint=hint)
-
-
-def _car_hint(enc, settings: SimulateSettings) -> np.ndarray | None:
-    """A complete solution of the car's MILP from :func:`encoders.car_guide.guided_hint`
-    (point-mass plan, headings, one LP; at most min(60 s, time_limit / 2)), or None. Without
-    it the solvers find no first solution of the car's full-horizon MILP within minutes."""
-    try:
-        from encoders.backends import get_backend
-        from encoders.car_guide import guided_hint
-    except ImportError:  # pragma: no cover - the guide is optional
-        return None
-    try:
-        found = guided_hint(enc, get_backend(settings.backend), min(60.0, settings.time_limit / 2))
-    except ValueError:
-        return None
-    return None if found is None else found[0]
 
 
 class _Plant:
@@ -547,9 +544,11 @@ def run_simulate(args: argparse.Namespace) -> int:
                         f"{settings.obstacle_drift:g} m/s, seed {settings.seed}"),
         ("initial plan", f"{plan.status}, objective {plan.objective:.4g}, solve {plan.solve_time:.1f} s "
                          f"(margin {settings.margin:g} m)"),
-        ("replans", f"{len(result.replans)} ticks: {result.accepted_replans} accepted, "
-                    f"{result.count('window')} window, {result.count('full')} full, "
-                    f"{result.count('kept')} kept the last plan"),
+        ("replans", f"{len(result.replans)} ticks: {result.accepted_replans} new plans accepted "
+                    f"({result.count('window')} window, {result.count('full')} full), "
+                    f"{result.count('still_valid')} on the plan with no cheaper one, "
+                    f"{result.count('fallback')} without a new plan (flew on the last one); "
+                    f"{result.count('full_attempts')} full replans tried"),
         ("latency", f"p50 {1000 * lat['p50']:.1f} ms, p95 {1000 * lat['p95']:.1f} ms, max "
                     f"{1000 * lat['max']:.1f} ms (control period {1000 * scenario.dt:g} ms)"),
         ("cost", f"flown {result.flown_cost:.4g}, initial plan {plan.objective:.4g}"),
