@@ -19,7 +19,7 @@ import logging
 import os
 import select
 import struct
-from typing import Any, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -33,6 +33,9 @@ mavlink = mavutil.mavlink
 """The pymavlink dialect module in use (MAVLink 2)."""
 
 log = logging.getLogger(__name__)
+
+if TYPE_CHECKING:
+    from .signing import SigningPolicy
 
 __all__ = [
     "mavlink",
@@ -196,10 +199,22 @@ class MavlinkLink:
     when no other source is given. Receiving never blocks; use :func:`wait_readable` to sleep
     until data arrives. A ``udpin`` link sends to every peer heard from in the last
     ``udp_timeout`` seconds (the most recent one is always kept).
+
+    ``on_packet(direction, raw_bytes)``, when set, sees every packet as it is on the wire:
+    ``"in"`` for each decoded message received (BAD_DATA excluded), ``"out"`` for each frame
+    written (not called when a ``udpin`` link has no peer yet). It must be quick and must not
+    raise (e.g. :meth:`mission_server.tlog.TlogWriter.sink`); exceptions are logged and ignored.
+
+    ``signing`` (a :class:`~mission_server.signing.SigningPolicy`) turns MAVLink 2 signing
+    on: every frame written is signed (relayed ones too), and :meth:`recv` returns only the
+    messages the policy accepts (correctly signed with a fresh timestamp, or unsigned of a
+    type it allows); the others are dropped inside pymavlink's parser and counted.
     """
 
+    on_packet: Callable[[str, bytes], None] | None = None
+
     def __init__(self, url: str, source_system: int, source_component: int, name: str = "",
-                 udp_timeout: float = 10.0) -> None:
+                 udp_timeout: float = 10.0, signing: "SigningPolicy | None" = None) -> None:
         self.url = url
         self.name = name or url
         self.source = (int(source_system), int(source_component))
@@ -212,6 +227,9 @@ class MavlinkLink:
             raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from exc
         self._encoders: dict[tuple[int, int], Any] = {}
         self.closed = False
+        self.signing = signing
+        """The :class:`~mission_server.signing.SigningPolicy` of this link, or None."""
+        self._signer = signing.attach(self._conn) if signing is not None else None
 
     # -- receive -----------------------------------------------------------
     def recv(self, max_messages: int = 200) -> list[Any]:
@@ -232,6 +250,8 @@ class MavlinkLink:
                 break
             if msg.get_type() == "BAD_DATA":
                 continue
+            if self.on_packet is not None:
+                self._tell_packet("in", bytes(msg.get_msgbuf()))
             out.append(msg)
         return out
 
@@ -259,13 +279,30 @@ class MavlinkLink:
         self.send_raw(buf)
 
     def send_raw(self, buf: bytes) -> None:
-        """Write one ready-made frame (a relayed message) unchanged."""
+        """Write one ready-made frame (a relayed message) unchanged; with signing, signed
+        first (a frame that cannot be signed is not sent)."""
         if self.closed:
             return
+        if self._signer is not None:
+            signed = self._signer.sign(buf)
+            if signed is None:
+                log.debug("%s: frame not sent: cannot sign it", self.name)
+                return
+            buf = signed
         try:
             self._conn.write(buf)
         except Exception as exc:  # a closed peer or a full buffer must not stop the server
             log.debug("%s: send error: %s", self.name, exc)
+            return
+        if self.on_packet is not None and not (getattr(self._conn, "udp_server", False)
+                                               and not getattr(self._conn, "clients", True)):
+            self._tell_packet("out", bytes(buf))
+
+    def _tell_packet(self, direction: str, raw: bytes) -> None:
+        try:
+            self.on_packet(direction, raw)  # type: ignore[misc]
+        except Exception:
+            log.exception("%s: on_packet hook failed", self.name)
 
     def close(self) -> None:
         if not self.closed:

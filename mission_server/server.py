@@ -30,6 +30,28 @@ Towards the ground station the server stands in for the autopilot:
 
 Towards the vehicle the server is a companion computer (default ids 1/191): it sends its
 own HEARTBEAT at 1 Hz (so that a vehicle listening with ``udpin`` learns its address).
+
+Signing (``signing_key``, ``serve --signing-key FILE``; :mod:`mission_server.signing`): the
+ground-station link speaks MAVLink 2 signing. Everything sent to the ground station is
+signed (relayed vehicle messages too); from it, only correctly signed messages with a fresh
+timestamp are accepted, except unsigned HEARTBEAT / RADIO_STATUS / RADIO. Refused messages
+(unsigned, badly signed, replayed) are dropped, never relayed, counted in
+``server.signing.refusals()``, logged, and reported to the ground station by a STATUSTEXT
+warning at most every 5 s.
+SETUP_SIGNING from a ground station is never relayed (signing on or off), as the spec asks.
+
+State directory (``state_dir``, ``serve --state-dir DIR``; :mod:`mission_server.state_store`):
+every accepted mission, fence and rally plan, and every clear, is written there atomically
+BEFORE the final MISSION_ACK ACCEPTED (the file is prepared and synced before the mission
+manager's ``on_plan_changed`` hook is asked, renamed into place after it agreed); when it
+cannot be written the upload gets MISSION_ACK ERROR with a STATUSTEXT saying why, and the old
+plan stays, in memory and on disk. A server started on the directory serves the stored plans
+at once (download and MISSION_CURRENT plan ids: the same items, so the same opaque ids). The
+directory is locked: a second server on it is refused. ``server.state_store`` is the
+:class:`~mission_server.state_store.StateStore` (None without a state directory), where the
+mission manager keeps its progress and JSON records. The telemetry log (``tlog``, ``serve
+--tlog FILE``, default ``DIR/logs/<UTC time>.tlog`` with a state directory;
+:mod:`mission_server.tlog`) holds every packet received and sent on both links.
 """
 
 from __future__ import annotations
@@ -52,8 +74,11 @@ from .mavlink_links import (
     mavlink,
     wait_readable,
 )
-from .mission_items import MissionItem, MissionType
-from .mission_protocol import MissionProtocol, PlanChangedHook, SetCurrentHook
+from .mission_items import MissionItem, MissionResult, MissionType, plan_crc32, validate_plan
+from .mission_protocol import MissionProtocol, PlanChangedHook, PlanRejected, SetCurrentHook
+from .state_store import StateStore, StateStoreError, default_state_dir, utc_stamp
+from .tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter
+from .signing import SigningError, SigningPolicy, load_signing_key
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +145,15 @@ class ServerConfig:
           server_component_id: 191
           max_items: 1000                    # per plan
           status_rate_hz: 1.0                # MISSION_CURRENT and the server heartbeat
+          state_dir: ~/mission-state         # plans, records, logs (serve's default:
+                                             # $XDG_STATE_HOME/mtl-mission-server); none: off
+          tlog: flight.tlog                  # default DIR/logs/<UTC time>.tlog with a state
+                                             # directory, else no log; none: off
+          signing_key: ~/.mavlink-key        # MAVLink 2 signing on the ground-station link:
+                                             # a file of 64 hex digits or a passphrase
+
+    In the dataclass ``state_dir`` defaults to None (nothing kept: library use) and ``tlog`` to
+    None (automatic, as above); ``"none"`` (or false) turns either off.
     """
 
     vehicle: str = DEFAULT_VEHICLE_URL
@@ -130,6 +164,9 @@ class ServerConfig:
     server_component_id: int = 191
     max_items: int = 1000
     status_rate_hz: float = 1.0
+    state_dir: str | None = None
+    tlog: str | None = None
+    signing_key: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("vehicle_system_id", "server_system_id"):
@@ -150,6 +187,34 @@ class ServerConfig:
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"{name} must be a MAVLink connection string such as "
                                   f"'udpin:127.0.0.1:14550'")
+        self.check_storage()
+        self.check_signing()
+
+    def check_signing(self) -> None:
+        """``signing_key``: None (signing off) or the path of a key file (``~`` expanded);
+        raises ConfigError otherwise. The file itself is read by :meth:`MissionServer.start`
+        (and checked by ``serve`` before anything opens)."""
+        v = self.signing_key
+        if v is None:
+            return
+        if isinstance(v, (str, Path)) and str(v).strip():
+            self.signing_key = str(Path(str(v).strip()).expanduser())
+        else:
+            raise ConfigError(f"signing_key must be the path of a key file, got {v!r}")
+
+    def check_storage(self) -> None:
+        """Normalise ``state_dir`` (None or an expanded path) and ``tlog`` (None = automatic,
+        ``"none"`` = off, or an expanded path); raises ConfigError naming the key."""
+        for name in ("state_dir", "tlog"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if v is False or (isinstance(v, str) and v.strip().lower() == "none"):
+                setattr(self, name, None if name == "state_dir" else "none")
+            elif isinstance(v, (str, Path)) and str(v).strip():
+                setattr(self, name, str(Path(str(v).strip()).expanduser()))
+            else:
+                raise ConfigError(f"{name} must be a path or 'none', got {v!r}")
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], source: str = "config") -> "ServerConfig":
@@ -164,7 +229,9 @@ class ServerConfig:
             raise ConfigError(f"{source}: unknown key(s) under 'server': {unknown}; "
                               f"known keys are {sorted(known)}")
         values = {k: v for k, v in section.items() if k in known}
-        return cls(**values)
+        cfg = cls(**values)
+        cfg._given = frozenset(values)  # keys the file set (serve's defaults fill the others)
+        return cfg
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "ServerConfig":
@@ -187,12 +254,17 @@ class ServerConfig:
 class MissionServer:
     """The relay + mission protocol server, run in a background thread.
 
+    With ``config.state_dir`` the constructor opens the state directory and installs its plans
+    (StateStoreError when it cannot, e.g. a corrupt plan file), and :meth:`start` locks it and
+    opens the telemetry log (StateStoreError, TlogError).
+
     Hooks (all optional, all called from the server thread; keep them short):
 
     ``on_plan_changed(mission_type, items)``
         a complete valid plan (``()`` = cleared) is about to replace the current one; runs
         before the MISSION_ACK; raise :class:`~mission_server.mission_protocol.PlanRejected`
-        to veto (e.g. storage failed).
+        to veto. With a state directory the new plan is already written (not yet in place)
+        when the hook runs, and is put in place only when it agreed.
     ``on_set_current(seq)``
         the ground station set the current mission item; raise PlanRejected to refuse.
     ``on_mission_start(first, last)``
@@ -206,7 +278,13 @@ class MissionServer:
     ``on_gcs_message(msg)``
         every message received from a ground station, before it is routed (observer, e.g.
         to notice a mode change away from the mission that is relayed to the vehicle).
+
+    ``signing``: the :class:`~mission_server.signing.SigningPolicy` of the ground-station
+    link (loaded from ``config.signing_key`` by :meth:`start`; may be set before start), or
+    None: no signing.
     """
+
+    signing: SigningPolicy | None = None
 
     def __init__(
         self,
@@ -221,11 +299,20 @@ class MissionServer:
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = config or ServerConfig()
+        self._plan_hook = on_plan_changed
         self.protocol = MissionProtocol(
             self.config.vehicle_system_id, self.config.vehicle_component_id,
             max_items=self.config.max_items,
-            on_plan_changed=on_plan_changed, on_set_current=on_set_current,
+            on_plan_changed=self._plan_changed, on_set_current=on_set_current,
         )
+        self.state_store: StateStore | None = None
+        """Plans, progress and records (None without ``config.state_dir``)."""
+        self.tlog_path: Path | None = None
+        """The telemetry log being written (set by :meth:`start`), or None."""
+        self._tlog: TlogWriter | None = None
+        if self.config.state_dir is not None:
+            self.state_store = StateStore(self.config.state_dir)  # StateStoreError
+            self._restore_plans()
         self.on_mission_start = on_mission_start
         self.on_mission_mode = on_mission_mode
         self.on_vehicle_message = on_vehicle_message
@@ -243,11 +330,63 @@ class MissionServer:
     # ------------------------------------------------------------------ hooks
     @property
     def on_plan_changed(self) -> PlanChangedHook | None:
-        return self.protocol.on_plan_changed
+        return self._plan_hook
 
     @on_plan_changed.setter
     def on_plan_changed(self, hook: PlanChangedHook | None) -> None:
-        self.protocol.on_plan_changed = hook
+        self._plan_hook = hook
+
+    def _plan_changed(self, mission_type: MissionType, items: tuple[MissionItem, ...]) -> None:
+        """The protocol's hook: store the plan (two phases around the user's hook)."""
+        store = self.state_store
+        pending = None
+        if store is not None:
+            try:
+                pending = store.prepare_plan(mission_type, items, plan_crc32(items))
+            except StateStoreError as exc:
+                self._storage_failed(mission_type, exc)
+                raise PlanRejected(MissionResult.ERROR, f"cannot store the plan: {exc}") from exc
+        try:
+            if self._plan_hook is not None:
+                self._plan_hook(mission_type, items)
+        except BaseException:
+            if pending is not None:
+                pending.abort()
+            raise
+        if pending is None:
+            return
+        try:
+            pending.commit()
+        except StateStoreError as exc:
+            self._storage_failed(mission_type, exc)
+            if self._plan_hook is not None:  # it agreed to a change that does not happen
+                try:
+                    self._plan_hook(mission_type, self.protocol.plan(mission_type))
+                except Exception:
+                    log.exception("on_plan_changed hook failed while the old plan was restored")
+            raise PlanRejected(MissionResult.ERROR, f"cannot store the plan: {exc}") from exc
+
+    def _storage_failed(self, mission_type: int, exc: StateStoreError) -> None:
+        name = MissionType(int(mission_type)).name.lower()
+        log.error("%s plan refused: %s", name, exc)
+        why = str(exc.__cause__.strerror) if isinstance(exc.__cause__, OSError) \
+            and exc.__cause__.strerror else exc.reason
+        self._to_gcs([mavlink.MAVLink_statustext_message(
+            3, f"{name} not saved: {why}"[:50].encode("ascii", "replace"))])
+
+    def _restore_plans(self) -> None:
+        """Install the plans of the state directory (StateStoreError when one is unreadable)."""
+        assert self.state_store is not None
+        plans = self.state_store.load_plans()
+        for t, (items, stored_id) in sorted(plans.items()):
+            served = self.protocol.set_plan(t, items)
+            if served != stored_id:
+                log.warning("%s: stored opaque_id %08x does not match its items (edited?); "
+                            "serving it as %08x", self.state_store.plan_path(t), stored_id, served)
+        if plans:
+            log.info("restored from %s: %s", self.state_store.directory,
+                     ", ".join(f"{MissionType(t).name.lower()} ({len(p[0])} items)"
+                               for t, p in sorted(plans.items())))
 
     @property
     def on_set_current(self) -> SetCurrentHook | None:
@@ -259,17 +398,32 @@ class MissionServer:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> "MissionServer":
-        """Open both links and start the server thread. Raises LinkError."""
+        """Open both links and start the server thread. Raises LinkError (and SigningError
+        when ``config.signing_key`` cannot be read)."""
         if self._thread is not None:
             raise RuntimeError("MissionServer already started")
-        self._vehicle = MavlinkLink(self.config.vehicle, self.config.server_system_id,
-                                    self.config.server_component_id, name="vehicle")
+        if self.signing is None and self.config.signing_key is not None:
+            self.signing = SigningPolicy.from_file(self.config.signing_key)  # SigningError
+        if self.signing is not None:
+            log.info("MAVLink 2 signing on the ground-station link (key %s)", self.signing.fingerprint)
+        self._open_storage()  # StateStoreError (directory in use), TlogError
+        try:
+            self._vehicle = MavlinkLink(self.config.vehicle, self.config.server_system_id,
+                                        self.config.server_component_id, name="vehicle")
+        except LinkError:
+            self._close_storage()
+            raise
         try:
             self._gcs = MavlinkLink(self.config.gcs, self.config.vehicle_system_id,
-                                    self.config.vehicle_component_id, name="gcs")
+                                    self.config.vehicle_component_id, name="gcs",
+                                    signing=self.signing)
         except LinkError:
             self._vehicle.close()
+            self._close_storage()
             raise
+        if self._tlog is not None:
+            self._vehicle.on_packet = self._tlog.sink(LINK_VEHICLE)
+            self._gcs.on_packet = self._tlog.sink(LINK_GCS)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="mission-server", daemon=True)
         self._thread.start()
@@ -285,6 +439,48 @@ class MissionServer:
         for link in (self._vehicle, self._gcs):
             if link is not None:
                 link.close()
+        self._close_storage()
+
+    def _open_storage(self) -> None:
+        if self.state_store is not None:
+            self.state_store.acquire_lock()
+            log.info("state directory: %s", self.state_store.directory)
+        path = self._tlog_target()
+        if path is None:
+            return
+        try:
+            self._tlog = TlogWriter(path, on_error=self._tlog_failed).start()
+        except TlogError:
+            if self.state_store is not None:
+                self.state_store.release_lock()
+            raise
+        self.tlog_path = path
+
+    def _close_storage(self) -> None:
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+        if self.state_store is not None:
+            self.state_store.release_lock()
+
+    def _tlog_target(self) -> Path | None:
+        tlog = self.config.tlog
+        if tlog == "none":
+            return None
+        if tlog is not None:
+            return Path(tlog)
+        if self.state_store is None:
+            return None
+        stamp = utc_stamp(millis=False)
+        path = self.state_store.logs_dir / f"{stamp}.tlog"
+        n = 1
+        while path.exists():  # a restart within the same second
+            path = self.state_store.logs_dir / f"{stamp}-{n}.tlog"
+            n += 1
+        return path
+
+    def _tlog_failed(self, text: str) -> None:
+        self.send_to_gcs(mavlink.MAVLink_statustext_message(4, text[:50].encode("ascii", "replace")))
 
     def __enter__(self) -> "MissionServer":
         return self.start()
@@ -310,9 +506,17 @@ class MissionServer:
             return self.protocol.opaque_id(mission_type)
 
     def set_plan(self, mission_type: int, items: Any, *, notify: bool = False) -> int:
-        """Install a plan directly (e.g. restored from storage); see MissionProtocol.set_plan."""
+        """Install a plan directly; see MissionProtocol.set_plan (ItemError; with ``notify``
+        PlanRejected). With a state directory the plan is stored first (StateStoreError, or
+        PlanRejected with ``notify``: nothing changed)."""
         with self._lock:
-            return self.protocol.set_plan(mission_type, items, notify=notify)
+            if self.state_store is None or notify:
+                return self.protocol.set_plan(mission_type, items, notify=notify)
+            t = MissionType(mission_type)
+            items = tuple(items)
+            validate_plan(items, t)
+            self.state_store.save_plan(t, items, plan_crc32(items))
+            return self.protocol.set_plan(t, items)
 
     def set_progress(self, seq: int | None = None, state: int | None = None,
                      mode: int | None = None) -> None:
@@ -358,6 +562,7 @@ class MissionServer:
                 self._guard(self._from_vehicle, msg)
             for msg in self._gcs.recv():
                 self._guard(self._from_gcs, msg, now)
+            self._signing_warning(now)
             self._to_gcs(self.protocol.tick(now))
             if now >= self._next_status:
                 self._next_status = now + 1.0 / float(self.config.status_rate_hz)
@@ -410,6 +615,8 @@ class MissionServer:
     def _from_gcs(self, msg: Any, now: float) -> None:
         assert self._vehicle is not None
         kind = msg.get_type()
+        if not self._signing_admits(msg, now):
+            return
         if self.on_gcs_message is not None:
             try:
                 self.on_gcs_message(msg)
@@ -424,6 +631,24 @@ class MissionServer:
                 self._to_gcs(replies)
                 return
         self._vehicle.send_raw(bytes(msg.get_msgbuf()))
+
+    def _signing_admits(self, msg: Any, now: float) -> bool:
+        """The signing gate of ground-station messages: False = drop it (see the module
+        docstring)."""
+        policy = self.signing
+        if policy is None:
+            if msg.get_type() == "SETUP_SIGNING":  # carries a key: never forwarded
+                log.warning("SETUP_SIGNING from %d/%d not relayed to the vehicle",
+                            msg.get_srcSystem(), msg.get_srcComponent())
+                return False
+            return True
+        return policy.admit(msg)
+
+    def _signing_warning(self, now: float) -> None:
+        """The policy's refusal warning (log + STATUSTEXT WARNING), when one is due."""
+        text = self.signing.take_warning(now) if self.signing is not None else None
+        if text is not None:
+            self._to_gcs([mavlink.MAVLink_statustext_message(4, text.encode("ascii", "replace"))])
 
     def _command_for_us(self, msg: Any) -> bool:
         return (int(msg.target_system) in (self.protocol.system_id, 0)
@@ -495,6 +720,16 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help=f"MAVLink connection for ground stations (default {DEFAULT_GCS_URL})")
     parser.add_argument("--config", metavar="YAML", default=None,
                         help="server settings (see mission_server.server.ServerConfig)")
+    parser.add_argument("--state-dir", metavar="DIR", default=None,
+                        help="keep accepted plans, records and flight logs in DIR (default "
+                             "$XDG_STATE_HOME/mtl-mission-server, else ~/.local/state/"
+                             "mtl-mission-server; 'none': keep nothing)")
+    parser.add_argument("--tlog", metavar="FILE", default=None,
+                        help="telemetry log of both links, pymavlink/QGC format (default "
+                             "DIR/logs/<UTC time>.tlog with a state directory; 'none': off)")
+    parser.add_argument("--signing-key", metavar="FILE", default=None,
+                        help="MAVLink 2 signing on the ground-station link with the key in FILE "
+                             "(64 hex digits, or a passphrase as in MAVProxy's `signing setup`)")
     parser.add_argument("--duration", metavar="S", type=float, default=None,
                         help="stop after S seconds (default: run until interrupted)")
     parser.add_argument("--log-level", default="INFO",
@@ -503,14 +738,37 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 
 
 def config_from_args(args: argparse.Namespace) -> ServerConfig:
-    """Config file (if any) overridden by --vehicle / --gcs."""
+    """Config file (if any) overridden by --vehicle / --gcs / --state-dir / --tlog; ``serve``
+    keeps its state in :func:`~mission_server.state_store.default_state_dir` unless the file
+    or ``--state-dir`` says otherwise."""
     cfg_path = getattr(args, "config", None)
     cfg = ServerConfig.from_yaml(cfg_path) if cfg_path else ServerConfig()
     if getattr(args, "vehicle", None):
         cfg.vehicle = args.vehicle
     if getattr(args, "gcs", None):
         cfg.gcs = args.gcs
+    if getattr(args, "state_dir", None) is not None:
+        cfg.state_dir = args.state_dir
+    elif "state_dir" not in getattr(cfg, "_given", ()):
+        cfg.state_dir = str(default_state_dir())
+    if getattr(args, "tlog", None) is not None:
+        cfg.tlog = args.tlog
+    cfg.check_storage()
+    _check_signing_key(cfg, getattr(args, "signing_key", None))
     return cfg
+
+
+def _check_signing_key(cfg: ServerConfig, option: str | None) -> None:
+    """``--signing-key`` wins over the file's ``signing_key``; the key file must be usable
+    (ConfigError naming it, so that ``serve`` exits with status 2 before opening anything)."""
+    if option is not None:
+        cfg.signing_key = option
+        cfg.check_signing()
+    if cfg.signing_key is not None:
+        try:
+            load_signing_key(cfg.signing_key)
+        except SigningError as exc:
+            raise ConfigError(str(exc)) from None
 
 
 def run_serve(args: argparse.Namespace,
@@ -527,10 +785,10 @@ def run_serve(args: argparse.Namespace,
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    server = MissionServer(config)
     try:
+        server = MissionServer(config)
         server.start()
-    except LinkError as exc:
+    except (LinkError, StateStoreError, TlogError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     try:

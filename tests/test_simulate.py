@@ -272,7 +272,8 @@ def test_cli_bad_input_and_infeasible_initial_plan(tmp_path, capsys):
 @pytest.mark.slow
 def test_double_integrator_ws1_linear_closed_loop():
     sc = load_scenario(resolve_scenario("ws1-double_integrator-phi1"))
-    r = run_closed_loop(sc, SimulateSettings(window=20, time_limit=120))
+    # the initial plan never reaches the 1% gap (issue 7): the limit bounds it (first plan ~12 s)
+    r = run_closed_loop(sc, SimulateSettings(window=20, time_limit=40))
     assert r.satisfied and r.robustness > 0 and r.inside_workspace
     assert r.flown_cost <= r.reference_cost * (1 + 1e-6)  # no disturbance: the plan or cheaper
 
@@ -281,6 +282,6 @@ def test_double_integrator_ws1_linear_closed_loop():
 def test_quadrotor_ws1_nonlinear_with_small_disturbance():
     sc = load_scenario(resolve_scenario("ws1-quadrotor-phi1"))
     r = run_closed_loop(sc, SimulateSettings(window=20, plant="nonlinear", disturbance=0.02,
-                                             time_limit=180))
+                                             time_limit=75))  # first plan ~25-30 s
     assert r.satisfied and r.robustness > 0, r.robustness
     assert r.accepted_replans > 0
