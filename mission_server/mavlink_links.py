@@ -231,6 +231,11 @@ class MavlinkLink:
         """The :class:`~mission_server.signing.SigningPolicy` of this link, or None."""
         self._signer = signing.attach(self._conn) if signing is not None else None
 
+    @property
+    def signer(self) -> Any:
+        """The link's :class:`~mission_server.signing.LinkSigning` (stream timestamps), or None."""
+        return self._signer
+
     # -- receive -----------------------------------------------------------
     def recv(self, max_messages: int = 200) -> list[Any]:
         """Up to ``max_messages`` messages already received (BAD_DATA dropped), never blocks."""

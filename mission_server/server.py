@@ -324,6 +324,8 @@ class MissionServer:
         self._vehicle: MavlinkLink | None = None
         self._gcs: MavlinkLink | None = None
         self._next_status = 0.0
+        self._signing_dirty = False
+        self._next_signing_save = 0.0
         self.vehicle_seen = threading.Event()
         """Set once a heartbeat of the vehicle's autopilot arrived."""
 
@@ -421,6 +423,7 @@ class MissionServer:
             self._vehicle.close()
             self._close_storage()
             raise
+        self._restore_signing_streams()
         if self._tlog is not None:
             self._vehicle.on_packet = self._tlog.sink(LINK_VEHICLE)
             self._gcs.on_packet = self._tlog.sink(LINK_GCS)
@@ -436,6 +439,7 @@ class MissionServer:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+        self._save_signing_streams()
         for link in (self._vehicle, self._gcs):
             if link is not None:
                 link.close()
@@ -563,6 +567,9 @@ class MissionServer:
             for msg in self._gcs.recv():
                 self._guard(self._from_gcs, msg, now)
             self._signing_warning(now)
+            if self._signing_dirty and now >= self._next_signing_save:
+                self._next_signing_save = now + 1.0
+                self._save_signing_streams()
             self._to_gcs(self.protocol.tick(now))
             if now >= self._next_status:
                 self._next_status = now + 1.0 / float(self.config.status_rate_hz)
@@ -642,7 +649,35 @@ class MissionServer:
                             msg.get_srcSystem(), msg.get_srcComponent())
                 return False
             return True
-        return policy.admit(msg)
+        if not policy.admit(msg):
+            return False
+        if msg.get_signed():
+            # a commanding message is acted on only once its timestamp is on disk (no replay
+            # after a restart); telemetry-type ones at most once a second (_step)
+            if policy.allows_unsigned(msg.get_type()):
+                self._signing_dirty = True
+            else:
+                self._save_signing_streams()
+        return True
+
+    def _restore_signing_streams(self) -> None:
+        signer = self._gcs.signer if self._gcs is not None else None
+        if signer is None or self.state_store is None:
+            return
+        streams = self.state_store.load_signing_streams()  # StateStoreError: corrupt file
+        signer.restore(streams)
+        if streams:
+            log.info("signing: %d stream timestamp(s) restored from the state directory", len(streams))
+
+    def _save_signing_streams(self) -> None:
+        signer = self._gcs.signer if self._gcs is not None else None
+        self._signing_dirty = False
+        if signer is None or self.state_store is None:
+            return
+        try:
+            self.state_store.save_signing_streams(signer.streams())
+        except Exception as exc:  # noqa: BLE001 - a full disk must not stop the relay
+            log.warning("signing stream timestamps not saved: %s", exc)
 
     def _signing_warning(self, now: float) -> None:
         """The policy's refusal warning (log + STATUSTEXT WARNING), when one is due."""

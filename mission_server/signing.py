@@ -65,7 +65,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping
 
 from .mavlink_links import mavlink
 
@@ -496,6 +496,26 @@ class LinkSigning:
     def timestamp(self) -> int:
         """The link's current signing timestamp."""
         return int(self._mav.signing.timestamp)
+
+    def streams(self) -> dict[str, int]:
+        """The last accepted timestamp of every incoming stream, ``"link/system/component"``
+        -> 10 us units (what :meth:`restore` takes back after a restart)."""
+        return {f"{l}/{s}/{c}": int(t) for (l, s, c), t in dict(self._mav.signing.stream_timestamps).items()}
+
+    def restore(self, streams: Mapping[str, int]) -> None:
+        """Take back :meth:`streams` saved before a restart: a frame at or before a stream's
+        saved timestamp is a replay, and the link's own timestamp moves past every one of
+        them (the spec: timestamps never go back)."""
+        sig = self._mav.signing
+        for name, stamp in streams.items():
+            try:
+                link, system, comp = (int(v) for v in str(name).split("/"))
+            except ValueError:
+                continue
+            key = (link, system, comp)
+            sig.stream_timestamps[key] = max(int(stamp), int(sig.stream_timestamps.get(key, 0)))
+        if streams:
+            sig.timestamp = max(int(sig.timestamp), max(int(v) for v in streams.values()) + 1)
 
     def _advance_clock(self) -> None:
         sig = self._mav.signing

@@ -233,6 +233,7 @@ class StateStore:
         self.records_dir = self.directory / "records"
         self.logs_dir = self.directory / "logs"
         self.progress_path = self.directory / "progress.json"
+        self.signing_path = self.directory / "signing-streams.json"
         for d in (self.directory, self.plans_dir, self.records_dir, self.logs_dir):
             try:
                 d.mkdir(parents=True, exist_ok=True)
@@ -444,6 +445,33 @@ class StateStore:
         doc = {"format": PROGRESS_FORMAT, "saved_utc": _iso_utc(),
                "progress": to_jsonable(progress, "progress")}
         self._atomic_write(self.progress_path, _dumps(doc))
+
+    def save_signing_streams(self, streams: Mapping[str, int]) -> None:
+        """Replace ``signing-streams.json``: the last accepted signing timestamp of every
+        ground-station stream (``"link/system/component" -> 10 us units``), so that a frame
+        recorded before a restart cannot be replayed after it. Atomic (rename), not fsynced:
+        it survives a killed process (the threat), not a power cut. Holds no key material."""
+        clean = {str(k): int(v) for k, v in streams.items()}
+        tmp = self._tmp_name(self.signing_path)
+        try:
+            with open(tmp, "w", encoding="utf-8") as fh:
+                json.dump({"format": 1, "streams": clean}, fh)
+            os.replace(tmp, self.signing_path)
+        except OSError as exc:
+            _unlink_quietly(tmp)
+            raise StateStoreError(self.signing_path, "cannot write", _why(exc)) from exc
+
+    def load_signing_streams(self) -> dict[str, int]:
+        """The stream timestamps last saved ({} when none); a corrupt file raises
+        StateStoreError naming it."""
+        if not self.signing_path.exists():
+            return {}
+        doc = self._read_json(self.signing_path)
+        streams = doc.get("streams") if isinstance(doc, dict) else None
+        if not isinstance(streams, dict) or not all(isinstance(v, int) for v in streams.values()):
+            raise StateStoreError(self.signing_path, "invalid signing stream file (move it away to start "
+                                  "without it)", "expected {'streams': {name: integer}}")
+        return {str(k): int(v) for k, v in streams.items()}
 
     def load_progress(self) -> dict[str, Any] | None:
         """The progress last saved, or None when there is none (never saved or cleared)."""

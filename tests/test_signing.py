@@ -642,3 +642,60 @@ def test_serve_process_with_signing_key(tmp_path: Path) -> None:
     assert proc.returncode == 0, err[-2000:]
     assert "signing on the ground-station link" in err and "refused" in err
     assert_no_secret(out + err, "the serve output")
+
+
+def test_a_frame_recorded_before_a_restart_is_a_replay_after_it(tmp_path: Path) -> None:
+    """Stream timestamps live in the state directory, written before a signed command is
+    acted on: a snapshot of the directory right after the upload is what a SIGKILL leaves."""
+    import shutil
+
+    from mission_server.state_store import StateStore
+
+    state = tmp_path / "state"
+    vp, gp = free_udp_port(), free_udp_port()
+    vehicle = VehiclePeer(vp)
+    closers = [vehicle.close]
+
+    def server(directory: Path) -> MissionServer:
+        s = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}",
+                                       signing_key=str(key_file(tmp_path, PASSPHRASE + "\n")),
+                                       state_dir=str(directory), tlog=None))
+        s.start()
+        closers.insert(0, s.stop)
+        return s
+
+    try:
+        first = server(state)
+        good = SignedGcs(gp, KEY)
+        closers.insert(0, good.close)
+        assert good.wait(lambda m: m.get_type() == "HEARTBEAT", 20)
+        sent: list[bytes] = []
+        plan_a = one_task_mission(5.0, 3.0)
+        assert upload(good, lambda m: sent.append(good.send(m)), plan_a) == 0
+        crashed = tmp_path / "crashed"
+        shutil.copytree(state, crashed, ignore=shutil.ignore_patterns("*.lock", "lock"))
+        streams = StateStore(crashed).load_signing_streams()
+        assert streams and max(streams.values()) >= max(int.from_bytes(f[-12:-6], "little") for f in sent)
+        first.stop()
+        closers.remove(first.stop)
+        good.close()
+        closers.remove(good.close)
+
+        second = server(crashed)
+        assert xy(second.plan(0)) == xy(plan_a)
+        second.set_plan(0, one_task_mission(-7.0, 4.0))  # so that a replayed upload would show
+        replayer = RawSender(gp)
+        closers.insert(0, replayer.close)
+        for frame in sent:  # the recorded upload, byte for byte, after the "restart"
+            replayer.send_raw(frame)
+            time.sleep(0.05)
+        assert wait_for(lambda: second.signing.refusals().get("MISSION_COUNT", {}).get("replay", 0) >= 1, 10)
+        assert xy(second.plan(0)) == xy(plan_b())
+        # the ground station with the key goes on as before
+        again = SignedGcs(gp, KEY)
+        closers.insert(0, again.close)
+        assert again.wait(lambda m: m.get_type() == "HEARTBEAT", 20)
+        assert upload(again, again.send, plan_a) == 0 and xy(second.plan(0)) == xy(plan_a)
+    finally:
+        for c in closers:
+            c()
