@@ -8,6 +8,15 @@ Exit codes of ``plan``: 0 a verified plan was found; 1 internal error (a plan fa
 independent verification, or the solver crashed); 2 bad input (scenario file, arguments,
 specification; a message on stderr, no traceback); 3 proven infeasible; 4 no plan within
 the time limit.
+
+Bad input files end every command with exit 2 and ``error: FILE: KEY: what is wrong (line N)``
+on stderr, never a traceback. A ``--config`` file is checked before the command starts
+(:func:`check_config_file`): read with the limits of
+:func:`mission_server.scenario.read_yaml` (size, UTF-8, YAML syntax, nesting, aliases,
+duplicate keys), then, for ``serve``, its ``server``, ``mission_manager`` and ``mission_spec``
+sections through the validators of those modules, so that a bad setting is reported with the
+file, the key and its line before any link opens. Top-level keys that no section uses are
+warned about (not refused: other sections may be added).
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import sys
 import threading
 import time
@@ -40,6 +50,129 @@ ENCODING_NAMES = ("default", "paper")
 
 class InputError(ValueError):
     """Bad input found by the command line itself (exit 2)."""
+
+
+# --------------------------------------------------------------------------- config files
+
+#: Sections of a ``serve`` configuration file besides the server's own keys (which may also
+#: stand at the top level, see :class:`mission_server.server.ServerConfig`).
+CONFIG_SECTIONS = ("server", "mission_manager", "mission_spec")
+
+
+def _line_of(key: str, lines: dict[str, int]) -> int | None:
+    """The line of ``key`` or of its nearest parent (``a.b[2].c`` -> ``a.b[2]`` -> ``a.b`` -> ``a``)."""
+    while key:
+        if key in lines:
+            return lines[key]
+        key = re.sub(r"(\[\d+\]|\.[^.\[]*|^[^.\[]*)$", "", key)
+    return None
+
+
+def _located(path: str, section: str, fields: Sequence[str], message: str, lines: dict[str, int]) -> str:
+    """``path: key: message (line N)`` from a validator's message, which may or may not start
+    with the path and the section (``mission_manager: ...``, ``mission_spec.moving_obstacles[0]:
+    ...``), and may start with the field name (``gap must be ...``, ``setting dt must ...``)."""
+    text = message[len(path) + 2:] if message.startswith(f"{path}: ") else message
+    key = section
+    if section and text.startswith(f"{section}: "):
+        text = text[len(section) + 2:]
+    elif section and text.startswith(f"{section}.") and ": " in text:
+        key, text = text.split(": ", 1)
+    m = re.match(r"(?:setting )?([A-Za-z_][A-Za-z0-9_]*)\b", text)
+    if key == section and m and m.group(1) in fields:
+        key = f"{section}.{m.group(1)}" if section else m.group(1)
+    line = _line_of(key, lines)
+    return f"{path}: {key or '<document>'}: {text}{f' (line {line})' if line else ''}"
+
+
+def check_config_file(command: str | None, path: str, args: argparse.Namespace | None = None) -> None:
+    """Check a ``--config`` file before ``command`` runs; raises InputError or ScenarioError
+    (exit 2) naming the file, the key and the line. Prints a warning for unused top-level keys
+    of a ``serve`` configuration. ``args``: the command's options that override settings of the
+    file (``serve --ordered / --time-limit / --resurvey``, ``--no-manager``)."""
+    from mission_server.scenario import read_yaml
+
+    data, lines = read_yaml(path, "configuration")
+    if data is None:
+        return
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: <document>: a configuration must be a mapping of sections "
+                         f"({', '.join(CONFIG_SECTIONS)}), got {type(data).__name__}")
+    bad = [k for k in data if not isinstance(k, str)]
+    if bad:
+        raise InputError(f"{path}: {bad[0]!r}: keys must be names (YAML reads unquoted yes/no/null/numbers as "
+                         "values; quote the key)")
+    for key, value in _walk(data):
+        if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 2 ** 63:
+            line = _line_of(key, lines)
+            raise InputError(f"{path}: {key}: an integer of {value.bit_length()} bits is too large (no setting "
+                             f"needs more than 64){f' (line {line})' if line else ''}")
+    for name in ("mission_spec", "mission_manager", "server"):
+        if name in data and data[name] is not None and not isinstance(data[name], dict):
+            line = lines.get(name)
+            raise InputError(f"{path}: {name}: must be a mapping of settings, got {type(data[name]).__name__}"
+                             f"{f' (line {line})' if line else ''}")
+    if command == "plan-mission":
+        _check_mission_spec_section(path, data, lines)
+    elif command == "serve":
+        _check_serve_sections(path, data, lines, args)
+
+
+def _walk(data: object, prefix: str = ""):
+    """(dotted key, value) of every value of a parsed YAML document (iterative)."""
+    stack = [(prefix, data)]
+    while stack:
+        key, value = stack.pop()
+        yield key, value
+        if isinstance(value, dict):
+            stack.extend((f"{key}.{k}" if key else str(k), v) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((f"{key}[{i}]", v) for i, v in enumerate(value))
+
+
+def _check_mission_spec_section(path: str, data: dict, lines: dict[str, int]) -> None:
+    import dataclasses
+
+    try:
+        from mission_server.mission_spec import MissionSpecError, MissionSpecSettings, parse_mission_config
+    except ImportError:  # pragma: no cover - the command itself will say
+        return
+    fields = [f.name for f in dataclasses.fields(MissionSpecSettings)] + ["moving_obstacles"]
+    try:
+        parse_mission_config(data, path)
+    except MissionSpecError as e:
+        raise InputError(_located(path, "mission_spec", fields, str(e), lines)) from None
+
+
+def _check_serve_sections(path: str, data: dict, lines: dict[str, int], args: argparse.Namespace | None) -> None:
+    import dataclasses
+
+    try:
+        from mission_server.mission_manager import ManagerSettings, ManagerSettingsError
+        from mission_server.server import ConfigError, ServerConfig
+    except ImportError:  # pragma: no cover - the command itself will say
+        return
+    server_fields = [f.name for f in dataclasses.fields(ServerConfig)]
+    unused = [k for k in data if k not in CONFIG_SECTIONS and k not in server_fields]
+    if unused:
+        eprint(f"warning: {path}: top-level key(s) {', '.join(map(str, unused))} not used by serve "
+               f"(sections: {', '.join(CONFIG_SECTIONS)}; server keys may also stand at the top level)")
+    section = "server" if "server" in data else ""
+    try:
+        ServerConfig.from_mapping(data, path)
+    except ConfigError as e:
+        raise InputError(_located(path, section, server_fields, str(e), lines)) from None
+    if getattr(args, "no_manager", False):  # relay and protocol only: the other sections are not read
+        return
+    _check_mission_spec_section(path, data, lines)
+    manager_fields = [f.name for f in dataclasses.fields(ManagerSettings)]
+    overrides = {k: getattr(args, k) for k in ("time_limit", "resurvey") if getattr(args, k, None) is not None}
+    if getattr(args, "ordered", False):
+        overrides["ordered"] = True
+    try:
+        ManagerSettings.from_config(data, path, **overrides)
+    except ManagerSettingsError as e:
+        raise InputError(_located(path, "mission_manager", manager_fields, str(e), lines)) from None
 
 
 @dataclass(frozen=True)
@@ -527,14 +660,30 @@ def run_bench(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- main
 
 
-def _input_errors() -> tuple[type[BaseException], ...]:
-    from encoders.mtl import MTLError
-    from mission_server.bench import BenchError
-    from encoders.problem import EncodingError
-    from mission_server.planner import PlanSettingsError
-    from mission_server.scenario import ScenarioError
+#: (module, name) of the exception types that mean bad input (exit 2, message, no traceback).
+INPUT_ERRORS: tuple[tuple[str, str], ...] = (
+    ("mission_server.scenario", "ScenarioError"),
+    ("encoders.problem", "EncodingError"),
+    ("encoders.mtl", "MTLError"),
+    ("mission_server.planner", "PlanSettingsError"),
+    ("mission_server.bench", "BenchError"),
+    ("mission_server.mission_files", "MissionFileError"),
+    ("mission_server.mission_spec", "MissionSpecError"),
+    ("mission_server.server", "ConfigError"),
+    ("mission_server.mission_manager", "ManagerSettingsError"),
+)
 
-    return (ScenarioError, EncodingError, MTLError, PlanSettingsError, InputError, BenchError)
+
+def _input_errors() -> tuple[type[BaseException], ...]:
+    """The bad-input exception types of :data:`INPUT_ERRORS` whose module imports (a module
+    that is missing or broken must not turn an error message into another traceback)."""
+    found: list[type[BaseException]] = [InputError]
+    for module, name in INPUT_ERRORS:
+        try:
+            found.append(getattr(importlib.import_module(module), name))
+        except Exception:  # noqa: BLE001 - see the docstring
+            continue
+    return tuple(found)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -551,6 +700,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                f"(plans {DEFAULT_SCENARIO})")
         return EXIT_BAD_INPUT
     try:
+        if getattr(args, "config", None):
+            check_config_file(args.command, args.config, args)
         # plan and bench run solvers in this process or its children: drop gSCIP's noise
         noisy = args.command in ("plan", "bench", "simulate")
         with filtered_native_stderr() if noisy else contextlib.nullcontext():

@@ -42,12 +42,23 @@ QGC WPL 110 (read with ``pymavlink.mavwp``)
     8 decimals.
 
 ``current`` is not kept (always 0): it is transfer state, not part of the plan.
+
+Broken and hostile files raise :class:`MissionFileError` naming the file and where in it
+(a key path such as ``mission.items[3].params[4]`` for a .plan, ``line 7`` for WPL), never
+another exception: files over :data:`MAX_FILE_BYTES`, bytes that are not UTF-8 (line and
+column given), JSON nested deeper than :data:`MAX_JSON_DEPTH`, duplicate JSON keys, integers
+too long for a float (read as floats, so they fail the range checks by name), booleans
+written as anything but ``true`` / ``false``, more than :data:`MAX_ITEMS` items in a plan
+(MAVLink counts are 16-bit), lat / lon out of range. What the protocol refuses item by item
+(commands, frames, params) is left to :func:`~mission_server.mission_items.validate_plan`.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -85,12 +96,21 @@ CMD_POLY_IN, CMD_POLY_OUT, CMD_CIRCLE_IN, CMD_CIRCLE_OUT = 5001, 5002, 5003, 500
 CMD_RALLY = 5100
 FENCE_COMMANDS = frozenset({CMD_POLY_IN, CMD_POLY_OUT, CMD_CIRCLE_IN, CMD_CIRCLE_OUT})
 
+#: Limits on broken or hostile files (see the module docstring).
+MAX_FILE_BYTES = 16 * 1024 * 1024
+MAX_JSON_DEPTH = 64
+MAX_ITEMS = 65535
+_MAX_MESSAGE = 300
+
 
 class MissionFileError(ValueError):
     """A mission file that cannot be read or written: ``path``, ``key`` (where in the file,
     may be empty) and ``message``; ``str(e) == "path: key: message"``."""
 
     def __init__(self, path: str | Path, message: str, key: str = "") -> None:
+        message = " ".join(str(message).split())  # one line, and not a whole file's worth of it
+        if len(message) > _MAX_MESSAGE:
+            message = message[: _MAX_MESSAGE - 4] + " ..."
         self.path = str(path)
         self.key = key
         self.message = message
@@ -145,6 +165,9 @@ def _degE7(value: float, what: str, seq: int) -> int:
     v = float(value)
     if not math.isfinite(v):
         raise ValueError(f"item {seq}: {what} is not a finite number ({value!r})")
+    limit = 90.0 if what == "latitude" else 180.0
+    if abs(v) > limit:
+        raise ValueError(f"item {seq}: {what} {v:.7g} deg is out of range [-{limit:g}, {limit:g}]")
     return int(round(v * 1e7))
 
 
@@ -209,29 +232,153 @@ def _num(value: Any, path: Path, key: str, *, allow_null: bool = False) -> float
     if value is None and allow_null:
         return math.nan
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise MissionFileError(path, f"expected a number, got {value!r}", key)
+        raise MissionFileError(path, f"expected a number, got {_short(value)}", key)
     return float(value)
+
+
+def _int(value: Any, path: Path, key: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MissionFileError(path, f"expected an integer, got {_short(value)}", key)
+    return int(value)
+
+
+def _bool(value: Any, path: Path, key: str) -> bool:
+    """true / false (QGroundControl writes JSON booleans); 0 and 1 are taken too. Anything
+    else is refused: a string "false" would otherwise read as true."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    raise MissionFileError(path, f"expected true or false, got {_short(value)}", key)
+
+
+def _list(value: Any, path: Path, key: str, what: str) -> list:
+    """A JSON array (null or missing: empty), at most MAX_ITEMS long."""
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise MissionFileError(path, f"expected a list of {what}, got {_kind(value)}", key)
+    if len(value) > MAX_ITEMS:
+        raise MissionFileError(path, f"{len(value)} entries is more than {MAX_ITEMS} (MAVLink counts are 16-bit)", key)
+    return value
+
+
+def _mapping(value: Any, path: Path, key: str) -> Mapping:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise MissionFileError(path, f"must be an object, got {_kind(value)}", key)
+    return value
+
+
+def _kind(value: Any) -> str:
+    if isinstance(value, Mapping):
+        return "an object"
+    if isinstance(value, list):
+        return f"a list of length {len(value)}"
+    return _short(value)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 4] + " ..."
 
 
 def _latlon(value: Any, path: Path, key: str, n: int = 2) -> list[float]:
     if not isinstance(value, (list, tuple)) or len(value) < n:
-        raise MissionFileError(path, f"expected [lat, lon{', alt' if n == 3 else ''}], got {value!r}", key)
+        raise MissionFileError(path, f"expected [lat, lon{', alt' if n == 3 else ''}], got {_kind(value)}", key)
     out = [_num(v, path, f"{key}[{i}]") for i, v in enumerate(value[:n])]
+    if not all(math.isfinite(v) for v in out):
+        raise MissionFileError(path, f"[lat, lon{', alt' if n == 3 else ''}] must be finite, got {out}", key)
     if not (-90 <= out[0] <= 90 and -180 <= out[1] <= 180):
         raise MissionFileError(path, f"[lat, lon] = {out[:2]} out of range", key)
     return out
 
 
+def _big_int(text: str) -> int | float:
+    """JSON integers longer than 18 digits are read as floats (inf beyond the float range), so
+    that they fail the checks by name instead of Python's int limits."""
+    return int(text) if len(text) <= 19 else float(text)
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _unique_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
+
+
+def _json_depth(data: Any) -> int:
+    """Nesting depth of parsed JSON (iterative: safe on any input)."""
+    deepest = 0
+    stack = [(data, 1)]
+    while stack:
+        node, d = stack.pop()
+        if isinstance(node, (dict, list)):
+            deepest = max(deepest, d)
+            if d > MAX_JSON_DEPTH:
+                return d
+            stack.extend((v, d + 1) for v in (node.values() if isinstance(node, dict) else node))
+    return deepest
+
+
+def _read_text(p: Path, what: str = "mission") -> str:
+    """The UTF-8 text of a file (a BOM dropped); MissionFileError when it cannot be read, is
+    bigger than MAX_FILE_BYTES, or is not UTF-8 (with the line and column of the first bad byte)."""
+    try:
+        if p.is_dir():
+            raise MissionFileError(p, f"is a directory, not a {what} file")
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise MissionFileError(p, f"is {size} bytes, more than {MAX_FILE_BYTES}: not a {what} file?")
+        with p.open("rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise MissionFileError(p, "no such file") from None
+    except (OSError, ValueError) as e:  # permissions, a NUL in the name, a name too long ...
+        if isinstance(e, MissionFileError):
+            raise
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise MissionFileError(p, f"cannot read the file: {reason}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise MissionFileError(p, f"is more than {MAX_FILE_BYTES} bytes: not a {what} file?")
+    bom = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
+    try:
+        return raw[bom:].decode("utf-8")
+    except UnicodeDecodeError as e:
+        at = e.start + bom
+        line = raw.count(b"\n", 0, at) + 1
+        column = at - (raw.rfind(b"\n", 0, at) + 1) + 1
+        raise MissionFileError(p, f"not UTF-8 text: byte 0x{raw[at]:02x} at line {line}, column {column}") from None
+
+
+def _parse_json(text: str, p: Path) -> Any:
+    try:
+        data = json.loads(text, object_pairs_hook=_unique_object, parse_int=_big_int)
+    except json.JSONDecodeError as e:
+        raise MissionFileError(p, f"not valid JSON: {e.msg} at line {e.lineno}, column {e.colno}") from None
+    except _DuplicateKey as e:
+        raise MissionFileError(p, f"not a usable plan: duplicate key {str(e)!r} in a JSON object "
+                                  "(which one counts is ambiguous)") from None
+    except RecursionError:
+        raise MissionFileError(p, f"not a usable plan: JSON nested deeper than {MAX_JSON_DEPTH} levels") from None
+    except ValueError as e:
+        raise MissionFileError(p, f"not valid JSON: {e}") from None
+    if _json_depth(data) > MAX_JSON_DEPTH:
+        raise MissionFileError(p, f"not a usable plan: JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    return data
+
+
 def load_plan_file(path: str | Path) -> MissionFile:
     """Read a QGroundControl .plan file (see the module docstring). Raises MissionFileError."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8-sig"))
-    except OSError as e:
-        raise MissionFileError(p, f"cannot read the file: {e.strerror or e}") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise MissionFileError(p, f"not valid JSON: {e}") from None
-    return plan_from_json(data, p)
+    return plan_from_json(_parse_json(_read_text(p, "plan"), p), p)
 
 
 def plan_from_json(data: Any, path: str | Path = "<plan>") -> MissionFile:
@@ -240,41 +387,42 @@ def plan_from_json(data: Any, path: str | Path = "<plan>") -> MissionFile:
     if not isinstance(data, Mapping) or data.get("fileType") != "Plan":
         raise MissionFileError(p, "not a QGroundControl plan: expected a JSON object with \"fileType\": \"Plan\"")
     notes: list[str] = []
-    mission = data.get("mission") or {}
-    if not isinstance(mission, Mapping):
-        raise MissionFileError(p, "must be an object", "mission")
+    mission = _mapping(data.get("mission"), p, "mission")
     rows: list[WaypointRow] = []
-    raw_items = mission.get("items") or []
-    if not isinstance(raw_items, list):
-        raise MissionFileError(p, "must be a list", "mission.items")
+    raw_items = _list(mission.get("items"), p, "mission.items", "mission items")
     for i, it in enumerate(raw_items):
         key = f"mission.items[{i}]"
         if not isinstance(it, Mapping):
-            raise MissionFileError(p, "must be an object", key)
+            raise MissionFileError(p, f"must be an object, got {_kind(it)}", key)
         kind = it.get("type", "SimpleItem")
         if kind == "ComplexItem":
             what = it.get("complexItemType", "complex item")
-            raise MissionFileError(p, f"{what!s} (ComplexItem) is not supported: it is a pattern QGroundControl "
+            raise MissionFileError(p, f"{_cut(what)} (ComplexItem) is not supported: it is a pattern QGroundControl "
                                       "expands on upload; upload it from QGroundControl, or replace it by simple "
                                       "waypoints", key)
         if kind != "SimpleItem":
-            raise MissionFileError(p, f"unknown item type {kind!r} (expected SimpleItem)", key)
+            raise MissionFileError(p, f"unknown item type {_short(kind)} (expected SimpleItem)", f"{key}.type")
         for k in ("command", "params"):
             if k not in it:
                 raise MissionFileError(p, "required key is missing", f"{key}.{k}")
         params = it["params"]
         if not isinstance(params, list) or len(params) != 7:
-            raise MissionFileError(p, f"expected a list of 7 params, got {params!r}", f"{key}.params")
+            raise MissionFileError(p, f"expected a list of 7 params, got {_kind(params)}", f"{key}.params")
         vals = [_num(v, p, f"{key}.params[{j}]", allow_null=True) for j, v in enumerate(params)]
-        command = it["command"]
-        frame = it.get("frame", 3)
-        for k, v in (("command", command), ("frame", frame)):
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise MissionFileError(p, f"expected an integer, got {v!r}", f"{key}.{k}")
+        command = _int(it["command"], p, f"{key}.command")
+        frame = _int(it.get("frame", 3), p, f"{key}.frame")
         if command in FENCE_COMMANDS or command == CMD_RALLY:
             raise MissionFileError(p, f"command {command} is a fence / rally item; put it in geoFence / rallyPoints",
                                    key)
-        auto = it.get("autoContinue", True)
+        if frame in _GLOBAL_FLOAT_OR_INT:
+            for j, (what, limit) in ((4, ("latitude", 90)), (5, ("longitude", 180))):
+                if not math.isfinite(vals[j]):
+                    raise MissionFileError(p, f"{what} must be a finite number in a global frame, got "
+                                              f"{_short(params[j])}", f"{key}.params[{j}]")
+                if abs(vals[j]) > limit:
+                    raise MissionFileError(p, f"{what} {vals[j]:.7g} deg is out of range [-{limit}, {limit}]",
+                                           f"{key}.params[{j}]")
+        auto = _bool(it.get("autoContinue", True), p, f"{key}.autoContinue")
         rows.append(WaypointRow(frame, command, *vals[:4], lat=vals[4], lon=vals[5], alt=vals[6],
                                 autocontinue=1 if auto else 0))
     try:
@@ -287,34 +435,34 @@ def plan_from_json(data: Any, path: str | Path = "<plan>") -> MissionFile:
         home = tuple(_latlon(mission["plannedHomePosition"], p, "mission.plannedHomePosition", 3))
 
     fence_rows: list[WaypointRow] = []
-    geofence = data.get("geoFence") or {}
-    if not isinstance(geofence, Mapping):
-        raise MissionFileError(p, "must be an object", "geoFence")
-    for i, poly in enumerate(geofence.get("polygons") or []):
+    geofence = _mapping(data.get("geoFence"), p, "geoFence")
+    for i, poly in enumerate(_list(geofence.get("polygons"), p, "geoFence.polygons", "polygons")):
         key = f"geoFence.polygons[{i}]"
         if not isinstance(poly, Mapping) or not isinstance(poly.get("polygon"), list):
             raise MissionFileError(p, "expected {inclusion, polygon: [[lat, lon], ...]}", key)
-        verts = [_latlon(v, p, f"{key}.polygon[{j}]") for j, v in enumerate(poly["polygon"])]
+        verts = [_latlon(v, p, f"{key}.polygon[{j}]")
+                 for j, v in enumerate(_list(poly["polygon"], p, f"{key}.polygon", "[lat, lon] vertices"))]
         if len(verts) < 3:
             raise MissionFileError(p, f"a fence polygon needs at least 3 vertices, got {len(verts)}", key)
-        cmd = CMD_POLY_IN if poly.get("inclusion", True) else CMD_POLY_OUT
+        cmd = CMD_POLY_IN if _bool(poly.get("inclusion", True), p, f"{key}.inclusion") else CMD_POLY_OUT
         fence_rows += [WaypointRow(5, cmd, float(len(verts)), lat=la, lon=lo) for la, lo in verts]
-    for i, circ in enumerate(geofence.get("circles") or []):
+    for i, circ in enumerate(_list(geofence.get("circles"), p, "geoFence.circles", "circles")):
         key = f"geoFence.circles[{i}]"
         c = circ.get("circle") if isinstance(circ, Mapping) else None
         if not isinstance(c, Mapping):
             raise MissionFileError(p, "expected {inclusion, circle: {center: [lat, lon], radius}}", key)
         la, lo = _latlon(c.get("center"), p, f"{key}.circle.center")
         r = _num(c.get("radius"), p, f"{key}.circle.radius")
-        cmd = CMD_CIRCLE_IN if circ.get("inclusion", True) else CMD_CIRCLE_OUT
+        cmd = CMD_CIRCLE_IN if _bool(circ.get("inclusion", True), p, f"{key}.inclusion") else CMD_CIRCLE_OUT
         fence_rows.append(WaypointRow(5, cmd, r, lat=la, lon=lo))
+    if len(fence_rows) > MAX_ITEMS:
+        raise MissionFileError(p, f"{len(fence_rows)} fence items is more than {MAX_ITEMS} (MAVLink counts are 16-bit)",
+                               "geoFence")
     if geofence.get("breachReturn") is not None:
         notes.append("geoFence.breachReturn ignored")
     rally_rows = []
-    rp = data.get("rallyPoints") or {}
-    if not isinstance(rp, Mapping):
-        raise MissionFileError(p, "must be an object", "rallyPoints")
-    for i, pt in enumerate(rp.get("points") or []):
+    rp = _mapping(data.get("rallyPoints"), p, "rallyPoints")
+    for i, pt in enumerate(_list(rp.get("points"), p, "rallyPoints.points", "[lat, lon, alt] points")):
         la, lo, al = _latlon(pt, p, f"rallyPoints.points[{i}]", 3)
         rally_rows.append(WaypointRow(6, CMD_RALLY, lat=la, lon=lo, alt=al))
 
@@ -329,9 +477,17 @@ def plan_from_json(data: Any, path: str | Path = "<plan>") -> MissionFile:
             raise MissionFileError(p, str(e)) from None
     known = {"fileType", "mission", "geoFence", "rallyPoints", "mtlObstacles", "version", "groundStation"}
     extras = {k: v for k, v in data.items() if k not in known}
-    return MissionFile(mission_items, to_mavlink_items(fence_rows, MissionType.FENCE),
-                       to_mavlink_items(rally_rows, MissionType.RALLY), home, extras, obstacles, notes,
-                       str(p), "plan")
+    try:
+        return MissionFile(mission_items, to_mavlink_items(fence_rows, MissionType.FENCE),
+                           to_mavlink_items(rally_rows, MissionType.RALLY), home, extras, obstacles, notes,
+                           str(p), "plan")
+    except ValueError as e:
+        raise MissionFileError(p, str(e)) from None
+
+
+def _cut(value: Any, limit: int = 60) -> str:
+    text = " ".join(str(value).split())
+    return text if len(text) <= limit else text[: limit - 4] + " ..."
 
 
 def _json_num(v: float) -> float | None:
@@ -428,15 +584,89 @@ def save_plan_file(path: str | Path, mission: Sequence[MissionItem], fence: Sequ
 # ----------------------------------------------------------------------------- WPL
 
 
+_WPL_FIELDS = ("INDEX", "CURRENT", "FRAME", "COMMAND", "P1", "P2", "P3", "P4", "X/LAT", "Y/LON", "Z/ALT",
+               "AUTOCONTINUE")
+_WPL_INTS = {0: (0, 65535), 1: (0, 255), 2: (0, 255), 3: (0, 65535), 11: (0, 255)}  # MAVLink field widths
+
+
+def _check_wpl(p: Path, text: str, fence: bool = False) -> None:
+    """Check a QGC WPL 110 text line by line (as ``mavwp`` reads it: '#' lines are comments,
+    blank lines skipped, 12 whitespace-separated fields), so that a broken line is reported
+    with its number and field instead of pymavlink's bare exception; lat / lon of global frames
+    must be in range, and there must be at most MAX_ITEMS items."""
+    lines = re.split(r"\r\n|\r|\n", text)
+    header = lines[0].strip() if lines else ""
+    if header == "QGC WPL PB 110":
+        raise MissionFileError(p, "QGC WPL PB 110 (protobuf) files are not supported; save the mission as "
+                                  "QGC WPL 110 text")
+    if header != "QGC WPL 110":
+        if header == "QGC WPL 100" and not fence:
+            return  # the old layout: pymavlink's reader checks it
+        if header == "QGC WPL 100":  # pymavlink's fence reader has no reader for it (AttributeError)
+            raise MissionFileError(p, "QGC WPL 100 fence files are not supported; save the fence as QGC WPL 110",
+                                   "line 1")
+        raise MissionFileError(p, f"not a valid QGC WPL file: the first line is {_cut(header)!r}, expected "
+                                  "'QGC WPL 110'", "line 1")
+    count = 0
+    for number, line in enumerate(lines[1:], start=2):
+        if line.startswith("#") or not line.strip():
+            continue
+        fields = line.split()
+        where = f"line {number}"
+        if len(fields) != 12:
+            raise MissionFileError(p, f"not a valid QGC WPL file: {len(fields)} fields, expected 12 "
+                                      f"({' '.join(_WPL_FIELDS)})", where)
+        values: list[float] = []
+        for i, f in enumerate(fields):
+            if i in _WPL_INTS:
+                try:
+                    v = int(f)
+                except ValueError:
+                    raise MissionFileError(p, f"not a valid QGC WPL file: {_WPL_FIELDS[i]} must be an integer, "
+                                              f"got {_cut(f, 30)!r}", where) from None
+                lo, hi = _WPL_INTS[i]
+                if not lo <= v <= hi:
+                    raise MissionFileError(p, f"not a valid QGC WPL file: {_WPL_FIELDS[i]} = {_cut(f, 30)} is "
+                                              f"outside {lo}..{hi}", where)
+                values.append(float(v))
+            else:
+                try:
+                    values.append(float(f))
+                except ValueError:
+                    raise MissionFileError(p, f"not a valid QGC WPL file: {_WPL_FIELDS[i]} must be a number, "
+                                              f"got {_cut(f, 30)!r}", where) from None
+        if int(values[2]) in _GLOBAL_FLOAT_OR_INT:
+            for i, limit in ((8, 90.0), (9, 180.0)):
+                what = "latitude" if i == 8 else "longitude"
+                if not math.isfinite(values[i]) or abs(values[i]) > limit:
+                    raise MissionFileError(p, f"{what} {fields[i]} is not a finite number in "
+                                              f"[-{limit:g}, {limit:g}] (frame {int(values[2])} is global)", where)
+        count += 1
+        if count > MAX_ITEMS:
+            raise MissionFileError(p, f"more than {MAX_ITEMS} items (MAVLink counts are 16-bit)", where)
+
+
 def _read_wpl(loader: Any, p: Path) -> list[Any]:
+    text = _read_text(p, "QGC WPL")
+    _check_wpl(p, text, fence=isinstance(loader, mavwp.MissionItemProtocol_Fence))
     try:
-        loader.load(str(p))
+        with p.open("rb") as fh:
+            bom = fh.read(3) == b"\xef\xbb\xbf"
+        if bom:  # pymavlink would read the BOM as part of the header: give it the text without
+            with tempfile.TemporaryDirectory() as tmp:
+                clean = Path(tmp) / p.name
+                clean.write_text(text, encoding="utf-8")
+                loader.load(str(clean))
+        else:
+            loader.load(str(p))
     except FileNotFoundError:
         raise MissionFileError(p, "no such file") from None
     except OSError as e:
         raise MissionFileError(p, f"cannot read the file: {e.strerror or e}") from None
     except (mavwp.MAVWPError, ValueError, IndexError) as e:
         raise MissionFileError(p, f"not a valid QGC WPL file: {e}") from None
+    except Exception as e:  # noqa: BLE001 - pymavlink's reader on input the checks above let through
+        raise MissionFileError(p, f"not a valid QGC WPL file (pymavlink: {type(e).__name__}: {e})") from None
     return [loader.wp(i) for i in range(loader.count())]
 
 
@@ -528,17 +758,9 @@ def save_wpl(path: str | Path, items: Sequence[MissionItem], home: Sequence[floa
 
 
 def _first_line(p: Path) -> str:
-    try:
-        with p.open("r", encoding="utf-8-sig") as f:
-            for line in f:
-                if line.strip():
-                    return line.strip()
-    except FileNotFoundError:
-        raise MissionFileError(p, "no such file") from None
-    except IsADirectoryError:
-        raise MissionFileError(p, "is a directory, not a mission file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise MissionFileError(p, f"cannot read the file: {e}") from None
+    for line in _read_text(p).splitlines():
+        if line.strip():
+            return line.strip()
     return ""
 
 

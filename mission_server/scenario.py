@@ -16,6 +16,30 @@ The first problem found is reported. Besides FORMAT.md, this loader:
 - refuses duplicate keys in a mapping (YAML would silently keep the last one), region names
   that are not MTL names (``[A-Za-z_][A-Za-z0-9_]*``, not a keyword), negative cost weights and
   an initial position outside the workspace.
+
+Hostile files get a ScenarioError too, never an exception of another type, a hang or a
+scenario that the planner then cannot handle. Limits (module constants):
+
+- the file: at most :data:`MAX_FILE_BYTES`, UTF-8 (a byte that is not is reported with its
+  line and column), YAML nesting at most :data:`MAX_YAML_DEPTH` levels, anchors and aliases
+  expanding to at most :data:`MAX_YAML_NODES` values (a "billion laughs" file is refused
+  before anything walks it), no recursive alias;
+- numbers: ``dt`` in [:data:`MIN_DT`, :data:`MAX_DT`] s, ``horizon`` at most
+  :data:`MAX_HORIZON` steps, coordinates within +-:data:`MAX_COORDINATE` m, region speeds at
+  most :data:`MAX_SPEED` m/s, cost weights at most :data:`MAX_WEIGHT`, finite interval bounds
+  of the spec at most :data:`MAX_HORIZON` steps (``inf`` is the way to say "no bound");
+- size: at most :data:`MAX_REGIONS` regions, :data:`MAX_VERTICES` vertices per polygon,
+  :data:`MAX_NONCONVEX_VERTICES` for a non-convex one and :data:`MAX_NONCONVEX_TOTAL` over all
+  the non-convex ones (the time of a convex decomposition grows like n^2.5 with the vertex
+  count n: about 2.5 s at 64 vertices); the spec's nesting is limited by the parser
+  (:data:`encoders.mtl.parser.MAX_DEPTH`);
+- a vehicle block whose numbers make the model itself fail (e.g. a mass of 1e-308 that
+  overflows the dynamics), or give discrete dynamics (A, B, c) with an entry beyond
+  +-:data:`MAX_COEFFICIENT` (no MILP solver computes reliably with those; the shipped models
+  stay below 100), is reported at ``vehicle``.
+
+:func:`read_yaml` is the same careful reader for other YAML files (server configuration),
+with the same ScenarioError(path, key, message).
 """
 
 from __future__ import annotations
@@ -31,7 +55,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import shapely
 import yaml
+from shapely.geometry import LinearRing, Polygon
 
 from encoders.mtl import MTLError, MTLSyntaxError, atoms, parse
 from encoders.mtl.syntax import KEYWORDS, NAME_RE, Formula, Interval
@@ -44,9 +70,24 @@ __all__ = [
     "ScenarioError",
     "embedded_scenario_names",
     "load_scenario",
+    "read_yaml",
     "resolve_scenario",
     "TOP_LEVEL_KEYS",
     "REQUIRED_KEYS",
+    "MAX_FILE_BYTES",
+    "MAX_YAML_DEPTH",
+    "MAX_YAML_NODES",
+    "MIN_DT",
+    "MAX_DT",
+    "MAX_HORIZON",
+    "MAX_COORDINATE",
+    "MAX_SPEED",
+    "MAX_WEIGHT",
+    "MAX_COEFFICIENT",
+    "MAX_REGIONS",
+    "MAX_VERTICES",
+    "MAX_NONCONVEX_VERTICES",
+    "MAX_NONCONVEX_TOTAL",
 ]
 
 #: Keys allowed at the top level of a scenario, and the ones that must be present.
@@ -65,6 +106,24 @@ EMBEDDED = "<embedded>"
 
 _BOUND_TOL = 1e-9
 
+#: Limits on hostile or broken files (see the module docstring).
+MAX_FILE_BYTES = 4 * 1024 * 1024
+MAX_YAML_DEPTH = 64
+MAX_YAML_NODES = 200_000
+MIN_DT = 1e-4
+MAX_DT = 3600.0
+MAX_HORIZON = 10_000
+MAX_COORDINATE = 1e6
+MAX_SPEED = 1e4
+MAX_WEIGHT = 1e6
+MAX_COEFFICIENT = 1e6
+MAX_REGIONS = 2048
+MAX_VERTICES = 1000
+MAX_NONCONVEX_VERTICES = 64
+MAX_NONCONVEX_TOTAL = 256
+_MAX_REPR = 60
+_MAX_MESSAGE = 300
+
 
 class ScenarioError(ValueError):
     """An invalid scenario: ``path`` (file or "<embedded>"), ``key`` (dotted, e.g.
@@ -74,6 +133,9 @@ class ScenarioError(ValueError):
     """
 
     def __init__(self, path: str, key: str, message: str, line: int | None = None) -> None:
+        first, newline, rest = str(message).partition("\n")
+        if len(first) > _MAX_MESSAGE:  # e.g. the repr of a 400-digit number in a vertex
+            message = f"{first[: _MAX_MESSAGE - 4]} ...{newline}{rest}"
         if line is not None:
             first, newline, rest = message.partition("\n")
             message = f"{first} (line {line}){newline}{rest}"
@@ -168,12 +230,31 @@ class Scenario:
         return _Validator(str(source), lines or {}).scenario(data)
 
 
-def _check_horizon(value: Any, source: str, line: int | None = None) -> int:
+def _check_horizon(value: Any, source: str, line: int | None = None, limit: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise ScenarioError(source, "horizon", f"must be a positive integer number of steps, got {_describe(value)}", line)
     if value < 1:
-        raise ScenarioError(source, "horizon", f"must be a positive integer number of steps, got {value}", line)
+        raise ScenarioError(source, "horizon", f"must be a positive integer number of steps, got {_short(value)}", line)
+    if limit is not None and value > limit:
+        raise ScenarioError(source, "horizon", f"{_short(value)} steps is more than the largest horizon, {limit} steps "
+                                               "(the MILP grows with N; plan longer missions in a receding horizon)",
+                            line)
     return int(value)
+
+
+def _short(value: Any, limit: int = _MAX_REPR) -> str:
+    """repr of a value, cut to about ``limit`` characters (messages stay one short line)."""
+    try:
+        text = repr(value)
+    except Exception:  # noqa: BLE001 - a repr that fails (huge int, odd object) must not hide the error
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else f"{text[: limit - 4]} ..."
+
+
+def _cut(text: str, limit: int) -> str:
+    """``text`` on one line, cut to about ``limit`` characters."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else f"{text[: limit - 4]} ..."
 
 
 def _describe(value: Any) -> str:
@@ -183,14 +264,18 @@ def _describe(value: Any) -> str:
         return f"a list of length {len(value)}"
     if value is None:
         return "nothing (null)"
-    return f"{type(value).__name__} {value!r}"
+    return f"{type(value).__name__} {_short(value)}"
 
 
 def _number(value: Any) -> float | None:
-    """The value as a float when it is a real number (bool refused), else None."""
+    """The value as a float when it is a real number (bool refused), else None; an integer
+    too large for a float is +-inf (so that it fails the finiteness checks by name)."""
     if isinstance(value, bool) or not isinstance(value, Real):
         return None
-    return float(value)
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
 
 
 def _fmt(x: float) -> str:
@@ -217,6 +302,7 @@ class _Validator:
     def __init__(self, source: str, lines: Mapping[str, int]) -> None:
         self.source = source
         self.lines = lines
+        self.nonconvex_vertices = 0  # over the polygons validated so far
 
     def line(self, key: str) -> int | None:
         k = key
@@ -258,7 +344,7 @@ class _Validator:
         if not isinstance(name, str) or not name.strip():
             raise self.error("name", f"must be a non-empty string, got {_describe(name)}")
         dt = self.dt(data["dt"])
-        horizon = _check_horizon(data["horizon"], self.source, self.line("horizon"))
+        horizon = _check_horizon(data["horizon"], self.source, self.line("horizon"), limit=MAX_HORIZON)
         workspace = self.workspace(data["workspace"])
         regions = self.regions(data["regions"])
         vehicle, x0 = self.vehicle(data["vehicle"], dt, workspace)
@@ -283,19 +369,72 @@ class _Validator:
                     pass
             raise self.error("dt", f"must be a positive number of seconds, got {_describe(value)}{hint}")
         if not math.isfinite(v) or v <= 0:
-            raise self.error("dt", f"must be a positive finite number of seconds, got {value!r}")
+            raise self.error("dt", f"must be a positive finite number of seconds, got {_short(value)}")
+        if not MIN_DT <= v <= MAX_DT:
+            raise self.error("dt", f"{_fmt(v)} s is outside the supported range [{_fmt(MIN_DT)}, {_fmt(MAX_DT)}] s")
         return v
 
     # -- geometry
-    def polygon(self, name: str, entry: Mapping, key: str) -> Region:
+    def polygon(self, name: str, entry: Mapping, key: str, *, convex: bool = False) -> Region:
+        """The region of ``entry``; ``convex``: only a convex polygon will do (the workspace)."""
+        self.polygon_limits(entry["polygon"], f"{key}.polygon", convex)
         try:
-            return Region.from_coords(name, entry["polygon"], entry.get("velocity"))
+            region = Region.from_coords(name, entry["polygon"], entry.get("velocity"))
         except RegionError as e:
             raise self.error(f"{key}.{e.field}", e.message) from None
+        except (ValueError, ArithmeticError) as e:  # a numeric failure the checks above did not foresee
+            raise self.error(f"{key}.polygon", f"cannot use this polygon: {e}") from None
+        speed = float(np.hypot(*region.velocity))
+        if speed > MAX_SPEED:
+            raise self.error(f"{key}.velocity", f"speed {_fmt(speed)} m/s is more than {_fmt(MAX_SPEED)} m/s")
+        return region
+
+    def polygon_limits(self, coords: Any, key: str, convex: bool) -> None:
+        """Refuse what Region would take too long on or what is out of range: too many vertices,
+        coordinates beyond MAX_COORDINATE, a big non-convex polygon (slow decomposition). Any
+        other problem is left to Region.from_coords, which names it."""
+        if not isinstance(coords, (list, tuple)):
+            return
+        if len(coords) > MAX_VERTICES:
+            raise self.error(key, f"{len(coords)} vertices is more than {MAX_VERTICES}; simplify the polygon")
+        pts = []
+        for i, c in enumerate(coords):
+            xy = [_number(v) for v in c] if isinstance(c, (list, tuple)) and len(c) == 2 else [None]
+            if any(v is None for v in xy):
+                raise self.error(key, f"vertex {i} must be a pair of numbers [x, y], got {_short(c)}")
+            if not all(math.isfinite(v) for v in xy):
+                raise self.error(f"{key}[{i}]", f"vertex {i} must be finite, got [{_short(c[0], 24)}, {_short(c[1], 24)}]")
+            if max(abs(xy[0]), abs(xy[1])) > MAX_COORDINATE:
+                raise self.error(f"{key}[{i}]", f"vertex {i} = ({_fmt(xy[0])}, {_fmt(xy[1])}) is farther than "
+                                                f"{_fmt(MAX_COORDINATE)} m from the origin along an axis (local metres)")
+            pts.append((xy[0], xy[1]))
+        if len(set(pts)) <= 3:
+            return
+        try:
+            ring = LinearRing(pts)
+            if not ring.is_simple:
+                return  # Region.from_coords says where it crosses itself, before any decomposition
+            poly = Polygon(ring)
+            hull = float(shapely.convex_hull(poly).area)
+            if hull <= 0 or hull - poly.area <= 1e-9 * hull:
+                return
+        except (ValueError, shapely.errors.ShapelyError):
+            return
+        if convex:
+            raise self.error(key, "the workspace must be a convex polygon (model non-convex free space with "
+                                  "obstacle regions instead)")
+        if len(pts) > MAX_NONCONVEX_VERTICES:
+            raise self.error(key, f"a non-convex polygon may have at most {MAX_NONCONVEX_VERTICES} vertices, this one "
+                                  f"has {len(pts)}; split it into several regions or simplify it")
+        self.nonconvex_vertices += len(pts)
+        if self.nonconvex_vertices > MAX_NONCONVEX_TOTAL:
+            raise self.error(key, f"the non-convex polygons have more than {MAX_NONCONVEX_TOTAL} vertices in all "
+                                  "(each one is split into convex pieces, slowly); simplify them or split them "
+                                  "into convex regions")
 
     def workspace(self, value: Any) -> Region:
         entry = self.mapping(value, "workspace", _WORKSPACE_KEYS, required=("polygon",))
-        ws = self.polygon("workspace", entry, "workspace")
+        ws = self.polygon("workspace", entry, "workspace", convex=True)
         if not ws.is_convex:
             raise self.error("workspace.polygon",
                              f"the workspace must be a convex polygon; this one needs {len(ws.pieces)} convex pieces "
@@ -307,6 +446,8 @@ class _Validator:
             return {}
         if not isinstance(value, Mapping):
             raise self.error("regions", f"expected a mapping of region name to {{polygon, velocity}}, got {_describe(value)}")
+        if len(value) > MAX_REGIONS:
+            raise self.error("regions", f"{len(value)} regions is more than {MAX_REGIONS}")
         out: dict[str, Region] = {}
         for name, entry in value.items():
             key = f"regions.{name}"
@@ -317,7 +458,7 @@ class _Validator:
                 raise self.error(key, f"region name {name!r} is an MTL keyword ({', '.join(sorted(KEYWORDS))}); "
                                       "rename the region")
             if not NAME_RE.match(name):
-                raise self.error(key, f"region name {name!r} is not an MTL name: use letters, digits and _ , "
+                raise self.error(key, f"region name {_short(name, 40)} is not an MTL name: use letters, digits and _ , "
                                       "not starting with a digit")
             entry = self.mapping(entry, key, _REGION_KEYS, required=("polygon",))
             out[name] = self.polygon(name, entry, key)
@@ -337,6 +478,16 @@ class _Validator:
         except ModelConfigError as e:
             key = f"vehicle.{e.key}" if e.key else "vehicle"
             raise self.error(key, e.message) from None
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as e:
+            # numbers each in range that together break the model (e.g. a tiny mass overflows)
+            raise self.error("vehicle", f"the {_short(model_name, 30)} model cannot be built from these values "
+                                        f"(dt = {_fmt(dt)} s): {_cut(str(e), 120)}") from None
+        biggest = max(float(np.max(np.abs(np.concatenate([m.A.ravel(), m.B.ravel(), np.ravel(m.c)]))))
+                      for m in model.modes)
+        if not biggest <= MAX_COEFFICIENT:
+            raise self.error("vehicle", f"the {model.name} model's discrete dynamics (dt = {_fmt(dt)} s) have an entry "
+                                        f"of {_fmt(biggest)}, more than {_fmt(MAX_COEFFICIENT)}: check the values "
+                                        "(masses, inertias, matrices)")
         x0 = self.initial_state(value.get("initial_state"), model)
         ix, iy = model.position_index
         if not workspace.contains(np.array([[x0[ix], x0[iy]]]), 0.0)[0]:
@@ -402,6 +553,9 @@ class _Validator:
                 raise self.error(k, f"weights must be finite numbers, got {_describe(raw)}")
             if num < 0:
                 raise self.error(k, f"weights must be >= 0 (the cost is minimised), got {_fmt(num)}")
+            if num > MAX_WEIGHT:
+                raise self.error(k, f"weight {_fmt(num)} is more than {_fmt(MAX_WEIGHT)}; scale the weights down "
+                                    "(only their ratios matter)")
             out[i] = num
         out.setflags(write=False)
         return out
@@ -413,9 +567,9 @@ class _Validator:
         try:
             formula = parse(value)
         except MTLSyntaxError as e:
-            text = value.replace("\n", " ").replace("\t", " ")
             col = max(1, int(e.column))
-            raise self.error("spec", f"syntax error at column {col}: {e.message}\n    {text}\n    {' ' * (col - 1)}^") from None
+            text, caret = _caret_window(value, col)
+            raise self.error("spec", f"syntax error at column {col}: {e.message}\n    {text}\n    {' ' * caret}^") from None
         except MTLError as e:
             raise self.error("spec", str(e)) from None
         unknown = sorted(atoms(formula) - set(regions))
@@ -426,21 +580,117 @@ class _Validator:
             raise self.error("spec", f"unknown {plural} {which} (known regions: {known})")
         for itv in _walk_intervals(formula):
             try:
-                itv.steps(dt)
+                steps = itv.steps(dt)
             except MTLError as e:
                 raise self.error("spec", str(e)) from None
+            if max(s for s in steps if s is not None) > MAX_HORIZON:
+                raise self.error("spec", f"interval {itv} is more than {MAX_HORIZON} steps of dt = {_fmt(dt)} s, the "
+                                         "largest horizon; write inf for no upper bound")
         return value, formula
+
+
+def _caret_window(text: str, col: int, width: int = 76) -> tuple[str, int]:
+    """(the part of ``text`` shown under an error, caret offset in it): the formula on one line,
+    cut to ``width`` characters around the 1-based column ``col`` with "..." where cut."""
+    line = text.replace("\n", " ").replace("\t", " ").replace("\r", " ")
+    if len(line) <= width:
+        return line, col - 1
+    start = max(0, min(col - 1 - width // 2, len(line) - width))
+    shown = line[start:start + width]
+    caret = col - 1 - start
+    if start > 0:
+        shown, caret = "..." + shown, caret + 3
+    if start + width < len(line):
+        shown += "..."
+    return shown, caret
 
 
 # ----------------------------------------------------------------------------- YAML
 
 
+class _DepthError(yaml.composer.ComposerError):
+    """Nesting deeper than MAX_YAML_DEPTH (a limit, not a syntax error)."""
+
+
 class _Loader(yaml.SafeLoader):
-    """SafeLoader; kept separate so that nothing registered here leaks into yaml.SafeLoader."""
+    """SafeLoader that refuses nesting deeper than MAX_YAML_DEPTH while composing (PyYAML's
+    composer recurses, 3 frames per level) and integers too long for Python's int() (a
+    ConstructorError with the position instead of a bare ValueError); kept separate so that
+    nothing leaks into SafeLoader."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):  # noqa: ANN001 - PyYAML's signature
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise _DepthError(None, None, f"nesting deeper than {MAX_YAML_DEPTH} levels",
+                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_yaml_int(self, node):  # noqa: ANN001 - PyYAML's signature
+        try:
+            return super().construct_yaml_int(node)
+        except ValueError:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"an integer of {len(node.value)} characters is too long", node.start_mark) from None
+
+
+_Loader.add_constructor("tag:yaml.org,2002:int", _Loader.construct_yaml_int)
+
+
+def _children(node: yaml.Node) -> list[yaml.Node]:
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    return []
+
+
+def _check_expansion(root: yaml.Node, source: str) -> None:
+    """Refuse a node graph that aliases make huge or deep (more than MAX_YAML_NODES values
+    or MAX_YAML_DEPTH levels once every alias is expanded) or cyclic (a recursive alias).
+
+    Iterative post-order walk over the distinct nodes: size(n) = 1 + sum of the children's,
+    depth(n) = 1 + max of the children's, so a "billion laughs" file costs its own size here."""
+    size: dict[int, int] = {}
+    depth: dict[int, int] = {}
+    on_path: set[int] = set()
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, finished = stack.pop()
+        nid = id(node)
+        if finished:
+            kids = _children(node)
+            size[nid] = 1 + sum(size[id(k)] for k in kids)
+            depth[nid] = 1 + max((depth[id(k)] for k in kids), default=0)
+            on_path.discard(nid)
+            where = f" (the node at line {node.start_mark.line + 1}, column {node.start_mark.column + 1})"
+            if size[nid] > MAX_YAML_NODES:
+                raise ScenarioError(source, YAML_KEY, f"anchors and aliases expand the document to more than "
+                                                      f"{MAX_YAML_NODES} values{where}")
+            if depth[nid] > MAX_YAML_DEPTH:
+                raise ScenarioError(source, YAML_KEY, f"aliases nest the document deeper than {MAX_YAML_DEPTH} "
+                                                      f"levels{where}")
+            continue
+        if nid in size:
+            continue
+        if nid in on_path:
+            raise ScenarioError(source, YAML_KEY, f"recursive alias: the node at line {node.start_mark.line + 1}, "
+                                                  f"column {node.start_mark.column + 1} contains itself")
+        on_path.add(nid)
+        stack.append((node, True))
+        stack.extend((k, False) for k in _children(node) if id(k) not in size)
 
 
 def _key_lines(node: yaml.Node, source: str) -> dict[str, int]:
-    """Dotted key -> 1-based line for every mapping key; refuses duplicate keys."""
+    """Dotted key -> 1-based line for every mapping key; refuses duplicate keys.
+
+    Call after :func:`_check_expansion` (the walk follows aliases)."""
     lines: dict[str, int] = {}
 
     def walk(n: yaml.Node, prefix: str) -> None:
@@ -469,37 +719,95 @@ def _key_lines(node: yaml.Node, source: str) -> dict[str, int]:
     return lines
 
 
+def _where(text: str, index: int) -> str:
+    """'line L, column C' (1-based) of the character ``index`` of ``text``."""
+    line = text.count("\n", 0, index) + 1
+    column = index - (text.rfind("\n", 0, index) + 1) + 1
+    return f"line {line}, column {column}"
+
+
 def _parse_yaml(text: str, source: str) -> tuple[Any, dict[str, int]]:
-    loader = _Loader(text)
+    loader: _Loader | None = None
     try:
+        loader = _Loader(text)  # the reader checks the characters here already
         node = loader.get_single_node()
         if node is None:
             return None, {}
+        _check_expansion(node, source)
         lines = _key_lines(node, source)
         return loader.construct_document(node), lines
+    except ScenarioError:
+        raise
+    except _DepthError as e:
+        mark = e.problem_mark
+        raise ScenarioError(source, YAML_KEY, f"nesting deeper than {MAX_YAML_DEPTH} levels at line {mark.line + 1}, "
+                                              f"column {mark.column + 1}") from None
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        what = " ".join(s for s in (e.context, e.problem) if s)
-        raise ScenarioError(source, YAML_KEY, f"YAML syntax error{where}: {what}") from None
+        what = _cut(" ".join(s for s in (e.context, e.problem) if s), 200)
+        kind = "YAML value that cannot be read" if isinstance(e, yaml.constructor.ConstructorError) \
+            else "YAML syntax error"
+        raise ScenarioError(source, YAML_KEY, f"{kind}{where}: {what}") from None
+    except yaml.reader.ReaderError as e:
+        char = f"U+{e.character:04X}" if isinstance(e.character, int) else repr(e.character)
+        raise ScenarioError(source, YAML_KEY, f"character {char} at {_where(text, e.position)} is not allowed in "
+                                              "YAML (a control character: is this a text file?)") from None
     except yaml.YAMLError as e:
-        raise ScenarioError(source, YAML_KEY, f"YAML error: {e}") from None
+        raise ScenarioError(source, YAML_KEY, f"YAML error: {_cut(str(e), 200)}") from None
+    except ValueError as e:  # PyYAML's int() of a number with more than 4300 digits
+        raise ScenarioError(source, YAML_KEY, f"a value cannot be read: {_cut(str(e), 120)}") from None
+    except RecursionError:  # a safety net: the depth limits above should make this unreachable
+        raise ScenarioError(source, YAML_KEY, "the document is nested too deeply") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
+
+
+def _read_text(path: str | Path, what: str) -> str:
+    """The UTF-8 text of a file (a BOM is dropped); ScenarioError(key "<file>") when it cannot be
+    read, is too big, or is not UTF-8 (with the line and column of the first bad byte)."""
+    p = Path(path)
+    try:
+        size = p.stat().st_size
+        if p.is_dir():
+            raise ScenarioError(str(path), FILE_KEY, f"is a directory, not a {what} file")
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(str(path), FILE_KEY, f"is {size} bytes, more than {MAX_FILE_BYTES} bytes: "
+                                                     f"not a {what} file?")
+        with p.open("rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)  # a file that grows while read still has a bound
+    except FileNotFoundError:
+        raise ScenarioError(str(path), FILE_KEY, "no such file") from None
+    except IsADirectoryError:
+        raise ScenarioError(str(path), FILE_KEY, f"is a directory, not a {what} file") from None
+    except (OSError, ValueError) as e:  # permissions, a NUL in the path, a name too long ...
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise ScenarioError(str(path), FILE_KEY, f"cannot read the file: {reason}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ScenarioError(str(path), FILE_KEY, f"is more than {MAX_FILE_BYTES} bytes: not a {what} file?")
+    bom = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
+    try:
+        return raw[bom:].decode("utf-8")
+    except UnicodeDecodeError as e:
+        start = e.start + bom
+        line = raw.count(b"\n", 0, start) + 1
+        column = start - (raw.rfind(b"\n", 0, start) + 1) + 1
+        raise ScenarioError(str(path), FILE_KEY, f"not UTF-8 text: byte 0x{raw[start]:02x} at line {line}, column "
+                                                 f"{column} (save the file as UTF-8)") from None
+
+
+def read_yaml(path: str | Path, what: str = "YAML") -> tuple[Any, dict[str, int]]:
+    """(parsed document, dotted key -> 1-based line) of a YAML file, read with the limits of the
+    module docstring (size, UTF-8, nesting, aliases, duplicate keys). An empty document is None.
+    ``what`` names the kind of file in messages. Raises ScenarioError(path, key, message) with
+    key "<file>" (reading) or "<yaml>" (syntax and limits), or the duplicated key."""
+    return _parse_yaml(_read_text(path, what), str(path))
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; raises ScenarioError(path, key, message)."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError(str(path), FILE_KEY, "no such file") from None
-    except IsADirectoryError:
-        raise ScenarioError(str(path), FILE_KEY, "is a directory, not a scenario file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ScenarioError(str(path), FILE_KEY, f"cannot read the file: {e}") from None
-    data, lines = _parse_yaml(text, str(path))
+    data, lines = read_yaml(path, "scenario")
     return Scenario.from_mapping(data, str(path), lines=lines)
 
 
@@ -523,14 +831,19 @@ def resolve_scenario(name_or_path: str | Path) -> Path:
     Raises ScenarioError(key "<file>") listing the shipped names when it is neither.
     """
     p = Path(name_or_path)
-    if p.is_file():
-        return p
     text = str(name_or_path)
+    try:
+        if p.is_file():
+            return p
+        is_dir = p.is_dir()
+    except (OSError, ValueError) as e:  # a name too long, a NUL byte ...
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise ScenarioError(text, FILE_KEY, f"not a usable file name: {reason}") from None
     stem = text[: -len(".yaml")] if text.endswith(".yaml") else text
     names = embedded_scenario_names()
     if stem in names and len(p.parts) == 1:
         res = _embedded_dir() / f"{stem}.yaml"
         return Path(str(res))
-    what = "is a directory" if p.is_dir() else "no such file"
+    what = "is a directory" if is_dir else "no such file"
     raise ScenarioError(text, FILE_KEY, f"{what}, and not the name of a shipped scenario; "
                                         f"shipped scenarios: {', '.join(names)}")

@@ -21,6 +21,13 @@ otherwise ignored.
 
 The parser does not know dt: whether bounds are whole steps is checked by
 :meth:`Interval.steps`.  Errors are :class:`MTLSyntaxError` with a 1-based column.
+
+Hostile input: digits are ASCII only (``[0-9]``, so ``F[0,\u0663]`` is refused rather than
+read as 3); nesting (unary operators, parentheses and chains of the right-associative
+``->``, ``U``, ``R``) is limited to :data:`MAX_DEPTH` levels, so that neither this parser nor
+the recursive passes after it (NNF, monitor, encoder) run out of stack: deeper input is an
+``MTLSyntaxError`` at the column where the limit is crossed.  Long flat chains of ``&`` and
+``|`` (any length) are built in linear time.
 """
 
 from __future__ import annotations
@@ -49,19 +56,23 @@ from .syntax import (
     Until,
 )
 
-__all__ = ["parse", "tokenize", "Token"]
+__all__ = ["parse", "tokenize", "Token", "MAX_DEPTH"]
+
+#: Deepest nesting accepted (see the module docstring); 100 levels keep every recursive pass
+#: over the tree (about 3 Python frames per level at most) far below the default limit of 1000.
+MAX_DEPTH = 100
 
 _TOKEN_RE = re.compile(
     r"""
     (?P<ws>\s+)
   | (?P<arrow>->)
-  | (?P<number>-?(?:\d|\.\d)(?:[eE][+-]?|[0-9A-Za-z_.])*)
+  | (?P<number>-?(?:[0-9]|\.[0-9])(?:[eE][+-]?|[0-9A-Za-z_.])*)
   | (?P<name>[A-Za-z_][A-Za-z0-9_]*)
   | (?P<punct>[!&|()\[\],])
     """,
     re.VERBOSE,
 )
-_STRICT_NUMBER = re.compile(r"-?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?\Z")
+_STRICT_NUMBER = re.compile(r"-?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\Z")
 
 
 @dataclass(frozen=True)
@@ -117,6 +128,14 @@ class _Parser:
         self.text = text
         self.tokens = tokenize(text)
         self.i = 0
+        self.depth = 0
+
+    def enter(self, tok: Token) -> None:
+        """One level deeper (a unary operator, a '(' or the right operand of a binary operator)."""
+        self.depth += 1
+        if self.depth > MAX_DEPTH:
+            raise self.error(f"formula nested too deeply: more than {MAX_DEPTH} levels of operators and "
+                             "parentheses", tok)
 
     # -- token helpers
     def peek(self) -> Token:
@@ -148,17 +167,32 @@ class _Parser:
 
     def expr(self, min_bp: int) -> Formula:
         left = self.prefix()
+        chain_op: str | None = None  # '&' or '|' while collecting the operands of a flat chain
+        chain: list[Formula] = []
         while True:
             tok = self.peek()
-            if not (tok.kind in ("op", "keyword") and tok.text in _BINARY):
-                return left
+            if not (tok.kind in ("op", "keyword") and tok.text in _BINARY) or _BINARY[tok.text][0] < min_bp:
+                break
             bp, right_assoc = _BINARY[tok.text]
-            if bp < min_bp:
-                return left
+            if chain_op is not None and tok.text != chain_op:
+                left, chain_op, chain = self.nary(chain_op, chain), None, []
             self.next()
             interval = self.maybe_interval() if tok.text in ("U", "R") else None
+            self.enter(tok)
             right = self.expr(bp if right_assoc else bp + 1)
-            left = self.combine(tok.text, left, right, interval)
+            self.depth -= 1
+            if tok.text in ("&", "|"):
+                if chain_op is None:
+                    chain_op, chain = tok.text, [left]
+                chain.append(right)
+            else:
+                left = self.combine(tok.text, left, right, interval)
+        return self.nary(chain_op, chain) if chain_op is not None else left
+
+    @staticmethod
+    def nary(op: str, args: list[Formula]) -> Formula:
+        """``a & b & c ...`` built once (And / Or flatten their arguments), not pair by pair."""
+        return And(tuple(args)) if op == "&" else Or(tuple(args))
 
     @staticmethod
     def combine(op: str, left: Formula, right: Formula, interval: Interval | None) -> Formula:
@@ -183,19 +217,21 @@ class _Parser:
                 return FALSE
             if tok.text in ("F", "G"):
                 interval = self.maybe_interval() or UNBOUNDED
-                arg = self.prefix()
+                arg = self.nested(tok)
                 return Eventually(arg, interval) if tok.text == "F" else Always(arg, interval)
             if tok.text == "X":
                 if self.is_op(self.peek(), "["):
                     raise self.error("'X' takes no interval", self.peek())
-                return Next(self.prefix())
+                return Next(self.nested(tok))
             if tok.text == "inf":
                 raise self.error("'inf' is only allowed as the upper bound of an interval", tok)
             raise self.error(f"expected a formula, found binary operator {tok.text!r}", tok)
         if self.is_op(tok, "!"):
-            return Not(self.prefix())
+            return Not(self.nested(tok))
         if self.is_op(tok, "("):
+            self.enter(tok)
             inner = self.expr(0)
+            self.depth -= 1
             close = self.peek()
             if not self.is_op(close, ")"):
                 raise self.error(
@@ -206,6 +242,13 @@ class _Parser:
         if tok.kind == "end":
             raise self.error("unexpected end of input: expected a formula", tok)
         raise self.error(f"expected a formula, found {_describe(tok)}", tok)
+
+    def nested(self, tok: Token) -> Formula:
+        """The operand of the unary operator ``tok``, one level deeper."""
+        self.enter(tok)
+        arg = self.prefix()
+        self.depth -= 1
+        return arg
 
     def maybe_interval(self) -> Interval | None:
         open_tok = self.peek()
