@@ -162,15 +162,12 @@ def _settings(args: argparse.Namespace):
 
     data: Any = None
     if args.config:
-        import yaml
+        from mission_server.scenario import ScenarioError, read_yaml
 
-        path = Path(args.config)
         try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except OSError as e:
-            raise _BadInput(f"{path}: cannot read the config: {e.strerror or e}") from None
-        except yaml.YAMLError as e:
-            raise _BadInput(f"{path}: not valid YAML: {e}") from None
+            data, _ = read_yaml(args.config, "config")  # size, UTF-8, depth and alias limits
+        except ScenarioError as e:
+            raise _BadInput(str(e)) from None
     try:
         settings, obstacles = parse_mission_config(data, str(args.config or "config"))
         changes: dict[str, Any] = {}

@@ -181,8 +181,9 @@ class ServerConfig:
                 or not 1 <= self.max_items <= 65535:
             raise ConfigError(f"max_items must be an integer 1..65535, got {self.max_items!r}")
         if isinstance(self.status_rate_hz, bool) or not isinstance(self.status_rate_hz, (int, float)) \
+                or not (isinstance(self.status_rate_hz, float) or abs(self.status_rate_hz) <= 1000) \
                 or not 0.1 <= float(self.status_rate_hz) <= 50:
-            raise ConfigError(f"status_rate_hz must be a number in 0.1..50, got {self.status_rate_hz!r}")
+            raise ConfigError(f"status_rate_hz must be a number in 0.1..50, got {repr(self.status_rate_hz)[:24]}")
         for name in ("vehicle", "gcs"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"{name} must be a MAVLink connection string such as "
