@@ -56,7 +56,7 @@ class InputError(ValueError):
 
 #: Sections of a ``serve`` configuration file besides the server's own keys (which may also
 #: stand at the top level, see :class:`mission_server.server.ServerConfig`).
-CONFIG_SECTIONS = ("server", "mission_manager", "mission_spec")
+CONFIG_SECTIONS = ("server", "mission_manager", "mission_spec", "traffic")
 
 
 def _line_of(key: str, lines: dict[str, int]) -> int | None:
@@ -165,13 +165,18 @@ def _check_serve_sections(path: str, data: dict, lines: dict[str, int], args: ar
     if getattr(args, "no_manager", False):  # relay and protocol only: the other sections are not read
         return
     _check_mission_spec_section(path, data, lines)
-    manager_fields = [f.name for f in dataclasses.fields(ManagerSettings)]
+    from mission_server.traffic import TrafficSettings
+
+    manager_fields = [f.name for f in dataclasses.fields(ManagerSettings) if f.name != "traffic"]
     overrides = {k: getattr(args, k) for k in ("time_limit", "resurvey") if getattr(args, k, None) is not None}
     if getattr(args, "ordered", False):
         overrides["ordered"] = True
     try:
         ManagerSettings.from_config(data, path, **overrides)
     except ManagerSettingsError as e:
+        if str(e).startswith(f"{path}: traffic"):
+            raise InputError(_located(path, "traffic", [f.name for f in dataclasses.fields(TrafficSettings)],
+                                      str(e), lines)) from None
         raise InputError(_located(path, "mission_manager", manager_fields, str(e), lines)) from None
 
 

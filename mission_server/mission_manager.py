@@ -21,8 +21,9 @@ Life cycle
    staged plan fails. Every plan flown has passed :func:`~mission_server.verification.
    check_plan`. STATUSTEXT says ``plan found: cost C, N steps of dt s`` or why there is none
    (``mission infeasible: ...``, ``mission refused: ...`` for a mission the translation
-   rejects, ``no plan: ...`` when the time limit ran out). While a mission flies, uploads of
-   the mission and fence plans are refused (MISSION_ACK DENIED).
+   rejects, ``no plan: ...`` when the time limit ran out). While a single mission flies,
+   uploads of the mission and fence plans are refused (MISSION_ACK DENIED); a resurvey
+   accepts them for its next cycle (below).
 2. **The start** (MAV_CMD_MISSION_START, or DO_SET_MODE to PX4's AUTO.MISSION as MAVSDK's
    ``start_mission`` sends). The COMMAND_ACK comes from the planning result: ACCEPTED (a
    verified plan of the current plans from about here), DENIED (infeasible / refused, with the
@@ -77,6 +78,67 @@ is shrunk by ``margin``; and with the vehicle's velocity-type bounds (velocity, 
 acceleration, speed, turn rate) scaled by ``derate``, so that its position controller keeps
 authority to correct. The flown trajectory is judged on the true regions.
 
+Resurvey (``serve --resurvey [CYCLES]``, ``mission_manager.resurvey``; docs/resurvey.md)
+---------------------------------------------------------------------------------------
+With ``resurvey`` (N cycles, or true: until stopped or cleared) a cycle ends where a mission
+would (at rest in the end region, the specification's end condition) but the vehicle does
+not land: it hovers on the last setpoint (OFFBOARD) while the manager plans the next cycle
+from its measured position, with the plans current then (an upload during a cycle is
+accepted, MISSION_ACK ACCEPTED, and flies from the next cycle on; without resurvey uploads of
+the mission and fence plans stay refused while flying) and the obstacles where they will be
+when it starts (moving obstacles translated to the cycle's start, traffic). STATUSTEXT
+``cycle 2/3 start: ...`` and ``cycle 2/3 complete: spec satisfied (margin 0.31 m), min
+clearance 1.20 m``; MISSION_CURRENT goes back to the first item (ACTIVE) and
+MISSION_ITEM_REACHED is sent again for every task each cycle. A MISSION_CLEAR_ALL ends the
+loop at the end of the cycle flying (``resurvey ends after cycle N: the mission was
+cleared``), then the end action. Each cycle leaves a :class:`~mission_server.cycles.
+CycleRecord` (``cycles``; a JSON ``cycle`` record in the state store): times, plan cost,
+replans (accepted / late), the smallest clearance to any obstacle (static, moving, traffic;
+on the flown samples, on every LOCAL_POSITION_NED and between them) and the verdict and
+robustness of the specification on the flown cycle. A plan record is written after every
+planning.
+
+Traffic
+-------
+ADSB_VEHICLE from either link feeds a :class:`~mission_server.traffic.TrafficPicture` (config
+section ``traffic:``, ``traffic: false`` to ignore it) in the mission's local frame, stamped
+with vehicle time. Every plan avoids the protection volumes of the aircraft whose vertical
+band contains the flight altitude (moving regions ``ADSBxxxxxx``, ``G !(ADSB...)``): the
+first plan of each cycle, the plan of a resumed cycle and, in flight, the receding-horizon
+replans: when the picture's version changes (a report that matters, an aircraft dropped as
+stale) the flight loop rebuilds the replanner's scenario at the next sample with
+``G[t_k+1, inf] !(ADSB...)`` (the history is not constrained by a backwards prediction) and
+checks the plan in flight against the new picture (samples and segments, half the flight
+margin). When it conflicts at sample k_c:
+
+* *plan around it*: if the conflict leaves at least ``traffic_replan_time`` wall seconds (in
+  samples, + 3), a plan for the rest of the cycle (the tasks not done yet, the end, every
+  obstacle where it will be) is made in a thread from the state predicted at a sample k_s
+  before the conflict, while the vehicle flies on; verified (check_plan), it is spliced in at
+  k_s (STATUSTEXT ``traffic: new plan around ADSB... from T s``);
+* *stop*: otherwise, or when that plan is not ready in time or fails its check, the vehicle
+  brakes to a hold where it is (a straight deceleration at 1 m/s^2 as the reference, still in
+  OFFBOARD; STATUSTEXT warning ``traffic: ... holding position``) and the rest of the cycle is
+  planned from the hold, again and again until a plan is found (the aircraft moved on) or
+  ``traffic_hold_timeout`` vehicle seconds passed (then the mission is aborted: AUTO.LOITER).
+  Stopping is chosen only when the hold keeps clear longer than the plan would; else the
+  manager keeps flying and replans at once. This is what a pilot does: give
+  way, wait, go on.
+
+Resume after a restart
+----------------------
+With a state store (``server.state_store``) the manager saves its progress (cycle, tasks done
+with their times, the plans' CRCs, the resurvey count, the cycle's start) when a cycle starts,
+when a task is done (before it is announced) and when a cycle ends, and removes it when the
+loop ends or the mission is aborted (not when the server is stopped: a restart resumes). A
+manager that starts with progress waits for the vehicle (heartbeat, position, home; at most
+``resume_wait`` s, and up to 2 s for a ground station to reconnect); if the vehicle is armed
+and in the air (held by its offboard failsafe), it plans the rest of the cycle (the tasks not
+yet done) from where the vehicle is (STATUSTEXT ``resuming cycle N after restart: tasks done
+...``), re-enters OFFBOARD, finishes the cycle (its record says ``resumed``) and the remaining
+cycles. Plans replaced since the cycle started: the next cycle starts with them. A vehicle on
+the ground: the progress is dropped.
+
 Failures
 --------
 An exception while replanning or monitoring is reported (STATUSTEXT ``manager error: ...``)
@@ -103,6 +165,21 @@ import numpy as np
 
 from encoders.mtl import holds, parse, robustness
 from encoders.regions import Region, labels, margins
+from mission_server.cycles import (
+    CycleRecord,
+    ResurveyError,
+    braking_states,
+    check_progress,
+    cycles_text,
+    first_conflict,
+    make_progress,
+    parse_resurvey,
+    region_clearance,
+    rest_spec,
+    shift_moving,
+    traffic_clearance,
+    with_avoided,
+)
 from mission_server.mavlink_links import mavlink
 from mission_server.mission_items import MissionItem, MissionType, plan_crc32
 from mission_server.mission_protocol import (
@@ -127,6 +204,7 @@ __all__ = [
     "MissionManager",
     "PlannedMission",
     "FlightRecord",
+    "CycleRecord",
     "VehicleTelemetry",
     "statustext_messages",
     "planner_state",
@@ -161,6 +239,9 @@ SEVERITY_CRITICAL, SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_I
 
 CMD_NAV_TAKEOFF = 22
 _RELATIVE_FRAMES = (3, 6)
+
+#: wall seconds a resume waits for a ground station's HEARTBEAT (it reconnects within ~1 s)
+RESUME_GCS_WAIT = 2.0
 
 #: bound keys of the vehicle blocks that ``derate`` scales (vehicles/*.py)
 DERATED_BOUNDS = ("velocity", "angle", "acceleration", "speed", "turn_rate")
@@ -199,7 +280,14 @@ class ManagerSettings:
     LOCAL_POSITION_NED and ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL; None: its own rates).
     ``replan_nice``: the flight loop (monitor and replans) runs in a thread this much nicer
     than the setpoint stream (Linux; 0: same priority), so that a solver hogging the CPU does
-    not starve the stream into the vehicle's offboard failsafe.
+    not starve the stream into the vehicle's offboard failsafe. ``resurvey``: None / false / 0
+    (a single mission), true (cycles until stopped or cleared) or the number of cycles
+    (``cycles`` gives None, -1 or N). ``traffic``: a :class:`~mission_server.traffic.
+    TrafficSettings` (the config's top-level ``traffic:`` section), False (ADSB_VEHICLE is
+    ignored) or None (the defaults). ``traffic_replan_time``: wall seconds a plan around
+    traffic may take in flight; ``traffic_hold_timeout``: vehicle seconds of holding for
+    traffic before the mission is aborted. ``resume_wait``: wall seconds a restarted manager
+    waits for the vehicle before it gives up resuming.
     """
 
     spec: Any = None
@@ -232,6 +320,16 @@ class ManagerSettings:
     late_report_period: float = 3.0
     telemetry_rate: float | None = None
     replan_nice: int = 5
+    resurvey: Any = None
+    traffic: Any = None
+    traffic_replan_time: float = 2.0
+    traffic_hold_timeout: float = 120.0
+    resume_wait: float = 10.0
+
+    @property
+    def cycles(self) -> int | None:
+        """Cycles to fly: None = a single mission, -1 = until stopped or cleared, else N."""
+        return parse_resurvey(self.resurvey)
 
     def __post_init__(self) -> None:
         from encoders.backends import BACKENDS
@@ -284,13 +382,22 @@ class ManagerSettings:
             raise ManagerSettingsError(f"end_action must be 'land' or 'hold', got {self.end_action!r}")
         if not isinstance(self.replan, bool):
             raise ManagerSettingsError(f"replan must be true or false, got {self.replan!r}")
+        try:
+            parse_resurvey(self.resurvey, "resurvey")
+        except ResurveyError as e:
+            raise ManagerSettingsError(str(e)) from None
+        for name in ("traffic_replan_time", "traffic_hold_timeout", "resume_wait"):
+            if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ManagerSettingsError(f"{name} must be a positive number of seconds, got {getattr(self, name)!r}")
+        self.traffic = _traffic_settings(self.traffic, "traffic")
 
     @classmethod
     def from_config(cls, data: Mapping[str, Any] | None, where: str = "config", **overrides: Any) -> "ManagerSettings":
         """Settings from a configuration mapping: the ``mission_manager`` section (keys = the
-        field names, except ``spec`` and ``moving_obstacles``) and the ``mission_spec``
-        section (:func:`~mission_server.mission_spec.parse_mission_config`). ``overrides``
-        (e.g. from the command line) win; ``ordered=True`` sets ``spec.ordered``."""
+        field names, except ``spec``, ``moving_obstacles`` and ``traffic``), the ``mission_spec``
+        section (:func:`~mission_server.mission_spec.parse_mission_config`) and the ``traffic``
+        section (:meth:`~mission_server.traffic.TrafficSettings.from_mapping`, or ``false``).
+        ``overrides`` (e.g. from the command line) win; ``ordered=True`` sets ``spec.ordered``."""
         from mission_server.mission_spec import MissionSpecError, parse_mission_config
 
         data = data or {}
@@ -303,12 +410,16 @@ class ManagerSettings:
         section = data.get("mission_manager") or {}
         if not isinstance(section, Mapping):
             raise ManagerSettingsError(f"{where}: mission_manager must be a mapping of settings")
-        known = [f.name for f in dataclasses.fields(cls) if f.name not in ("spec", "moving_obstacles")]
+        known = [f.name for f in dataclasses.fields(cls) if f.name not in ("spec", "moving_obstacles", "traffic")]
         unknown = sorted(str(k) for k in section if k not in known)
         if unknown:
             raise ManagerSettingsError(f"{where}: mission_manager: unknown setting(s) {', '.join(unknown)}; "
                                        f"known: {', '.join(known)}")
         values = dict(section)
+        if "traffic" in data:
+            raw = data["traffic"]
+            values["traffic"] = False if raw is False else _traffic_settings({} if raw is None else raw,
+                                                                             f"{where}: traffic")
         ordered = overrides.pop("ordered", None)
         values.update({k: v for k, v in overrides.items() if v is not None})
         if ordered:
@@ -323,6 +434,27 @@ class ManagerSettings:
 
 def _finite(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _traffic_settings(value: Any, where: str) -> Any:
+    """``traffic`` of the settings: False (ignore ADSB_VEHICLE), a TrafficSettings, or None
+    (the defaults, when mission_server.traffic is installed). A mapping is the config's
+    ``traffic:`` section (TrafficSettings.from_mapping; its errors name the key)."""
+    if value is False or value is None:
+        return value
+    try:
+        from mission_server.traffic import TrafficError, TrafficSettings
+    except ImportError as e:  # pragma: no cover - the traffic module ships with the server
+        raise ManagerSettingsError(f"{where}: traffic avoidance is not available ({e})") from None
+    if isinstance(value, TrafficSettings):
+        return value
+    if isinstance(value, Mapping):
+        try:
+            return TrafficSettings.from_mapping(value, where)
+        except TrafficError as e:
+            raise ManagerSettingsError(str(e)) from None
+    raise ManagerSettingsError(f"{where} must be a mapping of traffic settings (radius, height, stale_after, "
+                               f"replan_shift, lookahead, max_speed) or false, got {value!r}")
 
 
 # ----------------------------------------------------------------------------- STATUSTEXT
@@ -579,7 +711,12 @@ class PlannedMission:
     ``infeasible`` (proven, or found by the static analysis), ``failed`` (no plan within the
     time limit, or an internal error). ``result`` MAV_RESULT for COMMAND_ACK; ``message`` the
     STATUSTEXT; ``scenario`` the true scenario (monitor), ``planning`` the one with the margins
-    (planner); ``plan`` the :class:`~mission_server.planner.PlanResult`.
+    (planner); ``plan`` the :class:`~mission_server.planner.PlanResult`. ``check``: the
+    planning scenario with the workspace 1 mm less shrunk (verification); ``base_planning`` /
+    ``base_check``: the same without the traffic; ``t0``: the vehicle time the plan's time 0
+    stands for (None: the start of the flight); ``traffic_version`` / ``traffic_names``: the
+    traffic picture planned around; ``done``: the tasks done before (a resumed cycle: the
+    specification asks only for the rest).
     """
 
     key: tuple
@@ -593,6 +730,13 @@ class PlannedMission:
     altitude: float = 0.0
     items: tuple[tuple[MissionItem, ...], ...] = ((), (), ())
     wall_time: float = 0.0
+    check: Any = None
+    base_planning: Any = None
+    base_check: Any = None
+    t0: float | None = None
+    traffic_version: int = 0
+    traffic_names: tuple[str, ...] = ()
+    done: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -605,7 +749,14 @@ class FlightRecord:
     to OFFBOARD); ``positions`` the flown samples (ENU x, y at k dt); ``telemetry`` every
     LOCAL_POSITION_NED of the flight as (plan time, n, e, d); ``tasks_done`` task -> (item
     seq, plan time the dwell was done); ``replans`` the planner's records; ``late`` the late
-    replans; ``satisfied`` / ``robustness`` the monitor on the flown samples (true regions)."""
+    replans; ``satisfied`` / ``robustness`` the monitor on the flown samples (true regions).
+    ``cycle``: the cycle of the resurvey loop (1 for a single mission); ``truth``: the
+    scenario the flown samples are judged on (horizon and moving regions of the cycle);
+    ``traffic_replans`` / ``holds``: plans spliced in around traffic, stops for traffic;
+    ``traffic_clearance`` (m, to the protection volumes, from every LOCAL_POSITION_NED and
+    between them) and the ICAO of the closest aircraft; ``traffic_seen``: ICAOs;
+    ``utc_start``: wall clock (time.time()) at the start; ``resumed_tasks``: tasks done
+    before a restart of the server."""
 
     dt: float
     times: list[float] = field(default_factory=list)
@@ -622,6 +773,18 @@ class FlightRecord:
     wall_end: float = 0.0
     stream_max_gap: float = 0.0  # longest wall interval between two setpoints
     plan_positions: np.ndarray | None = None
+    cycle: int = 1
+    truth: Any = None
+    traffic_replans: int = 0
+    holds: int = 0
+    traffic_clearance: float = math.inf
+    traffic_closest: Any = None
+    traffic_seen: set = field(default_factory=set)
+    utc_start: float = 0.0
+    resumed_tasks: tuple[str, ...] = ()
+    resumed: bool = False
+    plan_key: tuple[int, ...] = ()
+    recorded: bool = False
 
     @property
     def flown(self) -> np.ndarray:
@@ -630,6 +793,88 @@ class FlightRecord:
 
 class _Abort(Exception):
     """Ends a flight: the message goes to STATUSTEXT."""
+
+
+@dataclass
+class _Leg:
+    """What the flight loop flies in a cycle: the cycle's scenarios (time 0 = the cycle's
+    start; ``truth`` without margins or traffic, ``base_plan`` / ``base_check`` with the
+    margins, without traffic, ``planning`` with the traffic the planner avoids), the current
+    plan (states / inputs of the whole cycle, history included) and its replanner."""
+
+    truth: Any
+    base_plan: Any
+    base_check: Any
+    planning: Any
+    states: np.ndarray
+    inputs: np.ndarray
+    planner: Any = None
+    version: int = -1
+    traffic: tuple[str, ...] = ()
+
+    @property
+    def N(self) -> int:
+        return int(self.states.shape[0]) - 1
+
+
+@dataclass
+class _RestJob:
+    """A rest-of-cycle plan being made in a thread (``result`` (states, inputs) or ``error``)."""
+
+    kind: str          # "dodge" (flying the plan until ks) or "hold" (holding until ks)
+    ks: int            # the cycle sample the new plan starts at
+    version: int       # traffic picture version it plans around
+    names: tuple[str, ...] = ()
+    budget: float = 0.0
+    elapsed: float = 0.0
+    thread: Any = None
+    result: tuple[np.ndarray, np.ndarray] | None = None
+    error: str = ""
+
+
+class _TrafficMeter:
+    """Clearance of the flown LOCAL_POSITION_NED to the traffic, measured as telemetry comes
+    in (each new stretch with the picture of that moment, joined to the last point)."""
+
+    def __init__(self) -> None:
+        self.i = 0
+        self.last: tuple[float, float, float, float] | None = None
+
+    def update(self, recording: list | None, pic: Any, settings: Any, rec: "FlightRecord") -> None:
+        if recording is None or settings is None:
+            return
+        new = recording[self.i:]
+        if not new:
+            return
+        self.i += len(new)
+        rows = ([self.last] if self.last is not None else []) + list(new)
+        self.last = new[-1]
+        intruders = pic.intruders()
+        if not intruders:
+            return
+        A = np.asarray(rows, dtype=float)
+        heights = [pic.half_height(it) if hasattr(pic, "half_height") else settings.height for it in intruders]
+        c, who = traffic_clearance(intruders, settings.radius, heights, A[:, [2, 1]], A[:, 0], -A[:, 3])
+        if c < rec.traffic_clearance:
+            rec.traffic_clearance, rec.traffic_closest = c, who
+
+
+def _traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any, duration: float
+                     ) -> dict[str, Region]:
+    """The picture's moving obstacles at plan time 0 = ``t0`` that can reach the scenario's
+    workspace within ``duration`` s ({} without a picture)."""
+    if pic is None or t0 is None:
+        return {}
+    return pic.obstacles(t0, altitude, horizon=max(float(duration), 0.0), area=scenario.workspace.polygon)
+
+
+def _rows(a: np.ndarray, n: int, zero: bool = False) -> np.ndarray:
+    """The first n rows of ``a``, padded with its last row (or zeros) when it has fewer."""
+    a = np.asarray(a, dtype=float)
+    if a.shape[0] >= n:
+        return a[:n].copy()
+    fill = np.zeros((n - a.shape[0], a.shape[1])) if zero or a.shape[0] == 0 else np.repeat(a[-1:], n - a.shape[0], 0)
+    return np.vstack([a, fill])
 
 
 # ----------------------------------------------------------------------------- the manager
@@ -641,8 +886,13 @@ class MissionManager:
     ``MissionManager(server, settings).attach().start()``; ``stop()`` ends the worker (a
     flight in progress is aborted: the vehicle is told to hold). ``state`` is one of
     ``idle``, ``planning``, ``ready``, ``refused``, ``flying``, ``complete``, ``aborted``;
-    ``planned`` the last :class:`PlannedMission`, ``flight`` the last :class:`FlightRecord`.
-    ``on_event(text)`` (optional) receives every STATUSTEXT the manager sends.
+    ``planned`` the last :class:`PlannedMission` made before a start, ``flight`` the
+    :class:`FlightRecord` of the last (or current) cycle, ``cycles`` the
+    :class:`~mission_server.cycles.CycleRecord` of every cycle flown, ``traffic`` the
+    :class:`~mission_server.traffic.TrafficPicture` (None before home is known or with
+    ``traffic: false``), ``resumed_at`` the monotonic time a restart's progress was acted on.
+    ``cycle_time()``: seconds into the cycle flying now. ``on_event(text)`` (optional)
+    receives every STATUSTEXT the manager sends.
     """
 
     def __init__(self, server: Any, settings: ManagerSettings | None = None, *,
@@ -671,6 +921,21 @@ class MissionManager:
         self.planned: PlannedMission | None = None
         self.flight: FlightRecord | None = None
         self.events: list[str] = []
+        self.cycles: list[CycleRecord] = []
+        self.traffic: Any = None  # TrafficPicture, created once home is known
+        self._traffic_home: tuple[float, float, float] | None = None
+        self._resurveying = False
+        self._epoch: float | None = None  # vehicle time of the first cycle's time 0
+        self._last_plan_wall = 3.0
+        self._resume: dict[str, Any] | None = None
+        self._resume_since = 0.0
+        self._store_warned = 0.0
+        self.resumed_at: float | None = None  # monotonic time the resume decision was taken
+        self._ref_lock = threading.Lock()
+        self._traffic_settings: Any = None
+        self._loop_wall_start = 0.0
+        self._loop_cycles: int | None = None
+        self._gcs_seen = -math.inf  # monotonic time of the last ground station HEARTBEAT
 
     # ------------------------------------------------------------------ wiring
     def attach(self) -> "MissionManager":
@@ -689,11 +954,36 @@ class MissionManager:
         if self._thread is not None:
             raise RuntimeError("the mission manager is already running")
         self._stop.clear()
+        self._load_progress()
         self._thread = threading.Thread(target=self._run, name="mission-manager", daemon=True)
         self._thread.start()
         if any(self.server.plan(t) for t in MissionType):
             self._mark_dirty()
         return self
+
+    def _store(self) -> Any:
+        """The server's StateStore, or None (no state directory)."""
+        return getattr(self.server, "state_store", None)
+
+    def _load_progress(self) -> None:
+        """Progress of a cycle cut by a restart (resumed by the worker once the vehicle is seen)."""
+        store = self._store()
+        if store is None:
+            return
+        try:
+            raw = store.load_progress()
+        except Exception as exc:  # noqa: BLE001 - StateStoreError: named file, reported
+            self._status(SEVERITY_ERROR, f"cannot resume: {exc}")
+            return
+        if raw is None:
+            return
+        try:
+            self._resume = check_progress(raw, str(getattr(store, "progress_path", "progress")))
+        except ResurveyError as exc:
+            self._status(SEVERITY_ERROR, f"cannot resume: {exc}")
+            return
+        self._resume_since = time.monotonic()
+        log.info("progress found: %s", self._resume)
 
     def stop(self, timeout: float = 10.0) -> None:
         self._stop.set()
@@ -707,16 +997,31 @@ class MissionManager:
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
 
+    def cycle_time(self) -> float | None:
+        """Seconds of the cycle flying now (its plan time, vehicle clock); None between flights."""
+        now = self.telemetry.now()
+        with self._ref_lock:
+            t_start = self._t_start
+        return None if now is None or t_start is None or self.state != "flying" else now - t_start
+
     # ------------------------------------------------------------------ hooks (server thread)
     def _on_plan_changed(self, mission_type: int, items: tuple[MissionItem, ...]) -> None:
+        flying = self.state == "flying" and int(mission_type) in (MissionType.MISSION, MissionType.FENCE)
+        if flying and not self._resurveying:
+            raise PlanRejected(reason="a mission is flying: changing its plans is refused until it ends")
         prev = self._prev_hooks.get("on_plan_changed")
         if prev is not None:
             prev(mission_type, items)  # may veto (PlanRejected propagates)
-        if self.state == "flying" and int(mission_type) in (MissionType.MISSION, MissionType.FENCE):
-            raise PlanRejected(reason="a mission is flying: changing its plans is refused until it ends")
         with self._lock:
             self._pending_plans[int(mission_type)] = tuple(items)
         self._mark_dirty()
+        if flying:
+            what = MissionType(int(mission_type)).name.lower()
+            if int(mission_type) == MissionType.MISSION and not items:
+                self._status(SEVERITY_NOTICE, "mission cleared: the resurvey ends with this cycle")
+            else:
+                self._status(SEVERITY_NOTICE, f"{what} plan {'cleared' if not items else 'accepted'}: "
+                                              "it takes effect at the next cycle")
 
     def _mark_dirty(self) -> None:
         with self._lock:
@@ -726,14 +1031,22 @@ class MissionManager:
         self._wake.set()
 
     def _on_vehicle_message(self, msg: Any) -> None:
-        self.telemetry.update(msg)
+        if msg.get_type() == "ADSB_VEHICLE":
+            self._on_traffic(msg)
+        else:
+            self.telemetry.update(msg)
         prev = self._prev_hooks.get("on_vehicle_message")
         if prev is not None:
             prev(msg)
 
     def _on_gcs_message(self, msg: Any) -> None:
-        if msg.get_type() in ("COMMAND_LONG", "COMMAND_INT"):
+        kind = msg.get_type()
+        if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._last_command_src = (msg.get_srcSystem(), msg.get_srcComponent())
+        elif kind == "ADSB_VEHICLE":
+            self._on_traffic(msg)
+        elif kind == "HEARTBEAT" and int(getattr(msg, "type", 0)) == MAV_TYPE_GCS:
+            self._gcs_seen = time.monotonic()
         prev = self._prev_hooks.get("on_gcs_message")
         if prev is not None:
             prev(msg)
@@ -773,6 +1086,39 @@ class MissionManager:
             self._status(SEVERITY_INFO, "mission start: planning, the final COMMAND_ACK follows")
             return MAV_RESULT_IN_PROGRESS
 
+    def _on_traffic(self, msg: Any) -> None:
+        """ADSB_VEHICLE from either link into the traffic picture, stamped with vehicle time."""
+        now = self.telemetry.now()
+        pic = self._traffic_picture()
+        if pic is None or now is None:
+            return
+        try:
+            pic.update(msg, now)
+        except Exception:  # noqa: BLE001 - a malformed report must not stop the relay
+            log.exception("traffic update failed")
+
+    def _traffic_picture(self) -> Any:
+        """The :class:`~mission_server.traffic.TrafficPicture` in the local frame of the
+        current home (made anew when the home changes); None when traffic is off or home
+        unknown."""
+        if self.settings.traffic is False:
+            return None
+        home = self._home()
+        if home is None:
+            return None
+        with self._lock:
+            if self.traffic is None or self._traffic_home != home:
+                try:
+                    from mission_server.geodesy import LocalFrame
+                    from mission_server.traffic import TrafficPicture, TrafficSettings
+                except ImportError:
+                    return None
+                st = self.settings.traffic if self.settings.traffic is not None else TrafficSettings()
+                self.traffic = TrafficPicture(st, LocalFrame(*home))
+                self._traffic_settings = st
+                self._traffic_home = home
+            return self.traffic
+
     # ------------------------------------------------------------------ helpers
     def _status(self, severity: int, text: str) -> None:
         log.info("STATUSTEXT: %s", text)
@@ -790,8 +1136,11 @@ class MissionManager:
         return t.origin or t.home or self.settings.home
 
     def _current_plans(self) -> tuple[tuple[MissionItem, ...], ...]:
+        # the server's plans are read without the manager's lock: the server calls the hooks
+        # (which take it) while holding its own lock, so the other order would deadlock
+        served = {int(mt): self.server.plan(mt) for mt in MissionType}
         with self._lock:
-            return tuple(self._pending_plans.get(int(mt), self.server.plan(mt)) for mt in MissionType)
+            return tuple(self._pending_plans.get(int(mt), served[int(mt)]) for mt in MissionType)
 
     def _start_position(self) -> np.ndarray:
         p = self.telemetry.position()
@@ -866,24 +1215,39 @@ class MissionManager:
         self._ask_home()
         if self.telemetry.has_position():
             self._ask_streams()
+        pic, now = self._traffic_picture(), self.telemetry.now()
+        if pic is not None and now is not None:
+            pic.prune(now)  # (the flight loop prunes in flight)
         with self._lock:
             request = self._start_request
             dirty = self._dirty_since
             home = self._home()
+        if self._resume is not None:
+            self._try_resume()
+            return
         if home is None:
             return
         items = self._current_plans()
         key = self._key(items, home)
         pm = self.planned
         fresh = pm is not None and pm.key == key and self._near(pm.start, self._start_position())
+        pic = self._traffic_picture()
+        if fresh and pic is not None and (pm.traffic_names or pic.intruders()) \
+                and pic.version() != pm.traffic_version:
+            fresh = False  # planned around another traffic picture
         if request is not None:
             if not fresh:
                 pm = self._plan(items, home, key)
             self._answer(request, pm)
             if pm.ok:
-                self._fly(pm)
+                self._fly(pm, cycles=self.settings.cycles)
             return
         if dirty is not None and time.monotonic() - dirty >= self.settings.preplan_delay and not fresh:
+            if not items[0]:  # cleared: nothing to plan (a start is refused by the server)
+                with self._lock:
+                    self._dirty_since = None
+                    self.planned = None
+                return
             self._plan(items, home, key)
 
     def _answer(self, request: dict[str, Any], pm: PlannedMission) -> None:
@@ -898,36 +1262,84 @@ class MissionManager:
 
     # ------------------------------------------------------------------ planning
     def _plan(self, items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float],
-              key: tuple) -> PlannedMission:
-        with self._lock:
-            self._planning_key = key
-            self._dirty_since = None
-            self.state = "planning"
-        t0 = time.monotonic()
+              key: tuple, *, t0: float | None = None, done: Sequence[str] = (), in_flight: bool = False,
+              cycle: int | None = None) -> PlannedMission:
+        """Plan the current plans from the vehicle's position (STATUSTEXT, plan record).
+        ``t0``: the vehicle time the plan starts at (moving obstacles and traffic are placed
+        for it); ``done``: tasks already done (a resumed cycle); ``in_flight``: a plan made
+        while a mission flies (the next cycle, a resume): the manager's state and
+        ``planned`` are left alone."""
+        if not in_flight:
+            with self._lock:
+                self._planning_key = key
+                self._dirty_since = None
+                self.state = "planning"
+        w0 = time.monotonic()
         start = self._start_position()
         try:
-            pm = self._plan_mission(items, home, key, start)
+            pm = self._plan_mission(items, home, key, start, t0=t0, done=tuple(done))
         except Exception as exc:  # noqa: BLE001 - reported, never raised into the worker
             log.exception("planning failed")
             pm = PlannedMission(key, "failed", MAV_RESULT_FAILED,
                                 f"no plan: internal error: {type(exc).__name__}: {exc}", start, items=items)
-        pm.wall_time = time.monotonic() - t0
-        with self._lock:
-            self._planning_key = None
-            self.planned = pm
-            stale = self._dirty_since is not None
-            self.state = "ready" if pm.ok else "refused"
+        pm.wall_time = time.monotonic() - w0
+        pm.t0 = t0
+        if pm.ok:
+            self._last_plan_wall = pm.wall_time
+        stale = False
+        if not in_flight:
+            with self._lock:
+                self._planning_key = None
+                self.planned = pm
+                stale = self._dirty_since is not None
+                self.state = "ready" if pm.ok else "refused"
         if pm.ok:
             r = pm.plan
-            self._status(SEVERITY_INFO, f"plan found: cost {r.objective:.3g}, {pm.planning.horizon} steps of "
-                                        f"{pm.planning.dt:g} s ({pm.wall_time:.1f} s to plan); ready")
+            what = f"cycle {cycle} plan" if cycle is not None else "plan found"
+            self._status(SEVERITY_INFO, f"{what}: cost {r.objective:.3g}, {pm.planning.horizon} steps of "
+                                        f"{pm.planning.dt:g} s ({pm.wall_time:.1f} s to plan)"
+                                        + ("" if in_flight else "; ready"))
         else:
             self._status(SEVERITY_ERROR if pm.status != "failed" else SEVERITY_WARNING, pm.message)
+        self._write_plan_record(pm, cycle)
         if stale:
             self._wake.set()
         return pm
 
-    def _plan_mission(self, items, home, key, start) -> PlannedMission:
+    def _write_plan_record(self, pm: PlannedMission, cycle: int | None) -> None:
+        store = self._store()
+        if store is None:
+            return
+        rec: dict[str, Any] = {
+            "cycle": cycle, "status": pm.status, "message": pm.message, "plan_key": list(pm.key[:3]),
+            "home": list(pm.key[3:]), "start": [float(v) for v in pm.start], "wall_time_s": pm.wall_time,
+            "tasks_done_before": list(pm.done), "traffic": list(pm.traffic_names),
+        }
+        if pm.ok:
+            r = pm.plan
+            rec.update({"cost": r.objective, "steps": int(pm.planning.horizon), "dt": float(pm.planning.dt),
+                        "spec": pm.planning.spec_text, "backend": r.backend, "verified": bool(r.verified),
+                        "altitude": pm.altitude, "positions": np.asarray(r.positions, dtype=float)})
+        self._store_call("write_record", "plan", rec)
+
+    def _store_call(self, method: str, *args: Any) -> Any:
+        """A StateStore call that must not stop a flight: a failure is a STATUSTEXT warning
+        (at most one per 10 s) and the log."""
+        store = self._store()
+        if store is None:
+            return None
+        try:
+            return getattr(store, method)(*args)
+        except Exception as exc:  # noqa: BLE001 - StateStoreError names the file
+            log.exception("state store %s failed", method)
+            if time.monotonic() - self._store_warned > 10.0:
+                self._store_warned = time.monotonic()
+                self._status(SEVERITY_WARNING, f"state store: {exc}")
+            return None
+
+    def _plan_mission(self, items, home, key, start, *, t0: float | None = None,
+                      done: tuple[str, ...] = ()) -> PlannedMission:
+        plan_t0 = t0  # (t0 is reused below for the wall clock)
         from encoders.encoder import encode
         from encoders.problem import EncoderOptions, EncodingError
         from mission_server.mission_spec import MissionSpecError, mission_to_scenario
@@ -954,11 +1366,27 @@ class MissionManager:
             return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, items=items)
         z_names = list(truth.vehicle.state_names)
         alt = float(truth.initial_state[z_names.index("z")]) if "z" in z_names else 0.0
+        done = tuple(n for n in done if n in truth.task_items)
+        if done:  # a resumed cycle: only the rest
+            spec = rest_spec(truth.spec, done, truth.task_dwell)
+            truth = dataclasses.replace(truth, spec=spec, spec_text=str(spec))
+            planning = dataclasses.replace(planning, spec=spec, spec_text=str(spec))
+        if t0 is not None and self._epoch is not None:  # moving obstacles where they are at t0
+            truth, planning = shift_moving(truth, t0 - self._epoch), shift_moving(planning, t0 - self._epoch)
         try:
             planning, check = _with_margin(planning, s.margin)
         except ValueError as e:
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {e}", start, truth,
                                   items=items)
+        base_planning, base_check = planning, check
+        pic = self._traffic_picture()
+        traffic_version, traffic = 0, {}
+        if pic is not None:
+            traffic_version = pic.version()
+            t_traffic = t0 if t0 is not None else self.telemetry.now()
+            if t_traffic is not None:
+                traffic = _traffic_regions(pic, t_traffic, alt, planning, planning.horizon * planning.dt + 30.0)
+            planning, check = with_avoided(planning, traffic), with_avoided(check, traffic)
         if not planning.workspace.contains(np.atleast_2d(start), 0.0)[0]:
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
                                   f"mission infeasible: the vehicle at ({start[0]:.2f}, {start[1]:.2f}) m is less "
@@ -1016,8 +1444,11 @@ class MissionManager:
             return PlannedMission(key, "failed", MAV_RESULT_FAILED,
                                   f"no plan: internal error, the plan failed its verification: {problems}", start,
                                   truth, planning, result, items=items)
+        n = planning.horizon
         return PlannedMission(key, "ok", MAV_RESULT_ACCEPTED, "plan found", start, truth, planning, result, alt,
-                              items=items)
+                              items=items, check=check, base_planning=base_planning.with_horizon(n),
+                              base_check=base_check.with_horizon(n), t0=plan_t0, traffic_version=traffic_version,
+                              traffic_names=tuple(sorted(traffic)), done=done)
 
     def _improve(self, planning: Any, check: Any, options: Any, staged: tuple[np.ndarray, np.ndarray],
                  deadline: float, keep_end: bool = False) -> tuple[Any, Any, Any]:
@@ -1091,36 +1522,665 @@ class MissionManager:
         return copy.deepcopy(block), spec_settings.cost if spec_settings.cost is not None else cost
 
     # ------------------------------------------------------------------ flight
-    def _fly(self, pm: PlannedMission) -> None:
-        sc = pm.planning
-        rec = FlightRecord(dt=sc.dt, wall_start=time.monotonic(), plan_positions=np.asarray(pm.plan.positions))
+    def _fly(self, pm: PlannedMission, *, cycles: int | None, first_cycle: int = 1,
+             resumed: Mapping[str, tuple[int, float]] | None = None) -> None:
+        """Fly ``pm`` as cycle ``first_cycle`` and, with ``cycles`` (-1: until stopped or
+        cleared, N: up to cycle N), the cycles after it; then the end action. ``resumed``:
+        tasks of the first cycle done before a restart of the server."""
+        s = self.settings
+        n = first_cycle
+        self._loop_wall_start = time.time() - 1e-3
+        rec = self._new_record(pm, n, resumed)
         with self._lock:
             self.state = "flying"
             self.flight = rec
+            self._resurveying = cycles is not None
+            self._loop_cycles = cycles
         mission = pm.items[0]
-        tasks = dict(pm.scenario.task_items)
-        takeoff_seq = next((it.seq for it in mission if it.command == CMD_NAV_TAKEOFF), None)
-        first = takeoff_seq if takeoff_seq is not None else (min(tasks.values()) if tasks else 0)
-        self.server.set_progress(seq=first, state=MISSION_STATE_ACTIVE, mode=1)
+        takeoff_seq = None if resumed is not None else next(
+            (it.seq for it in mission if it.command == CMD_NAV_TAKEOFF), None)
+        aborted = False
         try:
-            self._status(SEVERITY_INFO, f"mission start: {len(tasks)} tasks, {sc.horizon * sc.dt:g} s plan")
+            self._announce_cycle(pm, n, cycles, takeoff_seq)
             self._prepare(pm, takeoff_seq)
-            _run_niced(lambda: self._fly_plan(pm, rec), self.settings.replan_nice)
-            self._finish(pm, rec)
+            while True:
+                self._save_progress("cycle", pm, rec, cycles)
+                _run_niced(lambda: self._fly_cycle(pm, rec), s.replan_nice)
+                self._complete_cycle(pm, rec, cycles)
+                if self._stop.is_set():  # hold, keep the progress: a restart goes on from here
+                    raise _Abort("the mission server stops")
+                if cycles is None or (cycles > 0 and n >= cycles):
+                    break
+                nxt = self._next_cycle(n + 1, cycles)
+                if nxt is None:
+                    break
+                pm, n = nxt, n + 1
+                rec = self._new_record(pm, n, None)
+                with self._lock:
+                    self.flight = rec
+                self._announce_cycle(pm, n, cycles, None)
+            self._end_mission(pm, cycles)
+            self._store_call("clear_progress")
         except _Abort as exc:
-            rec.outcome, rec.message = "aborted", str(exc)
+            aborted = True
+            if not rec.recorded:  # (not a cycle already complete: the abort came between cycles)
+                rec.outcome, rec.message = "aborted", str(exc)
+                self._record_cycle(pm, rec, cycles)
             self._abort(str(exc))
+            if not self._stop.is_set():  # stopping the server keeps the progress: a restart resumes
+                self._store_call("clear_progress")
         except Exception as exc:  # noqa: BLE001
             log.exception("flight failed")
-            rec.outcome, rec.message = "aborted", f"{type(exc).__name__}: {exc}"
+            aborted = True
+            if not rec.recorded:
+                rec.outcome, rec.message = "aborted", f"{type(exc).__name__}: {exc}"
+                self._record_cycle(pm, rec, cycles)
             self._abort(f"manager error: {type(exc).__name__}: {exc}")
+            self._store_call("clear_progress")
         finally:
-            recording, self.telemetry.recording = self.telemetry.recording, None
-            if recording and self._t_start is not None:
-                rec.telemetry = [(t - self._t_start, n, e, d) for (t, n, e, d) in recording]
             rec.wall_end = time.monotonic()
             with self._lock:
-                self.state = "complete" if rec.outcome == "complete" else "aborted"
+                self._resurveying = False
+                self.state = "complete" if rec.outcome == "complete" and not aborted else "aborted"
+
+    def _new_record(self, pm: PlannedMission, n: int, resumed: Mapping[str, tuple[int, float]] | None
+                    ) -> FlightRecord:
+        rec = FlightRecord(dt=pm.planning.dt, wall_start=time.monotonic(),
+                           plan_positions=np.asarray(pm.plan.positions), cycle=n, utc_start=time.time(),
+                           plan_key=tuple(pm.key[:3]))
+        if resumed is not None:
+            rec.tasks_done.update({k: (int(v[0]), float(v[1])) for k, v in resumed.items()})
+            rec.resumed_tasks = tuple(resumed)
+            rec.resumed = True
+        return rec
+
+    def _announce_cycle(self, pm: PlannedMission, n: int, cycles: int | None, takeoff_seq: int | None) -> None:
+        """MISSION_CURRENT back to the first item (ACTIVE) and the start STATUSTEXT."""
+        tasks = dict(pm.scenario.task_items)
+        todo = {k: v for k, v in tasks.items() if k not in pm.done}
+        first = takeoff_seq if takeoff_seq is not None else (min(todo.values()) if todo else 0)
+        self.server.set_progress(seq=first, state=MISSION_STATE_ACTIVE, mode=1)
+        sc = pm.planning
+        if cycles is None:
+            self._status(SEVERITY_INFO, f"mission start: {len(todo)} tasks, {sc.horizon * sc.dt:g} s plan")
+        else:
+            self._status(SEVERITY_INFO, f"cycle {cycles_text(n, cycles)} start: {len(todo)} tasks, "
+                                        f"{sc.horizon * sc.dt:g} s plan")
+
+    def _save_progress(self, phase: str, pm: PlannedMission, rec: FlightRecord, cycles: int | None) -> None:
+        if self._store() is None:
+            return
+        self._store_call("save_progress", make_progress(
+            phase=phase, cycle=rec.cycle, cycles=cycles, plan_key=pm.key[:3], home=pm.key[3:],
+            tasks_done=rec.tasks_done, cycle_wall_start=rec.utc_start, vehicle_epoch=self._epoch,
+            altitude=pm.altitude))
+
+    def _next_cycle(self, n: int, cycles: int | None) -> PlannedMission | None:
+        """Plan cycle ``n`` from where the vehicle hovers, with the current plans and obstacle
+        picture; None (with the reason in a STATUSTEXT) ends the loop."""
+        s, tel = self.settings, self.telemetry
+        tries = 0
+        while not self._stop.is_set():
+            if not tel.in_offboard():
+                raise _Abort("the vehicle left OFFBOARD between cycles")
+            items = self._current_plans()
+            if not items[0]:
+                self._status(SEVERITY_NOTICE, f"resurvey ends after cycle {n - 1}: the mission was cleared")
+                return None
+            home = self._home()
+            key = self._key(items, home)
+            now = tel.now() or 0.0
+            t0 = now + max(1.0, 1.5 * self._last_plan_wall + 0.5) * tel.speedup
+            box: dict[str, PlannedMission] = {}
+            _run_niced(lambda: box.update(pm=self._plan(items, home, key, t0=t0, in_flight=True, cycle=n)),
+                       s.replan_nice)
+            pm = box["pm"]
+            if pm.ok:
+                if self.flight is not None and tuple(key[:3]) != tuple(self.flight.plan_key):
+                    self._status(SEVERITY_INFO, f"cycle {cycles_text(n, cycles)} flies the plans uploaded meanwhile")
+                left = (t0 - (tel.now() or t0)) / max(tel.speedup, 0.05)
+                if left > 0 and any(r.is_moving for r in pm.planning.regions.values()):
+                    self._stop.wait(left)  # start at the time the moving obstacles were placed for
+                return pm
+            tries += 1
+            pic = self._traffic_picture()
+            if tries >= 3 or pm.status == "refused" or pic is None or not pic.intruders():
+                self._status(SEVERITY_ERROR, f"resurvey ends after cycle {n - 1}: cycle {n} has no plan "
+                                             f"({pm.message})")
+                return None
+            self._status(SEVERITY_WARNING, f"cycle {n}: no plan yet around the traffic; trying again")
+            self._stop.wait(2.0)
+        return None
+
+
+    def _set_reference(self, ref: PlanReference | None, t_start: Any = "keep") -> None:
+        """Replace the reference the setpoint stream samples (and its time 0) at once."""
+        with self._ref_lock:
+            self._reference = ref
+            if t_start != "keep":
+                self._t_start = t_start
+
+    def _fly_cycle(self, pm: PlannedMission, rec: FlightRecord) -> None:
+        """Fly one cycle: the module docstring's steps 4 and 5, Traffic and Holding."""
+        tel = self.telemetry
+        t_start = tel.now()
+        if t_start is None:
+            raise _Abort("no vehicle time")
+        if self._epoch is None:
+            self._epoch = t_start
+        tel.recording = []
+        try:
+            self._fly_cycle_loop(pm, rec, t_start)
+        finally:
+            recording, tel.recording = tel.recording, None
+            if recording:
+                rec.telemetry = [(t - t_start, n, e, d) for (t, n, e, d) in recording]
+
+    def _fly_cycle_loop(self, pm: PlannedMission, rec: FlightRecord, t_start: float) -> None:
+        from encoders.problem import EncoderOptions
+        from mission_server.receding import RecedingHorizonPlanner, RecedingSettings
+        from mission_server.verification import always_avoided_windows
+
+        s, tel = self.settings, self.telemetry
+        model, dt = pm.planning.vehicle, pm.planning.dt
+        pos_idx = list(model.position_index)
+        shift = 0.0 if pm.t0 is None else t_start - pm.t0
+        X0, U0 = np.asarray(pm.plan.states, dtype=float), np.asarray(pm.plan.inputs, dtype=float)
+        n0 = X0.shape[0] - 1
+        base_plan = pm.base_planning if pm.base_planning is not None else pm.planning
+        base_check = pm.base_check if pm.base_check is not None else (pm.check or pm.planning)
+        leg = _Leg(truth=shift_moving(pm.scenario.with_horizon(n0), shift),
+                   base_plan=shift_moving(base_plan.with_horizon(n0), shift),
+                   base_check=shift_moving(base_check.with_horizon(n0), shift),
+                   planning=shift_moving(pm.planning.with_horizon(n0), shift), states=X0.copy(), inputs=U0.copy())
+        rec.truth = leg.truth
+        self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude), t_start)
+        encoding = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
+
+        def planner_for(sc: Any) -> Any:
+            if not s.replan:
+                return None
+            return RecedingHorizonPlanner(
+                sc, RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1,
+                                     full_replan_deadline=0.05, threads=1, encoding=encoding),
+                leg.states, leg.inputs)
+
+        leg.planner = planner_for(leg.planning)
+        aerial = "z" in model.state_names
+        truth = leg.truth
+        task_formulas = {n: parse(f"F G[0,{_num(d)}] {n}" if d > 0 else f"F {n}")
+                         for n, d in truth.task_dwell.items()}
+        end = truth.end_region
+        end_formula = parse(f"G {end}") if end else None
+        avoided = set(always_avoided_windows(truth.spec, dt, n0)) & set(truth.regions)
+        moving = {n: r for n, r in leg.base_check.regions.items() if n in avoided and r.is_moving}
+        pic = self._traffic_picture()
+        meter = _TrafficMeter()
+        k_rec, k_replan = -1, -1
+        off_since: float | None = None
+        late_pending, last_late = 0, -math.inf
+        hold: dict[str, Any] | None = None
+        job: _RestJob | None = None
+        recheck = bool(moving) or pic is not None  # the obstacles where they are now, at the first sample
+        while True:
+            if self._stop.is_set():
+                raise _Abort("the mission server stops")
+            now = tel.now() or t_start
+            kv = int(math.floor((now - t_start) / dt + 1e-9))
+            N = leg.N
+            limit = kv if (hold is not None or job is not None) else min(kv, N)
+            # -- record the samples whose time has come and that telemetry covers
+            while k_rec < limit:
+                j = k_rec + 1
+                tj = t_start + j * dt
+                if tel.latest_time() < tj and now - tj < 0.1 * max(tel.speedup, 1.0):
+                    break  # wait a moment for the message after tj
+                st = tel.state_at(tj)
+                rec.times.append(j * dt)
+                rec.positions.append(st[0][:2].copy())
+                k_rec = j
+                try:
+                    self._monitor(pm, rec, task_formulas, leg.states, k_rec)
+                except Exception as exc:  # noqa: BLE001
+                    log.exception("monitor failed")
+                    self._status(SEVERITY_ERROR, f"manager error (monitor): {exc}; flying the last verified plan")
+            version = leg.version
+            if pic is not None:
+                meter.update(tel.recording, pic, self._traffic_settings, rec)
+                pic.prune(now)
+                version = pic.version()
+            free = hold is None and job is None
+            if free and k_rec >= N:
+                rec.outcome = "horizon"
+                break
+            if free and k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None \
+                    and _holding(model, leg.states[k_rec:]):
+                rest = np.vstack([rec.flown[-1:], leg.states[k_rec + 1:, pos_idx]])
+                if holds(end_formula, labels(leg.truth.regions, rest, dt), dt):
+                    rec.outcome = "early"
+                    break
+            # -- the vehicle must stay in OFFBOARD
+            if tel.in_offboard():
+                off_since = None
+            else:
+                off_since = now if off_since is None else off_since
+                if now - off_since > s.offboard_grace:
+                    main, sub = tel.mode()
+                    raise _Abort(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
+            on_time = k_rec >= 0 and k_rec == kv
+            # -- moving obstacles and traffic
+            if job is not None:
+                if not job.thread.is_alive():
+                    hold = self._rest_job_done(job, leg, rec, pm, pic, moving, hold, k_rec, now, t_start,
+                                               planner_for)
+                    job = None
+                    continue
+            elif on_time and hold is None and (recheck or version != leg.version):
+                recheck = False
+                job, hold = self._obstacles_changed(leg, rec, pm, pic, moving, version, k_rec, now, t_start,
+                                                    planner_for)
+                continue
+            elif on_time and hold is not None:
+                if now - hold["t"] > s.traffic_hold_timeout:
+                    raise _Abort(f"traffic: no safe plan for {s.traffic_hold_timeout:g} s of holding")
+                if k_rec >= hold["retry"]:
+                    job = self._hold_job(leg, rec, pm, pic, hold, k_rec, now, t_start)
+                    continue
+            # -- replan: from the state predicted at the next sample, due before that sample
+            planner = leg.planner
+            if free and planner is not None and k_rec > k_replan and on_time and k_rec + 1 + s.window < N:
+                k_replan = k_rec
+                k1 = k_rec + 1
+                due = t_start + k1 * dt
+                budget = (due - now) / max(tel.speedup, 1e-3)  # wall seconds left
+                if budget > 0.02:
+                    planner.settings.deadline = 0.7 * budget
+                    planner.settings.full_replan_deadline = 0.15 * budget
+                    w0 = time.monotonic()
+                    saved = (planner.plan_states.copy(), planner.plan_inputs.copy())
+                    try:
+                        st = tel.state_at(t_start + k_rec * dt)
+                        att = tel.attitude if s.measured_attitude or not aerial else None
+                        ref_k = planner.plan_states[k_rec]
+                        x = planner_state(model, ref_k, st[0], st[1], att)
+                        # predicted state at k1: the plan's, with the tracking error of sample k
+                        x1 = np.clip(planner.plan_states[k1] + (x - ref_k), model.state_lower, model.state_upper)
+                        r = planner.make_step(k1, x1, rec.flown[:k1])
+                        rec.replans.append(r)
+                        in_time = (tel.now() or due) <= due
+                        if r.accepted and in_time:
+                            leg.states, leg.inputs = planner.plan_states.copy(), planner.plan_inputs.copy()
+                            self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude))
+                        elif r.accepted:  # too late to fly: the vehicle is past its first sample
+                            planner.plan_states, planner.plan_inputs = saved
+                            r.accepted, r.message = False, "late: discarded"
+                        if not in_time:
+                            rec.late += 1
+                            late_pending += 1
+                            if time.monotonic() - last_late >= s.late_report_period:
+                                self._status(SEVERITY_NOTICE,
+                                             f"replan late: {time.monotonic() - w0:.2f} s > {budget:.2f} s "
+                                             f"(x{late_pending}); flying the last verified plan")
+                                last_late, late_pending = time.monotonic(), 0
+                    except Exception as exc:  # noqa: BLE001 - keep flying the last verified plan
+                        planner.plan_states, planner.plan_inputs = saved
+                        log.exception("replan failed")
+                        self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc}; "
+                                                     "flying the last verified plan")
+                continue
+            # -- sleep until the next sample (or a short while)
+            wait = ((k_rec + 1) * dt + t_start - now) / max(tel.speedup, 1e-3)
+            self._stop.wait(min(max(wait, 0.002), 0.02))
+        rec.plan_positions = leg.states[:, pos_idx].copy()
+        rec.truth = leg.truth
+
+    # ------------------------------------------------------------------ traffic in flight
+    def _m_need(self, dt: float) -> int:
+        """Samples a rest-of-cycle plan gets (``traffic_replan_time`` wall seconds, + 1)."""
+        return int(math.ceil(self.settings.traffic_replan_time * max(self.telemetry.speedup, 1e-3) / dt)) + 1
+
+    def _measured_state(self, leg: "_Leg", k: int, t_start: float) -> np.ndarray:
+        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
+        st = self.telemetry.state_at(t_start + k * dt)
+        ref = leg.states[min(k, leg.N)]
+        if st is None:
+            return ref.copy()
+        aerial = "z" in model.state_names
+        att = self.telemetry.attitude if self.settings.measured_attitude or not aerial else None
+        return planner_state(model, ref, st[0], st[1], att)
+
+    def _obstacles_changed(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any,
+                           moving: Mapping[str, Region], version: int, k: int, now: float, t_start: float,
+                           planner_for: Callable[[Any], Any]) -> tuple["_RestJob | None", dict | None]:
+        """The traffic picture changed (or the cycle starts): the planner gets the new regions;
+        a plan that now conflicts is replanned around them in time, else the vehicle stops."""
+        s = self.settings
+        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
+        pos_idx = list(model.position_index)
+        k1 = k + 1
+        traffic = _traffic_regions(pic, t_start, pm.altitude, leg.base_plan, leg.N * dt)
+        before = set(leg.traffic)
+        leg.version, leg.traffic = version, tuple(sorted(traffic))
+        leg.planning = with_avoided(leg.base_plan, traffic, k1 * dt)
+        rec.traffic_seen.update(traffic)
+        positions = np.vstack([rec.flown[:k1], leg.states[k1:, pos_idx]])
+        conflict = first_conflict(positions, {**moving, **traffic}, dt, k1, 0.5 * s.margin)
+        if conflict is None:
+            leg.planner = planner_for(leg.planning)
+            new = set(traffic) - before
+            if new:
+                self._status(SEVERITY_INFO, f"traffic: {', '.join(sorted(new))} seen; the plan keeps clear")
+            return None, None
+        kc, who = conflict
+        lead = (kc - k) * dt
+        m = self._m_need(dt)
+        if kc - k1 - 2 >= m:
+            ks = k1 + min(2 * m, kc - k1 - 3)  # up to twice the nominal time, if the conflict is that far
+            x_s = np.clip(leg.states[ks] + (self._measured_state(leg, k, t_start) - leg.states[k]),
+                          model.state_lower, model.state_upper)
+            self._status(SEVERITY_NOTICE, f"traffic: {who} conflicts with the plan in {lead:.1f} s; "
+                                          "planning around it")
+            return self._rest_job(leg, rec, pm, pic, "dodge", ks, x_s, t_start, now), None
+        # no time to plan around it before the conflict: stop, unless stopping is no better
+        x = self._measured_state(leg, k, t_start)
+        B, _ = braking_states(model, x, dt)
+        pad = max(leg.N, kc) + 2 - k1
+        hold_pos = np.vstack([rec.flown[:k1], B[1:, pos_idx], np.repeat(B[-1:, pos_idx], max(pad, 1), axis=0)])
+        worse = first_conflict(hold_pos, {**moving, **traffic}, dt, k1, 0.5 * s.margin)
+        if worse is not None and worse[0] <= kc:
+            ks = max(k1 + 1, kc - 2)
+            x_s = np.clip(leg.states[min(ks, leg.N)] + (x - leg.states[k]), model.state_lower, model.state_upper)
+            self._status(SEVERITY_WARNING, f"traffic: {who} conflicts with the plan in {lead:.1f} s and stopping "
+                                           "does not avoid it; replanning")
+            return self._rest_job(leg, rec, pm, pic, "dodge", ks, x_s, t_start, now), None
+        return None, self._begin_hold(leg, rec, pm, k, t_start,
+                                      f"{who} conflicts with the plan in {lead:.1f} s, no time to plan around it")
+
+    def _begin_hold(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, k: int, t_start: float,
+                    reason: str) -> dict[str, Any]:
+        """Stop where the vehicle is (braking reference, then hold) and say why."""
+        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
+        B, Ub = braking_states(model, self._measured_state(leg, k, t_start), dt)
+        leg.states = np.vstack([_rows(leg.states, k), B])
+        leg.inputs = np.vstack([_rows(leg.inputs, k, zero=True), Ub])
+        leg.planner = None
+        self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude))
+        rec.holds += 1
+        self._status(SEVERITY_WARNING, f"traffic: {reason}; holding position")
+        return {"since": k, "t": self.telemetry.now() or t_start, "retry": k, "end": k + len(B) - 1}
+
+    def _hold_job(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any, hold: dict[str, Any],
+                  k: int, now: float, t_start: float) -> "_RestJob":
+        """Plan the rest of the cycle from the hold position (at rest)."""
+        ks = max(hold["end"], k + self._m_need(leg.base_plan.dt))
+        hold["retry"] = ks + 1
+        x_s = leg.states[min(hold["end"], leg.N)].copy()
+        return self._rest_job(leg, rec, pm, pic, "hold", ks, x_s, t_start, now)
+
+    def _rest_job(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any, kind: str, ks: int,
+                  x_s: np.ndarray, t_start: float, now: float) -> "_RestJob":
+        """Start planning, in a thread, the rest of the cycle (the tasks not yet done, the
+        end) from state ``x_s`` at sample ``ks``, around the obstacles where they will be."""
+        from encoders.problem import EncoderOptions
+        from mission_server.verification import check_plan
+
+        s, tel = self.settings, self.telemetry
+        dt = leg.base_plan.dt
+        t0 = t_start + ks * dt
+        budget = max(0.3, 0.8 * (t0 - now) / max(tel.speedup, 1e-3))
+        traffic = _traffic_regions(pic, t0, pm.altitude, leg.base_plan, max(leg.N - ks, 0) * dt + 30.0)
+        spec = rest_spec(leg.truth.spec, rec.tasks_done, leg.truth.task_dwell)
+        plan_sc = with_avoided(shift_moving(leg.base_plan, ks * dt), traffic, 0.0, spec=spec).with_initial_state(x_s)
+        check_sc = with_avoided(shift_moving(leg.base_check, ks * dt), traffic, 0.0, spec=spec) \
+            .with_initial_state(x_s)
+        job = _RestJob(kind=kind, ks=ks, version=pic.version() if pic is not None else leg.version,
+                       names=tuple(sorted(traffic)), budget=budget)
+        options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
+        rest = _rest_at_end(plan_sc, leg.truth.end_region, pm.altitude)
+        deadline = time.monotonic() + budget
+
+        def work() -> None:
+            w0 = time.monotonic()
+            try:
+                r = staged_plan(plan_sc, options, s.backend, stage_time=max(0.2, min(s.stage_time, budget)),
+                                deadline=deadline, rest=rest)
+                if r is None:
+                    job.error = f"no plan within {budget:.1f} s"
+                    return
+                X, U = r
+                report = check_plan(check_sc.with_horizon(U.shape[0]), X, U)
+                if not report.ok:
+                    job.error = "the plan failed its check: " + "; ".join(report.problems)
+                    return
+                job.result = (X, U)
+            except Exception as exc:  # noqa: BLE001 - a failed job means holding
+                log.exception("rest-of-cycle plan failed")
+                job.error = f"{type(exc).__name__}: {exc}"
+            finally:
+                job.elapsed = time.monotonic() - w0
+                log.info("rest-of-cycle plan (%s from sample %d, %.2f s budget): %s in %.2f s", kind, ks, budget,
+                         "found" if job.result is not None else job.error, job.elapsed)
+
+        job.thread = threading.Thread(target=work, name="traffic-replan", daemon=True)
+        job.thread.start()
+        return job
+
+    def _rest_job_done(self, job: "_RestJob", leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any,
+                       moving: Mapping[str, Region], hold: dict[str, Any] | None, k: int, now: float,
+                       t_start: float, planner_for: Callable[[Any], Any]) -> dict[str, Any] | None:
+        """Splice a rest-of-cycle plan in at its sample, or stop / try again (returns the hold)."""
+        s = self.settings
+        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
+        pos_idx = list(model.position_index)
+        ks = job.ks
+        reason = job.error or "late"
+        if job.result is not None and now < t_start + (ks - 0.1) * dt and ks > k:
+            X, U = job.result
+            states = np.vstack([_rows(leg.states, ks), X])
+            inputs = np.vstack([_rows(leg.inputs, ks, zero=True), U])
+            traffic = _traffic_regions(pic, t_start, pm.altitude, leg.base_plan, (states.shape[0] - 1) * dt)
+            k1 = k + 1
+            positions = np.vstack([rec.flown[:k1], states[k1:, pos_idx]])
+            c = first_conflict(positions, {**moving, **traffic}, dt, ks, 0.25 * s.margin)
+            if c is None:
+                n = states.shape[0] - 1
+                leg.states, leg.inputs = states, inputs
+                leg.truth = leg.truth.with_horizon(n)
+                leg.base_plan, leg.base_check = leg.base_plan.with_horizon(n), leg.base_check.with_horizon(n)
+                leg.planning = with_avoided(leg.base_plan, traffic, k1 * dt)
+                leg.traffic = tuple(sorted(traffic))
+                leg.version = job.version
+                leg.planner = planner_for(leg.planning)
+                rec.truth = leg.truth
+                self._set_reference(PlanReference.from_plan(model, states, pm.altitude))
+                rec.traffic_replans += 1
+                held = "" if hold is None else f" (holding since {hold['since'] * dt:g} s)"
+                self._status(SEVERITY_NOTICE, f"traffic: new plan around {', '.join(job.names) or 'the obstacles'} "
+                                              f"from {ks * dt:g} s{held}")
+                return None
+            reason = f"the traffic moved while planning ({c[1]})"
+        log.info("rest-of-cycle plan (%s, sample %d) not used: %s", job.kind, ks, reason)
+        if job.kind == "dodge" or hold is None:
+            return self._begin_hold(leg, rec, pm, k, t_start, f"no plan around the traffic in time ({reason})")
+        hold["retry"] = k + 1
+        return hold
+
+    # ------------------------------------------------------------------ end of a cycle
+    def _cycle_clearance(self, rec: FlightRecord) -> tuple[float, str | None]:
+        """Smallest clearance of the cycle to the obstacles the spec avoids (static, moving;
+        flown samples, LOCAL_POSITION_NED and between them) and to the traffic."""
+        from mission_server.verification import always_avoided_windows
+
+        best, where = math.inf, None
+        truth = rec.truth
+        if truth is not None and rec.positions:
+            names = set(always_avoided_windows(truth.spec, truth.dt, len(rec.positions) - 1)) & set(truth.regions)
+            c, w = region_clearance(truth.regions, sorted(names), rec.flown, np.asarray(rec.times))
+            if c < best:
+                best, where = c, w
+            if rec.telemetry:
+                T = np.asarray(rec.telemetry, dtype=float)
+                c, w = region_clearance(truth.regions, sorted(names), T[:, [2, 1]], T[:, 0])
+                if c < best:
+                    best, where = c, w
+        if rec.traffic_clearance < best:
+            icao = rec.traffic_closest
+            best, where = rec.traffic_clearance, (f"ADSB{int(icao):06X}" if isinstance(icao, (int, np.integer))
+                                                  else "traffic")
+        return best, where
+
+    def _record_cycle(self, pm: PlannedMission, rec: FlightRecord, cycles: int | None) -> CycleRecord:
+        """The cycle's :class:`CycleRecord` (kept in ``cycles``, written to the state store)."""
+        best, where = self._cycle_clearance(rec)
+        replans = [r for r in rec.replans if getattr(r, "status", "") != "skipped"]
+        plan = pm.plan
+        cyc = CycleRecord(
+            cycle=rec.cycle, cycles=1 if cycles is None else (None if cycles < 0 else cycles),
+            wall_start=rec.utc_start, wall_end=time.time(), duration=float(rec.times[-1]) if rec.times else 0.0,
+            plan_cost=None if plan is None else float(plan.objective),
+            plan_steps=int(pm.planning.horizon) if pm.planning is not None else 0,
+            dt=float(pm.planning.dt) if pm.planning is not None else 0.0,
+            replans=len(replans), accepted=sum(1 for r in replans if r.accepted), late=rec.late,
+            traffic_replans=rec.traffic_replans, holds=rec.holds, traffic_seen=sorted(rec.traffic_seen),
+            min_clearance=best, min_clearance_to=where,
+            traffic_clearance=rec.traffic_clearance if math.isfinite(rec.traffic_clearance) else None,
+            satisfied=rec.satisfied, robustness=rec.robustness, tasks_done=dict(rec.tasks_done),
+            outcome=rec.outcome, message=rec.message, resumed=rec.resumed,
+            tasks_before_restart=list(rec.resumed_tasks), plan_key=tuple(pm.key[:3]))
+        with self._lock:
+            self.cycles.append(cyc)
+        rec.recorded = True
+        self._store_call("write_record", "cycle", cyc.to_json())
+        return cyc
+
+    def _complete_cycle(self, pm: PlannedMission, rec: FlightRecord, cycles: int | None) -> CycleRecord:
+        """The verdict on the flown cycle, its record, STATUSTEXT, MISSION_ITEM_REACHED of
+        the last item, progress 'between cycles'."""
+        truth = rec.truth if rec.truth is not None else pm.scenario
+        flown = rec.flown
+        dt = truth.dt
+        rec.satisfied = bool(holds(truth.spec, labels(truth.regions, flown, dt), dt))
+        rec.robustness = float(robustness(truth.spec, margins(truth.regions, flown, dt), dt)[0])
+        rec.outcome = "complete"
+        best, _ = self._cycle_clearance(rec)
+        verdict = (f"spec satisfied (margin {rec.robustness:.2f} m)" if rec.satisfied
+                   else f"spec VIOLATED (by {-rec.robustness:.2f} m)")
+        clear = f", min clearance {best:.2f} m" if math.isfinite(best) else ""
+        if cycles is None:
+            rec.message = (f"mission complete: {len(rec.tasks_done)}/{len(truth.task_items)} tasks, {verdict}, "
+                           f"{rec.late} late replans{clear}")
+        else:
+            rec.message = f"cycle {cycles_text(rec.cycle, cycles)} complete: {verdict}{clear}"
+        self._status(SEVERITY_INFO if rec.satisfied else SEVERITY_WARNING, rec.message)
+        n_items = len(pm.items[0])
+        if n_items:
+            self.server.item_reached(n_items - 1)
+        cyc = self._record_cycle(pm, rec, cycles)
+        self._save_progress("between", pm, rec, cycles)
+        return cyc
+
+    def _end_mission(self, pm: PlannedMission, cycles: int | None) -> None:
+        """MISSION_CURRENT complete, the loop's summary, settle, then the end action."""
+        n_items = len(pm.items[0])
+        if cycles is not None:
+            mine = [c for c in self.cycles if c.wall_start >= self._loop_wall_start]
+            ok = sum(1 for c in mine if c.satisfied)
+            clear = min((c.min_clearance for c in mine), default=math.inf)
+            self._status(SEVERITY_INFO, f"mission complete: {len(mine)} cycles, {ok} satisfied"
+                                        + (f", min clearance {clear:.2f} m" if math.isfinite(clear) else ""))
+        self.server.set_progress(seq=n_items, state=MISSION_STATE_COMPLETE, mode=0)
+        self._end_action("z" in pm.planning.vehicle.state_names, "the mission")
+
+    def _end_action(self, aerial: bool, what_end: str) -> None:
+        """Let the vehicle settle on the last setpoint, then LAND (aerial, ``end_action: land``)
+        or AUTO.LOITER; the setpoint stream stops."""
+        tel = self.telemetry
+        tel.wait_for(lambda: bool(tel._samples) and float(np.hypot(*tel._samples[-1].vel[:2])) < 0.15,
+                     3.0 / max(tel.speedup, 0.05))
+        try:
+            if self.settings.end_action == "land" and aerial:
+                r = self._command(MAV_CMD_NAV_LAND, what="land")
+                what = "landing"
+            else:
+                r = self._command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_AUTO,
+                                  PX4_SUB_AUTO_LOITER, what="hold")
+                what = "holding"
+            if r == MAV_RESULT_ACCEPTED:
+                tel.wait_for(lambda: tel.custom_main != PX4_MAIN_OFFBOARD, 2.0)
+                self._status(SEVERITY_INFO, f"{what} at the end of {what_end}")
+            else:
+                self._status(SEVERITY_WARNING, f"{what} refused by the vehicle (MAV_RESULT {r})")
+        except _Abort as exc:
+            self._status(SEVERITY_WARNING, str(exc))
+        finally:
+            self._stop_streaming()
+
+    # ------------------------------------------------------------------ resume after a restart
+    def _try_resume(self) -> None:
+        """Decide, once the vehicle is seen, whether the progress left by a previous run of
+        the server is a cycle in flight to finish (module docstring, Resume)."""
+        s, tel = self.settings, self.telemetry
+        prog = self._resume
+        if prog is None:
+            return
+        seen = tel.custom_main >= 0 and tel.has_position() and self._home() is not None
+        if not seen:
+            if time.monotonic() - self._resume_since > s.resume_wait:
+                self._resume = None
+                self._status(SEVERITY_WARNING, f"not resuming cycle {prog['cycle']}: no heartbeat, position and "
+                                               f"home from the vehicle within {s.resume_wait:g} s")
+            return
+        if self._gcs_seen < self._resume_since and time.monotonic() - self._resume_since < RESUME_GCS_WAIT:
+            return  # a moment for the ground station to come back, so that it hears what happens
+        self._resume = None
+        self.resumed_at = time.monotonic()
+        n, cycles = int(prog["cycle"]), prog.get("cycles")
+        aerial = tel.mav_type not in (10, 11, 12)  # MAV_TYPE_GROUND_ROVER, SURFACE_BOAT, SUBMARINE
+        pos = tel.position()
+        up = pos is not None and pos[0][2] > 0.3
+        airborne = tel.armed and (not aerial or up or tel.landed_state == 2)
+        if not airborne:
+            self._status(SEVERITY_INFO, f"progress of cycle {n} found, but the vehicle is not flying: not resuming")
+            self._store_call("clear_progress")
+            return
+        main, sub = tel.mode()
+        if not (main == PX4_MAIN_OFFBOARD or (main == PX4_MAIN_AUTO and sub in (0, 1, PX4_SUB_AUTO_LOITER))):
+            # a pilot (manual modes) or the autopilot's own failsafe (RTL, LAND) has the vehicle
+            self._status(SEVERITY_WARNING, f"not resuming cycle {n}: the vehicle is in PX4 mode {main}/{sub}, "
+                                           "not holding")
+            self._store_call("clear_progress")
+            return
+        items = self._current_plans()
+        home = self._home()
+        key = self._key(items, home)
+        same = list(key[:3]) == list(prog["plan_key"]) and np.allclose(key[3:], prog["home"], atol=1e-6)
+        done: dict[str, tuple[int, float]] = {}
+        if prog["phase"] == "cycle" and same:
+            nxt, done = n, dict(prog["tasks_done"])
+        else:
+            nxt = n + 1
+            if prog["phase"] == "cycle":
+                self._status(SEVERITY_NOTICE, f"cycle {n} was cut by the restart and its plans were replaced "
+                                              "since: starting the next cycle with the new plans")
+        last = cycles is None or (cycles > 0 and nxt > cycles)
+        if not items[0] or last:
+            why = "the mission was cleared" if not items[0] else "the mission was complete"
+            self._status(SEVERITY_NOTICE, f"resuming after restart: {why}; {self.settings.end_action} now")
+            self._store_call("clear_progress")
+            self._end_action(aerial, "the mission")
+            return
+        epoch = prog.get("vehicle_epoch")
+        now = tel.now()
+        self._epoch = float(epoch) if isinstance(epoch, (int, float)) and now is not None and epoch <= now else None
+        names = ", ".join(sorted(done)) if done else "none"
+        self._status(SEVERITY_NOTICE, f"resuming cycle {cycles_text(nxt, cycles)} after restart: tasks done {names}")
+        t0 = (now or 0.0) + max(1.0, 1.5 * self._last_plan_wall + 0.5) * tel.speedup
+        pm = self._plan(items, home, key, t0=t0, done=tuple(done), in_flight=True, cycle=nxt)
+        if not pm.ok:
+            self._status(SEVERITY_ERROR, f"cannot resume cycle {nxt}: {pm.message}; the vehicle holds")
+            self._store_call("clear_progress")
+            return
+        self._fly(pm, cycles=cycles, first_cycle=nxt, resumed=done if nxt == n else None)
 
     def _prepare(self, pm: PlannedMission, takeoff_seq: int | None) -> None:
         """Arm, take off (quadrotor), warm up the stream, switch to OFFBOARD."""
@@ -1151,8 +2211,7 @@ class MissionManager:
             if takeoff_seq is not None:
                 self.server.item_reached(takeoff_seq)
         # setpoint stream: plan time 0 until the switch
-        self._reference = PlanReference.from_plan(pm.planning.vehicle, pm.plan.states, pm.altitude)
-        self._t_start = None
+        self._set_reference(PlanReference.from_plan(pm.planning.vehicle, pm.plan.states, pm.altitude), None)
         self._start_streaming()
         warm = self.settings.offboard_warmup
         t_w = tel.now() or 0.0
@@ -1172,7 +2231,8 @@ class MissionManager:
         tel = self.telemetry
 
         def make() -> Any:
-            ref, t_start = self._reference, self._t_start
+            with self._ref_lock:
+                ref, t_start = self._reference, self._t_start
             now = tel.now()
             if ref is None or now is None:
                 return None
@@ -1192,122 +2252,10 @@ class MissionManager:
                 self.flight.stream_max_gap = max(self.flight.stream_max_gap, self._streamer.max_interval)
             self._streamer = None
 
-    def _fly_plan(self, pm: PlannedMission, rec: FlightRecord) -> None:
-        from mission_server.receding import RecedingHorizonPlanner, RecedingSettings
-        from encoders.problem import EncoderOptions
-
-        s, tel = self.settings, self.telemetry
-        sc, truth = pm.planning, pm.scenario
-        model, dt, N = sc.vehicle, sc.dt, sc.horizon
-        t_start = tel.now()
-        if t_start is None:
-            raise _Abort("no vehicle time")
-        tel.recording = []
-        self._t_start = t_start
-        planner = None
-        if s.replan:
-            planner = RecedingHorizonPlanner(
-                sc, RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1,
-                                     full_replan_deadline=0.05, threads=1,
-                                     encoding=EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))),
-                pm.plan.states, pm.plan.inputs)
-        plan_states = np.asarray(pm.plan.states, dtype=float)
-        aerial = "z" in model.state_names
-        task_formulas = {n: parse(f"F G[0,{_num(d)}] {n}" if d > 0 else f"F {n}")
-                         for n, d in truth.task_dwell.items()}
-        end = truth.end_region
-        end_formula = parse(f"G {end}") if end else None
-        k_rec, k_replan = -1, -1
-        off_since: float | None = None
-        late_pending, last_late = 0, -math.inf
-        while True:
-            if self._stop.is_set():
-                raise _Abort("the mission server stops")
-            now = tel.now() or t_start
-            kv = int(math.floor((now - t_start) / dt + 1e-9))
-            # -- record the samples whose time has come and that telemetry covers
-            while k_rec < min(kv, N):
-                j = k_rec + 1
-                tj = t_start + j * dt
-                if tel.latest_time() < tj and now - tj < 0.1 * max(tel.speedup, 1.0):
-                    break  # wait a moment for the message after tj
-                st = tel.state_at(tj)
-                rec.times.append(j * dt)
-                rec.positions.append(st[0][:2].copy())
-                k_rec = j
-                try:
-                    self._monitor(pm, rec, task_formulas, plan_states, k_rec)
-                except Exception as exc:  # noqa: BLE001
-                    log.exception("monitor failed")
-                    self._status(SEVERITY_ERROR, f"manager error (monitor): {exc}; flying the last verified plan")
-            if k_rec >= N:
-                rec.outcome = "horizon"
-                break
-            if k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None \
-                    and _holding(model, plan_states[k_rec:]):
-                rest = np.vstack([rec.flown[-1:], plan_states[k_rec + 1:, list(model.position_index)]])
-                if holds(end_formula, labels(truth.regions, rest, dt), dt):
-                    rec.outcome = "early"
-                    break
-            # -- the vehicle must stay in OFFBOARD
-            if tel.in_offboard():
-                off_since = None
-            else:
-                off_since = now if off_since is None else off_since
-                if now - off_since > s.offboard_grace:
-                    main, sub = tel.mode()
-                    raise _Abort(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
-            # -- replan: from the state predicted at the next sample, due before that sample
-            if planner is not None and k_rec > k_replan and k_rec == kv and k_rec + 1 + s.window < N:
-                k_replan = k_rec
-                k1 = k_rec + 1
-                due = t_start + k1 * dt
-                budget = (due - now) / max(tel.speedup, 1e-3)  # wall seconds left
-                if budget > 0.02:
-                    planner.settings.deadline = 0.7 * budget
-                    planner.settings.full_replan_deadline = 0.15 * budget
-                    w0 = time.monotonic()
-                    saved = (planner.plan_states.copy(), planner.plan_inputs.copy())
-                    try:
-                        st = tel.state_at(t_start + k_rec * dt)
-                        att = tel.attitude if s.measured_attitude or not aerial else None
-                        ref_k = planner.plan_states[k_rec]
-                        x = planner_state(model, ref_k, st[0], st[1], att)
-                        # predicted state at k1: the plan's, with the tracking error of sample k
-                        x1 = np.clip(planner.plan_states[k1] + (x - ref_k), model.state_lower, model.state_upper)
-                        r = planner.make_step(k1, x1, rec.flown[:k1])
-                        rec.replans.append(r)
-                        in_time = (tel.now() or due) <= due
-                        if r.accepted and in_time:
-                            plan_states = planner.plan_states.copy()
-                            self._reference = PlanReference.from_plan(model, plan_states, pm.altitude)
-                        elif r.accepted:  # too late to fly: the vehicle is past its first sample
-                            planner.plan_states, planner.plan_inputs = saved
-                            r.accepted, r.message = False, "late: discarded"
-                        if not in_time:
-                            rec.late += 1
-                            late_pending += 1
-                            if time.monotonic() - last_late >= s.late_report_period:
-                                self._status(SEVERITY_NOTICE,
-                                             f"replan late: {time.monotonic() - w0:.2f} s > {budget:.2f} s "
-                                             f"(x{late_pending}); flying the last verified plan")
-                                last_late, late_pending = time.monotonic(), 0
-                    except Exception as exc:  # noqa: BLE001 - keep flying the last verified plan
-                        planner.plan_states, planner.plan_inputs = saved
-                        log.exception("replan failed")
-                        self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc}; "
-                                                     "flying the last verified plan")
-                continue
-            # -- sleep until the next sample (or a short while)
-            wait = ((k_rec + 1) * dt + t_start - now) / max(tel.speedup, 1e-3)
-            self._stop.wait(min(max(wait, 0.002), 0.02))
-        if planner is not None:
-            rec.plan_positions = planner.plan_positions().copy()
-
     def _monitor(self, pm: PlannedMission, rec: FlightRecord, task_formulas: Mapping[str, Any],
                  plan_states: np.ndarray, k: int) -> None:
         """Tasks done on the flown samples 0..k; MISSION_CURRENT = the task the plan does next."""
-        truth = pm.scenario
+        truth = rec.truth if rec.truth is not None else pm.scenario
         dt = truth.dt
         flown = rec.flown
         lab = labels(truth.regions, flown, dt)
@@ -1315,11 +2263,14 @@ class MissionManager:
             if name not in rec.tasks_done and holds(f, lab, dt):
                 seq = truth.task_items[name]
                 rec.tasks_done[name] = (seq, k * dt)
+                self._save_progress("cycle", pm, rec, self._loop_cycles)  # durable before it is told
                 self.server.item_reached(seq)
                 self._status(SEVERITY_INFO, f"task {name} (item {seq}) done at {k * dt:g} s "
                                             f"[{len(rec.tasks_done)}/{len(task_formulas)}]")
         todo = [n for n in task_formulas if n not in rec.tasks_done]
-        if not todo:
+        if not todo:  # on the way to the end: the last item (e.g. RETURN_TO_LAUNCH) is current
+            if pm.items[0]:
+                self.server.set_progress(seq=len(pm.items[0]) - 1)
             return
         ix, iy = pm.planning.vehicle.position_index
         full = np.vstack([flown, plan_states[k + 1:, [ix, iy]]])
@@ -1327,44 +2278,6 @@ class MissionManager:
         when = {n: _dwell_done(lab_full[n], int(round(truth.task_dwell[n] / dt))) for n in todo}
         nxt = min(todo, key=lambda n: (when[n] if when[n] is not None else math.inf, truth.task_items[n]))
         self.server.set_progress(seq=truth.task_items[nxt])
-
-    def _finish(self, pm: PlannedMission, rec: FlightRecord) -> None:
-        truth = pm.scenario
-        flown = rec.flown
-        dt = truth.dt
-        rec.satisfied = bool(holds(truth.spec, labels(truth.regions, flown, dt), dt))
-        rec.robustness = float(robustness(truth.spec, margins(truth.regions, flown, dt), dt)[0])
-        rec.outcome = "complete"
-        n_items = len(pm.items[0])
-        verdict = (f"spec satisfied (margin {rec.robustness:.2f} m)" if rec.satisfied
-                   else f"spec VIOLATED (by {-rec.robustness:.2f} m)")
-        rec.message = (f"mission complete: {len(rec.tasks_done)}/{len(truth.task_items)} tasks, {verdict}, "
-                       f"{rec.late} late replans")
-        self._status(SEVERITY_INFO if rec.satisfied else SEVERITY_WARNING, rec.message)
-        if n_items:
-            self.server.item_reached(n_items - 1)
-        self.server.set_progress(seq=n_items, state=MISSION_STATE_COMPLETE, mode=0)
-        tel = self.telemetry
-        # the reference now holds the last point: let the vehicle settle there before landing
-        tel.wait_for(lambda: bool(tel._samples) and float(np.hypot(*tel._samples[-1].vel[:2])) < 0.15,
-                     3.0 / max(tel.speedup, 0.05))
-        try:
-            if self.settings.end_action == "land" and "z" in pm.planning.vehicle.state_names:
-                r = self._command(MAV_CMD_NAV_LAND, what="land")
-                what = "landing"
-            else:
-                r = self._command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_MAIN_AUTO,
-                                  PX4_SUB_AUTO_LOITER, what="hold")
-                what = "holding"
-            if r == MAV_RESULT_ACCEPTED:
-                tel.wait_for(lambda: tel.custom_main != PX4_MAIN_OFFBOARD, 2.0)
-                self._status(SEVERITY_INFO, f"{what} at the end of the mission")
-            else:
-                self._status(SEVERITY_WARNING, f"{what} refused by the vehicle (MAV_RESULT {r})")
-        except _Abort as exc:
-            self._status(SEVERITY_WARNING, str(exc))
-        finally:
-            self._stop_streaming()
 
     def _abort(self, reason: str) -> None:
         self.server.set_progress(state=MISSION_STATE_PAUSED, mode=2)
@@ -1441,8 +2354,9 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     stage plans ``rest & tasks & end conditions``, its window grown until feasible, and ends
     in the state ``rest(position)`` when that gives one (e.g. at rest in the end region); N is
     its end. None when a stage stays infeasible (its end beyond ``max_horizon``, default 4 x
-    the scenario's horizon + 8) or the ``deadline`` (time.monotonic()) passes. The plan satisfies the specification with the
-    options' margins (each stage's monitor-checked prefix does) -- the caller verifies it.
+    the scenario's horizon + 8) or the ``deadline`` (time.monotonic()) passes. The plan
+    satisfies the specification with the options' margins (each stage's monitor-checked
+    prefix does) -- the caller verifies it.
     """
     import shapely
 
@@ -1705,7 +2619,23 @@ def add_serve_arguments(parser: Any) -> Any:
                         help="seconds for the initial full-horizon plan (default 30)")
     parser.add_argument("--no-manager", action="store_true",
                         help="relay and mission protocol only: MISSION_START is answered UNSUPPORTED")
+    parser.add_argument("--resurvey", nargs="?", const=True, default=None, type=_cycles_argument,
+                        metavar="CYCLES",
+                        help="fly the mission again and again without landing: CYCLES cycles, or until "
+                             "stopped or cleared without a number (config: mission_manager.resurvey)")
     return parser
+
+
+def _cycles_argument(text: str) -> int:
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number of cycles, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive number of cycles, got {text!r}")
+    return n
 
 
 def run_serve(args: Any) -> int:
@@ -1729,7 +2659,8 @@ def run_serve(args: Any) -> int:
     try:
         settings = ManagerSettings.from_config(data, str(getattr(args, "config", None) or "config"),
                                                ordered=bool(getattr(args, "ordered", False)),
-                                               time_limit=getattr(args, "time_limit", None))
+                                               time_limit=getattr(args, "time_limit", None),
+                                               resurvey=getattr(args, "resurvey", None))
     except ManagerSettingsError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
