@@ -308,6 +308,7 @@ class HighsBackend(Backend):
     name = "highs"
     supports_threads = False  # HiGHS takes threads only as a global setting
     supports_callbacks = False
+    supports_objective_limit = False  # MathOpt: "objective_limit not supported for HiGHS ... integer problems"
     description = "HiGHS through OR-Tools MathOpt"
 
     def _solver_type(self):

@@ -4,7 +4,9 @@
 :mod:`encoders.core`), the inter-sample safety rows (:mod:`encoders.safety`) and the
 temporal part, either the default polarity encoding (:mod:`encoders.polarity`) or the seed
 paper's reference encoding (:mod:`encoders.paper`). ``Encoding.decode(x)`` inverts: it reads
-the states and inputs of the planned samples back out of a solution vector.
+the states and inputs of the planned samples back out of a solution vector. With
+``options.task_bound == "cut"`` the task-structure bound of :mod:`encoders.bounds` is computed
+and added as the row cost >= bound (``Encoding.task_bound``, ``Encoding.notes``).
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ class Encoding:
     build_time: float
     infeasible_reasons: list[str] = field(default_factory=list)
     avoided: dict[str, tuple[int, int]] = field(default_factory=dict)
+    task_bound: object | None = None  # encoders.bounds.TaskBound when options.task_bound == "cut"
+    notes: list[str] = field(default_factory=list)
 
     def decode(self, x: np.ndarray) -> Trajectory:
         return Trajectory(
@@ -98,6 +102,9 @@ def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> E
                 "from the initial state (checked on the reachable boxes)"
             )
         PolarityEncoder(ctx, static, skip_literals=covered).encode(spec)
+    tb, notes = None, []
+    if options.task_bound == "cut":
+        tb, notes = _task_bound_cut(problem, options, ctx)
     return Encoding(
         problem=problem,
         options=options,
@@ -107,7 +114,23 @@ def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> E
         build_time=time.perf_counter() - t0,
         infeasible_reasons=ctx.infeasible_reasons,
         avoided=avoided,
+        task_bound=tb,
+        notes=notes,
     )
+
+
+def _task_bound_cut(problem: PlanningProblem, options: EncoderOptions, ctx: ModelContext):
+    """options.task_bound == "cut": the row cost >= task bound (:mod:`encoders.bounds`)."""
+    from encoders.bounds import NotApplicable, add_cost_cut, task_bound
+
+    try:
+        tb = task_bound(problem, time_limit=options.task_bound_time, obstacles=options.task_obstacles)
+    except NotApplicable as exc:
+        return None, [f"task bound not applicable: {exc}"]
+    if tb.status == "infeasible":
+        ctx.infeasible_reasons.append("the obstacle-free relaxation of the tasks has no solution")
+    add_cost_cut(ctx.model, tb.bound)
+    return tb, [f"task bound cut: cost >= {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)"]
 
 
 def static_truth(ctx: ModelContext, spec) -> StaticTruth:

@@ -12,6 +12,8 @@ from encoders.regions import Region
 from vehicles.base import VehicleModel
 
 ENCODINGS = ("default", "paper")
+#: values of ``EncoderOptions.task_bound``
+TASK_BOUND_MODES = ("off", "cut", "prove")
 
 
 class EncodingError(ValueError):
@@ -35,6 +37,13 @@ class EncoderOptions:
     the same face, so the straight segment misses the region too.
     ``reachability``: prune binaries for regions the vehicle cannot reach at a step, and
     tighten every big-M to the reachable box of that step.
+    ``task_bound`` (:mod:`encoders.bounds`, default ``off`` until the lead decides): ``cut``
+    runs the branch and bound on the dwell starts of the obstacle-free relaxation while
+    encoding (at most ``task_bound_time`` seconds) and adds the valid row cost >= bound, so the
+    MILP's root bound is that bound instead of ~0; ``prove`` leaves the MILP as it is and asks
+    the solve to go through :func:`encoders.task_decomposition.solve_with_task_bound` (bound,
+    MILP restricted to the relaxation's dwell starts, then the full MILP with the cut).
+    ``task_obstacles``: the bound also branches on the always-avoided regions at the samples.
     """
 
     encoding: str = "default"
@@ -43,12 +52,23 @@ class EncoderOptions:
     intersample: bool = True
     reachability: bool = True
     mode_hull: bool = True  # car: convex-hull (disaggregated) selection of the linearization
+    task_bound: str = "off"
+    task_bound_time: float = 30.0
+    task_obstacles: bool = False
 
     def __post_init__(self) -> None:
         if self.encoding not in ENCODINGS:
             raise EncodingError(
                 f"unknown encoding {self.encoding!r}; choose one of {', '.join(ENCODINGS)}"
             )
+        if self.task_bound not in TASK_BOUND_MODES:
+            raise EncodingError(
+                f"unknown task_bound {self.task_bound!r}; choose one of {', '.join(TASK_BOUND_MODES)}"
+            )
+        if isinstance(self.task_bound_time, bool) or not (
+            isinstance(self.task_bound_time, (int, float)) and 0 < self.task_bound_time < float("inf")
+        ):
+            raise EncodingError(f"task_bound_time must be a positive number of seconds, got {self.task_bound_time!r}")
         if not self.clearance >= 0:
             raise EncodingError("clearance must be >= 0 metres")
         if not self.inset >= 0:

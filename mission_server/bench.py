@@ -17,6 +17,15 @@ Prints a markdown table on stdout with the seed paper's times beside ours (YALMI
 a 3.4 GHz machine; its own geometry) and, when both encodings run, the ratio of the paper
 encoding's time to the default's (a time limit counts as at least the limit: ">= x").
 ``--json FILE`` gets every figure, rewritten after each cell.
+
+**Encoder options** (``BenchSettings.options``): each entry is one variant of the encoder
+options, ``key=value`` pairs separated by commas (keys of
+:class:`encoders.problem.EncoderOptions`, e.g. ``task_bound=prove`` or
+``task_bound=cut,task_bound_time=20``; the empty string is the plain encoding). Every
+encoding runs once per variant; the cell is labelled ``encoding+variant``. With
+``task_bound=prove`` step 3 is :func:`encoders.task_decomposition.solve_with_task_bound`
+(its time includes the bound's branch and bound); with ``task_bound=cut`` the bound is computed
+while encoding (the build time includes it). Each cell also records the MILP's root LP bound.
 """
 
 from __future__ import annotations
@@ -61,6 +70,55 @@ class BenchSettings:
     guard: float | None = None  # wall-clock seconds per cell; default 2 x limit + 120
     receding: bool = False  # run the receding-horizon section instead (see its section below)
     receding_windows: tuple[int, ...] = (10, 20, 30)
+    options: list[str] = field(default_factory=lambda: [""])  # encoder option variants
+
+    def __post_init__(self) -> None:
+        for text in self.options:
+            parse_options(text)  # bad input fails before any solve
+
+
+def parse_options(text: str) -> dict[str, Any]:
+    """``"key=value,key=value"`` -> EncoderOptions keyword arguments (values converted to the
+    field's type). Raises BenchError naming the key or value that is wrong."""
+    import dataclasses
+
+    from encoders.problem import EncoderOptions, EncodingError
+
+    fields = {f.name: f for f in dataclasses.fields(EncoderOptions)}
+    fields.pop("encoding")  # chosen by --encodings
+    out: dict[str, Any] = {}
+    for item in filter(None, (x.strip() for x in str(text).split(","))):
+        key, sep, value = item.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key:
+            raise BenchError(f"encoder option {item!r}: expected key=value")
+        if key not in fields:
+            raise BenchError(f"unknown encoder option {key!r}; choose from {', '.join(sorted(fields))}")
+        default = fields[key].default
+        try:
+            if isinstance(default, bool):
+                low = value.lower()
+                if low not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+                    raise ValueError(value)
+                out[key] = low in ("1", "true", "yes", "on")
+            elif isinstance(default, float):
+                out[key] = float(value)
+            else:
+                out[key] = value
+        except ValueError:
+            raise BenchError(f"encoder option {key}: {value!r} is not a "
+                             f"{type(default).__name__}") from None
+    try:
+        EncoderOptions(**out)
+    except (EncodingError, TypeError) as exc:
+        raise BenchError(f"encoder options {text!r}: {exc}") from None
+    return out
+
+
+def variant_label(encoding: str, options: str) -> str:
+    """The cell label of an encoding with an option variant: ``default+task_bound=prove``."""
+    text = ",".join(filter(None, (x.strip() for x in str(options).split(","))))
+    return encoding if not text else f"{encoding}+{text}"
 
 
 @dataclass
@@ -92,24 +150,41 @@ class Cell:
     paper_s: float | None = None
     wall_s: float | None = None
     error: str | None = None
+    options: str = ""
+    root_bound: float | None = None  # LP relaxation of the MILP as built (with a cut if any)
+    task_bound: float | None = None  # encoders.bounds lower bound, when used
+    task_bound_s: float | None = None
+    message: str = ""
 
 
 # --------------------------------------------------------------------------- the worker
 
 
-def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: float, threads: int) -> dict:
+def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: float, threads: int,
+             options: str = "") -> dict:
     """One cell, in the current process (the subprocess's job)."""
-    from encoders.backends import BackendError
-    from mission_server.planner import PlanSettings, encode_scenario
+    from encoders.backends import BackendError, solve_lp_relaxation
+    from encoders.encoder import encode
+    from encoders.problem import EncoderOptions
+    from mission_server.planner import PlanSettings, _problem
     from mission_server.scenario import load_scenario
 
     sc = load_scenario(path)
     settings = PlanSettings(backend=backend, encoding=encoding, time_limit=time_limit, gap=gap,
                             threads=threads)
-    enc = encode_scenario(sc, settings)
+    chosen = parse_options(options)
+    chosen.setdefault("task_bound", settings.task_bound)  # the encoding's default (planner.DEFAULT_TASK_BOUND)
+    opts = EncoderOptions(encoding=encoding, clearance=settings.clearance, **chosen)
+    enc = encode(_problem(sc, sc.horizon), opts)
     out: dict[str, Any] = {"horizon": enc.problem.horizon, "build_time_s": enc.build_time}
     out.update(enc.model.summary())
+    if enc.task_bound is not None:
+        out["task_bound"] = enc.task_bound.bound
+        out["task_bound_s"] = enc.task_bound.time
+    if enc.notes:
+        out["message"] = "; ".join(enc.notes)
     try:
+        out["root_bound"] = solve_lp_relaxation(enc.model)
         _solve_both(sc, settings, enc, out)
     except BackendError as exc:  # the solver refused or crashed: keep the sizes measured so far
         out["error"] = str(exc)
@@ -120,6 +195,7 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
     """Steps 2 and 3 of the module docstring, filling ``out``."""
     from mission_server.planner import solve_encoding
 
+    prove = enc.options.task_bound == "prove"
     first = solve_encoding(sc, settings, enc, stop_at_first=True)
     out["first_status"] = first.status
     out["first_solve_s"] = first.solve_time
@@ -129,11 +205,11 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
             out["first_verified_plan_s"] = first.solve_time
         else:
             out["problems"] = ["first plan: " + p for p in first.verification.problems]
-    if first.status == "infeasible" or not first.has_plan:
+    if first.status == "infeasible" or (not first.has_plan and not prove):
         out["status"] = first.status
         out["solve_time_s"] = first.solve_time
         return
-    full = solve_encoding(sc, settings, enc)
+    full = _prove(sc, settings, enc, out) if prove else solve_encoding(sc, settings, enc)
     out.update(status=full.status, solve_time_s=full.solve_time, time_to_first_s=full.time_to_first,
                objective=full.objective, bound=full.bound, gap=full.gap)
     if full.status == "optimal":
@@ -142,6 +218,22 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
         out["verified"] = full.verified
         if not full.verified:
             out.setdefault("problems", []).extend(full.verification.problems)
+
+
+def _prove(sc, settings, enc, out: dict):
+    """Step 3 with ``task_bound=prove``: the decomposition of encoders.task_decomposition."""
+    from encoders.backends import SolveSettings, get_backend
+    from encoders.task_decomposition import solve_with_task_bound
+    from mission_server.planner import _result
+
+    res, tb = solve_with_task_bound(enc, get_backend(settings.backend),
+                                    SolveSettings(time_limit=settings.time_limit,
+                                                  relative_gap=settings.gap, threads=settings.threads))
+    if tb is not None:
+        out["task_bound"] = tb.bound
+        out["task_bound_s"] = tb.time
+    out["message"] = "; ".join(filter(None, [out.get("message", ""), res.message]))
+    return _result(sc, settings, enc, res, enc.problem.horizon)
 
 
 def _worker(conn, *args) -> None:
@@ -153,15 +245,17 @@ def _worker(conn, *args) -> None:
         conn.close()
 
 
-def run_cell(path: str, name: str, backend: str, encoding: str, settings: BenchSettings) -> Cell:
+def run_cell(path: str, name: str, backend: str, encoding: str, settings: BenchSettings,
+             options: str = "") -> Cell:
     """Measure one cell in a fresh spawned subprocess, guarded by a wall-clock limit."""
-    cell = Cell(scenario=name, backend=backend, encoding=encoding, path=path, paper_s=PAPER_TIMES.get(name))
+    cell = Cell(scenario=name, backend=backend, encoding=variant_label(encoding, options), path=path,
+                paper_s=PAPER_TIMES.get(name), options=options)
     guard = settings.guard or (2 * settings.time_limit + GUARD_EXTRA_S)
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_worker, name=f"bench-{name}-{backend}-{encoding}",
                        args=(child, path, backend, encoding, settings.time_limit, settings.gap,
-                             settings.threads), daemon=True)
+                             settings.threads, options), daemon=True)
     t0 = time.perf_counter()
     proc.start()
     child.close()
@@ -221,12 +315,20 @@ def _n(x: int | None) -> str:
 
 COLUMNS = ("scenario", "backend", "encoding", "binaries", "continuous", "constraints", "build s",
            "first verified plan s", "optimum (gap <= tol) s", "status", "objective", "gap",
-           "verified", "paper s", "paper enc / default")
+           "verified", "paper s", "paper enc / default", "root LP bound", "final bound")
+
+
+def _g(x: float | None) -> str:
+    return "-" if x is None else f"{x:.4g}"
 
 
 def format_table(cells: list[Cell], settings: BenchSettings) -> str:
     """The markdown table of ``cells``."""
     by_key = {(c.scenario, c.backend, c.encoding): c for c in cells}
+    # the reference for "paper enc / default": the plain default cell, else the first default variant
+    for c in cells:
+        if c.encoding.startswith("default"):
+            by_key.setdefault((c.scenario, c.backend, "default"), c)
     lim = settings.time_limit
     rows = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for c in cells:
@@ -234,7 +336,7 @@ def format_table(cells: list[Cell], settings: BenchSettings) -> str:
             err = c.error if len(c.error) <= 90 else c.error[:87] + "..."
             cols = [c.scenario, c.backend, c.encoding, _n(c.binaries), _n(c.continuous), _n(c.constraints),
                     "-" if c.build_time_s is None else f"{c.build_time_s:.2f}", "-", "-",
-                    f"error: {err}", "-", "-", "-", _t(c.paper_s, lim), "-"]
+                    f"error: {err}", "-", "-", "-", _t(c.paper_s, lim), "-", _g(c.root_bound), "-"]
             rows.append("| " + " | ".join(cols).replace("\n", " ") + " |")
             continue
         first_reached = c.first_verified_plan_s is not None or c.first_status == "infeasible"
@@ -249,14 +351,14 @@ def format_table(cells: list[Cell], settings: BenchSettings) -> str:
         else:
             opt = _t(c.optimum_s, lim, reached=False)
         ratio = "-"
-        if c.encoding == "paper" and (c.scenario, c.backend, "default") in by_key:
+        if c.encoding.startswith("paper") and (c.scenario, c.backend, "default") in by_key:
             ratio = _ratio(c, by_key[(c.scenario, c.backend, "default")], lim)
         verified = {True: "yes", False: "NO", None: "-"}[c.verified if c.verified is not None else c.first_verified]
         cols = [c.scenario, c.backend, c.encoding, str(c.binaries), str(c.continuous), str(c.constraints),
                 _t(c.build_time_s, lim), first, opt, str(c.status),
                 "-" if c.objective is None else f"{c.objective:.4g}",
                 "-" if c.gap is None else f"{100 * c.gap:.1f}%",
-                verified, _t(c.paper_s, lim), ratio]
+                verified, _t(c.paper_s, lim), ratio, _g(c.root_bound), _g(c.bound)]
         rows.append("| " + " | ".join(cols) + " |")
     return "\n".join(rows)
 
@@ -295,15 +397,19 @@ def run_benchmark(settings: BenchSettings, json_path: str | None = None) -> int:
             _write(json_path, settings, [], 0.0)
         except OSError as exc:
             raise BenchError(f"{json_path}: cannot write: {exc.strerror or exc}") from None
-    jobs = [(p, n, b, e) for p, n in paths for b in settings.backends for e in settings.encodings]
+    jobs = [(p, n, b, e, o) for p, n in paths for b in settings.backends for e in settings.encodings
+            for o in (settings.options or [""])]
     if not settings.quiet:
+        variants = ", ".join(repr(o) for o in (settings.options or [""]))
         print(f"bench: {len(jobs)} runs ({len(paths)} scenarios x {', '.join(settings.backends)} x "
-              f"{', '.join(settings.encodings)}), time limit {settings.time_limit:g} s per solve, "
+              f"{', '.join(settings.encodings)} x options {variants}), time limit "
+              f"{settings.time_limit:g} s per solve, "
               f"gap {settings.gap:g}", file=sys.stderr, flush=True)
     cells: list[Cell] = []
     t_start = time.perf_counter()
-    for i, (path, name, backend, encoding) in enumerate(jobs, 1):
-        cell = run_cell(path, name, backend, encoding, settings)
+    for i, (path, name, backend, encoding, options) in enumerate(jobs, 1):
+        cell = run_cell(path, name, backend, encoding, settings, options)
+        encoding = cell.encoding
         cells.append(cell)
         if not settings.quiet:
             if cell.error:

@@ -325,6 +325,9 @@ def add_plan_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", default="scip", choices=BACKEND_NAMES, help="MILP solver (default scip)")
     p.add_argument("--encoding", default="default", choices=ENCODING_NAMES,
                    help="MILP encoding: default (polarity) or paper (the seed paper's reference)")
+    p.add_argument("--task-bound", default=None, choices=("off", "cut", "prove"),
+                   help="task-structure lower bound (encoders.bounds): prove (the default encoding's "
+                        "default: bound, restricted MILP, then the MILP with the cut), cut, or off")
     p.add_argument("--time-limit", type=_positive_float, default=300.0, metavar="S",
                    help="solver time limit in seconds, per solve (default 300)")
     p.add_argument("--gap", type=_gap, default=0.01, metavar="G",
@@ -358,6 +361,9 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=_positive_int, default=2, metavar="K",
                    help="solver threads where supported (default 2)")
     p.add_argument("--quiet", action="store_true", help="no per-run lines on stderr")
+    p.add_argument("--options", nargs="+", metavar="K=V[,K=V]", default=[""],
+                   help="encoder option variants, one run each; '' is each encoding's default "
+                        "(e.g. --options '' task_bound=off task_bound=cut)")
     p.add_argument("--receding", action="store_true",
                    help="run the receding-horizon section instead: closed-loop simulate per scenario "
                         "(quadrotor, double integrator), window 10/20/30, linear and nonlinear plant")
@@ -526,7 +532,8 @@ def run_plan(args: argparse.Namespace) -> int:
 
     scenario = _load(args.scenario)
     settings = PlanSettings(backend=args.backend, encoding=args.encoding, time_limit=args.time_limit,
-                            gap=args.gap, threads=args.threads, horizon=args.horizon, quiet=args.quiet)
+                            gap=args.gap, threads=args.threads, horizon=args.horizon, quiet=args.quiet,
+                            task_bound=getattr(args, "task_bound", None))
     lines: list[tuple[str, str]] = []
     model = scenario.vehicle
     lines.append(("scenario", f"{scenario.name}  ({scenario.source})"))
@@ -658,6 +665,7 @@ def run_bench(args: argparse.Namespace) -> int:
         threads=args.threads,
         quiet=args.quiet,
         receding=args.receding,
+        options=list(args.options),
     )
     return run_benchmark(settings, json_path=args.json)
 

@@ -46,7 +46,7 @@ from encoders.mtl.syntax import (
     Or,
     Until,
 )
-from encoders.problem import ENCODINGS, EncoderOptions, PlanningProblem
+from encoders.problem import ENCODINGS, TASK_BOUND_MODES, EncoderOptions, PlanningProblem
 from mission_server.verification import VerificationReport, always_avoided_windows, check_plan
 
 __all__ = [
@@ -64,6 +64,13 @@ __all__ = [
 ]
 
 
+#: The task-structure bound each encoding uses unless told otherwise: the default encoding
+#: proves optimality through :func:`encoders.task_decomposition.solve_with_task_bound`
+#: (issue 7: ws1 quadrotor cases proven in seconds); the paper's encoding stays the plain
+#: reference.
+DEFAULT_TASK_BOUND = {"default": "prove", "paper": "off"}
+
+
 class PlanSettingsError(ValueError):
     """A setting of the planner is out of range (the message says which and why)."""
 
@@ -73,7 +80,9 @@ class PlanSettings:
     """How to plan. ``time_limit`` seconds per solve; ``gap`` relative optimality gap at which
     the solver stops (reported optimal); ``horizon`` overrides the scenario's N; ``clearance``
     metres beyond a face that count as outside a region; ``quiet`` asks callers not to print
-    progress (the planner itself never prints)."""
+    progress (the planner itself never prints). ``task_bound`` (:mod:`encoders.bounds`): None
+    = the encoding's default (:data:`DEFAULT_TASK_BOUND`: ``prove`` for the default encoding,
+    ``off`` for the paper's reference), ``off``, ``cut`` or ``prove``."""
 
     backend: str = "scip"
     encoding: str = "default"
@@ -83,8 +92,14 @@ class PlanSettings:
     horizon: int | None = None
     clearance: float = 1e-3
     quiet: bool = False
+    task_bound: str | None = None
 
     def __post_init__(self) -> None:
+        if self.task_bound is None:
+            self.task_bound = DEFAULT_TASK_BOUND.get(self.encoding, "off")
+        if self.task_bound not in TASK_BOUND_MODES:
+            raise PlanSettingsError(f"unknown task_bound {self.task_bound!r}; choose one of "
+                                    f"{', '.join(TASK_BOUND_MODES)}")
         self.backend = str(self.backend).lower()
         if self.backend not in BACKENDS:
             raise PlanSettingsError(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
@@ -207,7 +222,8 @@ def encode_scenario(scenario, settings: PlanSettings, horizon: int | None = None
     n = horizon or settings.horizon or scenario.horizon
     problem = _problem(scenario, n)
     problem.validate()
-    return encode(problem, EncoderOptions(encoding=settings.encoding, clearance=settings.clearance))
+    return encode(problem, EncoderOptions(encoding=settings.encoding, clearance=settings.clearance,
+                                          task_bound=settings.task_bound))
 
 
 class _Throttle:
@@ -299,7 +315,12 @@ def solve_encoding(
         progress=_Throttle(progress, progress_every) if progress is not None else None,
         stop_at_first=stop_at_first,
     )
-    res = backend.solve(enc.model, solve_settings)
+    if enc.options.task_bound == "prove" and hint is None and not stop_at_first:
+        from encoders.task_decomposition import solve_with_task_bound
+
+        res, _ = solve_with_task_bound(enc, backend, solve_settings)
+    else:
+        res = backend.solve(enc.model, solve_settings)
     return _result(scenario, settings, enc, res, enc.problem.horizon)
 
 

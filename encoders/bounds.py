@@ -1,0 +1,699 @@
+"""Task-structure lower bounds: branch and bound on the dwell times of the obstacle-free relaxation.
+
+The big-M MILP's LP relaxation says almost nothing about *when* the tasks are done (root bound
+~0 while plans cost ~9 on the double integrator), so the solvers cannot prove a gap. This module
+computes a lower bound that *is* valid for the exact MILP, from the task structure alone.
+
+**The relaxation.** Take the top-level conjuncts of the NNF specification that are dwell tasks
+
+    F[a,b] G[c1,c2] R      (R a static region; ``F[a,b] R`` is the case c1 = c2 = 0)
+
+i.e. "for some start s in [a, b] (steps), the position is in R at the c2 - c1 + 1 consecutive
+samples s + c1 .. s + c2", and drop every other conjunct (the obstacles ``G !O``, orderings
+``!B U A``, ...). Dropping conjuncts of a conjunction only enlarges the feasible set, and a
+non-convex R is replaced by its convex hull, which contains it; what is left is a relaxation of
+the planning problem, so its optimum is a lower bound on the MILP's optimum (which plans inside
+the same polygons with the solver margins, i.e. on a subset). What remains is *which dwell
+starts*: for fixed starts s_i the relaxation is a linear program (dynamics, state and input
+bounds, workspace, loop, |u| <= S, cost sum w . S, and H_i p(t) <= k_i on the dwell samples).
+
+**Branch and bound on boxes of starts.** A node fixes a box s_i in [lo_i, hi_i] for every task.
+Its LP keeps, for task i with dwell length L_i (samples s .. s + L_i - 1):
+
+* the samples hi_i .. lo_i + L_i - 1 that every start of the box covers: H_i p(t) <= k_i;
+* for the other samples t of lo_i .. hi_i + L_i - 1, whose distance to the dwell is at most
+  delta(t) = max(t - (lo_i + L_i - 1), hi_i - t) steps: h . p(t) <= k + sum_a |h_a| r_a(delta),
+  where r_a(k) is the largest change of the position coordinate a over k steps of any
+  trajectory within the state and input bounds (an LP per k, :func:`reach_table`).
+
+Every trajectory whose starts lie in the box satisfies these rows, so the node's LP value is a
+lower bound over the box. If the node's LP trajectory already dwells in every R_i with a start
+in its box, it is feasible for the relaxation and its value is the box's optimum (a leaf);
+otherwise the box of a violated task is split in two (:func:`_branch`: the task farthest from
+dwelling, split after the start that comes closest). Best-first order: the smallest open
+bound is the global lower bound, and the search stops when it is within ``gap`` of the best
+leaf. Boxes of disjoint regions that overlap in time make the LP
+infeasible and are pruned. The LPs are small (the trajectory only) and are re-solved by HiGHS
+from the previous basis after a change of row bounds.
+
+The bound covers full-horizon problems (start 0, no window, no reference tail) of LTI models
+with at least one dwell task on a static region; :func:`task_relaxation` raises
+:class:`NotApplicable` (saying why) otherwise. The piecewise-affine car is not covered.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from encoders.mtl.nnf import to_nnf
+from encoders.mtl.syntax import Always, And, Atom, Eventually, Formula, Not, Until
+from encoders.problem import PlanningProblem
+from encoders.regions import ConvexPiece
+
+__all__ = [
+    "add_cost_cut",
+    "NotApplicable",
+    "DwellTask",
+    "TaskRelaxation",
+    "TaskBound",
+    "task_relaxation",
+    "reach_table",
+    "task_bound",
+]
+
+#: LP feasibility tolerance used to accept an LP trajectory as dwelling in a region (metres)
+DWELL_TOL = 1e-6
+#: the bound reported is lowered by this relative amount (LP round-off); it stays valid
+BOUND_SAFETY = 1e-7
+
+
+class NotApplicable(ValueError):
+    """The task-structure bound does not cover this problem (the message says why)."""
+
+
+@dataclass(frozen=True)
+class DwellTask:
+    """``F[a,b] G[c1,c2] R``: the samples s+c1 .. s+c2 are in R for some s in [a, b].
+
+    Stored with the dwell's own first sample: ``first`` .. ``last`` are the possible first
+    dwell samples (a + c1 .. b + c1, capped so that the dwell ends by the horizon), ``length``
+    the number of dwell samples (c2 - c1 + 1), ``piece`` the convex set used (R itself when
+    convex, else its convex hull)."""
+
+    region: str
+    length: int
+    first: int
+    last: int
+    piece: ConvexPiece
+    formula: Formula
+    virtual: bool = False  # the touch of an until's right-hand side, not a task of its own
+
+
+@dataclass
+class TaskRelaxation:
+    """The obstacle-free relaxation of a problem: its dwell tasks and what was dropped."""
+
+    problem: PlanningProblem
+    tasks: list[DwellTask]
+    dropped: list[Formula]
+    #: (i, j, g): the first dwell sample of task j is at least g after that of task i
+    orders: list[tuple[int, int, int]] = field(default_factory=list)
+
+
+@dataclass
+class TaskBound:
+    """Result of :func:`task_bound`.
+
+    ``bound``: a lower bound on the optimum of the exact problem (valid whatever ``status``).
+    ``relaxed_objective``: cost of the best trajectory of the relaxation found (None if none),
+    with its ``states`` (N+1, n), ``inputs`` (N, m) and dwell ``starts`` (first dwell sample per
+    task, in the order of ``tasks``). ``status``: ``optimal`` (bound within the gap of the
+    relaxation's best), ``infeasible`` (the relaxation has no solution: neither has the
+    problem), ``limit`` (time or node limit). ``nodes``: boxes explored, ``lps``: LPs solved.
+    """
+
+    bound: float
+    status: str
+    relaxed_objective: float | None
+    states: np.ndarray | None
+    inputs: np.ndarray | None
+    starts: list[int] | None
+    tasks: list[DwellTask]
+    nodes: int
+    lps: int
+    root_bound: float
+    time: float
+    dropped: list[str] = field(default_factory=list)
+
+    @property
+    def gap(self) -> float | None:
+        if self.relaxed_objective is None:
+            return None
+        diff = max(self.relaxed_objective - self.bound, 0.0)
+        return 0.0 if diff <= 1e-12 else diff / max(abs(self.relaxed_objective), 1e-12)
+
+
+def add_cost_cut(model, bound: float) -> None:
+    """Add the row ``c . x + c0 >= bound`` to a :class:`~encoders.milp.MilpModel` (valid when
+    ``bound`` is a lower bound on its optimum; +inf makes the model infeasible)."""
+    c = model.objective
+    nz = np.flatnonzero(c)
+    if math.isinf(bound) and bound > 0:
+        col = np.zeros((1, 1), dtype=np.int64)
+        model.add_rows(col, np.zeros((1, 1)), lo=1.0, name="task_bound_infeasible")
+        return
+    if nz.size == 0 or not math.isfinite(bound):
+        return
+    model.add_rows(nz[None, :], c[nz][None, :], lo=bound - model.objective_offset, name="task_bound_cut")
+
+
+# --------------------------------------------------------------------------- the relaxation
+
+
+def _dwell_of(f: Formula, dt: float, horizon: int) -> tuple[str, int, int, int] | None:
+    """(region, dwell length, first, last possible first dwell sample) of a dwell task."""
+    if not isinstance(f, Eventually):
+        return None
+    a, b = f.interval.steps(dt)
+    arg = f.arg
+    if isinstance(arg, Atom):
+        c1 = c2 = 0
+        name = arg.name
+    elif isinstance(arg, Always) and isinstance(arg.arg, Atom):
+        c1, c2 = arg.interval.steps(dt)
+        if c2 is None:
+            return None
+        name = arg.arg.name
+    else:
+        return None
+    last_start = horizon - c2 if b is None else min(b, horizon - c2)
+    return name, c2 - c1 + 1, a + c1, last_start + c1
+
+
+def task_relaxation(problem: PlanningProblem) -> TaskRelaxation:
+    """The dwell tasks of ``problem`` (see the module docstring); raises NotApplicable."""
+    if problem.start != 0 or problem.end != problem.horizon or problem.tail_positions is not None:
+        raise NotApplicable("the task bound covers full-horizon problems only (start 0, no window)")
+    if not problem.vehicle.is_lti:
+        raise NotApplicable(f"the task bound needs a linear time-invariant model; "
+                            f"{problem.vehicle.name} is piecewise affine")
+    nnf = to_nnf(problem.spec)
+    conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
+    tasks: list[DwellTask] = []
+    dropped: list[Formula] = []
+    untils: list[Until] = []
+    for c in conjuncts:
+        d = _dwell_of(c, problem.dt, problem.horizon)
+        if d is None or problem.regions[d[0]].is_moving:
+            if isinstance(c, Until):
+                untils.append(c)
+            dropped.append(c)
+            continue
+        name, length, first, last = d
+        tasks.append(DwellTask(name, length, max(first, 0), last, _convex(problem.regions[name]), c))
+    if not tasks:
+        raise NotApplicable("the specification has no top-level dwell task F[a,b] G[c,d] R on a static region")
+    orders: list[tuple[int, int, int]] = []
+    for u in untils:
+        _until_orders(problem, u, tasks, orders)
+    return TaskRelaxation(problem, tasks, dropped, orders)
+
+
+def _convex(region) -> ConvexPiece:
+    """The region itself when convex, else its convex hull (which contains it)."""
+    if len(region.pieces) == 1:
+        return region.pieces[0]
+    return ConvexPiece.from_vertices(np.asarray(region.polygon.convex_hull.exterior.coords)[:-1])
+
+
+def _until_orders(problem: PlanningProblem, u: Until, tasks: list[DwellTask],
+                  orders: list[tuple[int, int, int]]) -> None:
+    """``(!B1 & ... & !Bk) U[a,b] A`` (A static): some sample tau in [a, b] has A and no B_j
+    before tau, so a dwell in B_j starts at tau or later (after tau when B_j and A are
+    disjoint). Adds the touch of A as a virtual one-sample task and those orders."""
+    if not isinstance(u.right, Atom) or problem.regions[u.right.name].is_moving:
+        return
+    left = u.left.args if isinstance(u.left, And) else (u.left,)
+    avoided = {f.arg.name for f in left if isinstance(f, Not) and isinstance(f.arg, Atom)}
+    targets = [j for j, t in enumerate(tasks) if t.region in avoided and not t.virtual]
+    if not targets:
+        return
+    a, b = u.interval.steps(problem.dt)
+    last = problem.horizon if b is None else min(b, problem.horizon)
+    region = problem.regions[u.right.name]
+    tasks.append(DwellTask(u.right.name, 1, a, last, _convex(region), u, virtual=True))
+    tau = len(tasks) - 1
+    for j in targets:
+        other = problem.regions[tasks[j].region]
+        g = 0 if (other.is_moving or region.polygon.intersects(other.polygon)) else 1
+        orders.append((tau, j, g))
+
+
+# --------------------------------------------------------------------------- LP plumbing
+
+
+_BANNER_SHOWN = False
+
+
+def _highs():
+    """A silent HiGHS instance (highspy). HiGHS prints its banner on the process's standard
+    output at the first construction, which would end up in the bench's markdown table: the
+    file descriptor is pointed at /dev/null for that one call."""
+    global _BANNER_SHOWN
+    import os  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    try:
+        import highspy  # noqa: PLC0415 - optional heavy import
+    except ImportError:  # pragma: no cover - a dependency of the project
+        raise NotApplicable("the task bound needs the highspy package (pip install highspy)") from None
+
+    if _BANNER_SHOWN:
+        h = highspy.Highs()
+    else:
+        sys.stdout.flush()
+        saved = os.dup(1)
+        try:
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), 1)
+                h = highspy.Highs()
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        _BANNER_SHOWN = True
+    h.setOptionValue("output_flag", False)
+    h.setOptionValue("threads", 1)
+    return highspy, h
+
+
+class _Lp:
+    """min c.x s.t. lo <= A x <= hi, lb <= x <= ub, kept in one HiGHS instance (warm starts)."""
+
+    def __init__(self, c, A: sp.csr_matrix, lo, hi, lb, ub):
+        self.highspy, self.h = _highs()
+        inf = self.highspy.kHighsInf
+        lp = self.highspy.HighsLp()
+        lp.num_col_ = A.shape[1]
+        lp.num_row_ = A.shape[0]
+        lp.col_cost_ = np.asarray(c, dtype=float)
+        lp.col_lower_ = np.where(np.isfinite(lb), lb, -inf)
+        lp.col_upper_ = np.where(np.isfinite(ub), ub, inf)
+        lp.row_lower_ = np.where(np.isfinite(lo), lo, -inf)
+        lp.row_upper_ = np.where(np.isfinite(hi), hi, inf)
+        csc = A.tocsc()
+        lp.a_matrix_.format_ = self.highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = csc.indptr.astype(np.int32)
+        lp.a_matrix_.index_ = csc.indices.astype(np.int32)
+        lp.a_matrix_.value_ = csc.data.astype(float)
+        self.h.passModel(lp)
+        self.inf = inf
+        self.row_lo = np.where(np.isfinite(lo), lo, -inf).astype(float)
+        self.row_hi = np.where(np.isfinite(hi), hi, inf).astype(float)
+        self.solves = 0
+
+    def set_rows(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        lo = np.where(np.isfinite(lo), lo, -self.inf)
+        hi = np.where(np.isfinite(hi), hi, self.inf)
+        changed = (self.row_lo[idx] != lo) | (self.row_hi[idx] != hi)
+        if np.any(changed):
+            i = idx[changed].astype(np.int32)
+            self.h.changeRowsBounds(i.size, i, lo[changed], hi[changed])
+            self.row_lo[idx] = lo
+            self.row_hi[idx] = hi
+
+    def set_cost(self, c: np.ndarray) -> None:
+        idx = np.arange(c.size, dtype=np.int32)
+        self.h.changeColsCost(c.size, idx, np.asarray(c, dtype=float))
+
+    def solve(self) -> tuple[str, float | None, np.ndarray | None]:
+        """(status, objective, x): ``optimal``, ``infeasible`` or ``error``. A warm-started run
+        that ends in any other state (HiGHS reports ``kUnknown`` now and then after many bound
+        changes, or cannot tell infeasible from unbounded) is repeated from scratch."""
+        self.solves += 1
+        ms = self.highspy.HighsModelStatus
+        for attempt in range(2):
+            if attempt:
+                self.h.clearSolver()
+            self.h.run()
+            status = self.h.getModelStatus()
+            if status == ms.kOptimal:
+                x = np.asarray(self.h.getSolution().col_value)
+                return "optimal", float(self.h.getInfo().objective_function_value), x
+            if status == ms.kInfeasible:
+                return "infeasible", None, None
+        return "error", None, None
+
+
+class _Rows:
+    def __init__(self) -> None:
+        self.r: list[np.ndarray] = []
+        self.c: list[np.ndarray] = []
+        self.v: list[np.ndarray] = []
+        self.lo: list[np.ndarray] = []
+        self.hi: list[np.ndarray] = []
+        self.n = 0
+
+    def add(self, cols: np.ndarray, coefs: np.ndarray, lo, hi) -> np.ndarray:
+        cols = np.atleast_2d(cols)
+        coefs = np.broadcast_to(np.atleast_2d(coefs), cols.shape)
+        R = cols.shape[0]
+        self.r.append(np.repeat(np.arange(self.n, self.n + R), cols.shape[1]))
+        self.c.append(cols.ravel())
+        self.v.append(coefs.ravel())
+        self.lo.append(np.broadcast_to(np.asarray(lo, dtype=float), (R,)))
+        self.hi.append(np.broadcast_to(np.asarray(hi, dtype=float), (R,)))
+        idx = np.arange(self.n, self.n + R)
+        self.n += R
+        return idx
+
+    def matrix(self, n_cols: int):
+        r = np.concatenate(self.r)
+        c = np.concatenate(self.c)
+        v = np.concatenate(self.v)
+        keep = v != 0
+        A = sp.csr_matrix((v[keep], (r[keep], c[keep])), shape=(self.n, n_cols))
+        return A, np.concatenate(self.lo), np.concatenate(self.hi)
+
+
+def _trajectory_rows(vehicle, N: int, rows: _Rows, x0: np.ndarray | None):
+    """Columns and dynamics rows of x(0..N), u(0..N-1); returns (X, U, lb, ub, n_cols)."""
+    n, m = vehicle.n_states, vehicle.n_inputs
+    mode = vehicle.modes[0]
+    X = np.arange((N + 1) * n).reshape(N + 1, n)
+    U = (N + 1) * n + np.arange(N * m).reshape(N, m)
+    lb = np.concatenate([np.tile(vehicle.state_lower, N + 1), np.tile(vehicle.input_lower, N)])
+    ub = np.concatenate([np.tile(vehicle.state_upper, N + 1), np.tile(vehicle.input_upper, N)])
+    if x0 is not None:
+        lb[X[0]] = ub[X[0]] = x0
+    if N > 0:
+        cols = np.concatenate([X[1:][:, :, None], np.broadcast_to(X[:-1][:, None, :], (N, n, n)),
+                               np.broadcast_to(U[:, None, :], (N, n, m))], axis=2).reshape(N * n, -1)
+        coefs = np.broadcast_to(np.concatenate([np.ones((n, 1)), -mode.A, -mode.B], axis=1),
+                                (N, n, 1 + n + m)).reshape(N * n, -1)
+        rhs = np.tile(mode.c, N)
+        rows.add(cols, coefs, rhs, rhs)
+    return X, U, lb, ub, (N + 1) * n + N * m
+
+
+def reach_table(vehicle, steps: int) -> np.ndarray:
+    """r[a, k] (a = x, y; k = 0..steps): the largest |p_a(t + k) - p_a(t)| over k-step
+    trajectories of ``vehicle`` that keep every sample within the state bounds and every input
+    within the input bounds (any start state within the bounds; positions unbounded). inf where
+    unbounded. One LP per (axis, sign, k) on a k-step trajectory, re-solved with a new cost."""
+    r = np.zeros((2, steps + 1))
+    if steps == 0:
+        return r
+    rows = _Rows()
+    X, U, lb, ub, n_cols = _trajectory_rows(vehicle, steps, rows, None)
+    ix, iy = vehicle.position_index
+    for a in (ix, iy):
+        lb[X[:, a]] = -np.inf
+        ub[X[:, a]] = np.inf
+        lb[X[0, a]] = ub[X[0, a]] = 0.0
+    A, lo, hi = rows.matrix(n_cols)
+    lp = _Lp(np.zeros(n_cols), A, lo, hi, lb, ub)
+    for axis, a in enumerate((ix, iy)):
+        for k in range(1, steps + 1):
+            best = 0.0
+            for sign in (1.0, -1.0):
+                c = np.zeros(n_cols)
+                c[X[k, a]] = -sign  # minimise -sign * p_a(k)
+                lp.set_cost(c)
+                status, val, _ = lp.solve()
+                if status == "optimal":
+                    best = max(best, -val)
+                else:  # unbounded (or numerical trouble): no reach bound
+                    best = math.inf
+                    break
+            r[axis, k] = best
+            if not math.isfinite(best):
+                r[axis, k:] = math.inf
+                break
+    # a k-step displacement is at most the sum of shorter ones: keep r subadditive-monotone
+    return np.maximum.accumulate(r, axis=1)
+
+
+# --------------------------------------------------------------------------- branch and bound
+
+
+class _Relaxed:
+    """The relaxation's LP with one row block per (task, sample, face) for the dwell rows."""
+
+    def __init__(self, relax: TaskRelaxation, obstacles: bool = False):
+        p = relax.problem
+        v = p.vehicle
+        N = p.horizon
+        self.N = N
+        self.tasks = relax.tasks
+        m = v.n_inputs
+        rows = _Rows()
+        x0 = np.asarray(p.initial_state, dtype=float)
+        X, U, lb, ub, n_cols = _trajectory_rows(v, N, rows, x0)
+        w = p.weights
+        cost = np.zeros(n_cols)
+        extra_lb, extra_ub = [], []
+        nonneg = v.input_lower >= 0
+        for j in range(m):
+            if w[j] == 0:
+                continue
+            if nonneg[j]:
+                cost[U[:, j]] += w[j]
+                continue
+            S = n_cols + np.arange(N)
+            n_cols += N
+            cost = np.concatenate([cost, np.full(N, w[j])])
+            extra_lb.append(np.zeros(N))
+            extra_ub.append(np.full(N, np.inf))
+            rows.add(np.stack([S, U[:, j]], 1), np.array([[1.0, -1.0]]), 0.0, np.inf)
+            rows.add(np.stack([S, U[:, j]], 1), np.array([[1.0, 1.0]]), 0.0, np.inf)
+        lb = np.concatenate([lb] + extra_lb)
+        ub = np.concatenate([ub] + extra_ub)
+        ix, iy = v.position_index
+        P = X[:, [ix, iy]]
+        self.P = P
+        self.X, self.U = X, U
+        if p.workspace is not None:
+            (piece,) = p.workspace.pieces
+            F = piece.H.shape[0]
+            rows.add(np.repeat(P[1:], F, axis=0), np.tile(piece.H, (N, 1)), -np.inf, np.tile(piece.k, N))
+        if p.loop:
+            target = x0[[ix, iy]] if p.loop_position is None else np.asarray(p.loop_position, dtype=float)
+            rows.add(P[N][:, None], np.ones((2, 1)), target, target)
+        # dwell rows, all free at first: (task, t, face)
+        self.dwell_rows: list[np.ndarray] = []
+        for task in self.tasks:
+            F = task.piece.H.shape[0]
+            idx = rows.add(np.repeat(P, F, axis=0), np.tile(task.piece.H, (N + 1, 1)), -np.inf, np.inf)
+            self.dwell_rows.append(idx.reshape(N + 1, F))
+        # obstacle rows, all free at first: per (region piece) a (T, F) block over its window
+        self.obstacles: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        if obstacles:
+            from encoders.safety import always_avoided  # noqa: PLC0415
+
+            for name, (first, last) in always_avoided(to_nnf(p.spec), p.dt, N).items():
+                region = p.regions[name]
+                times = np.arange(max(first, 1), min(last, N) + 1)
+                if times.size == 0:
+                    continue
+                for piece in region.pieces:
+                    F = piece.H.shape[0]
+                    off = (times[:, None] * p.dt) * region.velocity[None, :]
+                    k = piece.k[None, :] + off @ piece.H.T  # (T, F)
+                    idx = rows.add(np.repeat(P[times], F, axis=0), np.tile(piece.H, (times.size, 1)),
+                                   -np.inf, np.inf).reshape(times.size, F)
+                    self.obstacles.append((name, times, piece.H, k, idx))
+        A, lo, hi = rows.matrix(n_cols)
+        self.lp = _Lp(cost, A, lo, hi, lb, ub)
+        self.reach = reach_table(v, N)
+        self.n_cols = n_cols
+
+    def box_rows(self, i: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+        """Upper bounds (N+1, F) of task i's dwell rows for starts in [lo, hi]."""
+        task = self.tasks[i]
+        H, k = task.piece.H, task.piece.k
+        L = task.length
+        t = np.arange(self.N + 1)
+        inside = (t >= lo) & (t <= hi + L - 1)
+        delta = np.maximum(np.maximum(t - (lo + L - 1), hi - t), 0)
+        delta = np.minimum(delta, self.N)
+        slack = np.abs(H[:, 0])[None, :] * self.reach[0, delta][:, None] + \
+            np.abs(H[:, 1])[None, :] * self.reach[1, delta][:, None]
+        with np.errstate(invalid="ignore"):
+            ub = k[None, :] + slack
+        ub = np.where(inside[:, None] & np.isfinite(ub), ub, np.inf)
+        return self.dwell_rows[i].ravel(), ub.ravel()
+
+    def solve_box(self, boxes, sides=()) -> tuple[str, float | None, np.ndarray | None]:
+        """The node LP: dwell rows of the boxes, and ``sides`` = ((obstacle, sample index,
+        face), ...): the position beyond that face of that obstacle piece at that sample."""
+        for i, (lo, hi) in enumerate(boxes):
+            idx, ub = self.box_rows(i, lo, hi)
+            self.lp.set_rows(idx, np.full(idx.size, -np.inf), ub)
+        for o, (_, times, H, k, idx) in enumerate(self.obstacles):
+            lo = np.full(k.shape, -np.inf)
+            for oo, ti, f in sides:
+                if oo == o:
+                    lo[ti, f] = k[ti, f]
+            self.lp.set_rows(idx.ravel(), lo.ravel(), np.full(idx.size, np.inf))
+        return self.lp.solve()
+
+    def worst_collision(self, x: np.ndarray) -> tuple[int, int] | None:
+        """(obstacle piece, sample index) where the LP trajectory is deepest inside an always
+        avoided region (beyond no face), or None when it avoids them at every sample."""
+        pos = x[self.P]
+        worst, where = DWELL_TOL, None
+        for o, (_, times, H, k, _) in enumerate(self.obstacles):
+            depth = -np.max(pos[times] @ H.T - k, axis=1)  # > 0: inside
+            j = int(np.argmax(depth))
+            if depth[j] > worst:
+                worst, where = depth[j], (o, j)
+        return where
+
+    def dwell_start(self, x: np.ndarray, i: int, lo: int, hi: int) -> int | None:
+        task = self.tasks[i]
+        pos = x[self.P]
+        inside = np.all(pos @ task.piece.H.T <= task.piece.k + DWELL_TOL, axis=1)
+        L = task.length
+        for s in range(lo, hi + 1):
+            if s + L - 1 <= self.N and inside[s : s + L].all():
+                return s
+        return None
+
+
+def _dwell_violation(rel: _Relaxed, x: np.ndarray, j: int, lo: int, hi: int) -> np.ndarray:
+    """For each start s of [lo, hi]: how far (metres, >= 0) the LP trajectory is from dwelling
+    in task j's piece from s on (the largest face violation over the dwell samples)."""
+    task = rel.tasks[j]
+    m = np.max(x[rel.P] @ task.piece.H.T - task.piece.k, axis=1)
+    L = task.length
+    return np.array([max(float(m[s : s + L].max()), 0.0) for s in range(lo, hi + 1)])
+
+
+def _branch(rel: _Relaxed, x: np.ndarray, boxes, violated: list[int]) -> tuple[int, int]:
+    """(task, split sample): the violated task whose trajectory is farthest from dwelling with
+    any start of its box, split after the start that comes closest (kept within the middle
+    half of the box, so that both children shrink). Measured against "widest box, split in the
+    middle": 271 vs 338 boxes (ws1-quadrotor-phi1), 232 vs 651 (phi2), 530 vs 632 (DI)."""
+    viol = {j: _dwell_violation(rel, x, j, *boxes[j]) for j in violated}
+    i = max(violated, key=lambda j: (float(viol[j].min()), -j))
+    lo, hi = boxes[i]
+    mid = (lo + hi) // 2
+    if hi - lo >= 3:
+        best = lo + int(np.argmin(viol[i]))
+        q = (hi - lo + 1) // 4
+        mid = min(max(best, lo + q), hi - 1 - q)
+    return i, mid
+
+
+def task_bound(
+    problem: PlanningProblem,
+    gap: float = 0.005,
+    time_limit: float = 60.0,
+    node_limit: int = 200_000,
+    relaxation: TaskRelaxation | None = None,
+    obstacles: bool = False,
+) -> TaskBound:
+    """Lower bound on the optimum of ``problem`` by branch and bound on the dwell starts of its
+    obstacle-free relaxation (module docstring). Raises NotApplicable when not covered.
+
+    ``gap``: stop when the smallest open bound is within this relative gap of the best
+    trajectory of the relaxation; ``time_limit`` seconds and ``node_limit`` boxes cap the search
+    (the bound is then the smallest open one, still valid). ``obstacles``: also branch on the
+    regions the specification always avoids, at the samples (not between them): once a node's
+    trajectory does every task, the sample deepest inside such a region is given one child per
+    face of its convex piece (the position beyond that face there), so the relaxation keeps the
+    sampled obstacle avoidance too (a tighter bound, more nodes)."""
+    if not (isinstance(gap, (int, float)) and 0 <= gap < 1):
+        raise ValueError(f"gap must be a relative gap in [0, 1), got {gap!r}")
+    if not (isinstance(time_limit, (int, float)) and time_limit > 0):
+        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
+    t0 = time.perf_counter()
+    relax = relaxation or task_relaxation(problem)
+    rel = _Relaxed(relax, obstacles=obstacles)
+    tasks = relax.tasks
+    orders = relax.orders
+
+    def propagate(boxes):
+        """Tighten the boxes by the orders s_j >= s_i + g to a fixpoint; None when empty."""
+        b = [list(x) for x in boxes]
+        for _ in range(len(b) + 1):
+            changed = False
+            for i, j, g in orders:
+                if b[j][0] < b[i][0] + g:
+                    b[j][0] = b[i][0] + g
+                    changed = True
+                if b[i][1] > b[j][1] - g:
+                    b[i][1] = b[j][1] - g
+                    changed = True
+            if any(lo > hi for lo, hi in b):
+                return None
+            if not changed:
+                break
+        return tuple(tuple(x) for x in b)
+
+    root = propagate(tuple((t.first, t.last) for t in tasks))
+    dropped = [str(f) for f in relax.dropped]
+
+    def result(bound, status, best, nodes, root_bound):
+        val, x, starts = best if best is not None else (None, None, None)
+        states = inputs = None
+        if x is not None:
+            states = x[rel.X]
+            inputs = x[rel.U]
+        if math.isfinite(bound):
+            bound = bound - BOUND_SAFETY * max(abs(bound), 1e-9)
+        return TaskBound(bound=bound, status=status, relaxed_objective=val, states=states,
+                         inputs=inputs, starts=starts, tasks=tasks, nodes=nodes, lps=rel.lp.solves,
+                         root_bound=root_bound, time=time.perf_counter() - t0, dropped=dropped)
+
+    if root is None or any(lo > hi for lo, hi in root):
+        return result(math.inf, "infeasible", None, 0, math.inf)
+    status, val, x = rel.solve_box(root)
+    if status == "infeasible":
+        return result(math.inf, "infeasible", None, 1, math.inf)
+    if status != "optimal":
+        return result(0.0, "limit", None, 1, 0.0)
+    root_bound = val
+    heap: list = [(val, 0, root, (), x)]
+    counter = 1
+    best = None  # (value, x, starts)
+    nodes = 0
+    floor = math.inf  # bounds of boxes left unresolved (numerical trouble): still count
+    while heap:
+        val, _, boxes, sides, x = heap[0]
+        if best is not None and best[0] - val <= gap * abs(best[0]):
+            break
+        if time.perf_counter() - t0 > time_limit or nodes >= node_limit:
+            lowest = min(val, best[0]) if best is not None else val
+            return result(min(lowest, floor), "limit", best, nodes, root_bound)
+        heapq.heappop(heap)
+        nodes += 1
+        starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
+        violated = [i for i, s in enumerate(starts) if s is None]
+        children: list[tuple[tuple, tuple]] = []
+        if violated:
+            i, mid = _branch(rel, x, boxes, violated)
+            lo, hi = boxes[i]
+            if lo == hi:  # the rows force the dwell: only round-off gets here; keep its bound
+                floor = min(floor, val)
+                continue
+            for child in ((lo, mid), (mid + 1, hi)):
+                b = list(boxes)
+                b[i] = child
+                b = propagate(tuple(b))
+                if b is not None:
+                    children.append((b, sides))
+        else:
+            hit = rel.worst_collision(x) if rel.obstacles else None
+            if hit is None:
+                if best is None or val < best[0]:
+                    best = (val, x, starts)
+                continue
+            o, j = hit
+            if any(oo == o and jj == j for oo, jj, _ in sides):  # round-off: keep its bound
+                floor = min(floor, val)
+                continue
+            F = rel.obstacles[o][2].shape[0]
+            children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
+        for b, sd in children:
+            # warm start from the last LP solved (restarting from the parent's basis, with
+            # HiGHS's setBasis, was measured 3x slower on the quadrotor)
+            status, v2, x2 = rel.solve_box(b, sd)
+            if status == "optimal" and (best is None or v2 < best[0]):
+                counter += 1
+                heapq.heappush(heap, (max(v2, val), counter, b, sd, x2))
+            elif status == "error":  # numerical trouble: keep the box with its parent's bound
+                counter += 1
+                heapq.heappush(heap, (val, counter, b, sd, x))
+    if best is None:
+        if math.isfinite(floor):
+            return result(floor, "limit", None, nodes, root_bound)
+        return result(math.inf, "infeasible", None, nodes, root_bound)
+    lowest = min(heap[0][0], best[0]) if heap else best[0]
+    return result(min(lowest, floor), "optimal" if floor >= lowest else "limit", best, nodes, root_bound)

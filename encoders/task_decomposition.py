@@ -1,0 +1,224 @@
+"""Proving the optimum with the task-structure bound: relax, restrict, then the full MILP.
+
+The optimum of these missions is decided by the order and the timing of the dwell tasks far
+more than by the obstacles: on the shared scenarios the obstacle-free relaxation of
+:mod:`encoders.bounds` has (within the solver gap) the optimum of the full problem, because an
+equally cheap trajectory goes around the obstacles. :func:`solve_with_task_bound` uses that:
+
+1. **Bound.** ``LB`` = :func:`encoders.bounds.task_bound` (branch and bound on the dwell starts
+   of the obstacle-free relaxation; valid for the exact MILP). Infeasible relaxation: the
+   problem is infeasible (the MILP plans inside the same polygons, with margins).
+2. **Restricted MILP.** The full encoding plus hard rows that put the dwells at the starts of
+   the relaxation's best trajectory (inside each region's convex piece with the encoder's
+   margins, :func:`restrict_to_starts`) and, first, also both ends of every segment beyond the
+   face of each always-avoided region that this trajectory clears most
+   (:func:`restrict_to_sides`: what is left is almost an LP, a fraction of a second), with
+   that trajectory as a partial hint; if that fails or is not within the gap, the dwell
+   starts alone (the obstacle choices are left to the solver). The solver stops at the first
+   plan within the gap of the bound (``objective_limit``). Its plan is a plan of the full MILP
+   (the same variables, fewer rows), of cost ``UB``.
+3. If (UB - LB) / UB <= gap the plan is proven optimal within the gap. Otherwise the full MILP
+   is solved with the valid cut ``cost >= LB`` (its root bound is LB instead of ~0) and the
+   restricted plan as a complete hint, for the time that is left.
+
+The result is a :class:`~encoders.backends.SolveResult` of the caller's encoding (the plan
+vector has its variable layout), with ``bound`` = the best valid bound found and a message that
+says which step decided it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+
+from encoders.backends import Backend, SolveResult, SolveSettings, relative_gap
+from encoders.bounds import NotApplicable, TaskBound, task_bound
+from encoders.bounds import add_cost_cut as _cut
+from encoders.core import SOLVER_MARGIN
+from encoders.encoder import Encoding, encode
+
+__all__ = ["solve_with_task_bound", "restrict_to_starts", "restrict_to_sides", "add_cost_cut",
+           "bound_target"]
+
+#: largest violation of the caller's MILP tolerated for a plan of the restricted MILP
+FEASIBILITY_TOL = 1e-6
+
+
+def add_cost_cut(encoding: Encoding, bound: float) -> None:
+    """Add the row ``cost >= bound`` to ``encoding``'s MILP (see :func:`encoders.bounds.add_cost_cut`)."""
+    _cut(encoding.model, bound)
+
+
+def restrict_to_starts(encoding: Encoding, tb: TaskBound) -> None:
+    """Hard rows: the dwell of task i at samples starts[i] .. starts[i] + length - 1, inside its
+    convex piece with the encoder's margins (the same rows the encoder writes for ``R``)."""
+    ctx_margin = max(encoding.options.inset, SOLVER_MARGIN)
+    p = encoding.problem
+    ix, iy = p.vehicle.position_index
+    for task, s in zip(tb.tasks, tb.starts or []):
+        times = np.arange(s, s + task.length)
+        times = times[times > p.start]  # the initial sample is data
+        if times.size == 0:
+            continue
+        region = p.regions[task.region]
+        if len(region.pieces) != 1:
+            continue  # a non-convex region: the relaxation used its hull; leave it to the MILP
+        H, k = region.pieces[0].H, region.pieces[0].k
+        P = encoding.states[times - p.start][:, [ix, iy]]
+        F = H.shape[0]
+        encoding.model.add_rows(np.repeat(P, F, axis=0), np.tile(H, (times.size, 1)),
+                                hi=np.tile(k - ctx_margin, times.size), name=f"restrict_{task.region}")
+
+
+def restrict_to_sides(encoding: Encoding, states: np.ndarray) -> None:
+    """Hard rows: for every region the spec always avoids and each convex piece of it, both
+    ends of every segment of its window beyond the one face that the trajectory ``states``
+    (N+1, n) clears most on that segment, by the encoder's clearance (for a moving region,
+    each end at its own time). With the dwell starts fixed as well, what is left of the MILP
+    is an LP in all but name: a plan of the full MILP near the given trajectory."""
+    p = encoding.problem
+    ix, iy = p.vehicle.position_index
+    pos = np.asarray(states, dtype=float)[:, [ix, iy]]
+    eps = encoding.options.clearance
+    for name, (first, last) in encoding.avoided.items():
+        region = p.regions[name]
+        lo, hi = max(first, p.start), min(last, p.end)
+        if hi <= lo:
+            continue
+        seg = np.arange(lo, hi)  # segments seg -> seg + 1
+        for piece in region.pieces:
+            k0 = piece.k[None, :] + ((seg[:, None] * p.dt) * region.velocity[None, :]) @ piece.H.T
+            k1 = piece.k[None, :] + (((seg + 1)[:, None] * p.dt) * region.velocity[None, :]) @ piece.H.T
+            clear = np.minimum(pos[seg] @ piece.H.T - k0, pos[seg + 1] @ piece.H.T - k1)  # (S, F)
+            f = np.argmax(clear, axis=1)
+            for ends, k in ((seg, k0), (seg + 1, k1)):
+                keep = ends > p.start  # the initial sample is data
+                if not np.any(keep):
+                    continue
+                P = encoding.states[ends[keep] - p.start][:, [ix, iy]]
+                H = piece.H[f[keep]]
+                encoding.model.add_rows(P, H, lo=k[keep, f[keep]] + eps, name=f"side_{name}")
+
+
+def bound_target(bound: float, gap: float) -> float | None:
+    """The largest objective whose gap to ``bound`` is at most ``gap``: bound / (1 - gap)."""
+    if not math.isfinite(bound) or bound < 0:
+        return None
+    return bound / (1.0 - gap) if gap < 1 else None
+
+
+def _solve(backend: Backend, model, settings: SolveSettings) -> SolveResult:
+    """backend.solve, without ``objective_limit`` where the solver refuses it (MathOpt's HiGHS
+    rejects it on integer problems)."""
+    if settings.objective_limit is not None and backend.name == "highs":
+        settings = dataclasses.replace(settings, objective_limit=None)
+    return backend.solve(model, settings)
+
+
+def _hint(encoding: Encoding, tb: TaskBound) -> np.ndarray | None:
+    if tb.states is None:
+        return None
+    return encoding.hint_from(tb.states, tb.inputs)
+
+
+def solve_with_task_bound(
+    encoding: Encoding,
+    backend: Backend,
+    settings: SolveSettings,
+    bound_share: float = 0.5,
+    bound_gap_share: float = 0.75,
+) -> tuple[SolveResult, TaskBound | None]:
+    """Solve ``encoding``'s MILP by the three steps of the module docstring.
+
+    ``settings.time_limit`` is the budget of the whole; the bound gets at most ``bound_share``
+    of it and stops at ``bound_gap_share`` of the requested gap (so that the plan, which costs
+    a little more than the relaxation's best when the obstacles bind, has room). Returns the result
+    and the task bound (None when the bound does not apply: then the MILP is solved as usual).
+    """
+    t0 = time.perf_counter()
+    limit = settings.time_limit if settings.time_limit is not None else math.inf
+    left = lambda: limit - (time.perf_counter() - t0)  # noqa: E731
+    gap = settings.relative_gap
+    plain = dataclasses.replace(encoding.options, task_bound="off")
+    try:
+        tb = task_bound(encoding.problem, gap=bound_gap_share * gap,
+                        time_limit=max(min(bound_share * limit, limit), 0.1) if math.isfinite(limit) else 3600.0,
+                        obstacles=encoding.options.task_obstacles)
+    except NotApplicable as exc:
+        res = backend.solve(encoding.model, settings)
+        res.message = f"task bound not applicable ({exc}); " + res.message
+        return res, None
+    notes = [f"task bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.lps} LPs, {tb.time:.2f} s)"]
+    if tb.status == "infeasible":
+        return SolveResult(status="infeasible", x=None, objective=None, bound=None,
+                           solve_time=time.perf_counter() - t0, backend=backend.name,
+                           message="; ".join(notes + ["the obstacle-free relaxation has no solution"])), tb
+    best_x, best_obj = None, math.inf
+    first: float | None = None
+    # step 2: the MILP restricted to the relaxation's dwell starts (first also to the sides of
+    # the obstacles that its trajectory passes on: nearly an LP), with that trajectory as a hint
+    if tb.starts is not None:
+        for sides in (True, False):
+            if left() <= 0 or best_x is not None:
+                break
+            restricted = encode(encoding.problem, plain)
+            if restricted.model.num_variables != encoding.model.num_variables:
+                break
+            restrict_to_starts(restricted, tb)
+            if sides:
+                restrict_to_sides(restricted, tb.states)
+            what = "restricted MILP at the relaxation's starts" + (" and obstacle sides" if sides else "")
+            # any plan within the gap of the bound proves the optimum: stop at the first one
+            rs = dataclasses.replace(settings, time_limit=max(left(), 0.01), hint=_hint(restricted, tb),
+                                     relative_gap=gap / 2, stop_at_first=False, progress=None,
+                                     objective_limit=bound_target(tb.bound, gap))
+            r = _solve(backend, restricted.model, rs)
+            if r.has_solution and encoding.model.violation(r.x) <= FEASIBILITY_TOL:
+                best_x, best_obj = r.x, encoding.model.objective_value(r.x)
+                first = time.perf_counter() - t0
+                notes.append(f"{what}: {best_obj:.6g} ({r.status}, {r.solve_time:.2f} s)")
+                g = relative_gap(best_obj, tb.bound)
+                if sides and (g is None or g > gap):
+                    best_x = None  # not good enough: let the starts-only restriction try
+                    best_obj = math.inf
+            else:
+                notes.append(f"{what}: no plan ({r.status}, {r.solve_time:.2f} s)")
+    bound = tb.bound
+    g = relative_gap(best_obj if best_x is not None else None, bound)
+    if best_x is not None and g is not None and g <= gap:
+        notes.append("proven by the task bound")
+        return SolveResult(status="optimal", x=best_x, objective=best_obj, bound=bound,
+                           solve_time=time.perf_counter() - t0, backend=backend.name,
+                           message="; ".join(notes), time_to_first=first), tb
+    # step 3: the full MILP with the bound as a cut and the plan as a hint
+    if left() <= 0:
+        status = "feasible" if best_x is not None else "unknown"
+        return SolveResult(status=status, x=best_x, objective=best_obj if best_x is not None else None,
+                           bound=bound, solve_time=time.perf_counter() - t0, backend=backend.name,
+                           message="; ".join(notes + ["time limit"]), time_to_first=first), tb
+    full = encode(encoding.problem, plain)
+    add_cost_cut(full, bound)
+    fs = dataclasses.replace(settings, time_limit=max(left(), 0.01),
+                             hint=best_x if best_x is not None else (settings.hint if settings.hint is not None else _hint(full, tb)))
+    r = _solve(backend, full.model, fs)
+    final_bound = bound if r.bound is None else max(bound, r.bound)
+    x, obj = best_x, best_obj
+    if r.has_solution and r.x.shape[0] >= encoding.model.num_variables:
+        xr = r.x[: encoding.model.num_variables]
+        if encoding.model.violation(xr) <= FEASIBILITY_TOL and encoding.model.objective_value(xr) < obj:
+            x, obj = xr, encoding.model.objective_value(xr)
+            first = first if first is not None else time.perf_counter() - t0
+    notes.append(f"full MILP with the cut cost >= bound: {r.status} ({r.solve_time:.2f} s)")
+    if r.status == "infeasible" and x is None:
+        status = "infeasible"
+    elif x is None:
+        status = "unknown"
+    else:
+        gg = relative_gap(obj, final_bound)
+        status = "optimal" if (gg is not None and gg <= gap) or r.status == "optimal" else "feasible"
+    return SolveResult(status=status, x=x, objective=None if x is None else obj, bound=final_bound,
+                       solve_time=time.perf_counter() - t0, backend=backend.name,
+                       message="; ".join(notes), time_to_first=first), tb
