@@ -44,8 +44,16 @@ Every float parameter must be finite, except the ones the MAVLink spec lets be N
 mean "default" (listed above: the yaw / xtrack param 4). Infinity is never accepted.
 Latitude must lie in [-90, 90] deg and longitude in [-180, 180] deg.
 
+Items that did not come from the wire (files, storage, :meth:`MissionProtocol.set_plan`)
+must also fit it: integer fields of the right width (seq and command uint16, frame,
+current, autocontinue and mission_type uint8, x and y int32) and float fields a float32
+can hold; otherwise they could not be downloaded or hashed.
+
 Result codes (MAV_MISSION_RESULT)
 ---------------------------------
+a field of the wrong type or width: seq -> ``INVALID_SEQUENCE``, frame ->
+``UNSUPPORTED_FRAME``, command -> ``UNSUPPORTED``, current / autocontinue / mission_type ->
+``INVALID``, a float parameter -> its ``INVALID_PARAMn``;
 unknown command or a command of another mission type -> ``UNSUPPORTED`` (3);
 frame not allowed -> ``UNSUPPORTED_FRAME`` (2); bad param N -> ``INVALID_PARAM1`` ..
 ``INVALID_PARAM4`` (6..9), bad latitude -> ``INVALID_PARAM5_X`` (10), bad longitude ->
@@ -58,6 +66,7 @@ another mission type than the transfer -> ``ERROR`` (1, as PX4).
 from __future__ import annotations
 
 import math
+import numbers
 import struct
 import zlib
 from dataclasses import dataclass, field, replace
@@ -340,11 +349,48 @@ SUPPORTED_COMMANDS: dict[MissionType, frozenset[int]] = {
 }
 
 
+_WIRE_INTS = (
+    # field, low, high, result when out of range or not an integer
+    ("seq", 0, 65535, MissionResult.INVALID_SEQUENCE),
+    ("frame", 0, 255, MissionResult.UNSUPPORTED_FRAME),
+    ("command", 0, 65535, MissionResult.UNSUPPORTED),
+    ("current", 0, 255, MissionResult.INVALID),
+    ("autocontinue", 0, 255, MissionResult.INVALID),
+    ("x", _INT32_MIN, _INT32_MAX, MissionResult.INVALID_PARAM5_X),
+    ("y", _INT32_MIN, _INT32_MAX, MissionResult.INVALID_PARAM6_Y),
+    ("mission_type", 0, 255, MissionResult.INVALID),
+)
+_WIRE_FLOATS = (("param1", 1), ("param2", 2), ("param3", 3), ("param4", 4), ("z", 7))
+_F32 = struct.Struct("<f")
+
+
+def _check_wire_fields(item: MissionItem) -> None:
+    """Every field must fit its MISSION_ITEM_INT type (always true for received items)."""
+    seq = item.seq if isinstance(item.seq, numbers.Integral) else None
+    for name, lo, hi, result in _WIRE_INTS:
+        v = getattr(item, name)
+        if not isinstance(v, numbers.Integral):
+            raise ItemError(result, f"{name} must be an integer, got {v!r}", seq)
+        if not lo <= int(v) <= hi:
+            raise ItemError(result, f"{name} = {int(v)} does not fit in {lo}..{hi}", seq)
+    for name, index in _WIRE_FLOATS:
+        v = getattr(item, name)
+        if not isinstance(v, numbers.Real):
+            raise ItemError(_PARAM_RESULT[index], f"{name} must be a number, got {v!r}", seq)
+        try:
+            _F32.pack(float(v))
+        except (OverflowError, struct.error):
+            raise ItemError(_PARAM_RESULT[index],
+                            f"{name} = {float(v)!r} is outside the float32 range", seq) from None
+
+
 def validate_item(item: MissionItem, mission_type: int) -> None:
     """Check one item for a plan of ``mission_type``; raise :class:`ItemError` if refused.
 
-    Order of the checks: mission type of the item, command, frame, params 1-4, x, y, z.
+    Order of the checks: field types and widths, mission type of the item, command, frame,
+    params 1-4, x, y, z.
     """
+    _check_wire_fields(item)
     seq = item.seq
     if item.mission_type != int(mission_type):
         raise ItemError(

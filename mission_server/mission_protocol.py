@@ -11,15 +11,21 @@ current time, it returns the messages to send back::
 Behaviour (numbers from the MAVLink spec; see ``docs`` of the project for the sources):
 
 * Upload: MISSION_COUNT -> REQUEST_INT(0) -> ITEM_INT(0) -> ... -> MISSION_ACK. The request
-  for the awaited item is re-sent every :data:`RETRY_INTERVAL_S` (250 ms); after
-  :data:`MAX_RETRIES` (5) re-requests without progress (1.5 s, the default timeout) the
-  upload is cancelled with MISSION_ACK OPERATION_CANCELLED. An item with the wrong seq is
-  dropped and the awaited one re-requested at once (a stale duplicate of the item just
-  before is dropped silently: its successor's request is already on its way). Each item is
-  validated on arrival (:func:`~mission_server.mission_items.validate_item`) and the whole
-  plan at the end; any error ends the upload with that MAV_MISSION_RESULT and leaves the old
-  plan untouched. The new plan replaces the old one only when complete, valid and accepted
-  by the ``on_plan_changed`` hook, which runs BEFORE the final ACK and may veto it by raising
+  for the awaited item is re-sent every ``retry_interval_s`` (default
+  :data:`RETRY_INTERVAL_S`, 250 ms); after ``max_retries`` re-requests without progress
+  (default :data:`MAX_RETRIES`, 5: 1.5 s, the spec's default timeout) the upload is
+  cancelled with MISSION_ACK OPERATION_CANCELLED. The spec's 5 retries lose about one
+  100-item upload in five at 20 % loss each way: a lossy radio link wants
+  :data:`LOSSY_LINK_RETRIES` (20, PX4's 5 s; :func:`retries_for_loss` computes the need).
+  An item with a seq already received (a late or repeated copy) is dropped silently: the
+  request for the awaited one is already on its way. An item beyond the awaited one is
+  dropped and the awaited one re-requested at once. Neither counts as a retry nor moves the
+  timer, so neither a burst of stale copies nor a stream of wrong items changes when a
+  silent upload is cancelled. Each item is validated on arrival
+  (:func:`~mission_server.mission_items.validate_item`) and the whole plan at the end; any
+  error ends the upload with that MAV_MISSION_RESULT and leaves the old plan untouched.
+  The new plan replaces the old one only when complete, valid and accepted by the
+  ``on_plan_changed`` hook, which runs BEFORE the final ACK and may veto it by raising
   :class:`PlanRejected` (any other exception from the hook gives MAV_MISSION_ERROR). The
   final ACK carries the plan's opaque_id (CRC32 of its items). A repeat of the last item
   after the final ACK (the ACK was lost) is answered with the same ACK. COUNT = 0 clears.
@@ -36,6 +42,16 @@ Behaviour (numbers from the MAVLink spec; see ``docs`` of the project for the so
 * MISSION_SET_CURRENT: answered with MISSION_CURRENT; an index outside the mission gets a
   STATUSTEXT and no change.
 * Unknown mission types get MISSION_ACK INVALID; partial lists get UNSUPPORTED.
+* Network duplicates: a frame byte-for-byte identical to one of the last
+  :data:`RECENT_FRAMES_PER_SENDER` mission frames of its sender, handled less than
+  :data:`DUPLICATE_WINDOW_S` ago (same sender, same MAVLink packet sequence number, same
+  payload), is a copy made by the link, not a retransmission (a client's retransmission
+  carries a new sequence number): it is dropped. Only the last few frames count, so a
+  client that restarts (its sequence numbers start again at 0) and sends what its previous
+  run sent is not mistaken for a copy once any other frame came in between. So a
+  duplicated COUNT does not restart an upload, a duplicated REQUEST_LIST does not send a
+  second COUNT in the middle of a download (MAVSDK 4.1 would then return item 0 twice),
+  and a duplicated last item does not send the final ACK twice.
 
 :meth:`MissionProtocol.handle` never raises: a message it cannot make sense of is logged
 and dropped.
@@ -44,7 +60,8 @@ and dropped.
 from __future__ import annotations
 
 import logging
-from collections import OrderedDict
+import math
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Sequence
 
@@ -73,6 +90,10 @@ __all__ = [
     "PlanRejected",
     "RETRY_INTERVAL_S",
     "MAX_RETRIES",
+    "LOSSY_LINK_RETRIES",
+    "DUPLICATE_WINDOW_S",
+    "RECENT_FRAMES_PER_SENDER",
+    "retries_for_loss",
     "DEFAULT_TIMEOUT_S",
     "SESSION_TTL_S",
     "MISSION_STATE_UNKNOWN",
@@ -87,6 +108,16 @@ RETRY_INTERVAL_S = 0.25
 """Time between re-requests of an awaited item (spec: mission item timeout 250 ms)."""
 MAX_RETRIES = 5
 """Re-requests of one item before the upload is cancelled (spec: at most 5 retries)."""
+LOSSY_LINK_RETRIES = 20
+"""Re-requests for a lossy radio link: 5 s of silence at 250 ms, PX4's upload timeout;
+enough for 20 % loss each way (see :func:`retries_for_loss`)."""
+DUPLICATE_WINDOW_S = 0.25
+"""How long a handled frame is remembered to recognise a network duplicate of it. Copies
+made by a link arrive within milliseconds; a client restarting and sending what its last
+run sent (its sequence numbers start again) needs longer than this to get there."""
+RECENT_FRAMES_PER_SENDER = 4
+"""A network duplicate is one of its sender's last few frames (a link that reorders delays
+a copy by a frame or two, not by a whole exchange)."""
 DEFAULT_TIMEOUT_S = 1.5
 """Spec default timeout; RETRY_INTERVAL_S * (MAX_RETRIES + 1) equals it."""
 SESSION_TTL_S = DEFAULT_TIMEOUT_S * (MAX_RETRIES + 1)
@@ -113,6 +144,34 @@ SEVERITY_INFO = 6
 _VALID_TYPES = frozenset(int(t) for t in MissionType)
 
 Partner = tuple[int, int]
+
+
+def retries_for_loss(loss_each_way: float, items: int = 100, failure: float = 1e-4) -> int:
+    """Re-requests per item a receiver needs so that an ``items``-item upload over a link
+    losing ``loss_each_way`` of the frames in each direction fails with probability at
+    most ``failure`` (the client answering every request, as QGroundControl does).
+
+    A re-request gets its item back when both frames arrive: s = (1 - p)^2. An item is
+    lost when the first request and all R retries fail: q^(R + 1), q = 1 - s. The upload
+    fails when any item is lost: 1 - (1 - q^(R + 1))^n <= f  <=>
+    R + 1 >= log(1 - (1 - f)^(1/n)) / log q. For p = 0.2, n = 100, f = 1e-4: 13 (the
+    spec's 5 retries give f = 0.2).
+    """
+    p = float(loss_each_way)
+    if not 0.0 <= p < 1.0:
+        raise ValueError(f"loss_each_way must be in [0, 1), got {loss_each_way!r}")
+    if isinstance(items, bool) or not isinstance(items, int) or items < 1:
+        raise ValueError(f"items must be a positive integer, got {items!r}")
+    f = float(failure)
+    if not 0.0 < f < 1.0:
+        raise ValueError(f"failure must be a probability in (0, 1), got {failure!r}")
+    q = 1.0 - (1.0 - p) ** 2
+    if q == 0.0:
+        return 0
+    per_item = -math.expm1(math.log1p(-f) / items)  # 1 - (1 - f)^(1/n), without cancellation
+    return max(0, math.ceil(math.log(per_item) / math.log(q) - 1e-9) - 1)
+
+
 PlanChangedHook = Callable[[MissionType, tuple[MissionItem, ...]], None]
 SetCurrentHook = Callable[[int], None]
 
@@ -159,7 +218,10 @@ class MissionProtocol:
     """Mission, fence and rally plans of one vehicle and the protocol that changes them.
 
     ``system_id``/``component_id`` are the ids the ground station addresses (the vehicle's
-    autopilot, normally 1/1). Hooks:
+    autopilot, normally 1/1). ``max_items``: the largest plan accepted (NO_SPACE beyond).
+    ``max_retries`` / ``retry_interval_s``: re-requests of an awaited item (module
+    docstring; also settable later, e.g. ``proto.max_retries = LOSSY_LINK_RETRIES``).
+    Raises ``ValueError`` for settings out of range. Hooks:
 
     ``on_plan_changed(mission_type, items)``
         called with the complete, validated new plan (``()`` for a clear) BEFORE it replaces
@@ -175,14 +237,18 @@ class MissionProtocol:
         component_id: int = 1,
         *,
         max_items: int = DEFAULT_MAX_ITEMS,
+        max_retries: int = MAX_RETRIES,
+        retry_interval_s: float = RETRY_INTERVAL_S,
         on_plan_changed: PlanChangedHook | None = None,
         on_set_current: SetCurrentHook | None = None,
     ) -> None:
-        if not 1 <= int(max_items) <= 65535:
-            raise ValueError(f"max_items must be in 1..65535, got {max_items}")
+        if isinstance(max_items, bool) or not isinstance(max_items, int) or not 1 <= max_items <= 65535:
+            raise ValueError(f"max_items must be an integer in 1..65535, got {max_items!r}")
         self.system_id = int(system_id)
         self.component_id = int(component_id)
         self.max_items = int(max_items)
+        self.max_retries = max_retries
+        self.retry_interval_s = retry_interval_s
         self.on_plan_changed = on_plan_changed
         self.on_set_current = on_set_current
         self._plans: dict[MissionType, tuple[MissionItem, ...]] = {t: () for t in MissionType}
@@ -193,6 +259,43 @@ class MissionProtocol:
         self._upload: _Upload | None = None
         self._downloads: OrderedDict[tuple[Partner, int], _Download] = OrderedDict()
         self._final_acks: OrderedDict[Partner, _FinalAck] = OrderedDict()
+        self._recent: OrderedDict[Partner, deque[tuple[bytes, float]]] = OrderedDict()
+
+    # ------------------------------------------------------------------ settings
+    @property
+    def max_retries(self) -> int:
+        """Re-requests of one item without progress before an upload is cancelled."""
+        return self._max_retries
+
+    @max_retries.setter
+    def max_retries(self, value: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 1000:
+            raise ValueError(f"max_retries must be an integer in 0..1000, got {value!r}")
+        self._max_retries = value
+
+    @property
+    def retry_interval_s(self) -> float:
+        """Seconds between re-requests of the awaited item."""
+        return self._retry_interval_s
+
+    @retry_interval_s.setter
+    def retry_interval_s(self, value: float) -> None:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not 0.001 <= float(value) <= 60.0:
+            raise ValueError(f"retry_interval_s must be a number of seconds in [0.001, 60], "
+                             f"got {value!r}")
+        self._retry_interval_s = float(value)
+
+    @property
+    def upload_timeout_s(self) -> float:
+        """Silence after which an upload is cancelled: (max_retries + 1) * retry_interval_s."""
+        return (self._max_retries + 1) * self._retry_interval_s
+
+    @property
+    def session_ttl_s(self) -> float:
+        """Life of a download snapshot / remembered final ACK after its client's last message
+        (:data:`SESSION_TTL_S`, longer when the upload timeout is)."""
+        return max(SESSION_TTL_S, self.upload_timeout_s * (MAX_RETRIES + 1) / 2)
 
     # ------------------------------------------------------------------ queries
     def plan(self, mission_type: int) -> tuple[MissionItem, ...]:
@@ -234,7 +337,11 @@ class MissionProtocol:
             handler = self._HANDLERS.get(kind)
             if handler is None:
                 return []
-            return handler(self, src, msg, float(now))
+            now = float(now)
+            if self._is_network_duplicate(src, msg, now):
+                log.debug("mission protocol: dropped a network duplicate of %s from %s", kind, src)
+                return []
+            return handler(self, src, msg, now)
         except Exception:  # a malformed message must never take the server down
             log.exception("mission protocol: cannot handle %r", msg)
             return []
@@ -245,8 +352,8 @@ class MissionProtocol:
         try:
             now = float(now)
             up = self._upload
-            if up is not None and now - up.last_request >= RETRY_INTERVAL_S:
-                if up.retries >= MAX_RETRIES:
+            if up is not None and now - up.last_request >= self._retry_interval_s:
+                if up.retries >= self._max_retries:
                     self._upload = None
                     log.info("mission upload from %s timed out waiting for item %d",
                              up.partner, up.expected)
@@ -258,11 +365,13 @@ class MissionProtocol:
                     up.retries += 1
                     up.last_request = now
                     out.append(self._request(up))
-            for key in [k for k, d in self._downloads.items()
-                        if now - d.last_activity > SESSION_TTL_S]:
+            ttl = self.session_ttl_s
+            for key in [k for k, d in self._downloads.items() if now - d.last_activity > ttl]:
                 del self._downloads[key]
-            for key in [k for k, a in self._final_acks.items() if now - a.at > SESSION_TTL_S]:
+            for key in [k for k, a in self._final_acks.items() if now - a.at > ttl]:
                 del self._final_acks[key]
+            for key in [k for k, d in self._recent.items() if not d or now - d[-1][1] > ttl]:
+                del self._recent[key]
         except Exception:
             log.exception("mission protocol: tick failed")
         return out
@@ -368,11 +477,9 @@ class MissionProtocol:
         if t != up.mission_type:
             return self._fail(up, seq, MissionResult.ERROR,
                               f"item of mission_type {t} in a type {up.mission_type} upload", now)
-        if seq != up.expected:
-            if seq == up.expected - 1 or up.retries >= MAX_RETRIES:
-                return []
-            up.retries += 1
-            up.last_request = now
+        if seq < up.expected:  # a late or repeated copy: the awaited request is on its way
+            return []
+        if seq > up.expected:  # not what we asked for: ask again (not a retry, timer unchanged)
             return [self._request(up)]
         try:
             item = MissionItem.from_mavlink(msg)
@@ -487,6 +594,27 @@ class MissionProtocol:
     }
 
     # ------------------------------------------------------------------ helpers
+    def _is_network_duplicate(self, src: Partner, msg: Any, now: float) -> bool:
+        """True if the very same frame (header with its sequence number, payload, CRC) is
+        one of the sender's last RECENT_FRAMES_PER_SENDER frames and came less than
+        DUPLICATE_WINDOW_S ago; remembers the frame otherwise."""
+        try:
+            key = bytes(msg.get_msgbuf())
+        except Exception:  # a message that never went through the wire: no identity
+            return False
+        if len(key) < 8:
+            return False
+        recent = self._recent.get(src)
+        if recent is None:
+            recent = self._recent[src] = deque(maxlen=RECENT_FRAMES_PER_SENDER)
+            while len(self._recent) > MAX_SESSIONS:
+                self._recent.popitem(last=False)
+        self._recent.move_to_end(src)
+        if any(k == key and now - at <= DUPLICATE_WINDOW_S for k, at in recent):
+            return True
+        recent.append((key, now))
+        return False
+
     def _request(self, up: _Upload) -> Any:
         return mavlink.MAVLink_mission_request_int_message(
             up.partner[0], up.partner[1], up.expected, up.mission_type)

@@ -145,6 +145,8 @@ class ServerConfig:
           server_component_id: 191
           max_items: 1000                    # per plan
           status_rate_hz: 1.0                # MISSION_CURRENT and the server heartbeat
+          mission_retries: 20                # re-requests of a missing item (PX4-like 5 s at
+          mission_retry_interval_s: 0.25     # 0.25 s: uploads survive 20% loss each way)
           state_dir: ~/mission-state         # plans, records, logs (serve's default:
                                              # $XDG_STATE_HOME/mtl-mission-server); none: off
           tlog: flight.tlog                  # default DIR/logs/<UTC time>.tlog with a state
@@ -164,6 +166,8 @@ class ServerConfig:
     server_component_id: int = 191
     max_items: int = 1000
     status_rate_hz: float = 1.0
+    mission_retries: int = 20
+    mission_retry_interval_s: float = 0.25
     state_dir: str | None = None
     tlog: str | None = None
     signing_key: str | None = None
@@ -184,6 +188,13 @@ class ServerConfig:
                 or not (isinstance(self.status_rate_hz, float) or abs(self.status_rate_hz) <= 1000) \
                 or not 0.1 <= float(self.status_rate_hz) <= 50:
             raise ConfigError(f"status_rate_hz must be a number in 0.1..50, got {repr(self.status_rate_hz)[:24]}")
+        if isinstance(self.mission_retries, bool) or not isinstance(self.mission_retries, int) \
+                or not 0 <= self.mission_retries <= 1000:
+            raise ConfigError(f"mission_retries must be an integer in 0..1000, got {repr(self.mission_retries)[:24]}")
+        r = self.mission_retry_interval_s
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (isinstance(r, float) or abs(r) <= 1000) \
+                or not 0.01 <= float(r) <= 10:
+            raise ConfigError(f"mission_retry_interval_s must be a number of seconds in 0.01..10, got {repr(r)[:24]}")
         for name in ("vehicle", "gcs"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"{name} must be a MAVLink connection string such as "
@@ -304,6 +315,7 @@ class MissionServer:
         self.protocol = MissionProtocol(
             self.config.vehicle_system_id, self.config.vehicle_component_id,
             max_items=self.config.max_items,
+            max_retries=self.config.mission_retries, retry_interval_s=float(self.config.mission_retry_interval_s),
             on_plan_changed=self._plan_changed, on_set_current=on_set_current,
         )
         self.state_store: StateStore | None = None

@@ -336,7 +336,7 @@ def test_interrupted_upload_is_cancelled_and_old_plan_kept(rig, client):
     new = [wp(i, z=30.0) for i in range(4)]
     requests_for_2 = 0
     ack = None
-    deadline = time.monotonic() + 5
+    deadline = time.monotonic() + 2 + 1.5 * rig.server.protocol.max_retries * rig.server.protocol.retry_interval_s
     while ack is None and time.monotonic() < deadline:
         m = client.recv(["MISSION_REQUEST_INT", "MISSION_ACK"], deadline - time.monotonic())
         if m is None:
@@ -348,7 +348,7 @@ def test_interrupted_upload_is_cancelled_and_old_plan_kept(rig, client):
         else:
             requests_for_2 += 1  # we stay silent: the link "broke" after item 1
     assert ack is not None and MissionResult(ack.type) == MissionResult.OPERATION_CANCELLED
-    assert requests_for_2 == 6  # the first request and 5 retries
+    assert requests_for_2 == rig.server.protocol.max_retries + 1  # the first request and the retries
     assert_same_items(client.download(), old)
 
 
