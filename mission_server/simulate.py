@@ -286,7 +286,8 @@ def initial_plan(scenario, settings: SimulateSettings) -> PlanResult:
         loop=scenario.loop,
     )
     problem.validate()
-    enc = encode(problem, settings.encoder_options)
+    # the default encoding proves its optimum through the task bound (planner.DEFAULT_TASK_BOUND)
+    enc = encode(problem, dataclasses.replace(settings.encoder_options, task_bound="prove"))
     plan_settings = PlanSettings(backend=settings.backend, time_limit=settings.time_limit,
                                  gap=0.01, threads=max(settings.threads, 1), clearance=settings.margin)
     hint = None
