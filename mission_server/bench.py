@@ -193,10 +193,21 @@ def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: flo
 
 def _solve_both(sc, settings, enc, out: dict) -> None:
     """Steps 2 and 3 of the module docstring, filling ``out``."""
-    from mission_server.planner import solve_encoding
+    import time
+
+    from mission_server.planner import guided_first_hint, solve_encoding
 
     prove = enc.options.task_bound == "prove"
-    first = solve_encoding(sc, settings, enc, stop_at_first=True)
+    hint, guide_s = None, 0.0
+    if not sc.vehicle.is_lti and enc.options.encoding == "default":
+        # as `plan` does for piecewise-affine models (the car): the guided first plan as a
+        # complete hint; its time is counted in both solves' times
+        t0 = time.perf_counter()
+        hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
+        guide_s = time.perf_counter() - t0
+        out["guide_s"] = guide_s
+    first = solve_encoding(sc, settings, enc, stop_at_first=True, hint=hint)
+    first.solve_time += guide_s
     out["first_status"] = first.status
     out["first_solve_s"] = first.solve_time
     if first.has_plan:
@@ -209,7 +220,11 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
         out["status"] = first.status
         out["solve_time_s"] = first.solve_time
         return
-    full = _prove(sc, settings, enc, out) if prove else solve_encoding(sc, settings, enc)
+    if prove and hint is None:
+        full = _prove(sc, settings, enc, out)
+    else:
+        full = solve_encoding(sc, settings, enc, hint=hint)
+        full.solve_time += guide_s
     out.update(status=full.status, solve_time_s=full.solve_time, time_to_first_s=full.time_to_first,
                objective=full.objective, bound=full.bound, gap=full.gap)
     if full.status == "optimal":
