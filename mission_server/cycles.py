@@ -127,7 +127,11 @@ class CycleRecord:
     traffic); ``tasks_done``: task -> (item seq, cycle seconds); ``outcome``: complete /
     aborted; ``resumed``: the cycle was continued after a restart of the server (then
     ``tasks_before_restart`` lists what was done before it, and the verdict is that of the
-    rest of the cycle); ``plan_key``: CRC32 of the mission, fence and rally plans flown.
+    rest of the cycle); ``plan_key``: CRC32 of the mission, fence and rally plans flown;
+    ``link_losses``: vehicle link outages that cut the cycle (then the rest of it was planned
+    again from where the vehicle held, ``tasks_before_outage`` were done before the last one,
+    the verdict is that of the rest, and ``outage`` wall seconds passed from the cut to the
+    new plan).
     """
 
     cycle: int
@@ -155,6 +159,9 @@ class CycleRecord:
     resumed: bool = False
     tasks_before_restart: list[str] = field(default_factory=list)
     plan_key: tuple[int, ...] = ()
+    link_losses: int = 0
+    outage: float = 0.0
+    tasks_before_outage: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         """``cycle 2/3 complete: spec satisfied (margin 0.31 m), min clearance 1.2 m``."""
@@ -201,6 +208,9 @@ class CycleRecord:
             "resumed": self.resumed,
             "tasks_before_restart": list(self.tasks_before_restart),
             "plan_key": [int(c) for c in self.plan_key],
+            "link_losses": self.link_losses,
+            "outage_s": num(self.outage),
+            "tasks_before_outage": list(self.tasks_before_outage),
         }
 
 
@@ -264,7 +274,8 @@ def traffic_clearance(intruders: Sequence[Any], radius: float, height: float | S
         return best, who
     for ac, h in zip(intruders, heights):
         C = np.asarray(ac.predict(T), dtype=float).reshape(-1, 3)
-        band = np.isnan(C[:, 2]) | (np.abs(Z - C[:, 2]) <= h)
+        # an aircraft of unknown altitude (no valid altitude in its reports: NaN) counts at every height
+        band = np.ones(T.shape, bool) if not np.isfinite(C[0, 2]) else np.abs(Z - C[:, 2]) <= h
         if not np.any(band):
             continue
         D = P - C[:, :2]

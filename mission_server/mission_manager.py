@@ -141,11 +141,54 @@ the ground: the progress is dropped.
 
 Failures
 --------
-An exception while replanning or monitoring is reported (STATUSTEXT ``manager error: ...``)
-and the flight goes on with the last verified plan (the setpoint thread keeps streaming it).
-The vehicle leaving OFFBOARD (failsafe, a ground station's mode change) for
-``offboard_grace`` vehicle seconds aborts the mission (STATUSTEXT ``mission aborted: ...``,
-MISSION_STATE_PAUSED). A failed arm, take-off or mode switch aborts it too.
+What a drone operator expects when something breaks while the vehicle flies:
+
+* **The solver.** Every receding-horizon replan runs in a thread of its own; the flight loop
+  (monitor, MISSION_CURRENT, the OFFBOARD check) never waits for it, and the setpoint stream
+  (its own thread) always samples the last verified plan. A replan that raises is reported
+  (STATUSTEXT ``manager error (replan): ...; flying the last verified plan``, at most one per
+  ``late_report_period`` with a count) and its plan dropped; one still running at its sample
+  is late (``replan late: ...``); one running five times its budget (and >= 2 s) is
+  ``replanner stuck`` (no new replan until it returns, ``replanner back after ...``; a Python
+  thread cannot be killed). A rest-of-cycle plan around traffic not ready when needed counts
+  as late (a dodge becomes a stop). The plan of a cycle (or of the rest of one, below) runs
+  with a wall deadline of ``time_limit + solver_grace``: a planner that raises, times out or
+  hangs leaves the vehicle holding on the last setpoint where the last cycle ended (OFFBOARD,
+  at home) and is tried again ``cycle_plan_tries`` times, ``cycle_retry_wait`` s apart
+  (``cycle 3: no plan yet (the planner hung); holding, trying again in 2 s (2/3)``); then the
+  loop ends with the reason (``resurvey ends after cycle 2: cycle 3 has no plan (...)``) and
+  the end action. A planning given up as hung says nothing when it returns after all. No plan
+  is flown that has not passed its check.
+* **The vehicle link.** No HEARTBEAT for ``vehicle_link_timeout`` wall seconds: STATUSTEXT
+  ``vehicle link lost: no HEARTBEAT for 3.0 s; setpoints and commands stopped``, nothing more
+  is sent to the vehicle (no setpoints, no commands; the server's own 1 Hz companion HEARTBEAT
+  goes on), MISSION_CURRENT says PAUSED, and the vehicle's own offboard failsafe holds it (as
+  PX4 does after COM_OF_LOSS_T). Samples are never recorded from a silent link (at most half a
+  wall second extrapolated). At the first HEARTBEAT after it: ``vehicle link back after 7.2
+  s``; a flight in progress is picked up as after a restart: the vehicle must be armed, in the
+  air and holding (OFFBOARD or AUTO.LOITER / READY) and no ground station may have commanded
+  it meanwhile (else the mission is aborted and the vehicle left to it); the rest of the
+  cycle (the tasks not done yet, the end) is planned from where it holds (``resuming cycle
+  1/2 after the link outage: tasks done T1; planning the rest from here``), OFFBOARD is
+  entered again, MISSION_CURRENT is ACTIVE on the next task (``cycle 1/2 goes on: 1 task
+  left, 9 s plan``) and the loop goes on; the cycle's record counts ``link_losses`` and is
+  judged on the rest. A link that stays away for ``vehicle_link_wait`` s aborts the mission.
+  Between cycles, the next cycle is planned once the link is back and flown after OFFBOARD is
+  entered again; at the end, the end action waits for the link. A silence too short to be a
+  loss that still made the vehicle fail safe into a hold (no ground-station mode command
+  meanwhile) is treated the same way.
+* **The ground station.** Its loss changes nothing for the mission (``ground station lost:
+  ...; the mission goes on``); a ground station that comes back (a HEARTBEAT after
+  ``gcs_link_timeout`` s of silence) gets MISSION_CURRENT at once and a STATUSTEXT of where
+  things stand (``ground station back: cycle 2/3 flying, 5 s in, tasks done T1``).
+
+An exception while monitoring is reported (STATUSTEXT ``manager error: ...``) and the flight
+goes on with the last verified plan. The vehicle leaving OFFBOARD (failsafe, a ground
+station's mode change) for ``offboard_grace`` vehicle seconds aborts the mission (STATUSTEXT
+``mission aborted: ...``, MISSION_STATE_PAUSED), except after a link outage as above. A failed
+arm, take-off or mode switch aborts it too. In an endless resurvey the manager keeps the
+newest ``EVENTS_KEPT`` STATUSTEXTs and ``CYCLES_KEPT`` cycle records in memory (every record
+is in the state store).
 """
 
 from __future__ import annotations
@@ -238,7 +281,14 @@ MAV_CMD_REQUEST_MESSAGE = 512
 SEVERITY_CRITICAL, SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 3, 4, 5, 6
 
 CMD_NAV_TAKEOFF = 22
+#: commands of a ground station that change what the vehicle flies (loiter, RTL, land,
+#: DO_SET_MODE, reposition, pause/continue, arm/disarm)
+_MODE_COMMANDS = frozenset({17, 20, 21, 176, 192, 193, 400})
 _RELATIVE_FRAMES = (3, 6)
+
+#: STATUSTEXTs (``events``) and cycle records (``cycles``) kept in memory (the newest; an
+#: endless resurvey must not grow without bound; the state store keeps every record)
+EVENTS_KEPT, CYCLES_KEPT = 1000, 500
 
 #: wall seconds a resume waits for a ground station's HEARTBEAT (it reconnects within ~1 s)
 RESUME_GCS_WAIT = 2.0
@@ -287,7 +337,15 @@ class ManagerSettings:
     ignored) or None (the defaults). ``traffic_replan_time``: wall seconds a plan around
     traffic may take in flight; ``traffic_hold_timeout``: vehicle seconds of holding for
     traffic before the mission is aborted. ``resume_wait``: wall seconds a restarted manager
-    waits for the vehicle before it gives up resuming.
+    waits for the vehicle before it gives up resuming. Failures (module docstring):
+    ``vehicle_link_timeout`` wall seconds without a HEARTBEAT from the vehicle mean its link
+    is lost (MAVSDK's 3 s); ``vehicle_link_wait`` wall seconds a flight waits for it to come
+    back before the mission is aborted (the vehicle's own failsafe has it);
+    ``gcs_link_timeout`` wall seconds without a ground station HEARTBEAT mean the ground
+    station is gone (the mission goes on); ``solver_grace`` wall seconds a planning may run
+    past its time limit before it is given up as hung; ``cycle_plan_tries`` tries, each
+    ``cycle_retry_wait`` wall seconds after the last, to plan a cycle (or the rest of one
+    after a link loss) that fails (solver timeout or error; traffic) before giving up.
     """
 
     spec: Any = None
@@ -325,6 +383,12 @@ class ManagerSettings:
     traffic_replan_time: float = 2.0
     traffic_hold_timeout: float = 120.0
     resume_wait: float = 10.0
+    vehicle_link_timeout: float = 3.0
+    vehicle_link_wait: float = 60.0
+    gcs_link_timeout: float = 5.0
+    solver_grace: float = 5.0
+    cycle_plan_tries: int = 3
+    cycle_retry_wait: float = 2.0
 
     @property
     def cycles(self) -> int | None:
@@ -345,50 +409,54 @@ class ManagerSettings:
                              else MovingObstacle.from_mapping(o, f"moving_obstacles[{i}]"))
         self.moving_obstacles = tuple(obstacles)
         if self.home is not None:
-            if len(self.home) != 3 or not all(_finite(v) for v in self.home):
-                raise ManagerSettingsError(f"home must be [lat, lon, alt], got {self.home!r}")
+            if not isinstance(self.home, (list, tuple)) or len(self.home) != 3 \
+                    or not all(_finite(v) for v in self.home):
+                raise ManagerSettingsError(f"home must be [lat, lon, alt] (three numbers), got {_show(self.home)}")
             self.home = tuple(float(v) for v in self.home)  # type: ignore[assignment]
         for name in ("backend", "replan_backend"):
             v = str(getattr(self, name)).lower()
             if v not in BACKENDS:
-                raise ManagerSettingsError(f"{name}: unknown backend {v!r}; choose one of {', '.join(BACKENDS)}")
+                raise ManagerSettingsError(f"{name}: unknown backend {_show(v)}; choose one of {', '.join(BACKENDS)}")
             setattr(self, name, v)
         if self.first_plan not in ("staged", "milp"):
-            raise ManagerSettingsError(f"first_plan must be 'staged' or 'milp', got {self.first_plan!r}")
+            raise ManagerSettingsError(f"first_plan must be 'staged' or 'milp', got {_show(self.first_plan)}")
         for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout", "stage_time"):
             if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ManagerSettingsError(f"{name} must be a positive number, got {getattr(self, name)!r}")
+                raise ManagerSettingsError(f"{name} must be a positive number, got {_show(getattr(self, name))}")
         for name in ("margin", "improve_time", "offboard_warmup", "preplan_delay", "start_tolerance", "offboard_grace",
                      "late_report_period"):
             if not (_finite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ManagerSettingsError(f"{name} must be a number >= 0, got {getattr(self, name)!r}")
+                raise ManagerSettingsError(f"{name} must be a number >= 0, got {_show(getattr(self, name))}")
         if not (_finite(self.gap) and 0 <= self.gap < 1):
-            raise ManagerSettingsError(f"gap must be a relative gap in [0, 1), got {self.gap!r}")
+            raise ManagerSettingsError(f"gap must be a relative gap in [0, 1), got {_show(self.gap)}")
         if not (_finite(self.derate) and 0 < self.derate <= 1):
-            raise ManagerSettingsError(f"derate must be a factor in (0, 1], got {self.derate!r}")
-        for name, lo in (("threads", 1), ("window", 1), ("replan_nice", 0)):
+            raise ManagerSettingsError(f"derate must be a factor in (0, 1], got {_show(self.derate)}")
+        for name, lo in (("threads", 1), ("window", 1), ("replan_nice", 0), ("cycle_plan_tries", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ManagerSettingsError(f"{name} must be an integer >= {lo}, got {v!r}")
+                raise ManagerSettingsError(f"{name} must be an integer >= {lo}, got {_show(v)}")
         if self.speedup is not None and not (_finite(self.speedup) and self.speedup > 0):
-            raise ManagerSettingsError(f"speedup must be a positive number (or null: measured), got {self.speedup!r}")
+            raise ManagerSettingsError(f"speedup must be a positive number (or null: measured), "
+                                       f"got {_show(self.speedup)}")
         if self.type_mask not in TYPE_MASKS:
             raise ManagerSettingsError(f"type_mask must be one of {', '.join(map(str, TYPE_MASKS))}, "
-                                       f"got {self.type_mask!r}")
+                                       f"got {_show(self.type_mask)}")
         if self.takeoff_altitude is not None and not (_finite(self.takeoff_altitude) and self.takeoff_altitude > 0):
             raise ManagerSettingsError(f"takeoff_altitude must be a positive number of metres, got "
-                                       f"{self.takeoff_altitude!r}")
+                                       f"{_show(self.takeoff_altitude)}")
         if self.end_action not in ("land", "hold"):
-            raise ManagerSettingsError(f"end_action must be 'land' or 'hold', got {self.end_action!r}")
+            raise ManagerSettingsError(f"end_action must be 'land' or 'hold', got {_show(self.end_action)}")
         if not isinstance(self.replan, bool):
-            raise ManagerSettingsError(f"replan must be true or false, got {self.replan!r}")
+            raise ManagerSettingsError(f"replan must be true or false, got {_show(self.replan)}")
         try:
             parse_resurvey(self.resurvey, "resurvey")
         except ResurveyError as e:
             raise ManagerSettingsError(str(e)) from None
-        for name in ("traffic_replan_time", "traffic_hold_timeout", "resume_wait"):
+        for name in ("traffic_replan_time", "traffic_hold_timeout", "resume_wait", "vehicle_link_timeout",
+                     "vehicle_link_wait", "gcs_link_timeout", "solver_grace", "cycle_retry_wait"):
             if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ManagerSettingsError(f"{name} must be a positive number of seconds, got {getattr(self, name)!r}")
+                raise ManagerSettingsError(f"{name} must be a positive number of seconds, "
+                                           f"got {_show(getattr(self, name))}")
         self.traffic = _traffic_settings(self.traffic, "traffic")
 
     @classmethod
@@ -432,8 +500,23 @@ class ManagerSettings:
             raise ManagerSettingsError(f"{where}: mission_manager: {e}") from None
 
 
+def _show(v: Any, limit: int = 40) -> str:
+    """``repr(v)`` cut to ``limit`` characters (a 400-digit number from a config file)."""
+    try:
+        text = repr(v)
+    except ValueError:  # an int too large to print
+        text = f"<{type(v).__name__} too large to print>"
+    return text if len(text) <= limit else text[: limit - 4] + " ..."
+
+
 def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    """A real number (not a bool) that is finite as a float: a huge int (10**400) is not."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
 
 
 def _traffic_settings(value: Any, where: str) -> Any:
@@ -454,7 +537,7 @@ def _traffic_settings(value: Any, where: str) -> Any:
         except TrafficError as e:
             raise ManagerSettingsError(str(e)) from None
     raise ManagerSettingsError(f"{where} must be a mapping of traffic settings (radius, height, stale_after, "
-                               f"replan_shift, lookahead, max_speed) or false, got {value!r}")
+                               f"replan_shift, lookahead, max_speed) or false, got {_show(value)}")
 
 
 # ----------------------------------------------------------------------------- STATUSTEXT
@@ -496,7 +579,7 @@ class VehicleTelemetry:
     manager's ids.
     """
 
-    def __init__(self, own_ids: tuple[int, int], speedup: float | None = None, keep: int = 20000) -> None:
+    def __init__(self, own_ids: tuple[int, int], speedup: float | None = None, keep: int = 6000) -> None:
         self.own_ids = own_ids
         self.fixed_speedup = speedup
         self._lock = threading.Condition()
@@ -514,12 +597,17 @@ class VehicleTelemetry:
         self._acks: dict[int, int] = {}
         self._ack_count = 0
         self.recording: list[tuple[float, float, float, float]] | None = None  # (t, n, e, d) during a flight
+        self.last_wall = -math.inf  # monotonic time of the last message of any kind from the vehicle
+        self.last_gap: tuple[float, float] = (-math.inf, 0.0)  # (end, length) of the last silence > 0.3 s
 
     # -- input (server thread)
     def update(self, msg: Any) -> None:
         kind = msg.get_type()
         now = time.monotonic()
         with self._lock:
+            if now - self.last_wall > 0.3 and math.isfinite(self.last_wall):
+                self.last_gap = (now, now - self.last_wall)
+            self.last_wall = now
             if kind == "LOCAL_POSITION_NED":
                 t = float(msg.time_boot_ms) / 1000.0
                 pos = np.array([msg.y, msg.x, -msg.z], dtype=float)
@@ -604,6 +692,11 @@ class VehicleTelemetry:
     def latest_time(self) -> float:
         with self._lock:
             return self._samples[-1].t if self._samples else -math.inf
+
+    def position_age(self) -> float:
+        """Wall seconds since the last LOCAL_POSITION_NED (inf before the first)."""
+        with self._lock:
+            return time.monotonic() - self._samples[-1].wall if self._samples else math.inf
 
     def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """ENU position and velocity at vehicle time ``t``: interpolated between the messages
@@ -756,7 +849,9 @@ class FlightRecord:
     ``traffic_clearance`` (m, to the protection volumes, from every LOCAL_POSITION_NED and
     between them) and the ICAO of the closest aircraft; ``traffic_seen``: ICAOs;
     ``utc_start``: wall clock (time.time()) at the start; ``resumed_tasks``: tasks done
-    before a restart of the server."""
+    before a restart of the server; ``link_losses`` / ``outage`` / ``outage_tasks``: vehicle
+    link outages that cut the cycle (its rest was planned again), the wall seconds from the
+    cut to that plan, the tasks done before the last one."""
 
     dt: float
     times: list[float] = field(default_factory=list)
@@ -785,6 +880,9 @@ class FlightRecord:
     resumed: bool = False
     plan_key: tuple[int, ...] = ()
     recorded: bool = False
+    link_losses: int = 0                 # vehicle link outages that cut this cycle
+    outage: float = 0.0                  # wall seconds from the cut to the plan of the rest
+    outage_tasks: tuple[str, ...] = ()   # tasks done before the (last) outage
 
     @property
     def flown(self) -> np.ndarray:
@@ -793,6 +891,46 @@ class FlightRecord:
 
 class _Abort(Exception):
     """Ends a flight: the message goes to STATUSTEXT."""
+
+
+class _LinkLost(Exception):
+    """Cuts a cycle: the vehicle link was lost (or its silence made the vehicle fail safe);
+    the rest of the cycle is planned again once it is back."""
+
+
+class _Throttle:
+    """At most one report per ``period`` wall seconds, counting the events in between."""
+
+    def __init__(self, period: float) -> None:
+        self.period, self.last, self.pending = float(period), -math.inf, 0
+
+    def note(self) -> bool:
+        """One more event; True when it is to be reported now (with :meth:`take`'s count)."""
+        self.pending += 1
+        return time.monotonic() - self.last >= self.period
+
+    def take(self) -> int:
+        n, self.pending, self.last = self.pending, 0, time.monotonic()
+        return n
+
+
+@dataclass
+class _ReplanJob:
+    """A receding-horizon replan running in its own thread (``record`` or ``error`` when it
+    returned; ``finished`` the vehicle time it did)."""
+
+    planner: Any
+    k1: int
+    due: float                     # vehicle time of sample k1: the plan must be ready by then
+    budget: float                  # wall seconds until then
+    saved: tuple[np.ndarray, np.ndarray]
+    w0: float                      # monotonic start
+    thread: Any = None
+    record: Any = None
+    error: BaseException | None = None
+    finished: float | None = None
+    late: bool = False             # counted as late (still running at its due time)
+    stuck: bool = False            # reported as stuck
 
 
 @dataclass
@@ -935,7 +1073,23 @@ class MissionManager:
         self._traffic_settings: Any = None
         self._loop_wall_start = 0.0
         self._loop_cycles: int | None = None
+        self._loop_tally: list = [0, 0, math.inf]
         self._gcs_seen = -math.inf  # monotonic time of the last ground station HEARTBEAT
+        # failures (module docstring, Failures): the vehicle link, the ground station, hung solvers
+        self._link_lock = threading.Lock()
+        self._link_lost = False
+        self._link_lost_hb = -math.inf   # the last HEARTBEAT before the loss (monotonic)
+        self._link_back_wall = -math.inf  # the first HEARTBEAT after it
+        self._link_epoch = 0              # losses so far
+        self._link_ok = threading.Event()
+        self._link_ok.set()
+        # (lost, monotonic time, silence so far s) / (back, monotonic time, outage s)
+        self.link_events: list[tuple[str, float, float]] = []
+        self._gcs_lost = False
+        self._gcs_command_wall = -math.inf  # the last COMMAND_* / SET_MODE from a ground station
+        self._watch: threading.Thread | None = None
+        self._replan_stuck: threading.Thread | None = None  # a replan still running past its deadline
+        self._rest_stuck: threading.Thread | None = None    # a rest-of-cycle plan likewise
 
     # ------------------------------------------------------------------ wiring
     def attach(self) -> "MissionManager":
@@ -957,6 +1111,8 @@ class MissionManager:
         self._load_progress()
         self._thread = threading.Thread(target=self._run, name="mission-manager", daemon=True)
         self._thread.start()
+        self._watch = threading.Thread(target=self._watch_links, name="mission-link-watch", daemon=True)
+        self._watch.start()
         if any(self.server.plan(t) for t in MissionType):
             self._mark_dirty()
         return self
@@ -991,6 +1147,9 @@ class MissionManager:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+        if self._watch is not None:
+            self._watch.join(2.0)
+            self._watch = None
         self._stop_streaming()
 
     @property
@@ -1041,6 +1200,9 @@ class MissionManager:
 
     def _on_gcs_message(self, msg: Any) -> None:
         kind = msg.get_type()
+        if kind == "SET_MODE" or (kind in ("COMMAND_LONG", "COMMAND_INT")
+                                  and int(getattr(msg, "command", 0)) in _MODE_COMMANDS):
+            self._gcs_command_wall = time.monotonic()  # a person may have taken the vehicle
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             self._last_command_src = (msg.get_srcSystem(), msg.get_srcComponent())
         elif kind == "ADSB_VEHICLE":
@@ -1062,6 +1224,9 @@ class MissionManager:
         with self._lock:
             if self.state == "flying" or self._start_request is not None:
                 self._status(SEVERITY_WARNING, "mission start refused: a mission is already starting or flying")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            if self._link_lost:
+                self._status(SEVERITY_WARNING, "mission start refused: the vehicle link is lost")
                 return MAV_RESULT_TEMPORARILY_REJECTED
             home = self._home()
             if home is None:
@@ -1119,10 +1284,118 @@ class MissionManager:
                 self._traffic_home = home
             return self.traffic
 
+    # ------------------------------------------------------------------ links (Failures)
+    @property
+    def vehicle_link_lost(self) -> bool:
+        """No HEARTBEAT from the vehicle for ``vehicle_link_timeout`` s (and none since)."""
+        return self._link_lost
+
+    def _send_vehicle(self, msg: Any) -> None:
+        """To the vehicle, unless its link is lost (no setpoints or commands into the void)."""
+        if not self._link_lost:
+            self.server.send_to_vehicle(msg)
+
+    def _watch_links(self) -> None:
+        """10 Hz: the vehicle's HEARTBEAT age and the ground station's (module docstring)."""
+        while not self._stop.wait(0.1):
+            try:
+                self._check_link()
+                self._check_gcs()
+            except Exception:  # noqa: BLE001 - the watch must go on
+                log.exception("link watch failed")
+
+    def _check_link(self) -> None:
+        """Declare the vehicle link lost after ``vehicle_link_timeout`` s without a HEARTBEAT,
+        back at the first HEARTBEAT after that (STATUSTEXT both times)."""
+        hb = self.telemetry.heartbeat_wall
+        if not math.isfinite(hb):
+            return  # never seen: nothing to lose
+        now = time.monotonic()
+        flying = self.state == "flying"
+        text: tuple[int, str] | None = None
+        with self._link_lock:
+            if not self._link_lost and now - hb > self.settings.vehicle_link_timeout:
+                self._link_lost, self._link_lost_hb = True, hb
+                self._link_epoch += 1
+                self._link_ok.clear()
+                self.link_events.append(("lost", now, now - hb))
+                text = (SEVERITY_CRITICAL if flying else SEVERITY_WARNING,
+                        f"vehicle link lost: no HEARTBEAT for {now - hb:.1f} s; setpoints and commands stopped"
+                        + ("; the vehicle's failsafe has it" if flying else ""))
+            elif self._link_lost and hb > self._link_lost_hb:
+                outage = hb - self._link_lost_hb
+                self._link_lost, self._link_back_wall = False, hb
+                self._link_ok.set()
+                self.link_events.append(("back", now, outage))
+                text = (SEVERITY_NOTICE, f"vehicle link back after {outage:.1f} s")
+        if text is None:
+            return
+        if flying and self._link_lost:
+            self.server.set_progress(state=MISSION_STATE_PAUSED, mode=2)
+        self._status(*text)
+
+    def _await_link(self, since: float | None = None) -> bool:
+        """Wait (wall) until the vehicle link is back, at most ``vehicle_link_wait`` s after
+        ``since`` (default: now); True when it is. Raises _Abort when the server stops."""
+        deadline = (time.monotonic() if since is None else since) + self.settings.vehicle_link_wait
+        while self._link_lost:
+            if self._stop.is_set():
+                raise _Abort("the mission server stops")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._link_ok.wait(min(left, 0.2))
+        return True
+
+    def _failsafe_after_outage(self) -> bool:
+        """The vehicle left OFFBOARD for a hold right after a silence of its link that was too
+        short to be declared a loss, and no ground station asked for a mode change: its
+        offboard failsafe, not a person (then the manager takes it back as after a loss)."""
+        tel = self.telemetry
+        main, sub = tel.mode()
+        holding = main == PX4_MAIN_AUTO and sub in (0, 1, PX4_SUB_AUTO_LOITER)
+        end, length = tel.last_gap
+        now = time.monotonic()
+        return holding and tel.armed and length >= 0.3 and now - end < 10.0 and now - self._gcs_command_wall > 10.0
+
+    def _check_gcs(self) -> None:
+        """Ground station silent for ``gcs_link_timeout`` s: noted, the mission goes on; back:
+        it gets MISSION_CURRENT at once and a STATUSTEXT of where things stand."""
+        seen = self._gcs_seen
+        if not math.isfinite(seen):
+            return
+        age = time.monotonic() - seen
+        if not self._gcs_lost and age > self.settings.gcs_link_timeout:
+            self._gcs_lost = True
+            self._status(SEVERITY_WARNING, f"ground station lost: no HEARTBEAT for {age:.1f} s; "
+                                           f"{'the mission goes on' if self.state == 'flying' else 'carrying on'}")
+        elif self._gcs_lost and age < self.settings.gcs_link_timeout:
+            self._gcs_lost = False
+            protocol = getattr(self.server, "protocol", None)
+            if protocol is not None:
+                self.server.send_to_gcs(protocol.mission_current_message())
+            self._status(SEVERITY_INFO, f"ground station back: {self._situation()}")
+
+    def _situation(self) -> str:
+        """One line on what the manager does now (for a ground station that comes back)."""
+        rec, state = self.flight, self.state
+        if state == "flying" and rec is not None:
+            cycles = self._loop_cycles
+            what = f"cycle {cycles_text(rec.cycle, cycles)}" if cycles is not None else "mission"
+            done = ", ".join(sorted(rec.tasks_done)) or "none"
+            t = self.cycle_time()
+            link = "; vehicle link LOST" if self._link_lost else ""
+            return f"{what} flying" + (f", {t:.0f} s in" if t is not None else "") + f", tasks done {done}{link}"
+        return {"idle": "no mission flying", "planning": "planning the mission", "ready": "mission planned, ready",
+                "refused": "the mission has no plan", "complete": "the mission is complete",
+                "aborted": "the last mission was aborted"}.get(state, state)
+
     # ------------------------------------------------------------------ helpers
     def _status(self, severity: int, text: str) -> None:
         log.info("STATUSTEXT: %s", text)
         self.events.append(text)
+        if len(self.events) > 2 * EVENTS_KEPT:  # an endless resurvey must not grow without bound
+            del self.events[:-EVENTS_KEPT]
         for m in statustext_messages(severity, text):
             self.server.send_to_gcs(m)
         if self.on_event is not None:
@@ -1161,8 +1434,10 @@ class MissionManager:
         p = [float(v) for v in params] + [0.0] * (7 - len(params))
         ts, tc = self._target()
         for attempt in range(tries):
+            if self._link_lost:  # nothing into the void
+                raise _Abort(f"{what or f'command {command}'}: the vehicle link is lost")
             self.telemetry.clear_ack(command)
-            self.server.send_to_vehicle(mavlink.MAVLink_command_long_message(ts, tc, command, attempt, *p))
+            self._send_vehicle(mavlink.MAVLink_command_long_message(ts, tc, command, attempt, *p))
             result = self.telemetry.wait_ack(command, self.settings.command_timeout)
             if result is not None:
                 return result
@@ -1178,7 +1453,7 @@ class MissionManager:
         self._intervals_asked = now
         ts, tc = self._target()
         for mid in (MSG_ID_LOCAL_POSITION_NED, MSG_ID_ATTITUDE):
-            self.server.send_to_vehicle(mavlink.MAVLink_command_long_message(
+            self._send_vehicle(mavlink.MAVLink_command_long_message(
                 ts, tc, MAV_CMD_SET_MESSAGE_INTERVAL, 0, float(mid), 1e6 / self.settings.telemetry_rate,
                 0, 0, 0, 0, 0))
 
@@ -1208,7 +1483,7 @@ class MissionManager:
         self._home_asked = now
         ts, tc = self._target()
         for mid in (MSG_ID_HOME_POSITION, MSG_ID_GPS_GLOBAL_ORIGIN):
-            self.server.send_to_vehicle(mavlink.MAVLink_command_long_message(
+            self._send_vehicle(mavlink.MAVLink_command_long_message(
                 ts, tc, MAV_CMD_REQUEST_MESSAGE, 0, float(mid), 0, 0, 0, 0, 0, 0))
 
     def _step(self) -> None:
@@ -1263,12 +1538,13 @@ class MissionManager:
     # ------------------------------------------------------------------ planning
     def _plan(self, items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float],
               key: tuple, *, t0: float | None = None, done: Sequence[str] = (), in_flight: bool = False,
-              cycle: int | None = None) -> PlannedMission:
+              cycle: int | None = None, abandoned: threading.Event | None = None) -> PlannedMission:
         """Plan the current plans from the vehicle's position (STATUSTEXT, plan record).
         ``t0``: the vehicle time the plan starts at (moving obstacles and traffic are placed
         for it); ``done``: tasks already done (a resumed cycle); ``in_flight``: a plan made
         while a mission flies (the next cycle, a resume): the manager's state and
-        ``planned`` are left alone."""
+        ``planned`` are left alone. ``abandoned``: set by a caller that gave this planning up
+        as hung (:meth:`_plan_bounded`): when it returns after all, it says nothing."""
         if not in_flight:
             with self._lock:
                 self._planning_key = key
@@ -1293,6 +1569,10 @@ class MissionManager:
                 self.planned = pm
                 stale = self._dirty_since is not None
                 self.state = "ready" if pm.ok else "refused"
+        if abandoned is not None and abandoned.is_set():
+            log.warning("a planning given up as hung returned after %.1f s: %s", pm.wall_time, pm.message)
+            self._write_plan_record(pm, cycle)
+            return pm
         if pm.ok:
             r = pm.plan
             what = f"cycle {cycle} plan" if cycle is not None else "plan found"
@@ -1305,6 +1585,30 @@ class MissionManager:
         if stale:
             self._wake.set()
         return pm
+
+    def _plan_bounded(self, items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float],
+                      key: tuple, *, t0: float | None, done: Sequence[str] = (), cycle: int | None = None
+                      ) -> PlannedMission:
+        """:meth:`_plan` in flight, in a thread (``replan_nice``), given up as hung when it has
+        not returned ``time_limit + solver_grace`` wall seconds later (a ``failed`` result; the
+        thread is left to end on its own and says nothing then)."""
+        s = self.settings
+        box: dict[str, PlannedMission] = {}
+        abandoned = threading.Event()
+        limit = s.time_limit + s.solver_grace
+        w0 = time.monotonic()
+        finished = _run_niced(lambda: box.update(pm=self._plan(items, home, key, t0=t0, done=done, in_flight=True,
+                                                                cycle=cycle, abandoned=abandoned)),
+                              s.replan_nice, timeout=limit)
+        if not finished:
+            abandoned.set()
+        if "pm" in box:
+            return box["pm"]
+        message = (f"no plan: the planner did not return within {limit:g} s (time limit {s.time_limit:g} s "
+                   f"+ {s.solver_grace:g} s); given up as hung")
+        log.error(message)
+        return PlannedMission(key, "failed", MAV_RESULT_FAILED, message, self._start_position(), items=items,
+                              wall_time=time.monotonic() - w0, t0=t0)
 
     def _write_plan_record(self, pm: PlannedMission, cycle: int | None) -> None:
         store = self._store()
@@ -1382,8 +1686,11 @@ class MissionManager:
         pic = self._traffic_picture()
         traffic_version, traffic = 0, {}
         if pic is not None:
+            now = self.telemetry.now()
+            if now is not None:
+                pic.prune(now)  # aircraft gone silent are dropped before the picture is read
             traffic_version = pic.version()
-            t_traffic = t0 if t0 is not None else self.telemetry.now()
+            t_traffic = t0 if t0 is not None else now
             if t_traffic is not None:
                 traffic = _traffic_regions(pic, t_traffic, alt, planning, planning.horizon * planning.dt + 30.0)
             planning, check = with_avoided(planning, traffic), with_avoided(check, traffic)
@@ -1530,6 +1837,7 @@ class MissionManager:
         s = self.settings
         n = first_cycle
         self._loop_wall_start = time.time() - 1e-3
+        self._loop_tally = [0, 0, math.inf]  # cycles recorded, satisfied, min clearance
         rec = self._new_record(pm, n, resumed)
         with self._lock:
             self.state = "flying"
@@ -1545,13 +1853,19 @@ class MissionManager:
             self._prepare(pm, takeoff_seq)
             while True:
                 self._save_progress("cycle", pm, rec, cycles)
-                _run_niced(lambda: self._fly_cycle(pm, rec), s.replan_nice)
+                try:
+                    _run_niced(lambda: self._fly_cycle(pm, rec), s.replan_nice)
+                except _LinkLost as lost:  # plan the rest of the cycle once the link is back
+                    pm, rec = self._resume_after_outage(pm, rec, cycles, str(lost))
+                    with self._lock:
+                        self.flight = rec
+                    continue
                 self._complete_cycle(pm, rec, cycles)
                 if self._stop.is_set():  # hold, keep the progress: a restart goes on from here
                     raise _Abort("the mission server stops")
                 if cycles is None or (cycles > 0 and n >= cycles):
                     break
-                nxt = self._next_cycle(n + 1, cycles)
+                nxt = self._next_cycle(n + 1, cycles, self._link_epoch)
                 if nxt is None:
                     break
                 pm, n = nxt, n + 1
@@ -1559,6 +1873,8 @@ class MissionManager:
                 with self._lock:
                     self.flight = rec
                 self._announce_cycle(pm, n, cycles, None)
+                if self._streamer is None:  # the vehicle held by itself after a link outage
+                    self._prepare(pm, None)
             self._end_mission(pm, cycles)
             self._store_call("clear_progress")
         except _Abort as exc:
@@ -1582,6 +1898,73 @@ class MissionManager:
             with self._lock:
                 self._resurveying = False
                 self.state = "complete" if rec.outcome == "complete" and not aborted else "aborted"
+
+    def _resume_after_outage(self, pm: PlannedMission, rec: FlightRecord, cycles: int | None, reason: str
+                             ) -> tuple[PlannedMission, FlightRecord]:
+        """The vehicle link was lost in cycle ``rec.cycle`` (or a silence of it made the vehicle
+        fail safe): stop the setpoints, wait for the link (``vehicle_link_wait``), check that
+        the vehicle holds in the air and nobody took it, plan the rest of the cycle (the tasks
+        not done yet, the end) from where it is (``cycle_plan_tries`` tries), re-enter OFFBOARD.
+        Returns the plan and the record of the rest of the cycle; raises _Abort when it
+        cannot go on (the vehicle stays in its own hold)."""
+        s, tel = self.settings, self.telemetry
+        n = rec.cycle
+        t_cut = time.monotonic()
+        self._stop_streaming()  # nothing more into the void: PX4's offboard failsafe holds it
+        log.warning("cycle %d cut: %s", n, reason)
+        tries = 0
+        while True:
+            if self._link_lost and not self._await_link(t_cut):
+                raise _Abort(f"vehicle link lost for {s.vehicle_link_wait:g} s; the vehicle's own failsafe has it")
+            self._vehicle_holding_after_outage(f"cycle {n}")
+            done = dict(rec.tasks_done)
+            names = ", ".join(sorted(done)) if done else "none"
+            what = "the mission" if cycles is None else f"cycle {cycles_text(n, cycles)}"
+            self._status(SEVERITY_NOTICE, f"resuming {what} after the link outage: tasks done {names}; "
+                                          "planning the rest from here")
+            epoch = self._link_epoch
+            now = tel.now() or 0.0
+            t0 = now + max(1.0, 1.5 * self._last_plan_wall + 0.5) * tel.speedup
+            home = self._home() or tuple(pm.key[3:])
+            nxt = self._plan_bounded(pm.items, home, pm.key, t0=t0, done=tuple(done), cycle=n)
+            if self._link_lost or self._link_epoch != epoch:
+                continue  # lost again while planning
+            if nxt.ok:
+                try:
+                    rest = self._new_record(nxt, n, None)
+                    rest.tasks_done.update(done)
+                    rest.utc_start, rest.resumed, rest.resumed_tasks = rec.utc_start, rec.resumed, rec.resumed_tasks
+                    rest.outage_tasks = tuple(sorted(done))
+                    rest.link_losses = rec.link_losses + 1
+                    rest.outage = rec.outage + (time.monotonic() - t_cut)
+                    rest.stream_max_gap = rec.stream_max_gap
+                    with self._lock:
+                        self.flight = rest
+                    self._prepare(nxt, None)
+                except _Abort:
+                    if self._link_lost:
+                        continue  # lost again while taking it back
+                    raise
+                self._announce_rest(nxt, n, cycles, done)
+                return nxt, rest
+            tries += 1
+            if tries >= s.cycle_plan_tries or nxt.status == "refused":
+                raise _Abort(f"no plan for the rest of cycle {n} after the link outage ({nxt.message}); "
+                             "the vehicle holds")
+            self._status(SEVERITY_WARNING, f"cycle {n}: no plan for the rest yet; the vehicle holds, trying again "
+                                           f"in {s.cycle_retry_wait:g} s ({tries + 1}/{s.cycle_plan_tries})")
+            self._stop.wait(s.cycle_retry_wait)
+
+    def _announce_rest(self, pm: PlannedMission, n: int, cycles: int | None, done: Mapping[str, Any]) -> None:
+        """MISSION_CURRENT ACTIVE again, on the task not yet done that comes first (the last
+        item, the return, when all are done)."""
+        todo = {k: v for k, v in pm.scenario.task_items.items() if k not in done}
+        seq = min(todo.values()) if todo else max(len(pm.items[0]) - 1, 0)
+        self.server.set_progress(seq=seq, state=MISSION_STATE_ACTIVE, mode=1)
+        sc = pm.planning
+        what = "the mission" if cycles is None else f"cycle {cycles_text(n, cycles)}"
+        left = f"{len(todo)} task{'' if len(todo) == 1 else 's'} left"
+        self._status(SEVERITY_INFO, f"{what} goes on: {left}, {sc.horizon * sc.dt:g} s plan")
 
     def _new_record(self, pm: PlannedMission, n: int, resumed: Mapping[str, tuple[int, float]] | None
                     ) -> FlightRecord:
@@ -1615,14 +1998,28 @@ class MissionManager:
             tasks_done=rec.tasks_done, cycle_wall_start=rec.utc_start, vehicle_epoch=self._epoch,
             altitude=pm.altitude))
 
-    def _next_cycle(self, n: int, cycles: int | None) -> PlannedMission | None:
+    def _next_cycle(self, n: int, cycles: int | None, epoch: int) -> PlannedMission | None:
         """Plan cycle ``n`` from where the vehicle hovers, with the current plans and obstacle
-        picture; None (with the reason in a STATUSTEXT) ends the loop."""
+        picture; None (with the reason in a STATUSTEXT) ends the loop. ``epoch``: the link
+        losses counted when the last cycle ended (a loss since explains a vehicle that left
+        OFFBOARD for a hold: its failsafe). While a plan fails (a solver timeout, error or
+        hang; no way around traffic) the vehicle holds where it is (the last setpoint) and the
+        planning is tried again, ``cycle_plan_tries`` times in all; a plan that is never
+        verified is never flown."""
         s, tel = self.settings, self.telemetry
         tries = 0
         while not self._stop.is_set():
-            if not tel.in_offboard():
-                raise _Abort("the vehicle left OFFBOARD between cycles")
+            if self._link_lost:
+                self._stop_streaming()  # nothing into the void; PX4's failsafe holds the vehicle
+                if not self._await_link():
+                    raise _Abort(f"vehicle link lost between cycles for {s.vehicle_link_wait:g} s; "
+                                 "the vehicle's failsafe has it")
+            if self._streamer is not None and not tel.in_offboard():
+                if self._link_epoch == epoch and not self._failsafe_after_outage():
+                    raise _Abort("the vehicle left OFFBOARD between cycles")
+                self._stop_streaming()  # its failsafe after a link outage: taken back with the next plan
+            if self._streamer is None:
+                self._vehicle_holding_after_outage(f"cycle {n}")
             items = self._current_plans()
             if not items[0]:
                 self._status(SEVERITY_NOTICE, f"resurvey ends after cycle {n - 1}: the mission was cleared")
@@ -1631,11 +2028,13 @@ class MissionManager:
             key = self._key(items, home)
             now = tel.now() or 0.0
             t0 = now + max(1.0, 1.5 * self._last_plan_wall + 0.5) * tel.speedup
-            box: dict[str, PlannedMission] = {}
-            _run_niced(lambda: box.update(pm=self._plan(items, home, key, t0=t0, in_flight=True, cycle=n)),
-                       s.replan_nice)
-            pm = box["pm"]
+            lost_before = self._link_epoch
+            pm = self._plan_bounded(items, home, key, t0=t0, cycle=n)
+            if self._link_epoch != lost_before:
+                continue  # the link was lost while planning: plan again from where it is then
             if pm.ok:
+                if self._streamer is None:  # still holding, and nobody took the vehicle meanwhile
+                    self._vehicle_holding_after_outage(f"cycle {n}")
                 if self.flight is not None and tuple(key[:3]) != tuple(self.flight.plan_key):
                     self._status(SEVERITY_INFO, f"cycle {cycles_text(n, cycles)} flies the plans uploaded meanwhile")
                 left = (t0 - (tel.now() or t0)) / max(tel.speedup, 0.05)
@@ -1644,14 +2043,39 @@ class MissionManager:
                 return pm
             tries += 1
             pic = self._traffic_picture()
-            if tries >= 3 or pm.status == "refused" or pic is None or not pic.intruders():
+            traffic = pic is not None and bool(pic.intruders())
+            retry = pm.status == "failed" or (traffic and pm.status != "refused")
+            if tries >= s.cycle_plan_tries or not retry:
                 self._status(SEVERITY_ERROR, f"resurvey ends after cycle {n - 1}: cycle {n} has no plan "
-                                             f"({pm.message})")
+                                             f"({pm.message})" + (f" after {tries} tries" if tries > 1 else ""))
                 return None
-            self._status(SEVERITY_WARNING, f"cycle {n}: no plan yet around the traffic; trying again")
-            self._stop.wait(2.0)
+            why = "around the traffic" if pm.status != "failed" else (
+                "(the planner hung)" if "hung" in pm.message else "(the planner failed)")
+            self._status(SEVERITY_WARNING, f"cycle {n}: no plan yet {why}; holding, trying again in "
+                                           f"{s.cycle_retry_wait:g} s ({tries + 1}/{s.cycle_plan_tries})")
+            self._stop.wait(s.cycle_retry_wait)
         return None
 
+    def _vehicle_holding_after_outage(self, what: str) -> None:
+        """After the vehicle link came back (or its failsafe fired), the vehicle must be armed,
+        in the air and holding (OFFBOARD or AUTO.LOITER / READY) to be taken back; else the
+        mission is aborted and the vehicle left to its pilot or failsafe. Waits (up to 5 s) for
+        telemetry from after the return."""
+        tel = self.telemetry
+        back = max(self._link_back_wall, tel.last_gap[0])
+        if not tel.wait_for(lambda: bool(tel._samples) and tel._samples[-1].wall > back
+                            and tel.heartbeat_wall >= back, 5.0):
+            raise _Abort(f"{what}: no position and HEARTBEAT from the vehicle after its link came back")
+        since = tel.last_gap[0] - tel.last_gap[1]  # the start of the latest silence of the link
+        if self._gcs_command_wall >= since:
+            raise _Abort(f"{what}: a ground station commanded the vehicle during the link outage; left to it")
+        main, sub = tel.mode()
+        pos = tel.position()
+        aerial = tel.mav_type not in (10, 11, 12)
+        if not tel.armed or (aerial and (pos is None or pos[0][2] < 0.3) and tel.landed_state != 2):
+            raise _Abort(f"{what}: the vehicle is not flying any more (armed {tel.armed})")
+        if not (main == PX4_MAIN_OFFBOARD or (main == PX4_MAIN_AUTO and sub in (0, 1, PX4_SUB_AUTO_LOITER))):
+            raise _Abort(f"{what}: the vehicle is in PX4 mode {main}/{sub}, not holding; left to it")
 
     def _set_reference(self, ref: PlanReference | None, t_start: Any = "keep") -> None:
         """Replace the reference the setpoint stream samples (and its time 0) at once."""
@@ -1718,121 +2142,203 @@ class MissionManager:
         meter = _TrafficMeter()
         k_rec, k_replan = -1, -1
         off_since: float | None = None
-        late_pending, last_late = 0, -math.inf
+        late = _Throttle(s.late_report_period)
+        errors = _Throttle(s.late_report_period)
         hold: dict[str, Any] | None = None
         job: _RestJob | None = None
+        rj: _ReplanJob | None = None  # the replan running in its thread
         recheck = bool(moving) or pic is not None  # the obstacles where they are now, at the first sample
-        while True:
-            if self._stop.is_set():
-                raise _Abort("the mission server stops")
-            now = tel.now() or t_start
-            kv = int(math.floor((now - t_start) / dt + 1e-9))
-            N = leg.N
-            limit = kv if (hold is not None or job is not None) else min(kv, N)
-            # -- record the samples whose time has come and that telemetry covers
-            while k_rec < limit:
-                j = k_rec + 1
-                tj = t_start + j * dt
-                if tel.latest_time() < tj and now - tj < 0.1 * max(tel.speedup, 1.0):
-                    break  # wait a moment for the message after tj
-                st = tel.state_at(tj)
-                rec.times.append(j * dt)
-                rec.positions.append(st[0][:2].copy())
-                k_rec = j
-                try:
-                    self._monitor(pm, rec, task_formulas, leg.states, k_rec)
-                except Exception as exc:  # noqa: BLE001
-                    log.exception("monitor failed")
-                    self._status(SEVERITY_ERROR, f"manager error (monitor): {exc}; flying the last verified plan")
-            version = leg.version
-            if pic is not None:
-                meter.update(tel.recording, pic, self._traffic_settings, rec)
-                pic.prune(now)
-                version = pic.version()
-            free = hold is None and job is None
-            if free and k_rec >= N:
-                rec.outcome = "horizon"
-                break
-            if free and k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None \
-                    and _holding(model, leg.states[k_rec:]):
-                rest = np.vstack([rec.flown[-1:], leg.states[k_rec + 1:, pos_idx]])
-                if holds(end_formula, labels(leg.truth.regions, rest, dt), dt):
-                    rec.outcome = "early"
-                    break
-            # -- the vehicle must stay in OFFBOARD
-            if tel.in_offboard():
-                off_since = None
-            else:
-                off_since = now if off_since is None else off_since
-                if now - off_since > s.offboard_grace:
-                    main, sub = tel.mode()
-                    raise _Abort(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
-            on_time = k_rec >= 0 and k_rec == kv
-            # -- moving obstacles and traffic
-            if job is not None:
-                if not job.thread.is_alive():
-                    hold = self._rest_job_done(job, leg, rec, pm, pic, moving, hold, k_rec, now, t_start,
-                                               planner_for)
-                    job = None
-                    continue
-            elif on_time and hold is None and (recheck or version != leg.version):
-                recheck = False
-                job, hold = self._obstacles_changed(leg, rec, pm, pic, moving, version, k_rec, now, t_start,
-                                                    planner_for)
-                continue
-            elif on_time and hold is not None:
-                if now - hold["t"] > s.traffic_hold_timeout:
-                    raise _Abort(f"traffic: no safe plan for {s.traffic_hold_timeout:g} s of holding")
-                if k_rec >= hold["retry"]:
-                    job = self._hold_job(leg, rec, pm, pic, hold, k_rec, now, t_start)
-                    continue
-            # -- replan: from the state predicted at the next sample, due before that sample
-            planner = leg.planner
-            if free and planner is not None and k_rec > k_replan and on_time and k_rec + 1 + s.window < N:
-                k_replan = k_rec
-                k1 = k_rec + 1
-                due = t_start + k1 * dt
-                budget = (due - now) / max(tel.speedup, 1e-3)  # wall seconds left
-                if budget > 0.02:
-                    planner.settings.deadline = 0.7 * budget
-                    planner.settings.full_replan_deadline = 0.15 * budget
-                    w0 = time.monotonic()
-                    saved = (planner.plan_states.copy(), planner.plan_inputs.copy())
+        try:
+            while True:
+                if self._stop.is_set():
+                    raise _Abort("the mission server stops")
+                self._check_link()
+                if self._link_lost:
+                    raise _LinkLost("the vehicle link is lost")
+                now = tel.now() or t_start
+                kv = int(math.floor((now - t_start) / dt + 1e-9))
+                N = leg.N
+                limit = kv if (hold is not None or job is not None) else min(kv, N)
+                # -- record the samples whose time has come and that telemetry covers (never more
+                # than half a wall second extrapolated: a silent link records nothing)
+                while k_rec < limit:
+                    j = k_rec + 1
+                    tj = t_start + j * dt
+                    ahead = tj - tel.latest_time()
+                    if ahead > 0 and (now - tj < 0.1 * max(tel.speedup, 1.0) or ahead > 0.5 * tel.speedup):
+                        break  # wait a moment for the message after tj
+                    st = tel.state_at(tj)
+                    rec.times.append(j * dt)
+                    rec.positions.append(st[0][:2].copy())
+                    k_rec = j
                     try:
-                        st = tel.state_at(t_start + k_rec * dt)
-                        att = tel.attitude if s.measured_attitude or not aerial else None
-                        ref_k = planner.plan_states[k_rec]
-                        x = planner_state(model, ref_k, st[0], st[1], att)
-                        # predicted state at k1: the plan's, with the tracking error of sample k
-                        x1 = np.clip(planner.plan_states[k1] + (x - ref_k), model.state_lower, model.state_upper)
-                        r = planner.make_step(k1, x1, rec.flown[:k1])
-                        rec.replans.append(r)
-                        in_time = (tel.now() or due) <= due
-                        if r.accepted and in_time:
-                            leg.states, leg.inputs = planner.plan_states.copy(), planner.plan_inputs.copy()
-                            self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude))
-                        elif r.accepted:  # too late to fly: the vehicle is past its first sample
-                            planner.plan_states, planner.plan_inputs = saved
-                            r.accepted, r.message = False, "late: discarded"
-                        if not in_time:
-                            rec.late += 1
-                            late_pending += 1
-                            if time.monotonic() - last_late >= s.late_report_period:
-                                self._status(SEVERITY_NOTICE,
-                                             f"replan late: {time.monotonic() - w0:.2f} s > {budget:.2f} s "
-                                             f"(x{late_pending}); flying the last verified plan")
-                                last_late, late_pending = time.monotonic(), 0
-                    except Exception as exc:  # noqa: BLE001 - keep flying the last verified plan
-                        planner.plan_states, planner.plan_inputs = saved
-                        log.exception("replan failed")
-                        self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc}; "
-                                                     "flying the last verified plan")
-                continue
-            # -- sleep until the next sample (or a short while)
-            wait = ((k_rec + 1) * dt + t_start - now) / max(tel.speedup, 1e-3)
-            self._stop.wait(min(max(wait, 0.002), 0.02))
+                        self._monitor(pm, rec, task_formulas, leg.states, k_rec)
+                    except Exception as exc:  # noqa: BLE001
+                        log.exception("monitor failed")
+                        self._status(SEVERITY_ERROR, f"manager error (monitor): {exc}; flying the last verified plan")
+                if tel.position_age() > 2 * s.vehicle_link_timeout:
+                    raise _Abort(f"no LOCAL_POSITION_NED from the vehicle for {tel.position_age():.1f} s "
+                                 "(its HEARTBEAT still comes): cannot monitor the flight")
+                version = leg.version
+                if pic is not None:
+                    meter.update(tel.recording, pic, self._traffic_settings, rec)
+                    pic.prune(now)
+                    version = pic.version()
+                free = hold is None and job is None
+                if free and k_rec >= N:
+                    rec.outcome = "horizon"
+                    break
+                if free and k_rec >= 0 and len(rec.tasks_done) == len(task_formulas) and end_formula is not None \
+                        and _holding(model, leg.states[k_rec:]):
+                    rest = np.vstack([rec.flown[-1:], leg.states[k_rec + 1:, pos_idx]])
+                    if holds(end_formula, labels(leg.truth.regions, rest, dt), dt):
+                        rec.outcome = "early"
+                        break
+                # -- the vehicle must stay in OFFBOARD
+                if tel.in_offboard():
+                    off_since = None
+                else:
+                    off_since = now if off_since is None else off_since
+                    if now - off_since > s.offboard_grace:
+                        main, sub = tel.mode()
+                        if self._failsafe_after_outage():
+                            raise _LinkLost(f"the vehicle link fell silent for {tel.last_gap[1]:.1f} s and the "
+                                            f"vehicle failed safe (PX4 mode {main}/{sub})")
+                        raise _Abort(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
+                on_time = k_rec >= 0 and k_rec == kv
+                # -- the replan in its thread: take it, or note that it is late / stuck
+                if rj is not None:
+                    if not rj.thread.is_alive():
+                        self._replan_done(rj, leg, rec, pm, model, late, errors)
+                        rj = None
+                    else:
+                        self._replan_overdue(rj, rec, late)
+                # -- moving obstacles and traffic
+                if job is not None:
+                    overdue = now >= t_start + (job.ks - 0.1) * dt and job.thread.is_alive()
+                    if overdue:  # not ready when needed: as late (a dodge stops), the thread is left
+                        job.error = job.error or f"not ready by {job.ks * dt:g} s"
+                        self._rest_stuck = job.thread
+                    if overdue or not job.thread.is_alive():
+                        hold = self._rest_job_done(job, leg, rec, pm, pic, moving, hold, k_rec, now, t_start,
+                                                   planner_for)
+                        job = None
+                        continue
+                elif on_time and hold is None and (recheck or version != leg.version):
+                    recheck = False
+                    job, hold = self._obstacles_changed(leg, rec, pm, pic, moving, version, k_rec, now, t_start,
+                                                        planner_for)
+                    continue
+                elif on_time and hold is not None:
+                    if now - hold["t"] > s.traffic_hold_timeout:
+                        raise _Abort(f"traffic: no safe plan for {s.traffic_hold_timeout:g} s of holding")
+                    stuck = self._rest_stuck is not None and self._rest_stuck.is_alive()
+                    if k_rec >= hold["retry"] and not stuck:
+                        job = self._hold_job(leg, rec, pm, pic, hold, k_rec, now, t_start)
+                        continue
+                # -- replan: from the state predicted at the next sample, due before that sample
+                planner = leg.planner
+                busy = rj is not None or (self._replan_stuck is not None and self._replan_stuck.is_alive())
+                if free and planner is not None and not busy and k_rec > k_replan and on_time \
+                        and k_rec + 1 + s.window < N:
+                    k_replan = k_rec
+                    k1 = k_rec + 1
+                    due = t_start + k1 * dt
+                    budget = (due - now) / max(tel.speedup, 1e-3)  # wall seconds left
+                    if budget > 0.02:
+                        rj = self._start_replan(planner, leg, rec, model, aerial, k_rec, due, budget, t_start)
+                    continue
+                # -- sleep until the next sample (or a short while)
+                wait = ((k_rec + 1) * dt + t_start - now) / max(tel.speedup, 1e-3)
+                self._stop.wait(min(max(wait, 0.002), 0.02))
+        finally:
+            if rj is not None and rj.thread.is_alive():  # no new replan until it returns
+                self._replan_stuck = rj.thread
         rec.plan_positions = leg.states[:, pos_idx].copy()
         rec.truth = leg.truth
+
+    # ------------------------------------------------------------------ replans in a thread
+    def _start_replan(self, planner: Any, leg: "_Leg", rec: FlightRecord, model: Any, aerial: bool, k: int,
+                      due: float, budget: float, t_start: float) -> _ReplanJob:
+        """Start the replan for sample k + 1 (due at vehicle time ``due``, ``budget`` wall
+        seconds from now) in a thread of its own: the flight loop never waits for a solver."""
+        s, tel = self.settings, self.telemetry
+        planner.settings.deadline = 0.7 * budget
+        planner.settings.full_replan_deadline = 0.15 * budget
+        k1 = k + 1
+        job = _ReplanJob(planner=planner, k1=k1, due=due, budget=budget,
+                         saved=(planner.plan_states.copy(), planner.plan_inputs.copy()), w0=time.monotonic())
+        st = tel.state_at(t_start + k * leg.base_plan.dt)
+        att = tel.attitude if s.measured_attitude or not aerial else None
+        ref_k = planner.plan_states[k]
+        x = ref_k if st is None else planner_state(model, ref_k, st[0], st[1], att)
+        # predicted state at k1: the plan's, with the tracking error of sample k
+        x1 = np.clip(planner.plan_states[k1] + (x - ref_k), model.state_lower, model.state_upper)
+        history = rec.flown[:k1]
+
+        def work() -> None:
+            try:
+                job.record = planner.make_step(k1, x1, history)
+            except BaseException as exc:  # noqa: BLE001 - reported by the flight loop
+                job.error = exc
+            finally:
+                job.finished = tel.now()
+
+        job.thread = threading.Thread(target=work, name="replan", daemon=True)
+        job.thread.start()
+        return job
+
+    def _replan_overdue(self, job: _ReplanJob, rec: FlightRecord, late: "_Throttle") -> None:
+        """A replan still running: late once its sample has come, stuck (reported once) after
+        five times its budget and at least 2 s; the plan in flight stays the last verified one."""
+        tel = self.telemetry
+        if not job.late and (tel.now() or job.due) > job.due:
+            job.late = True
+            rec.late += 1
+            if late.note():
+                self._status(SEVERITY_NOTICE, f"replan late: not ready after {job.budget:.2f} s "
+                                              f"(x{late.take()}); flying the last verified plan")
+        running = time.monotonic() - job.w0
+        if not job.stuck and running > max(2.0, 5.0 * job.budget):
+            job.stuck = True
+            self._status(SEVERITY_WARNING, f"replanner stuck: running for {running:.1f} s, its deadline was "
+                                           f"{job.budget:.2f} s; flying the last verified plan, no replans until "
+                                           "it returns")
+
+    def _replan_done(self, job: _ReplanJob, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, model: Any,
+                     late: "_Throttle", errors: "_Throttle") -> None:
+        """A replan returned: fly it when it is accepted, in time and for the planner still in
+        use; else put the planner's plan back (the one flown)."""
+        planner = job.planner
+        current = planner is leg.planner
+        r, elapsed = job.record, time.monotonic() - job.w0
+        if job.stuck:
+            self._status(SEVERITY_NOTICE, f"replanner back after {elapsed:.1f} s; replanning again")
+        if job.error is not None:
+            planner.plan_states, planner.plan_inputs = job.saved
+            exc = job.error
+            log.error("replan failed", exc_info=(type(exc), exc, exc.__traceback__))
+            if errors.note():
+                self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc} "
+                                             f"(x{errors.take()}); flying the last verified plan")
+            return
+        if r is None:
+            return
+        rec.replans.append(r)
+        in_time = job.finished is not None and job.finished <= job.due and not job.late
+        if r.accepted and in_time and current:
+            leg.states, leg.inputs = planner.plan_states.copy(), planner.plan_inputs.copy()
+            self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude))
+            return
+        if r.accepted:  # too late to fly (the vehicle is past its first sample), or a planner replaced
+            planner.plan_states, planner.plan_inputs = job.saved
+            r.accepted, r.message = False, "late: discarded" if current else "superseded: discarded"
+        if not in_time and not job.late:
+            job.late = True
+            rec.late += 1
+            if late.note():
+                self._status(SEVERITY_NOTICE, f"replan late: {elapsed:.2f} s > {job.budget:.2f} s "
+                                              f"(x{late.take()}); flying the last verified plan")
 
     # ------------------------------------------------------------------ traffic in flight
     def _m_need(self, dt: float) -> int:
@@ -2046,9 +2552,15 @@ class MissionManager:
             traffic_clearance=rec.traffic_clearance if math.isfinite(rec.traffic_clearance) else None,
             satisfied=rec.satisfied, robustness=rec.robustness, tasks_done=dict(rec.tasks_done),
             outcome=rec.outcome, message=rec.message, resumed=rec.resumed,
-            tasks_before_restart=list(rec.resumed_tasks), plan_key=tuple(pm.key[:3]))
+            tasks_before_restart=list(rec.resumed_tasks), plan_key=tuple(pm.key[:3]), link_losses=rec.link_losses,
+            outage=rec.outage, tasks_before_outage=list(rec.outage_tasks))
         with self._lock:
             self.cycles.append(cyc)
+            if len(self.cycles) > 2 * CYCLES_KEPT:  # (the state store keeps them all)
+                del self.cycles[:-CYCLES_KEPT]
+            self._loop_tally[0] += 1
+            self._loop_tally[1] += bool(cyc.satisfied)
+            self._loop_tally[2] = min(self._loop_tally[2], cyc.min_clearance)
         rec.recorded = True
         self._store_call("write_record", "cycle", cyc.to_json())
         return cyc
@@ -2071,6 +2583,8 @@ class MissionManager:
                            f"{rec.late} late replans{clear}")
         else:
             rec.message = f"cycle {cycles_text(rec.cycle, cycles)} complete: {verdict}{clear}"
+        if rec.link_losses:
+            rec.message += f" ({rec.link_losses} link outage{'s' if rec.link_losses > 1 else ''}: the rest replanned)"
         self._status(SEVERITY_INFO if rec.satisfied else SEVERITY_WARNING, rec.message)
         n_items = len(pm.items[0])
         if n_items:
@@ -2083,10 +2597,8 @@ class MissionManager:
         """MISSION_CURRENT complete, the loop's summary, settle, then the end action."""
         n_items = len(pm.items[0])
         if cycles is not None:
-            mine = [c for c in self.cycles if c.wall_start >= self._loop_wall_start]
-            ok = sum(1 for c in mine if c.satisfied)
-            clear = min((c.min_clearance for c in mine), default=math.inf)
-            self._status(SEVERITY_INFO, f"mission complete: {len(mine)} cycles, {ok} satisfied"
+            count, ok, clear = self._loop_tally
+            self._status(SEVERITY_INFO, f"mission complete: {count} cycles, {ok} satisfied"
                                         + (f", min clearance {clear:.2f} m" if math.isfinite(clear) else ""))
         self.server.set_progress(seq=n_items, state=MISSION_STATE_COMPLETE, mode=0)
         self._end_action("z" in pm.planning.vehicle.state_names, "the mission")
@@ -2095,9 +2607,13 @@ class MissionManager:
         """Let the vehicle settle on the last setpoint, then LAND (aerial, ``end_action: land``)
         or AUTO.LOITER; the setpoint stream stops."""
         tel = self.telemetry
-        tel.wait_for(lambda: bool(tel._samples) and float(np.hypot(*tel._samples[-1].vel[:2])) < 0.15,
-                     3.0 / max(tel.speedup, 0.05))
         try:
+            if self._link_lost:  # the vehicle holds by itself meanwhile: act once the link is back
+                self._stop_streaming()
+                if not self._await_link():
+                    raise _Abort(f"end of {what_end}: the vehicle link is lost; the vehicle's failsafe has it")
+            tel.wait_for(lambda: bool(tel._samples) and float(np.hypot(*tel._samples[-1].vel[:2])) < 0.15,
+                         3.0 / max(tel.speedup, 0.05))
             if self.settings.end_action == "land" and aerial:
                 r = self._command(MAV_CMD_NAV_LAND, what="land")
                 what = "landing"
@@ -2175,7 +2691,7 @@ class MissionManager:
         names = ", ".join(sorted(done)) if done else "none"
         self._status(SEVERITY_NOTICE, f"resuming cycle {cycles_text(nxt, cycles)} after restart: tasks done {names}")
         t0 = (now or 0.0) + max(1.0, 1.5 * self._last_plan_wall + 0.5) * tel.speedup
-        pm = self._plan(items, home, key, t0=t0, done=tuple(done), in_flight=True, cycle=nxt)
+        pm = self._plan_bounded(items, home, key, t0=t0, done=tuple(done), cycle=nxt)
         if not pm.ok:
             self._status(SEVERITY_ERROR, f"cannot resume cycle {nxt}: {pm.message}; the vehicle holds")
             self._store_call("clear_progress")
@@ -2234,7 +2750,7 @@ class MissionManager:
             with self._ref_lock:
                 ref, t_start = self._reference, self._t_start
             now = tel.now()
-            if ref is None or now is None:
+            if ref is None or now is None or self._link_lost:  # no setpoints into the void
                 return None
             t_plan = 0.0 if t_start is None else now - t_start
             return setpoint_message(ref.sample(t_plan), int(now * 1000.0), ts, tc, s.type_mask)
@@ -2243,7 +2759,7 @@ class MissionManager:
             return min(max(s.setpoint_rate * tel.speedup, 10.0), 250.0)
 
         self._stop_streaming()
-        self._streamer = SetpointStreamer(self.server.send_to_vehicle, make, rate).start()
+        self._streamer = SetpointStreamer(self._send_vehicle, make, rate).start()
 
     def _stop_streaming(self) -> None:
         if self._streamer is not None:
@@ -2521,10 +3037,12 @@ def _rest_at_end(scenario: Any, end_region: str | None, altitude: float
     return rest
 
 
-def _run_niced(fn: Callable[[], None], nice: int) -> None:
+def _run_niced(fn: Callable[[], None], nice: int, timeout: float | None = None) -> bool:
     """Run ``fn`` in a thread whose scheduling priority is ``nice`` steps lower (Linux threads
     are tasks: os.setpriority on the native thread id; threads it starts inherit it), wait
-    for it, and re-raise its exception here."""
+    for it (at most ``timeout`` wall seconds), and re-raise its exception here. False when it
+    is still running after ``timeout`` (it is left to finish on its own: a Python thread
+    cannot be killed)."""
     box: dict[str, BaseException] = {}
 
     def body() -> None:
@@ -2541,9 +3059,12 @@ def _run_niced(fn: Callable[[], None], nice: int) -> None:
 
     t = threading.Thread(target=body, name="mission-flight", daemon=True)
     t.start()
-    t.join()
+    t.join(timeout)
+    if t.is_alive():
+        return False
     if "error" in box:
         raise box["error"]
+    return True
 
 
 def _holding(model: Any, states: np.ndarray, speed: float = 0.1) -> bool:
@@ -2642,19 +3163,17 @@ def run_serve(args: Any) -> int:
     """``python -m mission_server serve``: the server with a mission manager attached."""
     import sys
 
-    import yaml
-
+    from mission_server.scenario import ScenarioError, read_yaml
     from mission_server.server import run_serve as server_run
 
     if getattr(args, "no_manager", False):
         return server_run(args)
     data: Mapping[str, Any] = {}
     if getattr(args, "config", None):
-        try:
-            with open(args.config, encoding="utf-8") as fh:
-                data = yaml.safe_load(fh) or {}
-        except (OSError, yaml.YAMLError) as exc:
-            print(f"error: {args.config}: {exc}", file=sys.stderr)
+        try:  # the guarded reader: size, UTF-8, nesting, aliases, duplicate keys
+            data = read_yaml(args.config, "config")[0] or {}
+        except ScenarioError as exc:
+            print(f"error: {exc}", file=sys.stderr)
             return 2
     try:
         settings = ManagerSettings.from_config(data, str(getattr(args, "config", None) or "config"),

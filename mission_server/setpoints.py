@@ -170,7 +170,7 @@ class PlanReference:
 
     def sample(self, t: float) -> Setpoint:
         """The setpoint at plan time ``t`` (seconds)."""
-        P, V, h = self.positions, self.velocities, self.dt
+        P, h = self.positions, self.dt
         u = (float(t) - self.t0) / h
         if not math.isfinite(u) or u <= 0.0:
             if self.steps > 0 and u == 0.0:
