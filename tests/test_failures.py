@@ -346,7 +346,7 @@ def test_vehicle_link_lost_mid_cycle_stops_commanding_then_the_rest_is_replanned
 
 
 def test_vehicle_link_lost_while_idle_refuses_a_start_and_sends_nothing():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=1.0)
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=2.0)
     rig = FailureRig(settings, speedup=2.0)
     try:
         rig.upload(one_task_mission(2.0, 0.0))
@@ -375,7 +375,7 @@ def test_vehicle_link_lost_while_idle_refuses_a_start_and_sends_nothing():
 
 @pytest.mark.slow
 def test_a_vehicle_link_that_stays_away_aborts_the_mission_and_the_vehicle_is_not_taken_back():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=1.0,
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=2.0,
                                vehicle_link_wait=3.0)
     rig = FailureRig(settings, speedup=2.0)
     try:

@@ -16,6 +16,8 @@ Every socket is on 127.0.0.1, every wait is bounded, every thread is stopped at 
 
 from __future__ import annotations
 
+import os
+
 import socket
 import subprocess
 import sys
@@ -436,6 +438,9 @@ def test_mavsdk_uploads_and_downloads_at_20_percent_loss(rig):
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("MTL_MEASURE_LOSSY"),
+                    reason="a measurement (about 2 min per seed), not a check: MTL_MEASURE_LOSSY=1 runs it; "
+                           "the transfers at 20% loss are checked by the tests above")
 def test_success_rates_over_seeds_at_spec_timing():
     """Spec timers: the server re-requests every 250 ms with 20 retries (PX4's 5 s),
     MAVSDK keeps its default 0.5 s timeout, the pymavlink client retransmits after 0.25 s.

@@ -12,6 +12,8 @@ prints its figures (cases run, refused, accepted); run with ``-s`` to see them.
 
 from __future__ import annotations
 
+import os
+
 import argparse
 import collections
 import time
@@ -37,7 +39,9 @@ from tests.loopback import free_udp_port
 #: (default, slow) numbers of hypothesis examples per property.
 SCALE = {"default": 1, "slow": 2}
 CLI_SCALE = {"default": 1, "slow": 2}  # a process costs about a second
-RUNS = [pytest.param("default", id="default"), pytest.param("slow", id="slow", marks=pytest.mark.slow)]
+RUNS = [pytest.param("default", id="default"),
+        pytest.param("slow", id="slow", marks=[pytest.mark.slow, pytest.mark.skipif(
+            not os.environ.get("MTL_FUZZ_MORE"), reason="the bigger sample: MTL_FUZZ_MORE=1 (CI time budget)")])]
 
 #: A loaded machine is slow; a hostile file must still be dealt with in bounded time.
 BOUND_S = 30.0

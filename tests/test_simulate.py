@@ -273,7 +273,7 @@ def test_cli_bad_input_and_infeasible_initial_plan(tmp_path, capsys):
 def test_double_integrator_ws1_linear_closed_loop():
     sc = load_scenario(resolve_scenario("ws1-double_integrator-phi1"))
     # the initial plan never reaches the 1% gap (issue 7): the limit bounds it (first plan ~12 s)
-    r = run_closed_loop(sc, SimulateSettings(window=20, time_limit=40))
+    r = run_closed_loop(sc, SimulateSettings(window=10, time_limit=40))
     assert r.satisfied and r.robustness > 0 and r.inside_workspace
     assert r.flown_cost <= r.reference_cost * (1 + 1e-6)  # no disturbance: the plan or cheaper
 

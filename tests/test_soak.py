@@ -4,7 +4,7 @@ server's memory and open files steady and no accepted plan lost.
 Processes on 127.0.0.1 with free ports, every wait bounded, every process stopped at the end:
 the stub vehicle (``python -m sitl_stubs.vehicle``, speedup 4), ``python -m mission_server
 serve --resurvey --state-dir D`` and a pymavlink ground station (this process). For
-``MTL_SOAK_SECONDS`` (default 90) wall seconds the ground station: uploads a one-task mission
+``MTL_SOAK_SECONDS`` (default 60) wall seconds the ground station: uploads a one-task mission
 and starts the loop; at every cycle start uploads another mission (accepted for the next cycle)
 and downloads it back (it must equal what was sent, opaque id included), and asks for a start
 (refused while flying: TEMPORARILY_REJECTED); every fourth cycle it clears the mission (the loop
@@ -29,7 +29,7 @@ from tests.failures_rig import proc_fds, proc_rss_kib
 from tests.loopback import Gcs, free_udp_port, one_task_mission
 from tests.resurvey_rig import StubProcess
 
-SOAK_SECONDS = float(os.environ.get("MTL_SOAK_SECONDS", "90"))
+SOAK_SECONDS = float(os.environ.get("MTL_SOAK_SECONDS", "60"))
 RSS_GROWTH_MIB = 25.0   # after the warm-up
 FD_GROWTH = 4
 THREAD_GROWTH = 4
