@@ -65,7 +65,11 @@ class Gcs:
             if m is None:
                 self.conn.select(0.01)
             elif m.get_type() != "BAD_DATA":
-                self.msgs.append(m)
+                self._keep(m)
+
+    def _keep(self, m) -> None:
+        """Keep one received message (subclasses record more about it)."""
+        self.msgs.append(m)
 
     def wait(self, pred, timeout: float):
         deadline = time.monotonic() + timeout

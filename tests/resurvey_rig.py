@@ -53,18 +53,9 @@ class TimedGcs(Gcs):
         self.walls: list[float] = []
         super().__init__(port)
 
-    def _run(self) -> None:
-        last = 0.0
-        while not self._stop.is_set():
-            if time.monotonic() - last > 0.5:
-                self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
-                last = time.monotonic()
-            m = self.conn.recv_msg()
-            if m is None:
-                self.conn.select(0.01)
-            elif m.get_type() != "BAD_DATA":
-                self.walls.append(time.monotonic())
-                self.msgs.append(m)
+    def _keep(self, m) -> None:
+        self.walls.append(time.monotonic())
+        super()._keep(m)
 
 
 def statustexts(msgs: Sequence[Any], start: int = 0) -> list[tuple[int, str]]:
