@@ -381,11 +381,34 @@ def _trajectory_rows(vehicle, N: int, rows: _Rows, x0: np.ndarray | None):
     return X, U, lb, ub, (N + 1) * n + N * m
 
 
+#: reach tables computed in this process, by vehicle data and number of steps (a planner that
+#: replans, the bench and the tests ask for the same vehicle again and again)
+_REACH_CACHE: dict[tuple, np.ndarray] = {}
+_REACH_CACHE_SIZE = 32
+
+
+def _vehicle_key(vehicle, steps: int) -> tuple:
+    mode = vehicle.modes[0]
+    arrays = (mode.A, mode.B, mode.c, vehicle.state_lower, vehicle.state_upper,
+              vehicle.input_lower, vehicle.input_upper)
+    return (steps, tuple(vehicle.position_index)) + tuple(np.asarray(a, dtype=float).tobytes() for a in arrays)
+
+
 def reach_table(vehicle, steps: int) -> np.ndarray:
     """r[a, k] (a = x, y; k = 0..steps): the largest |p_a(t + k) - p_a(t)| over k-step
     trajectories of ``vehicle`` that keep every sample within the state bounds and every input
     within the input bounds (any start state within the bounds; positions unbounded). inf where
-    unbounded. One LP per (axis, sign, k) on a k-step trajectory, re-solved with a new cost."""
+    unbounded.
+
+    One LP per (axis, k, sign): max +-p_a(k) s.t. p_a(0) = 0 on a ``steps``-step trajectory,
+    re-solved with a new cost. Only the block of the LP that holds p_a is solved (columns not
+    linked to it by a row cannot change its optimum: the hover quadrotor's x chain is a third
+    of its state), and when that block is symmetric (x feasible iff -x feasible: bounds and
+    rows symmetric about 0) the minimum is minus the maximum, so one sign is enough. Cached per
+    vehicle data in the process (read-only copies)."""
+    key = _vehicle_key(vehicle, steps)
+    if key in _REACH_CACHE:
+        return _REACH_CACHE[key].copy()
     r = np.zeros((2, steps + 1))
     if steps == 0:
         return r
@@ -397,13 +420,22 @@ def reach_table(vehicle, steps: int) -> np.ndarray:
         ub[X[:, a]] = np.inf
         lb[X[0, a]] = ub[X[0, a]] = 0.0
     A, lo, hi = rows.matrix(n_cols)
-    lp = _Lp(np.zeros(n_cols), A, lo, hi, lb, ub)
+    _, label = _components(A)
+    A = A.tocsr()
     for axis, a in enumerate((ix, iy)):
+        cols = np.flatnonzero(label == label[X[0, a]])
+        sub = A[:, cols]
+        keep = np.flatnonzero(np.diff(sub.tocsr().indptr))  # the rows of this block
+        sub = sub[keep]
+        rlo, rhi, clb, cub = lo[keep], hi[keep], lb[cols], ub[cols]
+        symmetric = bool(np.array_equal(rlo, -rhi) and np.array_equal(clb, -cub))
+        lp = _Lp(np.zeros(cols.size), sub, rlo, rhi, clb, cub)
+        where = {int(c): i for i, c in enumerate(cols)}
         for k in range(1, steps + 1):
             best = 0.0
-            for sign in (1.0, -1.0):
-                c = np.zeros(n_cols)
-                c[X[k, a]] = -sign  # minimise -sign * p_a(k)
+            for sign in ((1.0,) if symmetric else (1.0, -1.0)):
+                c = np.zeros(cols.size)
+                c[where[int(X[k, a])]] = -sign  # minimise -sign * p_a(k)
                 lp.set_cost(c)
                 status, val, _ = lp.solve()
                 if status == "optimal":
@@ -416,7 +448,22 @@ def reach_table(vehicle, steps: int) -> np.ndarray:
                 r[axis, k:] = math.inf
                 break
     # a k-step displacement is at most the sum of shorter ones: keep r subadditive-monotone
-    return np.maximum.accumulate(r, axis=1)
+    r = np.maximum.accumulate(r, axis=1)
+    if len(_REACH_CACHE) >= _REACH_CACHE_SIZE:
+        _REACH_CACHE.pop(next(iter(_REACH_CACHE)))
+    _REACH_CACHE[key] = r
+    return r.copy()
+
+
+def _components(A: sp.csr_matrix) -> tuple[int, np.ndarray]:
+    """(count, label per column): the connected components of the columns of ``A``, two
+    columns being connected when a row has both."""
+    from scipy.sparse.csgraph import connected_components  # noqa: PLC0415
+
+    n = A.shape[1]
+    pattern = sp.csr_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=A.shape) if sp.isspmatrix_csr(A) \
+        else sp.csr_matrix(A != 0, dtype=float)
+    return connected_components(sp.csr_matrix(pattern.T @ pattern, shape=(n, n)), directed=False)
 
 
 # --------------------------------------------------------------------------- branch and bound
