@@ -74,6 +74,9 @@ class SolveResult:
     message: str = ""
     time_to_first: float | None = None
     history: list[Progress] = field(default_factory=list)
+    #: the first plan found (at ``time_to_first``), when the solver kept it: the task-bound
+    #: decomposition's restricted plan, which may be ``x`` itself or one the full MILP improved
+    first_x: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def gap(self) -> float | None:

@@ -192,17 +192,19 @@ def solve_with_task_bound(
         notes.append("proven by the task bound")
         return SolveResult(status="optimal", x=best_x, objective=best_obj, bound=bound,
                            solve_time=time.perf_counter() - t0, backend=backend.name,
-                           message="; ".join(notes), time_to_first=first), tb
+                           message="; ".join(notes), time_to_first=first, first_x=best_x), tb
     # step 3: the full MILP with the bound as a cut and the plan as a hint
     if left() <= 0:
         status = "feasible" if best_x is not None else "unknown"
         return SolveResult(status=status, x=best_x, objective=best_obj if best_x is not None else None,
                            bound=bound, solve_time=time.perf_counter() - t0, backend=backend.name,
-                           message="; ".join(notes + ["time limit"]), time_to_first=first), tb
+                           message="; ".join(notes + ["time limit"]), time_to_first=first,
+                           first_x=best_x), tb
     full = encode(encoding.problem, plain)
     add_cost_cut(full, bound)
     fs = dataclasses.replace(settings, time_limit=max(left(), 0.01),
                              hint=best_x if best_x is not None else (settings.hint if settings.hint is not None else _hint(full, tb)))
+    t_full = time.perf_counter() - t0
     r = _solve(backend, full.model, fs)
     final_bound = bound if r.bound is None else max(bound, r.bound)
     x, obj = best_x, best_obj
@@ -210,7 +212,8 @@ def solve_with_task_bound(
         xr = r.x[: encoding.model.num_variables]
         if encoding.model.violation(xr) <= FEASIBILITY_TOL and encoding.model.objective_value(xr) < obj:
             x, obj = xr, encoding.model.objective_value(xr)
-            first = first if first is not None else time.perf_counter() - t0
+            if first is None:  # the full MILP's first incumbent (not kept: first_x stays None)
+                first = t_full + (r.time_to_first if r.time_to_first is not None else r.solve_time)
     notes.append(f"full MILP with the cut cost >= bound: {r.status} ({r.solve_time:.2f} s)")
     if r.status == "infeasible" and x is None:
         status = "infeasible"
@@ -221,4 +224,5 @@ def solve_with_task_bound(
         status = "optimal" if (gg is not None and gg <= gap) or r.status == "optimal" else "feasible"
     return SolveResult(status=status, x=x, objective=None if x is None else obj, bound=final_bound,
                        solve_time=time.perf_counter() - t0, backend=backend.name,
-                       message="; ".join(notes), time_to_first=first), tb
+                       message="; ".join(notes), time_to_first=first,
+                       first_x=best_x), tb

@@ -7,7 +7,9 @@ For every scenario, backend and encoding (one *cell*), in a fresh subprocess (mu
 1. build the MILP: binaries, continuous variables, constraints, build time;
 2. a feasibility solve that stops at the first incumbent, whose plan is then checked by
    :func:`mission_server.verification.check_plan`: *time to the first verified plan* (solve
-   time; not counted when the plan fails its check);
+   time; not counted when the plan fails its check). With ``task_bound=prove`` (the default
+   encoding's default) it is the first plan of step 3's run instead (the restricted MILP's,
+   checked the same way), since that is the first plan ``plan`` gives;
 3. a fresh optimising solve to the relative gap (default 1%): *time to the proven optimum*
    when the solver stops with gap <= tolerance, else ">= limit"; objective and gap of the
    best plan, which is verified too. Skipped when step 2 proved infeasibility, or found no
@@ -206,8 +208,16 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
         hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
         guide_s = time.perf_counter() - t0
         out["guide_s"] = guide_s
-    first = solve_encoding(sc, settings, enc, stop_at_first=True, hint=hint)
-    first.solve_time += guide_s
+    if prove and hint is None:
+        # the decomposition's own first plan (the restricted MILP's, after the bound) is the
+        # first plan a user of `plan` gets: it is timed and checked from the same run
+        full, res = _prove(sc, settings, enc, out)
+        first = _first_of_prove(sc, settings, enc, full, res)
+        if first is None:  # its first plan came from the full MILP: a separate timed solve
+            first = solve_encoding(sc, settings, enc, stop_at_first=True)
+    else:
+        first = solve_encoding(sc, settings, enc, stop_at_first=True, hint=hint)
+        first.solve_time += guide_s
     out["first_status"] = first.status
     out["first_solve_s"] = first.solve_time
     if first.has_plan:
@@ -220,9 +230,7 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
         out["status"] = first.status
         out["solve_time_s"] = first.solve_time
         return
-    if prove and hint is None:
-        full = _prove(sc, settings, enc, out)
-    else:
+    if not (prove and hint is None):
         full = solve_encoding(sc, settings, enc, hint=hint)
         full.solve_time += guide_s
     out.update(status=full.status, solve_time_s=full.solve_time, time_to_first_s=full.time_to_first,
@@ -236,7 +244,8 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
 
 
 def _prove(sc, settings, enc, out: dict):
-    """Step 3 with ``task_bound=prove``: the decomposition of encoders.task_decomposition."""
+    """Step 3 with ``task_bound=prove``: the decomposition of encoders.task_decomposition.
+    Returns the decoded, checked plan and the solver result."""
     from encoders.backends import SolveSettings, get_backend
     from encoders.task_decomposition import solve_with_task_bound
     from mission_server.planner import _result
@@ -248,7 +257,25 @@ def _prove(sc, settings, enc, out: dict):
         out["task_bound"] = tb.bound
         out["task_bound_s"] = tb.time
     out["message"] = "; ".join(filter(None, [out.get("message", ""), res.message]))
-    return _result(sc, settings, enc, res, enc.problem.horizon)
+    return _result(sc, settings, enc, res, enc.problem.horizon), res
+
+
+def _first_of_prove(sc, settings, enc, full, res):
+    """The first plan of a ``prove`` run as a checked PlanResult timed at ``res.time_to_first``:
+    the final plan when it was the first one, else ``res.first_x`` decoded; None when the run
+    did not keep its first plan (it came from the full MILP)."""
+    import dataclasses
+
+    from mission_server.planner import _result
+
+    if res.time_to_first is None or res.first_x is None:
+        return None
+    if res.x is not None and res.first_x is res.x:
+        return dataclasses.replace(full, solve_time=res.time_to_first)
+    first = dataclasses.replace(res, status="feasible", x=res.first_x,
+                                objective=enc.model.objective_value(res.first_x),
+                                solve_time=res.time_to_first, first_x=None)
+    return _result(sc, settings, enc, first, enc.problem.horizon)
 
 
 def _worker(conn, *args) -> None:
@@ -442,7 +469,7 @@ def run_benchmark(settings: BenchSettings, json_path: str | None = None) -> int:
     print(format_table(cells, settings))
     print(f"\ntimes in seconds, solve only (build s apart); time limit {settings.time_limit:g} s per "
           f"solve, gap tolerance {settings.gap:g}; first verified plan: a solve stopping at the first "
-          f"incumbent, then checked; optimum: a fresh solve to the gap; paper s: the seed paper's "
+          f"incumbent (with the task bound: the first plan of the proving run), then checked; optimum: a fresh solve to the gap; paper s: the seed paper's "
           f"reported times (its machine and geometry); total {time.perf_counter() - t_start:.0f} s")
     sys.stdout.flush()
     bad = [c for c in cells if c.error or c.verified is False or c.first_verified is False]
