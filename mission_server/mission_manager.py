@@ -189,55 +189,93 @@ station's mode change) for ``offboard_grace`` vehicle seconds aborts the mission
 arm, take-off or mode switch aborts it too. In an endless resurvey the manager keeps the
 newest ``EVENTS_KEPT`` STATUSTEXTs and ``CYCLES_KEPT`` cycle records in memory (every record
 is in the state store).
+
+Modules
+-------
+This module holds :class:`MissionManager` (the hooks, the worker, the flight and its cycles,
+the links, resume); its pieces live in modules of their own and are re-exported here:
+:mod:`~mission_server.manager_settings` (ManagerSettings), :mod:`~mission_server.telemetry`
+(VehicleTelemetry, planner_state), :mod:`~mission_server.statustext`,
+:mod:`~mission_server.flight_records` (PlannedMission, FlightRecord),
+:mod:`~mission_server.mission_planning` (MissionPlanner: planning a mission),
+:mod:`~mission_server.staged_planning` (staged_plan), :mod:`~mission_server.flight_margins`,
+:mod:`~mission_server.replan_jobs` (ReplanRunner: replans in threads),
+:mod:`~mission_server.traffic_in_flight` (TrafficResponse), :mod:`~mission_server.niced_thread`,
+:mod:`~mission_server.flight_checks`, :mod:`~mission_server.manager_constants` and
+:mod:`~mission_server.serve_cli` (``serve``).
 """
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import logging
 import math
-import os
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from encoders.mtl import holds, parse, robustness
-from encoders.regions import Region, labels, margins
+from encoders.regions import labels, margins
 from mission_server.cycles import (
     CycleRecord,
     ResurveyError,
-    braking_states,
     check_progress,
     cycles_text,
-    first_conflict,
     make_progress,
-    parse_resurvey,
     region_clearance,
-    rest_spec,
     shift_moving,
-    traffic_clearance,
-    with_avoided,
 )
+from mission_server.flight_checks import _dwell_done, _holding, _num
+from mission_server.flight_margins import DERATED_BOUNDS, _derate, _with_margin
+from mission_server.flight_records import FlightRecord, PlannedMission, _Leg
+from mission_server.manager_constants import (
+    _MODE_COMMANDS,
+    CMD_NAV_TAKEOFF,
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_REQUEST_MESSAGE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
+    MAV_RESULT_IN_PROGRESS,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_TYPE_GCS,
+    MSG_ID_ATTITUDE,
+    MSG_ID_GPS_GLOBAL_ORIGIN,
+    MSG_ID_HOME_POSITION,
+    MSG_ID_LOCAL_POSITION_NED,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_SUB_AUTO_LOITER,
+    SEVERITY_CRITICAL,
+    SEVERITY_ERROR,
+    SEVERITY_INFO,
+    SEVERITY_NOTICE,
+    SEVERITY_WARNING,
+)
+from mission_server.manager_settings import ManagerSettings, ManagerSettingsError, _finite, _show, _traffic_settings
 from mission_server.mavlink_links import mavlink
 from mission_server.mission_items import MissionItem, MissionType, plan_crc32
+from mission_server.mission_planning import MissionPlanner, _traffic_regions
 from mission_server.mission_protocol import (
     MISSION_STATE_ACTIVE,
     MISSION_STATE_COMPLETE,
     MISSION_STATE_PAUSED,
     PlanRejected,
 )
-from mission_server.setpoints import (
-    TYPE_MASK_POSITION_VELOCITY_ACCELERATION,
-    TYPE_MASKS,
-    PlanReference,
-    SetpointStreamer,
-    setpoint_message,
-)
+from mission_server.niced_thread import _run_niced
+from mission_server.replan_jobs import ReplanRunner, _ReplanJob, _Throttle
+from mission_server.serve_cli import _cycles_argument, add_serve_arguments, run_serve
+from mission_server.setpoints import PlanReference, SetpointStreamer, setpoint_message
+from mission_server.staged_planning import _extent, _problem, _rest_at_end, _top_speed_of, staged_plan
+from mission_server.statustext import statustext_messages
+from mission_server.telemetry import VehicleTelemetry, _Sample, planner_state
+from mission_server.traffic_in_flight import TrafficResponse, _RestJob, _rows, _TrafficMeter
 
 log = logging.getLogger(__name__)
 
@@ -254,37 +292,11 @@ __all__ = [
     "staged_plan",
     "add_serve_arguments",
     "run_serve",
+] + [  # the pieces moved to their own modules, still importable from here
+    "_finite", "_show", "_traffic_settings", "_derate", "_with_margin", "DERATED_BOUNDS", "_dwell_done",
+    "_holding", "_num", "_rest_at_end", "_problem", "_extent", "_top_speed_of", "_Sample", "_cycles_argument",
+    "_run_niced", "_traffic_regions", "_rows", "_TrafficMeter", "_RestJob", "_ReplanJob", "_Throttle", "_Leg",
 ]
-
-# MAVLink numbers used here
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_FAILED = 4
-MAV_RESULT_IN_PROGRESS = 5
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
-PX4_SUB_AUTO_LOITER = 3
-MAV_AUTOPILOT_INVALID = 8
-MAV_TYPE_GCS = 6
-MSG_ID_ATTITUDE = 30
-MSG_ID_LOCAL_POSITION_NED = 32
-MSG_ID_GPS_GLOBAL_ORIGIN = 49
-MSG_ID_HOME_POSITION = 242
-MAV_CMD_REQUEST_MESSAGE = 512
-SEVERITY_CRITICAL, SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 3, 4, 5, 6
-
-CMD_NAV_TAKEOFF = 22
-#: commands of a ground station that change what the vehicle flies (loiter, RTL, land,
-#: DO_SET_MODE, reposition, pause/continue, arm/disarm)
-_MODE_COMMANDS = frozenset({17, 20, 21, 176, 192, 193, 400})
-_RELATIVE_FRAMES = (3, 6)
 
 #: STATUSTEXTs (``events``) and cycle records (``cycles``) kept in memory (the newest; an
 #: endless resurvey must not grow without bound; the state store keeps every record)
@@ -292,601 +304,6 @@ EVENTS_KEPT, CYCLES_KEPT = 1000, 500
 
 #: wall seconds a resume waits for a ground station's HEARTBEAT (it reconnects within ~1 s)
 RESUME_GCS_WAIT = 2.0
-
-#: bound keys of the vehicle blocks that ``derate`` scales (vehicles/*.py)
-DERATED_BOUNDS = ("velocity", "angle", "acceleration", "speed", "turn_rate")
-
-
-class ManagerSettingsError(ValueError):
-    """A setting of the mission manager is out of range (the message names it)."""
-
-
-# ----------------------------------------------------------------------------- settings
-
-
-@dataclass
-class ManagerSettings:
-    """How the manager plans and flies (see the module docstring).
-
-    ``spec``: :class:`~mission_server.mission_spec.MissionSpecSettings` (None: defaults);
-    ``moving_obstacles``: :class:`~mission_server.mission_spec.MovingObstacle` list;
-    ``home``: (lat, lon, alt) used when the vehicle tells none. ``backend``, ``time_limit``
-    (s, everything included), ``gap``, ``threads``: the initial full-horizon plan;
-    ``first_plan``: ``staged`` (:func:`staged_plan`, then the full MILP improves it with the
-    staged plan as hint for at most ``improve_time`` s with ``replan_backend``; stages of at
-    most ``stage_time`` s) or ``milp`` (the full MILP alone). ``margin`` (m) and ``derate``
-    (factor in (0, 1]): the flight margins. ``replan`` with ``replan_backend`` and ``window``
-    (steps). ``speedup``: vehicle seconds per wall second (None: measured). ``setpoint_rate``:
-    setpoints per vehicle second. ``type_mask``: 3072 (position, velocity, acceleration; the
-    default: without the acceleration feed-forward a position controller lags a / (kp kv)
-    behind an accelerating reference), 3520 (position, velocity) or 3576 (position).
-    ``offboard_warmup``: vehicle seconds of setpoints before OFFBOARD. ``takeoff_altitude``
-    (m above home; None: the NAV_TAKEOFF item's relative altitude, else the first task's, else
-    the vehicle block's). ``end_action``: ``land`` or ``hold``. ``preplan_delay``: wall seconds
-    of quiet after an upload before planning. ``start_tolerance`` (m): a plan made from
-    farther away than this is made again at the start. ``command_timeout`` (wall s per try,
-    3 tries), ``takeoff_timeout`` (vehicle s), ``offboard_grace`` (vehicle s),
-    ``late_report_period`` (wall s). ``telemetry_rate``: wall Hz to ask of the vehicle for
-    LOCAL_POSITION_NED and ATTITUDE (MAV_CMD_SET_MESSAGE_INTERVAL; None: its own rates).
-    ``replan_nice``: the flight loop (monitor and replans) runs in a thread this much nicer
-    than the setpoint stream (Linux; 0: same priority), so that a solver hogging the CPU does
-    not starve the stream into the vehicle's offboard failsafe. ``resurvey``: None / false / 0
-    (a single mission), true (cycles until stopped or cleared) or the number of cycles
-    (``cycles`` gives None, -1 or N). ``traffic``: a :class:`~mission_server.traffic.
-    TrafficSettings` (the config's top-level ``traffic:`` section), False (ADSB_VEHICLE is
-    ignored) or None (the defaults). ``traffic_replan_time``: wall seconds a plan around
-    traffic may take in flight; ``traffic_hold_timeout``: vehicle seconds of holding for
-    traffic before the mission is aborted. ``resume_wait``: wall seconds a restarted manager
-    waits for the vehicle before it gives up resuming. Failures (module docstring):
-    ``vehicle_link_timeout`` wall seconds without a HEARTBEAT from the vehicle mean its link
-    is lost (MAVSDK's 3 s); ``vehicle_link_wait`` wall seconds a flight waits for it to come
-    back before the mission is aborted (the vehicle's own failsafe has it);
-    ``gcs_link_timeout`` wall seconds without a ground station HEARTBEAT mean the ground
-    station is gone (the mission goes on); ``solver_grace`` wall seconds a planning may run
-    past its time limit before it is given up as hung; ``cycle_plan_tries`` tries, each
-    ``cycle_retry_wait`` wall seconds after the last, to plan a cycle (or the rest of one
-    after a link loss) that fails (solver timeout or error; traffic) before giving up.
-    """
-
-    spec: Any = None
-    moving_obstacles: tuple = ()
-    home: tuple[float, float, float] | None = None
-    backend: str = "highs"
-    time_limit: float = 30.0
-    first_plan: str = "staged"
-    stage_time: float = 3.0
-    improve_time: float = 5.0
-    gap: float = 0.05
-    threads: int = 1
-    margin: float = 0.2
-    derate: float = 0.75
-    replan: bool = True
-    replan_backend: str = "scip"
-    window: int = 10
-    measured_attitude: bool = False
-    speedup: float | None = None
-    setpoint_rate: float = 20.0
-    type_mask: int = TYPE_MASK_POSITION_VELOCITY_ACCELERATION
-    offboard_warmup: float = 1.0
-    takeoff_altitude: float | None = None
-    end_action: str = "land"
-    preplan_delay: float = 1.5
-    start_tolerance: float = 0.3
-    command_timeout: float = 1.0
-    takeoff_timeout: float = 30.0
-    offboard_grace: float = 0.5
-    late_report_period: float = 3.0
-    telemetry_rate: float | None = None
-    replan_nice: int = 5
-    resurvey: Any = None
-    traffic: Any = None
-    traffic_replan_time: float = 2.0
-    traffic_hold_timeout: float = 120.0
-    resume_wait: float = 10.0
-    vehicle_link_timeout: float = 3.0
-    vehicle_link_wait: float = 60.0
-    gcs_link_timeout: float = 5.0
-    solver_grace: float = 5.0
-    cycle_plan_tries: int = 3
-    cycle_retry_wait: float = 2.0
-
-    @property
-    def cycles(self) -> int | None:
-        """Cycles to fly: None = a single mission, -1 = until stopped or cleared, else N."""
-        return parse_resurvey(self.resurvey)
-
-    def __post_init__(self) -> None:
-        from encoders.backends import BACKENDS
-        from mission_server.mission_spec import MissionSpecSettings, MovingObstacle
-
-        if self.spec is None:
-            self.spec = MissionSpecSettings()
-        elif isinstance(self.spec, Mapping):
-            self.spec = MissionSpecSettings.from_mapping(self.spec)
-        obstacles = []
-        for i, o in enumerate(self.moving_obstacles or ()):
-            obstacles.append(o if isinstance(o, MovingObstacle)
-                             else MovingObstacle.from_mapping(o, f"moving_obstacles[{i}]"))
-        self.moving_obstacles = tuple(obstacles)
-        if self.home is not None:
-            if not isinstance(self.home, (list, tuple)) or len(self.home) != 3 \
-                    or not all(_finite(v) for v in self.home):
-                raise ManagerSettingsError(f"home must be [lat, lon, alt] (three numbers), got {_show(self.home)}")
-            self.home = tuple(float(v) for v in self.home)  # type: ignore[assignment]
-        for name in ("backend", "replan_backend"):
-            v = str(getattr(self, name)).lower()
-            if v not in BACKENDS:
-                raise ManagerSettingsError(f"{name}: unknown backend {_show(v)}; choose one of {', '.join(BACKENDS)}")
-            setattr(self, name, v)
-        if self.first_plan not in ("staged", "milp"):
-            raise ManagerSettingsError(f"first_plan must be 'staged' or 'milp', got {_show(self.first_plan)}")
-        for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout", "stage_time"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ManagerSettingsError(f"{name} must be a positive number, got {_show(getattr(self, name))}")
-        for name in ("margin", "improve_time", "offboard_warmup", "preplan_delay", "start_tolerance", "offboard_grace",
-                     "late_report_period"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) >= 0):
-                raise ManagerSettingsError(f"{name} must be a number >= 0, got {_show(getattr(self, name))}")
-        if not (_finite(self.gap) and 0 <= self.gap < 1):
-            raise ManagerSettingsError(f"gap must be a relative gap in [0, 1), got {_show(self.gap)}")
-        if not (_finite(self.derate) and 0 < self.derate <= 1):
-            raise ManagerSettingsError(f"derate must be a factor in (0, 1], got {_show(self.derate)}")
-        for name, lo in (("threads", 1), ("window", 1), ("replan_nice", 0), ("cycle_plan_tries", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-                raise ManagerSettingsError(f"{name} must be an integer >= {lo}, got {_show(v)}")
-        if self.speedup is not None and not (_finite(self.speedup) and self.speedup > 0):
-            raise ManagerSettingsError(f"speedup must be a positive number (or null: measured), "
-                                       f"got {_show(self.speedup)}")
-        if self.type_mask not in TYPE_MASKS:
-            raise ManagerSettingsError(f"type_mask must be one of {', '.join(map(str, TYPE_MASKS))}, "
-                                       f"got {_show(self.type_mask)}")
-        if self.takeoff_altitude is not None and not (_finite(self.takeoff_altitude) and self.takeoff_altitude > 0):
-            raise ManagerSettingsError(f"takeoff_altitude must be a positive number of metres, got "
-                                       f"{_show(self.takeoff_altitude)}")
-        if self.end_action not in ("land", "hold"):
-            raise ManagerSettingsError(f"end_action must be 'land' or 'hold', got {_show(self.end_action)}")
-        if not isinstance(self.replan, bool):
-            raise ManagerSettingsError(f"replan must be true or false, got {_show(self.replan)}")
-        try:
-            parse_resurvey(self.resurvey, "resurvey")
-        except ResurveyError as e:
-            raise ManagerSettingsError(str(e)) from None
-        for name in ("traffic_replan_time", "traffic_hold_timeout", "resume_wait", "vehicle_link_timeout",
-                     "vehicle_link_wait", "gcs_link_timeout", "solver_grace", "cycle_retry_wait"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
-                raise ManagerSettingsError(f"{name} must be a positive number of seconds, "
-                                           f"got {_show(getattr(self, name))}")
-        self.traffic = _traffic_settings(self.traffic, "traffic")
-
-    @classmethod
-    def from_config(cls, data: Mapping[str, Any] | None, where: str = "config", **overrides: Any) -> "ManagerSettings":
-        """Settings from a configuration mapping: the ``mission_manager`` section (keys = the
-        field names, except ``spec``, ``moving_obstacles`` and ``traffic``), the ``mission_spec``
-        section (:func:`~mission_server.mission_spec.parse_mission_config`) and the ``traffic``
-        section (:meth:`~mission_server.traffic.TrafficSettings.from_mapping`, or ``false``).
-        ``overrides`` (e.g. from the command line) win; ``ordered=True`` sets ``spec.ordered``."""
-        from mission_server.mission_spec import MissionSpecError, parse_mission_config
-
-        data = data or {}
-        if not isinstance(data, Mapping):
-            raise ManagerSettingsError(f"{where}: expected a mapping at the top level")
-        try:
-            spec, obstacles = parse_mission_config(data, where)
-        except MissionSpecError as e:
-            raise ManagerSettingsError(str(e)) from None
-        section = data.get("mission_manager") or {}
-        if not isinstance(section, Mapping):
-            raise ManagerSettingsError(f"{where}: mission_manager must be a mapping of settings")
-        known = [f.name for f in dataclasses.fields(cls) if f.name not in ("spec", "moving_obstacles", "traffic")]
-        unknown = sorted(str(k) for k in section if k not in known)
-        if unknown:
-            raise ManagerSettingsError(f"{where}: mission_manager: unknown setting(s) {', '.join(unknown)}; "
-                                       f"known: {', '.join(known)}")
-        values = dict(section)
-        if "traffic" in data:
-            raw = data["traffic"]
-            values["traffic"] = False if raw is False else _traffic_settings({} if raw is None else raw,
-                                                                             f"{where}: traffic")
-        ordered = overrides.pop("ordered", None)
-        values.update({k: v for k, v in overrides.items() if v is not None})
-        if ordered:
-            spec = dataclasses.replace(spec, ordered=True)
-        try:
-            return cls(spec=spec, moving_obstacles=obstacles, **values)
-        except MissionSpecError as e:
-            raise ManagerSettingsError(str(e)) from None
-        except TypeError as e:
-            raise ManagerSettingsError(f"{where}: mission_manager: {e}") from None
-
-
-def _show(v: Any, limit: int = 40) -> str:
-    """``repr(v)`` cut to ``limit`` characters (a 400-digit number from a config file)."""
-    try:
-        text = repr(v)
-    except ValueError:  # an int too large to print
-        text = f"<{type(v).__name__} too large to print>"
-    return text if len(text) <= limit else text[: limit - 4] + " ..."
-
-
-def _finite(v: Any) -> bool:
-    """A real number (not a bool) that is finite as a float: a huge int (10**400) is not."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return False
-    try:
-        return math.isfinite(float(v))
-    except OverflowError:
-        return False
-
-
-def _traffic_settings(value: Any, where: str) -> Any:
-    """``traffic`` of the settings: False (ignore ADSB_VEHICLE), a TrafficSettings, or None
-    (the defaults, when mission_server.traffic is installed). A mapping is the config's
-    ``traffic:`` section (TrafficSettings.from_mapping; its errors name the key)."""
-    if value is False or value is None:
-        return value
-    try:
-        from mission_server.traffic import TrafficError, TrafficSettings
-    except ImportError as e:  # pragma: no cover - the traffic module ships with the server
-        raise ManagerSettingsError(f"{where}: traffic avoidance is not available ({e})") from None
-    if isinstance(value, TrafficSettings):
-        return value
-    if isinstance(value, Mapping):
-        try:
-            return TrafficSettings.from_mapping(value, where)
-        except TrafficError as e:
-            raise ManagerSettingsError(str(e)) from None
-    raise ManagerSettingsError(f"{where} must be a mapping of traffic settings (radius, height, stale_after, "
-                               f"replan_shift, lookahead, max_speed) or false, got {_show(value)}")
-
-
-# ----------------------------------------------------------------------------- STATUSTEXT
-
-
-def statustext_messages(severity: int, text: str) -> list[Any]:
-    """STATUSTEXT message(s) for ``text``: one when it fits 50 bytes, else MAVLink 2 chunks of
-    50 bytes sharing an ``id`` (1..65535) with ``chunk_seq`` 0, 1, ... (MAVSDK and
-    QGroundControl reassemble them)."""
-    data = text.encode("utf-8", "replace")
-    if len(data) <= 50:
-        return [mavlink.MAVLink_statustext_message(int(severity), data)]
-    statustext_messages.counter = statustext_messages.counter % 65535 + 1  # type: ignore[attr-defined]
-    sid = statustext_messages.counter  # type: ignore[attr-defined]
-    chunks = [data[i:i + 50] for i in range(0, len(data), 50)]
-    return [mavlink.MAVLink_statustext_message(int(severity), c, sid, n) for n, c in enumerate(chunks)]
-
-
-statustext_messages.counter = 0  # type: ignore[attr-defined]
-
-
-# ----------------------------------------------------------------------------- telemetry
-
-
-@dataclass(frozen=True)
-class _Sample:
-    t: float      # vehicle seconds (time_boot_ms)
-    wall: float   # monotonic wall time of receipt
-    pos: np.ndarray  # ENU
-    vel: np.ndarray  # ENU
-
-
-class VehicleTelemetry:
-    """What the vehicle tells, kept from the messages the server relays (thread-safe).
-
-    Vehicle time and its speedup (module docstring), LOCAL_POSITION_NED in ENU with its
-    times, the last ATTITUDE, armed state and PX4 custom mode from the HEARTBEAT, the home
-    (HOME_POSITION) and origin (GPS_GLOBAL_ORIGIN), and COMMAND_ACKs addressed to the
-    manager's ids.
-    """
-
-    def __init__(self, own_ids: tuple[int, int], speedup: float | None = None, keep: int = 6000) -> None:
-        self.own_ids = own_ids
-        self.fixed_speedup = speedup
-        self._lock = threading.Condition()
-        self._samples: deque[_Sample] = deque(maxlen=keep)
-        self._clock: deque[tuple[float, float]] = deque(maxlen=400)  # (wall, vehicle t)
-        self.attitude: tuple[float, float, float, float, float, float] | None = None  # NED roll pitch yaw, rates
-        self.armed = False
-        self.custom_main = -1
-        self.custom_sub = -1
-        self.heartbeat_wall = -math.inf
-        self.mav_type = -1
-        self.home: tuple[float, float, float] | None = None
-        self.origin: tuple[float, float, float] | None = None
-        self.landed_state = 0
-        self._acks: dict[int, int] = {}
-        self._ack_count = 0
-        self.recording: list[tuple[float, float, float, float]] | None = None  # (t, n, e, d) during a flight
-        self.last_wall = -math.inf  # monotonic time of the last message of any kind from the vehicle
-        self.last_gap: tuple[float, float] = (-math.inf, 0.0)  # (end, length) of the last silence > 0.3 s
-
-    # -- input (server thread)
-    def update(self, msg: Any) -> None:
-        kind = msg.get_type()
-        now = time.monotonic()
-        with self._lock:
-            if now - self.last_wall > 0.3 and math.isfinite(self.last_wall):
-                self.last_gap = (now, now - self.last_wall)
-            self.last_wall = now
-            if kind == "LOCAL_POSITION_NED":
-                t = float(msg.time_boot_ms) / 1000.0
-                pos = np.array([msg.y, msg.x, -msg.z], dtype=float)
-                vel = np.array([msg.vy, msg.vx, -msg.vz], dtype=float)
-                if self._samples and t < self._samples[-1].t - 1.0:  # the vehicle rebooted
-                    self._samples.clear()
-                    self._clock.clear()
-                if not self._samples or t > self._samples[-1].t:
-                    self._samples.append(_Sample(t, now, pos, vel))
-                self._tick(now, t)
-                if self.recording is not None:
-                    self.recording.append((t, float(msg.x), float(msg.y), float(msg.z)))
-            elif kind == "ATTITUDE":
-                self.attitude = (float(msg.roll), float(msg.pitch), float(msg.yaw),
-                                 float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
-                self._tick(now, float(msg.time_boot_ms) / 1000.0)
-            elif kind == "HEARTBEAT":
-                if int(msg.autopilot) != MAV_AUTOPILOT_INVALID and int(msg.type) != MAV_TYPE_GCS \
-                        and msg.get_srcComponent() == 1:
-                    self.armed = bool(int(msg.base_mode) & MAV_MODE_FLAG_SAFETY_ARMED)
-                    cm = int(msg.custom_mode)
-                    self.custom_main, self.custom_sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
-                    self.heartbeat_wall = now
-                    self.mav_type = int(msg.type)
-            elif kind == "HOME_POSITION":
-                self.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
-            elif kind == "GPS_GLOBAL_ORIGIN":
-                self.origin = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
-            elif kind == "EXTENDED_SYS_STATE":
-                self.landed_state = int(msg.landed_state)
-            elif kind == "COMMAND_ACK":
-                ts, tc = int(getattr(msg, "target_system", 0)), int(getattr(msg, "target_component", 0))
-                if ts in (0, self.own_ids[0]) and tc in (0, self.own_ids[1]):
-                    self._acks[int(msg.command)] = int(msg.result)
-                    self._ack_count += 1
-            else:
-                return
-            self._lock.notify_all()
-
-    def _tick(self, wall: float, t: float) -> None:
-        if not self._clock or t > self._clock[-1][1]:
-            self._clock.append((wall, t))
-
-    # -- queries
-    @property
-    def speedup(self) -> float:
-        """Vehicle seconds per wall second (fixed, or measured over the last few seconds)."""
-        if self.fixed_speedup is not None:
-            return float(self.fixed_speedup)
-        with self._lock:
-            if len(self._clock) < 2:
-                return 1.0
-            w1, t1 = self._clock[-1]
-            for w0, t0 in self._clock:
-                if w1 - w0 <= 4.0:
-                    break
-            if w1 - w0 < 0.5:
-                return 1.0
-            return min(max((t1 - t0) / (w1 - w0), 0.05), 200.0)
-
-    def now(self) -> float | None:
-        """The vehicle's time now (seconds since its boot), None before any telemetry."""
-        s = self.speedup
-        with self._lock:
-            if not self._clock:
-                return None
-            w, t = self._clock[-1]
-        return t + s * (time.monotonic() - w)
-
-    def has_position(self) -> bool:
-        with self._lock:
-            return bool(self._samples)
-
-    def position(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """Latest ENU position and velocity."""
-        with self._lock:
-            if not self._samples:
-                return None
-            s = self._samples[-1]
-            return s.pos.copy(), s.vel.copy()
-
-    def latest_time(self) -> float:
-        with self._lock:
-            return self._samples[-1].t if self._samples else -math.inf
-
-    def position_age(self) -> float:
-        """Wall seconds since the last LOCAL_POSITION_NED (inf before the first)."""
-        with self._lock:
-            return time.monotonic() - self._samples[-1].wall if self._samples else math.inf
-
-    def state_at(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """ENU position and velocity at vehicle time ``t``: interpolated between the messages
-        around it, extrapolated with the last velocity after the last one."""
-        with self._lock:
-            if not self._samples:
-                return None
-            samples = self._samples
-            last = samples[-1]
-            if t >= last.t:
-                return last.pos + last.vel * (t - last.t), last.vel.copy()
-            # newest first: the sample times asked for are recent
-            after = last
-            for s in reversed(samples):
-                if s.t <= t:
-                    w = (t - s.t) / (after.t - s.t) if after.t > s.t else 0.0
-                    return s.pos + w * (after.pos - s.pos), s.vel + w * (after.vel - s.vel)
-                after = s
-            first = samples[0]
-            return first.pos.copy(), first.vel.copy()
-
-    def mode(self) -> tuple[int, int]:
-        with self._lock:
-            return self.custom_main, self.custom_sub
-
-    def in_offboard(self) -> bool:
-        with self._lock:
-            return self.custom_main == PX4_MAIN_OFFBOARD
-
-    def clear_ack(self, command: int) -> None:
-        with self._lock:
-            self._acks.pop(int(command), None)
-
-    def wait_ack(self, command: int, timeout: float) -> int | None:
-        deadline = time.monotonic() + timeout
-        with self._lock:
-            while int(command) not in self._acks:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._lock.wait(left)
-            return self._acks.pop(int(command))
-
-    def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
-        """Wait (wall seconds) until ``predicate()`` (called under the lock) is true."""
-        deadline = time.monotonic() + timeout
-        with self._lock:
-            while not predicate():
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self._lock.wait(min(left, 0.05))
-            return True
-
-
-def planner_state(model: Any, reference: np.ndarray, pos: np.ndarray, vel: np.ndarray,
-                  attitude: tuple[float, ...] | None) -> np.ndarray:
-    """The planner's state vector from telemetry; states telemetry does not give keep the
-    value of ``reference`` (the plan's state at that sample).
-
-    ``pos``/``vel``: ENU. ``attitude``: ATTITUDE's (roll, pitch, yaw, p, q, r) in NED /
-    forward-right-down. In ENU / forward-left-up: roll = roll, pitch = -pitch,
-    yaw = pi/2 - yaw, body rates (p, -q, -r). The quadrotor model's phi / theta / p / q are
-    tilts about the world axes (its yaw is 0: body x = east); for a vehicle with yaw psi the
-    small-angle tilt (theta, -phi) is rotated by psi into the world frame, rates likewise.
-    The car's heading theta is the ENU yaw.
-    """
-    x = np.array(reference, dtype=float)
-    names = list(model.state_names)
-    ix, iy = model.position_index
-    x[ix], x[iy] = pos[0], pos[1]
-    for i, n in enumerate(("vx", "vy", "vz")):
-        if n in names:
-            x[names.index(n)] = vel[i]
-    if "z" in names:
-        x[names.index("z")] = pos[2]
-    if attitude is not None:
-        roll, pitch, yaw, p, q, r = attitude
-        pitch, q = -pitch, -q
-        psi = math.pi / 2.0 - yaw
-        c, s = math.cos(psi), math.sin(psi)
-        if "phi" in names and "theta" in names:
-            # (theta_w, -phi_w) = Rz(psi) (theta, -phi)
-            theta_w = c * pitch + s * roll
-            phi_w = c * roll - s * pitch
-            x[names.index("phi")], x[names.index("theta")] = phi_w, theta_w
-            if "p" in names and "q" in names:
-                x[names.index("q")] = c * q + s * p
-                x[names.index("p")] = c * p - s * q
-        elif "theta" in names:  # car heading
-            ref = x[names.index("theta")]
-            x[names.index("theta")] = ref + math.remainder(psi - ref, 2 * math.pi)
-    lo, hi = np.asarray(model.state_lower, dtype=float), np.asarray(model.state_upper, dtype=float)
-    return np.clip(x, lo, hi)  # a measured state slightly beyond a bound would make the window infeasible
-
-
-# ----------------------------------------------------------------------------- results
-
-
-@dataclass
-class PlannedMission:
-    """The outcome of planning the current plans.
-
-    ``status``: ``ok`` (a verified plan), ``refused`` (the mission cannot be translated),
-    ``infeasible`` (proven, or found by the static analysis), ``failed`` (no plan within the
-    time limit, or an internal error). ``result`` MAV_RESULT for COMMAND_ACK; ``message`` the
-    STATUSTEXT; ``scenario`` the true scenario (monitor), ``planning`` the one with the margins
-    (planner); ``plan`` the :class:`~mission_server.planner.PlanResult`. ``check``: the
-    planning scenario with the workspace 1 mm less shrunk (verification); ``base_planning`` /
-    ``base_check``: the same without the traffic; ``t0``: the vehicle time the plan's time 0
-    stands for (None: the start of the flight); ``traffic_version`` / ``traffic_names``: the
-    traffic picture planned around; ``done``: the tasks done before (a resumed cycle: the
-    specification asks only for the rest).
-    """
-
-    key: tuple
-    status: str
-    result: int
-    message: str
-    start: np.ndarray
-    scenario: Any = None
-    planning: Any = None
-    plan: Any = None
-    altitude: float = 0.0
-    items: tuple[tuple[MissionItem, ...], ...] = ((), (), ())
-    wall_time: float = 0.0
-    check: Any = None
-    base_planning: Any = None
-    base_check: Any = None
-    t0: float | None = None
-    traffic_version: int = 0
-    traffic_names: tuple[str, ...] = ()
-    done: tuple[str, ...] = ()
-
-    @property
-    def ok(self) -> bool:
-        return self.status == "ok"
-
-
-@dataclass
-class FlightRecord:
-    """What happened in a flight (the demo prints it). Times are plan seconds (0 = the switch
-    to OFFBOARD); ``positions`` the flown samples (ENU x, y at k dt); ``telemetry`` every
-    LOCAL_POSITION_NED of the flight as (plan time, n, e, d); ``tasks_done`` task -> (item
-    seq, plan time the dwell was done); ``replans`` the planner's records; ``late`` the late
-    replans; ``satisfied`` / ``robustness`` the monitor on the flown samples (true regions).
-    ``cycle``: the cycle of the resurvey loop (1 for a single mission); ``truth``: the
-    scenario the flown samples are judged on (horizon and moving regions of the cycle);
-    ``traffic_replans`` / ``holds``: plans spliced in around traffic, stops for traffic;
-    ``traffic_clearance`` (m, to the protection volumes, from every LOCAL_POSITION_NED and
-    between them) and the ICAO of the closest aircraft; ``traffic_seen``: ICAOs;
-    ``utc_start``: wall clock (time.time()) at the start; ``resumed_tasks``: tasks done
-    before a restart of the server; ``link_losses`` / ``outage`` / ``outage_tasks``: vehicle
-    link outages that cut the cycle (its rest was planned again), the wall seconds from the
-    cut to that plan, the tasks done before the last one."""
-
-    dt: float
-    times: list[float] = field(default_factory=list)
-    positions: list[np.ndarray] = field(default_factory=list)
-    telemetry: list[tuple[float, float, float, float]] = field(default_factory=list)
-    tasks_done: dict[str, tuple[int, float]] = field(default_factory=dict)
-    replans: list[Any] = field(default_factory=list)
-    late: int = 0
-    satisfied: bool | None = None
-    robustness: float | None = None
-    outcome: str = "flying"
-    message: str = ""
-    wall_start: float = 0.0
-    wall_end: float = 0.0
-    stream_max_gap: float = 0.0  # longest wall interval between two setpoints
-    plan_positions: np.ndarray | None = None
-    cycle: int = 1
-    truth: Any = None
-    traffic_replans: int = 0
-    holds: int = 0
-    traffic_clearance: float = math.inf
-    traffic_closest: Any = None
-    traffic_seen: set = field(default_factory=set)
-    utc_start: float = 0.0
-    resumed_tasks: tuple[str, ...] = ()
-    resumed: bool = False
-    plan_key: tuple[int, ...] = ()
-    recorded: bool = False
-    link_losses: int = 0                 # vehicle link outages that cut this cycle
-    outage: float = 0.0                  # wall seconds from the cut to the plan of the rest
-    outage_tasks: tuple[str, ...] = ()   # tasks done before the (last) outage
-
-    @property
-    def flown(self) -> np.ndarray:
-        return np.array(self.positions, dtype=float).reshape(-1, 2)
 
 
 class _Abort(Exception):
@@ -896,126 +313,6 @@ class _Abort(Exception):
 class _LinkLost(Exception):
     """Cuts a cycle: the vehicle link was lost (or its silence made the vehicle fail safe);
     the rest of the cycle is planned again once it is back."""
-
-
-class _Throttle:
-    """At most one report per ``period`` wall seconds, counting the events in between."""
-
-    def __init__(self, period: float) -> None:
-        self.period, self.last, self.pending = float(period), -math.inf, 0
-
-    def note(self) -> bool:
-        """One more event; True when it is to be reported now (with :meth:`take`'s count)."""
-        self.pending += 1
-        return time.monotonic() - self.last >= self.period
-
-    def take(self) -> int:
-        n, self.pending, self.last = self.pending, 0, time.monotonic()
-        return n
-
-
-@dataclass
-class _ReplanJob:
-    """A receding-horizon replan running in its own thread (``record`` or ``error`` when it
-    returned; ``finished`` the vehicle time it did)."""
-
-    planner: Any
-    k1: int
-    due: float                     # vehicle time of sample k1: the plan must be ready by then
-    budget: float                  # wall seconds until then
-    saved: tuple[np.ndarray, np.ndarray]
-    w0: float                      # monotonic start
-    thread: Any = None
-    record: Any = None
-    error: BaseException | None = None
-    finished: float | None = None
-    late: bool = False             # counted as late (still running at its due time)
-    stuck: bool = False            # reported as stuck
-
-
-@dataclass
-class _Leg:
-    """What the flight loop flies in a cycle: the cycle's scenarios (time 0 = the cycle's
-    start; ``truth`` without margins or traffic, ``base_plan`` / ``base_check`` with the
-    margins, without traffic, ``planning`` with the traffic the planner avoids), the current
-    plan (states / inputs of the whole cycle, history included) and its replanner."""
-
-    truth: Any
-    base_plan: Any
-    base_check: Any
-    planning: Any
-    states: np.ndarray
-    inputs: np.ndarray
-    planner: Any = None
-    version: int = -1
-    traffic: tuple[str, ...] = ()
-
-    @property
-    def N(self) -> int:
-        return int(self.states.shape[0]) - 1
-
-
-@dataclass
-class _RestJob:
-    """A rest-of-cycle plan being made in a thread (``result`` (states, inputs) or ``error``)."""
-
-    kind: str          # "dodge" (flying the plan until ks) or "hold" (holding until ks)
-    ks: int            # the cycle sample the new plan starts at
-    version: int       # traffic picture version it plans around
-    names: tuple[str, ...] = ()
-    budget: float = 0.0
-    elapsed: float = 0.0
-    thread: Any = None
-    result: tuple[np.ndarray, np.ndarray] | None = None
-    error: str = ""
-
-
-class _TrafficMeter:
-    """Clearance of the flown LOCAL_POSITION_NED to the traffic, measured as telemetry comes
-    in (each new stretch with the picture of that moment, joined to the last point)."""
-
-    def __init__(self) -> None:
-        self.i = 0
-        self.last: tuple[float, float, float, float] | None = None
-
-    def update(self, recording: list | None, pic: Any, settings: Any, rec: "FlightRecord") -> None:
-        if recording is None or settings is None:
-            return
-        new = recording[self.i:]
-        if not new:
-            return
-        self.i += len(new)
-        rows = ([self.last] if self.last is not None else []) + list(new)
-        self.last = new[-1]
-        intruders = pic.intruders()
-        if not intruders:
-            return
-        A = np.asarray(rows, dtype=float)
-        heights = [pic.half_height(it) if hasattr(pic, "half_height") else settings.height for it in intruders]
-        c, who = traffic_clearance(intruders, settings.radius, heights, A[:, [2, 1]], A[:, 0], -A[:, 3])
-        if c < rec.traffic_clearance:
-            rec.traffic_clearance, rec.traffic_closest = c, who
-
-
-def _traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any, duration: float
-                     ) -> dict[str, Region]:
-    """The picture's moving obstacles at plan time 0 = ``t0`` that can reach the scenario's
-    workspace within ``duration`` s ({} without a picture)."""
-    if pic is None or t0 is None:
-        return {}
-    return pic.obstacles(t0, altitude, horizon=max(float(duration), 0.0), area=scenario.workspace.polygon)
-
-
-def _rows(a: np.ndarray, n: int, zero: bool = False) -> np.ndarray:
-    """The first n rows of ``a``, padded with its last row (or zeros) when it has fewer."""
-    a = np.asarray(a, dtype=float)
-    if a.shape[0] >= n:
-        return a[:n].copy()
-    fill = np.zeros((n - a.shape[0], a.shape[1])) if zero or a.shape[0] == 0 else np.repeat(a[-1:], n - a.shape[0], 0)
-    return np.vstack([a, fill])
-
-
-# ----------------------------------------------------------------------------- the manager
 
 
 class MissionManager:
@@ -1090,6 +387,11 @@ class MissionManager:
         self._watch: threading.Thread | None = None
         self._replan_stuck: threading.Thread | None = None  # a replan still running past its deadline
         self._rest_stuck: threading.Thread | None = None    # a rest-of-cycle plan likewise
+        self._planner = MissionPlanner(self.settings, self.telemetry, self._traffic_picture,
+                                       lambda: self._epoch)
+        self._replans = ReplanRunner(self.settings, self.telemetry, self._status, self._set_reference)
+        self._flight_traffic = TrafficResponse(self.settings, self.telemetry, self._status,
+                                               self._set_reference)
 
     # ------------------------------------------------------------------ wiring
     def attach(self) -> "MissionManager":
@@ -1643,190 +945,8 @@ class MissionManager:
 
     def _plan_mission(self, items, home, key, start, *, t0: float | None = None,
                       done: tuple[str, ...] = ()) -> PlannedMission:
-        plan_t0 = t0  # (t0 is reused below for the wall clock)
-        from encoders.encoder import encode
-        from encoders.problem import EncoderOptions, EncodingError
-        from mission_server.mission_spec import MissionSpecError, mission_to_scenario
-        from mission_server.planner import PlanSettings, solve_encoding
-
-        s = self.settings
-        mission, fence, rally = items
-        if not mission:
-            return PlannedMission(key, "refused", MAV_RESULT_DENIED, "mission refused: no mission uploaded", start,
-                                  items=items)
-        spec_settings = s.spec
-        altitude = self._altitude(mission, spec_settings)
-        if altitude is not None:
-            spec_settings = dataclasses.replace(spec_settings, altitude=altitude)
-        block, cost = self._vehicle_block(spec_settings)
-        try:
-            truth = mission_to_scenario(
-                mission, fence, rally, home, dataclasses.replace(spec_settings, vehicle_config=block, cost=cost),
-                s.moving_obstacles, initial_state={"x": float(start[0]), "y": float(start[1])})
-            derated = dataclasses.replace(spec_settings, vehicle_config=_derate(block, s.derate), cost=cost)
-            planning = mission_to_scenario(mission, fence, rally, home, derated, s.moving_obstacles,
-                                           initial_state={"x": float(start[0]), "y": float(start[1])})
-        except MissionSpecError as e:
-            return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, items=items)
-        z_names = list(truth.vehicle.state_names)
-        alt = float(truth.initial_state[z_names.index("z")]) if "z" in z_names else 0.0
-        done = tuple(n for n in done if n in truth.task_items)
-        if done:  # a resumed cycle: only the rest
-            spec = rest_spec(truth.spec, done, truth.task_dwell)
-            truth = dataclasses.replace(truth, spec=spec, spec_text=str(spec))
-            planning = dataclasses.replace(planning, spec=spec, spec_text=str(spec))
-        if t0 is not None and self._epoch is not None:  # moving obstacles where they are at t0
-            truth, planning = shift_moving(truth, t0 - self._epoch), shift_moving(planning, t0 - self._epoch)
-        try:
-            planning, check = _with_margin(planning, s.margin)
-        except ValueError as e:
-            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {e}", start, truth,
-                                  items=items)
-        base_planning, base_check = planning, check
-        pic = self._traffic_picture()
-        traffic_version, traffic = 0, {}
-        if pic is not None:
-            now = self.telemetry.now()
-            if now is not None:
-                pic.prune(now)  # aircraft gone silent are dropped before the picture is read
-            traffic_version = pic.version()
-            t_traffic = t0 if t0 is not None else now
-            if t_traffic is not None:
-                traffic = _traffic_regions(pic, t_traffic, alt, planning, planning.horizon * planning.dt + 30.0)
-            planning, check = with_avoided(planning, traffic), with_avoided(check, traffic)
-        if not planning.workspace.contains(np.atleast_2d(start), 0.0)[0]:
-            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
-                                  f"mission infeasible: the vehicle at ({start[0]:.2f}, {start[1]:.2f}) m is less "
-                                  f"than the flight margin {s.margin:g} m inside the inclusion fence", start,
-                                  truth, planning, items=items)
-        options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
-        t0 = time.monotonic()
-        try:
-            enc = encode(_problem(planning), options)
-        except EncodingError as e:
-            return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth, planning,
-                                  items=items)
-        fixed_horizon = s.spec.horizon is not None
-        reasons = list(enc.infeasible_reasons)
-        if reasons and fixed_horizon:  # a horizon the user set: proven for it
-            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
-                                  "mission infeasible: " + "; ".join(reasons), start, truth, planning, items=items)
-        result = None
-        rest = _rest_at_end(planning, truth.end_region, alt)
-        if s.first_plan == "staged":  # it chooses the horizon (at most the user's)
-            staged = staged_plan(planning, options, s.backend, stage_time=s.stage_time,
-                                 deadline=t0 + max(s.time_limit - s.improve_time, 0.5 * s.time_limit), rest=rest,
-                                 max_horizon=planning.horizon if fixed_horizon else None)
-            log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
-                     time.monotonic() - t0)
-            if staged is not None:
-                ix, iy = planning.vehicle.position_index
-                result, planning, check = self._improve(planning, check, options, staged, t0 + s.time_limit,
-                                                        keep_end=rest(staged[0][-1, [ix, iy]]) is not None)
-        if result is None and reasons:  # only an estimated horizon, but nothing better found
-            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
-                                  f"mission infeasible within the estimated {planning.horizon} steps: "
-                                  + "; ".join(reasons), start, truth, planning, items=items)
-        if result is None:
-            left = max(s.time_limit - (time.monotonic() - t0), 1.0)
-            settings = PlanSettings(backend=s.backend, time_limit=left, gap=s.gap, threads=s.threads,
-                                    clearance=max(s.margin, 1e-3))
-            term = rest(np.asarray(start, dtype=float))
-            if term is not None:
-                enc = encode(_problem(planning, tail_positions=np.zeros((0, 2)), terminal_state=term), options)
-            result = solve_encoding(check, settings, enc)
-        if not result.has_plan:
-            if result.status == "infeasible":
-                why = "; ".join(result.infeasible_reasons) or (
-                    f"no trajectory of {planning.horizon} steps satisfies {planning.spec_text} with "
-                    f"{s.margin:g} m margins (proven by {s.backend})")
-                return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {why}", start,
-                                      truth, planning, result, items=items)
-            return PlannedMission(key, "failed", MAV_RESULT_FAILED,
-                                  f"no plan: none found within the time limit of {s.time_limit:g} s "
-                                  f"({result.status}); try a longer horizon or time limit", start, truth, planning,
-                                  result, items=items)
-        if not result.verified:
-            problems = "; ".join(result.verification.problems) if result.verification else "?"
-            return PlannedMission(key, "failed", MAV_RESULT_FAILED,
-                                  f"no plan: internal error, the plan failed its verification: {problems}", start,
-                                  truth, planning, result, items=items)
-        n = planning.horizon
-        return PlannedMission(key, "ok", MAV_RESULT_ACCEPTED, "plan found", start, truth, planning, result, alt,
-                              items=items, check=check, base_planning=base_planning.with_horizon(n),
-                              base_check=base_check.with_horizon(n), t0=plan_t0, traffic_version=traffic_version,
-                              traffic_names=tuple(sorted(traffic)), done=done)
-
-    def _improve(self, planning: Any, check: Any, options: Any, staged: tuple[np.ndarray, np.ndarray],
-                 deadline: float, keep_end: bool = False) -> tuple[Any, Any, Any]:
-        """(PlanResult, planning, check) at the staged plan's horizon: the staged plan itself
-        (verified by :func:`~mission_server.verification.check_plan`), or the full MILP's
-        better plan found with it as hint before ``deadline`` (ending in the staged plan's
-        final state, at rest, when ``keep_end``)."""
-        from encoders.encoder import encode
-        from mission_server.planner import PlanResult, PlanSettings, solve_encoding
-        from mission_server.verification import always_avoided_windows, check_plan
-
-        s = self.settings
-        X, U = staged
-        n = U.shape[0]
-        planning, check = planning.with_horizon(n), check.with_horizon(n)
-        t0 = time.monotonic()
-        model = planning.vehicle
-        extra = {}
-        if keep_end:  # keep the staged plan's stop at the end
-            extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
-        enc = encode(_problem(planning, **extra), options)
-        ix, iy = model.position_index
-        windows = always_avoided_windows(check.spec, check.dt, n)
-        report = check_plan(check, X, U, avoided=windows)
-        w = np.broadcast_to(np.asarray(planning.cost_weights, dtype=float), (model.n_inputs,))
-        cost = float(np.sum(np.abs(U) @ w))
-        best = PlanResult(
-            scenario=planning.name, status="feasible", verified=report.ok, objective=cost, bound=None, gap=None,
-            backend=f"staged/{s.backend}", encoding=options.encoding, solve_time=0.0, build_time=enc.build_time,
-            time_to_first=0.0, time_limit=s.time_limit, dt=planning.dt, horizon=n, model=enc.model.summary(),
-            state_names=tuple(model.state_names), input_names=tuple(model.input_names),
-            times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
-            verification=report, obstacles=list(windows))
-        left = min(deadline - time.monotonic(), s.improve_time)
-        if left >= 1.0:
-            settings = PlanSettings(backend=s.replan_backend, time_limit=left, gap=s.gap, threads=s.threads,
-                                    clearance=max(s.margin, 1e-3))
-            try:
-                r = solve_encoding(check, settings, enc, hint=enc.hint_from(X, U))
-            except Exception:  # noqa: BLE001 - the staged plan stands
-                log.exception("improving the staged plan failed")
-                r = None
-            if r is not None and r.has_plan and r.verified and (not best.verified or r.objective < cost - 1e-9):
-                r.backend = f"staged/{s.backend} + {s.replan_backend}"
-                best = r
-        best.solve_time = time.monotonic() - t0 if best.solve_time == 0.0 else best.solve_time
-        return best, planning, check
-
-    def _altitude(self, mission: Sequence[MissionItem], spec_settings: Any) -> float | None:
-        """Take-off altitude (m above home) for the quadrotor (see ManagerSettings)."""
-        if spec_settings.vehicle != "quadrotor":
-            return None
-        if self.settings.takeoff_altitude is not None:
-            alt = self.settings.takeoff_altitude
-        elif spec_settings.altitude is not None:
-            alt = spec_settings.altitude
-        else:
-            cands = [it.z for it in mission if it.command == CMD_NAV_TAKEOFF and it.frame in _RELATIVE_FRAMES]
-            cands += [it.z for it in mission if it.command in (16, 19) and it.frame in _RELATIVE_FRAMES]
-            alt = next((float(z) for z in cands if _finite(z) and z > 0), None)
-            if alt is None:
-                return None
-        return float(alt)
-
-    def _vehicle_block(self, spec_settings: Any) -> tuple[dict, Any]:
-        from mission_server.mission_spec import default_vehicle_block
-
-        if spec_settings.vehicle_config is not None:
-            return copy.deepcopy(dict(spec_settings.vehicle_config)), spec_settings.cost
-        block, cost, _ = default_vehicle_block(spec_settings.vehicle)
-        return copy.deepcopy(block), spec_settings.cost if spec_settings.cost is not None else cost
+        """Plan ``items`` from ``start`` (:meth:`~mission_server.mission_planning.MissionPlanner.plan`)."""
+        return self._planner.plan(items, home, key, start, t0=t0, done=done)
 
     # ------------------------------------------------------------------ flight
     def _fly(self, pm: PlannedMission, *, cycles: int | None, first_cycle: int = 1,
@@ -2209,10 +1329,10 @@ class MissionManager:
                 # -- the replan in its thread: take it, or note that it is late / stuck
                 if rj is not None:
                     if not rj.thread.is_alive():
-                        self._replan_done(rj, leg, rec, pm, model, late, errors)
+                        self._replans.done(rj, leg, rec, pm, model, late, errors)
                         rj = None
                     else:
-                        self._replan_overdue(rj, rec, late)
+                        self._replans.overdue(rj, rec, late)
                 # -- moving obstacles and traffic
                 if job is not None:
                     overdue = now >= t_start + (job.ks - 0.1) * dt and job.thread.is_alive()
@@ -2220,21 +1340,21 @@ class MissionManager:
                         job.error = job.error or f"not ready by {job.ks * dt:g} s"
                         self._rest_stuck = job.thread
                     if overdue or not job.thread.is_alive():
-                        hold = self._rest_job_done(job, leg, rec, pm, pic, moving, hold, k_rec, now, t_start,
-                                                   planner_for)
+                        hold = self._flight_traffic.rest_job_done(job, leg, rec, pm, pic, moving, hold, k_rec, now,
+                                                                  t_start, planner_for)
                         job = None
                         continue
                 elif on_time and hold is None and (recheck or version != leg.version):
                     recheck = False
-                    job, hold = self._obstacles_changed(leg, rec, pm, pic, moving, version, k_rec, now, t_start,
-                                                        planner_for)
+                    job, hold = self._flight_traffic.obstacles_changed(leg, rec, pm, pic, moving, version, k_rec, now,
+                                                                       t_start, planner_for)
                     continue
                 elif on_time and hold is not None:
                     if now - hold["t"] > s.traffic_hold_timeout:
                         raise _Abort(f"traffic: no safe plan for {s.traffic_hold_timeout:g} s of holding")
                     stuck = self._rest_stuck is not None and self._rest_stuck.is_alive()
                     if k_rec >= hold["retry"] and not stuck:
-                        job = self._hold_job(leg, rec, pm, pic, hold, k_rec, now, t_start)
+                        job = self._flight_traffic.hold_job(leg, rec, pm, pic, hold, k_rec, now, t_start)
                         continue
                 # -- replan: from the state predicted at the next sample, due before that sample
                 planner = leg.planner
@@ -2246,7 +1366,7 @@ class MissionManager:
                     due = t_start + k1 * dt
                     budget = (due - now) / max(tel.speedup, 1e-3)  # wall seconds left
                     if budget > 0.02:
-                        rj = self._start_replan(planner, leg, rec, model, aerial, k_rec, due, budget, t_start)
+                        rj = self._replans.start(planner, leg, rec, model, aerial, k_rec, due, budget, t_start)
                     continue
                 # -- sleep until the next sample (or a short while)
                 wait = ((k_rec + 1) * dt + t_start - now) / max(tel.speedup, 1e-3)
@@ -2256,260 +1376,6 @@ class MissionManager:
                 self._replan_stuck = rj.thread
         rec.plan_positions = leg.states[:, pos_idx].copy()
         rec.truth = leg.truth
-
-    # ------------------------------------------------------------------ replans in a thread
-    def _start_replan(self, planner: Any, leg: "_Leg", rec: FlightRecord, model: Any, aerial: bool, k: int,
-                      due: float, budget: float, t_start: float) -> _ReplanJob:
-        """Start the replan for sample k + 1 (due at vehicle time ``due``, ``budget`` wall
-        seconds from now) in a thread of its own: the flight loop never waits for a solver."""
-        s, tel = self.settings, self.telemetry
-        planner.settings.deadline = 0.7 * budget
-        planner.settings.full_replan_deadline = 0.15 * budget
-        k1 = k + 1
-        job = _ReplanJob(planner=planner, k1=k1, due=due, budget=budget,
-                         saved=(planner.plan_states.copy(), planner.plan_inputs.copy()), w0=time.monotonic())
-        st = tel.state_at(t_start + k * leg.base_plan.dt)
-        att = tel.attitude if s.measured_attitude or not aerial else None
-        ref_k = planner.plan_states[k]
-        x = ref_k if st is None else planner_state(model, ref_k, st[0], st[1], att)
-        # predicted state at k1: the plan's, with the tracking error of sample k
-        x1 = np.clip(planner.plan_states[k1] + (x - ref_k), model.state_lower, model.state_upper)
-        history = rec.flown[:k1]
-
-        def work() -> None:
-            try:
-                job.record = planner.make_step(k1, x1, history)
-            except BaseException as exc:  # noqa: BLE001 - reported by the flight loop
-                job.error = exc
-            finally:
-                job.finished = tel.now()
-
-        job.thread = threading.Thread(target=work, name="replan", daemon=True)
-        job.thread.start()
-        return job
-
-    def _replan_overdue(self, job: _ReplanJob, rec: FlightRecord, late: "_Throttle") -> None:
-        """A replan still running: late once its sample has come, stuck (reported once) after
-        five times its budget and at least 2 s; the plan in flight stays the last verified one."""
-        tel = self.telemetry
-        if not job.late and (tel.now() or job.due) > job.due:
-            job.late = True
-            rec.late += 1
-            if late.note():
-                self._status(SEVERITY_NOTICE, f"replan late: not ready after {job.budget:.2f} s "
-                                              f"(x{late.take()}); flying the last verified plan")
-        running = time.monotonic() - job.w0
-        if not job.stuck and running > max(2.0, 5.0 * job.budget):
-            job.stuck = True
-            self._status(SEVERITY_WARNING, f"replanner stuck: running for {running:.1f} s, its deadline was "
-                                           f"{job.budget:.2f} s; flying the last verified plan, no replans until "
-                                           "it returns")
-
-    def _replan_done(self, job: _ReplanJob, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, model: Any,
-                     late: "_Throttle", errors: "_Throttle") -> None:
-        """A replan returned: fly it when it is accepted, in time and for the planner still in
-        use; else put the planner's plan back (the one flown)."""
-        planner = job.planner
-        current = planner is leg.planner
-        r, elapsed = job.record, time.monotonic() - job.w0
-        if job.stuck:
-            self._status(SEVERITY_NOTICE, f"replanner back after {elapsed:.1f} s; replanning again")
-        if job.error is not None:
-            planner.plan_states, planner.plan_inputs = job.saved
-            exc = job.error
-            log.error("replan failed", exc_info=(type(exc), exc, exc.__traceback__))
-            if errors.note():
-                self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc} "
-                                             f"(x{errors.take()}); flying the last verified plan")
-            return
-        if r is None:
-            return
-        rec.replans.append(r)
-        in_time = job.finished is not None and job.finished <= job.due and not job.late
-        if r.accepted and in_time and current:
-            leg.states, leg.inputs = planner.plan_states.copy(), planner.plan_inputs.copy()
-            self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude))
-            return
-        if r.accepted:  # too late to fly (the vehicle is past its first sample), or a planner replaced
-            planner.plan_states, planner.plan_inputs = job.saved
-            r.accepted, r.message = False, "late: discarded" if current else "superseded: discarded"
-        if not in_time and not job.late:
-            job.late = True
-            rec.late += 1
-            if late.note():
-                self._status(SEVERITY_NOTICE, f"replan late: {elapsed:.2f} s > {job.budget:.2f} s "
-                                              f"(x{late.take()}); flying the last verified plan")
-
-    # ------------------------------------------------------------------ traffic in flight
-    def _m_need(self, dt: float) -> int:
-        """Samples a rest-of-cycle plan gets (``traffic_replan_time`` wall seconds, + 1)."""
-        return int(math.ceil(self.settings.traffic_replan_time * max(self.telemetry.speedup, 1e-3) / dt)) + 1
-
-    def _measured_state(self, leg: "_Leg", k: int, t_start: float) -> np.ndarray:
-        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
-        st = self.telemetry.state_at(t_start + k * dt)
-        ref = leg.states[min(k, leg.N)]
-        if st is None:
-            return ref.copy()
-        aerial = "z" in model.state_names
-        att = self.telemetry.attitude if self.settings.measured_attitude or not aerial else None
-        return planner_state(model, ref, st[0], st[1], att)
-
-    def _obstacles_changed(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any,
-                           moving: Mapping[str, Region], version: int, k: int, now: float, t_start: float,
-                           planner_for: Callable[[Any], Any]) -> tuple["_RestJob | None", dict | None]:
-        """The traffic picture changed (or the cycle starts): the planner gets the new regions;
-        a plan that now conflicts is replanned around them in time, else the vehicle stops."""
-        s = self.settings
-        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
-        pos_idx = list(model.position_index)
-        k1 = k + 1
-        traffic = _traffic_regions(pic, t_start, pm.altitude, leg.base_plan, leg.N * dt)
-        before = set(leg.traffic)
-        leg.version, leg.traffic = version, tuple(sorted(traffic))
-        leg.planning = with_avoided(leg.base_plan, traffic, k1 * dt)
-        rec.traffic_seen.update(traffic)
-        positions = np.vstack([rec.flown[:k1], leg.states[k1:, pos_idx]])
-        conflict = first_conflict(positions, {**moving, **traffic}, dt, k1, 0.5 * s.margin)
-        if conflict is None:
-            leg.planner = planner_for(leg.planning)
-            new = set(traffic) - before
-            if new:
-                self._status(SEVERITY_INFO, f"traffic: {', '.join(sorted(new))} seen; the plan keeps clear")
-            return None, None
-        kc, who = conflict
-        lead = (kc - k) * dt
-        m = self._m_need(dt)
-        if kc - k1 - 2 >= m:
-            ks = k1 + min(2 * m, kc - k1 - 3)  # up to twice the nominal time, if the conflict is that far
-            x_s = np.clip(leg.states[ks] + (self._measured_state(leg, k, t_start) - leg.states[k]),
-                          model.state_lower, model.state_upper)
-            self._status(SEVERITY_NOTICE, f"traffic: {who} conflicts with the plan in {lead:.1f} s; "
-                                          "planning around it")
-            return self._rest_job(leg, rec, pm, pic, "dodge", ks, x_s, t_start, now), None
-        # no time to plan around it before the conflict: stop, unless stopping is no better
-        x = self._measured_state(leg, k, t_start)
-        B, _ = braking_states(model, x, dt)
-        pad = max(leg.N, kc) + 2 - k1
-        hold_pos = np.vstack([rec.flown[:k1], B[1:, pos_idx], np.repeat(B[-1:, pos_idx], max(pad, 1), axis=0)])
-        worse = first_conflict(hold_pos, {**moving, **traffic}, dt, k1, 0.5 * s.margin)
-        if worse is not None and worse[0] <= kc:
-            ks = max(k1 + 1, kc - 2)
-            x_s = np.clip(leg.states[min(ks, leg.N)] + (x - leg.states[k]), model.state_lower, model.state_upper)
-            self._status(SEVERITY_WARNING, f"traffic: {who} conflicts with the plan in {lead:.1f} s and stopping "
-                                           "does not avoid it; replanning")
-            return self._rest_job(leg, rec, pm, pic, "dodge", ks, x_s, t_start, now), None
-        return None, self._begin_hold(leg, rec, pm, k, t_start,
-                                      f"{who} conflicts with the plan in {lead:.1f} s, no time to plan around it")
-
-    def _begin_hold(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, k: int, t_start: float,
-                    reason: str) -> dict[str, Any]:
-        """Stop where the vehicle is (braking reference, then hold) and say why."""
-        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
-        B, Ub = braking_states(model, self._measured_state(leg, k, t_start), dt)
-        leg.states = np.vstack([_rows(leg.states, k), B])
-        leg.inputs = np.vstack([_rows(leg.inputs, k, zero=True), Ub])
-        leg.planner = None
-        self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude))
-        rec.holds += 1
-        self._status(SEVERITY_WARNING, f"traffic: {reason}; holding position")
-        return {"since": k, "t": self.telemetry.now() or t_start, "retry": k, "end": k + len(B) - 1}
-
-    def _hold_job(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any, hold: dict[str, Any],
-                  k: int, now: float, t_start: float) -> "_RestJob":
-        """Plan the rest of the cycle from the hold position (at rest)."""
-        ks = max(hold["end"], k + self._m_need(leg.base_plan.dt))
-        hold["retry"] = ks + 1
-        x_s = leg.states[min(hold["end"], leg.N)].copy()
-        return self._rest_job(leg, rec, pm, pic, "hold", ks, x_s, t_start, now)
-
-    def _rest_job(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any, kind: str, ks: int,
-                  x_s: np.ndarray, t_start: float, now: float) -> "_RestJob":
-        """Start planning, in a thread, the rest of the cycle (the tasks not yet done, the
-        end) from state ``x_s`` at sample ``ks``, around the obstacles where they will be."""
-        from encoders.problem import EncoderOptions
-        from mission_server.verification import check_plan
-
-        s, tel = self.settings, self.telemetry
-        dt = leg.base_plan.dt
-        t0 = t_start + ks * dt
-        budget = max(0.3, 0.8 * (t0 - now) / max(tel.speedup, 1e-3))
-        traffic = _traffic_regions(pic, t0, pm.altitude, leg.base_plan, max(leg.N - ks, 0) * dt + 30.0)
-        spec = rest_spec(leg.truth.spec, rec.tasks_done, leg.truth.task_dwell)
-        plan_sc = with_avoided(shift_moving(leg.base_plan, ks * dt), traffic, 0.0, spec=spec).with_initial_state(x_s)
-        check_sc = with_avoided(shift_moving(leg.base_check, ks * dt), traffic, 0.0, spec=spec) \
-            .with_initial_state(x_s)
-        job = _RestJob(kind=kind, ks=ks, version=pic.version() if pic is not None else leg.version,
-                       names=tuple(sorted(traffic)), budget=budget)
-        options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
-        rest = _rest_at_end(plan_sc, leg.truth.end_region, pm.altitude)
-        deadline = time.monotonic() + budget
-
-        def work() -> None:
-            w0 = time.monotonic()
-            try:
-                r = staged_plan(plan_sc, options, s.backend, stage_time=max(0.2, min(s.stage_time, budget)),
-                                deadline=deadline, rest=rest)
-                if r is None:
-                    job.error = f"no plan within {budget:.1f} s"
-                    return
-                X, U = r
-                report = check_plan(check_sc.with_horizon(U.shape[0]), X, U)
-                if not report.ok:
-                    job.error = "the plan failed its check: " + "; ".join(report.problems)
-                    return
-                job.result = (X, U)
-            except Exception as exc:  # noqa: BLE001 - a failed job means holding
-                log.exception("rest-of-cycle plan failed")
-                job.error = f"{type(exc).__name__}: {exc}"
-            finally:
-                job.elapsed = time.monotonic() - w0
-                log.info("rest-of-cycle plan (%s from sample %d, %.2f s budget): %s in %.2f s", kind, ks, budget,
-                         "found" if job.result is not None else job.error, job.elapsed)
-
-        job.thread = threading.Thread(target=work, name="traffic-replan", daemon=True)
-        job.thread.start()
-        return job
-
-    def _rest_job_done(self, job: "_RestJob", leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any,
-                       moving: Mapping[str, Region], hold: dict[str, Any] | None, k: int, now: float,
-                       t_start: float, planner_for: Callable[[Any], Any]) -> dict[str, Any] | None:
-        """Splice a rest-of-cycle plan in at its sample, or stop / try again (returns the hold)."""
-        s = self.settings
-        model, dt = leg.base_plan.vehicle, leg.base_plan.dt
-        pos_idx = list(model.position_index)
-        ks = job.ks
-        reason = job.error or "late"
-        if job.result is not None and now < t_start + (ks - 0.1) * dt and ks > k:
-            X, U = job.result
-            states = np.vstack([_rows(leg.states, ks), X])
-            inputs = np.vstack([_rows(leg.inputs, ks, zero=True), U])
-            traffic = _traffic_regions(pic, t_start, pm.altitude, leg.base_plan, (states.shape[0] - 1) * dt)
-            k1 = k + 1
-            positions = np.vstack([rec.flown[:k1], states[k1:, pos_idx]])
-            c = first_conflict(positions, {**moving, **traffic}, dt, ks, 0.25 * s.margin)
-            if c is None:
-                n = states.shape[0] - 1
-                leg.states, leg.inputs = states, inputs
-                leg.truth = leg.truth.with_horizon(n)
-                leg.base_plan, leg.base_check = leg.base_plan.with_horizon(n), leg.base_check.with_horizon(n)
-                leg.planning = with_avoided(leg.base_plan, traffic, k1 * dt)
-                leg.traffic = tuple(sorted(traffic))
-                leg.version = job.version
-                leg.planner = planner_for(leg.planning)
-                rec.truth = leg.truth
-                self._set_reference(PlanReference.from_plan(model, states, pm.altitude))
-                rec.traffic_replans += 1
-                held = "" if hold is None else f" (holding since {hold['since'] * dt:g} s)"
-                self._status(SEVERITY_NOTICE, f"traffic: new plan around {', '.join(job.names) or 'the obstacles'} "
-                                              f"from {ks * dt:g} s{held}")
-                return None
-            reason = f"the traffic moved while planning ({c[1]})"
-        log.info("rest-of-cycle plan (%s, sample %d) not used: %s", job.kind, ks, reason)
-        if job.kind == "dodge" or hold is None:
-            return self._begin_hold(leg, rec, pm, k, t_start, f"no plan around the traffic in time ({reason})")
-        hold["retry"] = k + 1
-        return hold
 
     # ------------------------------------------------------------------ end of a cycle
     def _cycle_clearance(self, rec: FlightRecord) -> tuple[float, str | None]:
@@ -2816,380 +1682,3 @@ class MissionManager:
                 return True
             time.sleep(0.05)
         return self.state in states
-
-
-# ----------------------------------------------------------------------------- first plan
-
-
-def _problem(scenario: Any, **kw: Any) -> Any:
-    from encoders.problem import PlanningProblem
-
-    p = PlanningProblem(vehicle=scenario.vehicle, horizon=kw.pop("horizon", scenario.horizon),
-                        initial_state=np.asarray(kw.pop("initial_state", scenario.initial_state), dtype=float),
-                        spec=kw.pop("spec", scenario.spec), regions=scenario.regions, workspace=scenario.workspace,
-                        cost_weights=scenario.cost_weights, loop=scenario.loop, **kw)
-    p.validate()
-    return p
-
-
-def _extent(f: Any) -> float:
-    """Seconds into the future the truth of ``f`` depends on (inf for unbounded operators)."""
-    from encoders.mtl.syntax import Always, Eventually, Next, Release, Until, children
-
-    own = 0.0
-    if isinstance(f, (Eventually, Always, Until, Release)):
-        own = f.interval.hi
-    elif isinstance(f, Next):
-        own = math.nan  # dt-dependent; not used by mission specs
-    sub = max((_extent(c) for c in children(f)), default=0.0)
-    return own + sub if not math.isnan(own) else math.inf
-
-
-def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float = 3.0,
-                deadline: float | None = None, speed_fraction: float = 0.5,
-                rest: Callable[[np.ndarray], np.ndarray | None] | None = None,
-                max_horizon: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
-    """A plan that does the tasks one at a time: states (N+1, n) and inputs (N, m), N chosen here.
-
-    The specification's top-level conjuncts (negation normal form) are split into *tasks*
-    (``F[a,b] phi`` with phi of bounded extent e, e.g. ``F G[0,d] T``), *end conditions*
-    (``F`` of an unbounded phi, e.g. ``F G RALLY``) and the rest (``G !(O1 | ...)``,
-    orderings). Stage j starts at sample s with the state reached so far (earlier samples are
-    history, fixed data) and plans a window s..s+W for
-
-        rest & (tasks done so far) & F[a, min(b, (s+W) dt - e)] phi_j,
-
-    i.e. the nearest task not yet done (by the distance to its region at time s dt) must be
-    done inside the window; W starts at the straight-line estimate (distance / (speed_fraction
-    * top speed) + e, in steps, + 2) and grows by half until the stage is feasible. The stage's
-    trajectory is kept up to the first sample c at which the task holds on the prefix, and the
-    next stage starts at c + 1 (sample c stays history, so the next stage does not re-impose
-    the margins on a sample the solver put on their edge). Stage j's margins (inset and
-    clearance) are the options' plus (J - j) 1e-4 m, J the number of stages, so that each
-    stage's fixed first sample lies strictly inside the next stage's, smaller, margins. A last
-    stage plans ``rest & tasks & end conditions``, its window grown until feasible, and ends
-    in the state ``rest(position)`` when that gives one (e.g. at rest in the end region); N is
-    its end. None when a stage stays infeasible (its end beyond ``max_horizon``, default 4 x
-    the scenario's horizon + 8) or the ``deadline`` (time.monotonic()) passes. The plan
-    satisfies the specification with the options' margins (each stage's monitor-checked
-    prefix does) -- the caller verifies it.
-    """
-    import shapely
-
-    from encoders.backends import SolveSettings, get_backend
-    from encoders.encoder import encode
-    from encoders.mtl.nnf import to_nnf
-    from encoders.mtl.syntax import And, Const, Eventually, Interval, atoms
-
-    be = get_backend(backend)
-    nnf = to_nnf(scenario.spec)
-    conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
-    tasks = [c for c in conjuncts if isinstance(c, Eventually) and math.isfinite(_extent(c.arg))]
-    ends = [c for c in conjuncts if isinstance(c, Eventually) and not math.isfinite(_extent(c.arg))]
-    rest_parts = [c for c in conjuncts if not isinstance(c, Eventually)]
-    model, dt = scenario.vehicle, scenario.dt
-    ix, iy = model.position_index
-    n_stages = len(tasks) + 1
-    limit = int(max_horizon) if max_horizon is not None else 4 * scenario.horizon + 8
-    X = np.zeros((limit + 2, model.n_states))
-    U = np.zeros((limit + 1, model.n_inputs))
-    lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
-    X[0] = np.clip(np.asarray(scenario.initial_state, dtype=float), lo, hi)
-    speed = speed_fraction * _top_speed_of(model)
-
-    def conj(parts: list) -> Any:
-        return Const(True) if not parts else parts[0] if len(parts) == 1 else And(tuple(parts))
-
-    def distance(f: Any, s: int) -> float:
-        names = [n for n in atoms(f) if n in scenario.regions]
-        p = shapely.Point(X[s, [ix, iy]])
-        return min((scenario.regions[n].polygon_at(s * dt).distance(p) for n in names), default=0.0)
-
-    def solve(parts: list, s: int, end: int, j: int, terminal: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray] | None:
-        bump = (n_stages - j) * 1e-4
-        opts = dataclasses.replace(options, inset=options.inset + bump, clearance=options.clearance + bump)
-        x0 = np.clip(X[s], lo, hi)
-        extra = {} if terminal is None else {"tail_positions": np.zeros((0, 2)), "terminal_state": terminal}
-        try:
-            enc = encode(_problem(scenario, horizon=end, initial_state=x0, spec=conj(parts), start=s,
-                                  history=X[:s, [ix, iy]] if s else None, **extra), opts)
-        except Exception:  # noqa: BLE001 - a stage that cannot be encoded is a failed stage
-            log.debug("stage encoding failed", exc_info=True)
-            return None
-        if enc.infeasible_reasons:
-            return None
-        tl = stage_time if deadline is None else min(stage_time, deadline - time.monotonic())
-        if tl <= 0.05:
-            return None
-        r = be.solve(enc.model, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1))
-        if r.x is None:
-            return None
-        tr = enc.decode(r.x)
-        return tr.states, tr.inputs
-
-    s, done, todo = 0, [], list(tasks)
-    j = 0
-    while todo:
-        todo.sort(key=lambda f: distance(f, s))
-        progressed = False
-        for task in todo:
-            e = _extent(task.arg)
-            w = int(math.ceil((distance(task, s) / speed + e) / dt)) + 2
-            stage = None
-            while stage is None and w <= limit - s:
-                if deadline is not None and time.monotonic() >= deadline:
-                    return None
-                end = s + w
-                last = end * dt - e
-                if last >= task.interval.lo:
-                    bounded = Eventually(task.arg, Interval(task.interval.lo, min(task.interval.hi, last)))
-                    stage = solve(rest_parts + done + [bounded], s, end, j)
-                if stage is None:
-                    w = int(w * 1.5) + 1
-            if stage is None:
-                continue
-            st, inp = stage
-            full = np.vstack([X[:s, [ix, iy]], st[:, [ix, iy]]])
-            c = next((c for c in range(s, s + len(st))
-                      if holds(task, labels(scenario.regions, full[: c + 1], dt), dt)), None)
-            if c is None:
-                continue
-            c1 = min(c + 1, s + len(st) - 1)
-            X[s:c1 + 1] = st[: c1 - s + 1]
-            U[s:c1] = inp[: c1 - s]
-            s = c1
-            done.append(task)
-            todo.remove(task)
-            j += 1
-            progressed = True
-            break
-        if not progressed:
-            return None
-    # the last stage: every task done (history), the end conditions
-    target = [n for f in ends for n in atoms(f) if n in scenario.regions]
-    p = shapely.Point(X[s, [ix, iy]])
-    dist = min((scenario.regions[n].polygon.distance(p) for n in target), default=0.0)
-    w = int(math.ceil(dist / speed / dt)) + 3
-    terminal = rest(X[s, [ix, iy]]) if rest is not None else None
-    while w <= limit - s:
-        if deadline is not None and time.monotonic() >= deadline:
-            return None
-        final = solve(rest_parts + done + ends, s, s + w, n_stages, terminal)
-        if final is not None:
-            st, inp = final
-            X[s:s + w + 1], U[s:s + w] = st, inp
-            return X[:s + w + 1].copy(), U[:s + w].copy()
-        w = int(w * 1.5) + 1
-    return None
-
-
-def _top_speed_of(model: Any) -> float:
-    """Largest speed along one axis the model allows (m/s); 1 when unbounded."""
-    names = list(model.state_names)
-    speeds = [min(abs(model.state_lower[names.index(v)]), abs(model.state_upper[names.index(v)]))
-              for v in ("vx", "vy") if v in names]
-    if not speeds and "speed" in model.input_names:
-        speeds.append(abs(model.input_upper[list(model.input_names).index("speed")]))
-    v = min(speeds) if speeds else math.inf
-    return v if math.isfinite(v) and v > 0 else 1.0
-
-
-# ----------------------------------------------------------------------------- pieces
-
-
-def _num(x: float) -> str:
-    return str(int(x)) if float(x).is_integer() else f"{x:.12g}"
-
-
-def _rest_at_end(scenario: Any, end_region: str | None, altitude: float
-                 ) -> Callable[[np.ndarray], np.ndarray | None]:
-    """``rest(position)``: the state at rest (velocities, tilts, rates 0) at the centroid of the
-    static end region nearest ``position``, at ``altitude`` (z); None for a model without
-    velocity states (the car stops by itself) or without an end region."""
-    from encoders.mtl import atoms
-    from shapely.geometry import Point
-
-    model = scenario.vehicle
-    names = list(model.state_names)
-    regions = []
-    if end_region and "vx" in names and "vy" in names:
-        try:
-            regions = [scenario.regions[n] for n in sorted(atoms(parse(end_region)))
-                       if n in scenario.regions and not scenario.regions[n].is_moving]
-        except Exception:  # noqa: BLE001 - no stop then
-            regions = []
-    ix, iy = model.position_index
-    lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
-
-    def rest(position: np.ndarray) -> np.ndarray | None:
-        if not regions:
-            return None
-        p = Point(float(position[0]), float(position[1]))
-        r = min(regions, key=lambda r: r.polygon.distance(p))
-        c = r.polygon.centroid
-        x = np.zeros(len(names))
-        x[ix], x[iy] = c.x, c.y
-        if "z" in names:
-            x[names.index("z")] = altitude
-        return np.clip(x, lo, hi)
-
-    return rest
-
-
-def _run_niced(fn: Callable[[], None], nice: int, timeout: float | None = None) -> bool:
-    """Run ``fn`` in a thread whose scheduling priority is ``nice`` steps lower (Linux threads
-    are tasks: os.setpriority on the native thread id; threads it starts inherit it), wait
-    for it (at most ``timeout`` wall seconds), and re-raise its exception here. False when it
-    is still running after ``timeout`` (it is left to finish on its own: a Python thread
-    cannot be killed)."""
-    box: dict[str, BaseException] = {}
-
-    def body() -> None:
-        if nice > 0 and hasattr(os, "setpriority"):
-            try:
-                tid = threading.get_native_id()
-                os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + int(nice))
-            except OSError:
-                pass
-        try:
-            fn()
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
-            box["error"] = exc
-
-    t = threading.Thread(target=body, name="mission-flight", daemon=True)
-    t.start()
-    t.join(timeout)
-    if t.is_alive():
-        return False
-    if "error" in box:
-        raise box["error"]
-    return True
-
-
-def _holding(model: Any, states: np.ndarray, speed: float = 0.1) -> bool:
-    """The plan from here on stays put: every planar speed (velocity states, else the step
-    displacement / dt) below ``speed`` m/s."""
-    X = np.asarray(states, dtype=float)
-    names = list(model.state_names)
-    if "vx" in names and "vy" in names:
-        v = np.hypot(X[:, names.index("vx")], X[:, names.index("vy")])
-    else:
-        ix, iy = model.position_index
-        v = np.hypot(np.diff(X[:, ix]), np.diff(X[:, iy])) / model.dt if len(X) > 1 else np.zeros(1)
-    return bool(np.all(v < speed))
-
-
-def _dwell_done(inside: np.ndarray, steps: int) -> int | None:
-    """First sample c with inside[c - steps .. c] all true (the dwell of F G[0,d] done at c)."""
-    run = 0
-    for c, v in enumerate(np.asarray(inside, dtype=bool)):
-        run = run + 1 if v else 0
-        if run >= steps + 1:
-            return c
-    return None
-
-
-def _derate(block: Mapping[str, Any], factor: float) -> dict:
-    """The vehicle block with the velocity-type bounds (DERATED_BOUNDS) scaled by ``factor``."""
-    out = copy.deepcopy(dict(block))
-    bounds = out.get("bounds")
-    if factor >= 1.0 or not isinstance(bounds, Mapping):
-        return out
-    bounds = dict(bounds)
-    for key in DERATED_BOUNDS:
-        v = bounds.get(key)
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            bounds[key] = float(v) * factor
-        elif isinstance(v, (list, tuple)) and all(isinstance(c, (int, float)) for c in v):
-            bounds[key] = [float(c) * factor for c in v]
-    out["bounds"] = bounds
-    return out
-
-
-def _with_margin(scenario: Any, margin: float) -> tuple[Any, Any]:
-    """(planning scenario, checking scenario): the workspace shrunk by ``margin`` for the
-    encoder, and by ``margin`` less 1 mm for the plan's verification (the solver's feasibility
-    tolerance must not make a plan on the shrunk edge fail its check)."""
-    if margin <= 0:
-        return scenario, scenario
-    poly = scenario.workspace.polygon
-
-    def shrunk(m: float) -> Region:
-        inner = poly.buffer(-m, join_style="mitre")
-        if inner.is_empty or inner.geom_type != "Polygon":
-            raise ValueError(f"the workspace (inclusion fence) is thinner than twice the flight margin {margin:g} m")
-        return Region("workspace", inner)
-
-    plan = dataclasses.replace(scenario, workspace=shrunk(margin))
-    check = dataclasses.replace(scenario, workspace=shrunk(max(margin - 1e-3, 0.0))) if margin > 1e-3 else scenario
-    return plan, check
-
-
-# ----------------------------------------------------------------------------- serve
-
-
-def add_serve_arguments(parser: Any) -> Any:
-    """``serve`` with the mission manager: the server's options plus the manager's."""
-    from mission_server.server import add_serve_arguments as server_arguments
-
-    server_arguments(parser)
-    parser.add_argument("--ordered", action="store_true",
-                        help="fly the tasks in upload order (each task not entered before the previous one)")
-    parser.add_argument("--time-limit", type=float, default=None, metavar="S",
-                        help="seconds for the initial full-horizon plan (default 30)")
-    parser.add_argument("--no-manager", action="store_true",
-                        help="relay and mission protocol only: MISSION_START is answered UNSUPPORTED")
-    parser.add_argument("--resurvey", nargs="?", const=True, default=None, type=_cycles_argument,
-                        metavar="CYCLES",
-                        help="fly the mission again and again without landing: CYCLES cycles, or until "
-                             "stopped or cleared without a number (config: mission_manager.resurvey)")
-    return parser
-
-
-def _cycles_argument(text: str) -> int:
-    import argparse
-
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number of cycles, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive number of cycles, got {text!r}")
-    return n
-
-
-def run_serve(args: Any) -> int:
-    """``python -m mission_server serve``: the server with a mission manager attached."""
-    import sys
-
-    from mission_server.scenario import ScenarioError, read_yaml
-    from mission_server.server import run_serve as server_run
-
-    if getattr(args, "no_manager", False):
-        return server_run(args)
-    data: Mapping[str, Any] = {}
-    if getattr(args, "config", None):
-        try:  # the guarded reader: size, UTF-8, nesting, aliases, duplicate keys
-            data = read_yaml(args.config, "config")[0] or {}
-        except ScenarioError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-    try:
-        settings = ManagerSettings.from_config(data, str(getattr(args, "config", None) or "config"),
-                                               ordered=bool(getattr(args, "ordered", False)),
-                                               time_limit=getattr(args, "time_limit", None),
-                                               resurvey=getattr(args, "resurvey", None))
-    except ManagerSettingsError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    holder: dict[str, MissionManager] = {}
-
-    def attach(server: Any) -> Callable[[], None]:
-        holder["m"] = MissionManager(server, settings).attach().start()
-        return holder["m"].stop
-
-    from mission_server.cli import filtered_native_stderr
-
-    with filtered_native_stderr():  # gSCIP's harmless callback noise
-        return server_run(args, attach=attach)
