@@ -34,7 +34,12 @@ dwelling, split after the start that comes closest). Best-first order: the small
 bound is the global lower bound, and the search stops when it is within ``gap`` of the best
 leaf. Boxes of disjoint regions that overlap in time make the LP
 infeasible and are pruned. The LPs are small (the trajectory only) and are re-solved by HiGHS
-from the previous basis after a change of row bounds.
+from the previous basis after a change of bounds. Two reformulations make them cheaper without
+changing them: |u| of a signed input is u+ + u- (two bounded columns instead of two rows per
+step), and when every dwell piece and the workspace have axis-aligned faces (x <= c, y >= c, ...:
+the shared scenarios) the dwell rows, the workspace rows and the obstacle sides are bounds of
+the position columns, so that a node changes column bounds and the LP keeps only the dynamics
+rows (ws1-quadrotor-phi1: 3.7 -> 1.3 ms per LP, 1.6 -> 1.1 s for the bound).
 
 The bound covers full-horizon problems (start 0, no window, no reference tail) of LTI models
 with at least one dwell task on a static region; :func:`task_relaxation` raises
@@ -295,6 +300,8 @@ class _Lp:
         self.inf = inf
         self.row_lo = np.where(np.isfinite(lo), lo, -inf).astype(float)
         self.row_hi = np.where(np.isfinite(hi), hi, inf).astype(float)
+        self.col_lb = np.asarray(lp.col_lower_, dtype=float).copy()
+        self.col_ub = np.asarray(lp.col_upper_, dtype=float).copy()
         self.solves = 0
 
     def set_rows(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
@@ -306,6 +313,17 @@ class _Lp:
             self.h.changeRowsBounds(i.size, i, lo[changed], hi[changed])
             self.row_lo[idx] = lo
             self.row_hi[idx] = hi
+
+    def set_cols(self, idx: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
+        """Change the bounds of the columns ``idx`` (only those that differ are sent)."""
+        lb = np.where(np.isfinite(lb), lb, -self.inf)
+        ub = np.where(np.isfinite(ub), ub, self.inf)
+        changed = (self.col_lb[idx] != lb) | (self.col_ub[idx] != ub)
+        if np.any(changed):
+            i = idx[changed].astype(np.int32)
+            self.h.changeColsBounds(i.size, i, lb[changed], ub[changed])
+            self.col_lb[idx] = lb
+            self.col_ub[idx] = ub
 
     def set_cost(self, c: np.ndarray) -> None:
         idx = np.arange(c.size, dtype=np.int32)
@@ -469,6 +487,35 @@ def _components(A: sp.csr_matrix) -> tuple[int, np.ndarray]:
 # --------------------------------------------------------------------------- branch and bound
 
 
+def _axis_faces(H: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(axis, scale) per face when every face of H is axis-aligned (h = scale * e_axis),
+    else None."""
+    H = np.asarray(H, dtype=float)
+    zero = np.abs(H) <= 1e-12 * np.max(np.abs(H), initial=1.0)
+    if not np.all(zero.sum(axis=1) == 1):
+        return None
+    axis = np.argmin(zero, axis=1)
+    return axis, H[np.arange(H.shape[0]), axis]
+
+
+def _face_bounds(H: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) (T, 2) of the position equivalent to H p(t) <= ub(t) (T, F), for
+    axis-aligned faces: a face scale * p_a <= u is p_a <= u / scale or p_a >= u / scale."""
+    axis, scale = _axis_faces(H)
+    T = ub.shape[0]
+    lo = np.full((T, 2), -np.inf)
+    hi = np.full((T, 2), np.inf)
+    with np.errstate(invalid="ignore"):
+        val = ub / scale[None, :]
+    for f in range(H.shape[0]):
+        a = axis[f]
+        if scale[f] > 0:
+            hi[:, a] = np.minimum(hi[:, a], val[:, f])
+        else:
+            lo[:, a] = np.maximum(lo[:, a], val[:, f])
+    return lo, hi
+
+
 class _Relaxed:
     """The relaxation's LP with one row block per (task, sample, face) for the dwell rows."""
 
@@ -484,37 +531,53 @@ class _Relaxed:
         X, U, lb, ub, n_cols = _trajectory_rows(v, N, rows, x0)
         w = p.weights
         cost = np.zeros(n_cols)
-        extra_lb, extra_ub = [], []
-        nonneg = v.input_lower >= 0
+        # |u_j| of a signed input: u_j = u+ - u- with u+, u- >= 0 and the cost w (u+ + u-);
+        # the column of u_j is u+ and a new column u- gets the opposite coefficients (no rows,
+        # where S >= +-u_j would take two per step)
+        split: list[tuple[int, np.ndarray]] = []  # (input, its u- columns)
+        lower, upper = v.input_lower, v.input_upper
         for j in range(m):
             if w[j] == 0:
                 continue
-            if nonneg[j]:
-                cost[U[:, j]] += w[j]
+            cost[U[:, j]] += w[j]
+            if lower[j] >= 0:
                 continue
-            S = n_cols + np.arange(N)
+            neg = n_cols + np.arange(N)
             n_cols += N
+            split.append((j, neg))
+            lb[U[:, j]], ub[U[:, j]] = max(lower[j], 0.0), max(upper[j], 0.0)
+            lb = np.concatenate([lb, np.full(N, max(-upper[j], 0.0))])
+            ub = np.concatenate([ub, np.full(N, max(-lower[j], 0.0))])
             cost = np.concatenate([cost, np.full(N, w[j])])
-            extra_lb.append(np.zeros(N))
-            extra_ub.append(np.full(N, np.inf))
-            rows.add(np.stack([S, U[:, j]], 1), np.array([[1.0, -1.0]]), 0.0, np.inf)
-            rows.add(np.stack([S, U[:, j]], 1), np.array([[1.0, 1.0]]), 0.0, np.inf)
-        lb = np.concatenate([lb] + extra_lb)
-        ub = np.concatenate([ub] + extra_ub)
+        self.split = split
         ix, iy = v.position_index
         P = X[:, [ix, iy]]
         self.P = P
         self.X, self.U = X, U
+        # axis-aligned dwell pieces and workspace (every face x <= c, x >= c, y <= c or y >= c,
+        # as on the shared scenarios): their rows are bounds of the position columns, and a
+        # node changes column bounds instead of rows (half the rows, ~2x fewer LP iterations
+        # costs; the same LP)
+        pieces = [t.piece for t in self.tasks] + (list(p.workspace.pieces) if p.workspace is not None else [])
+        self.axis = all(_axis_faces(pc.H) is not None for pc in pieces)
+        self.pos_lb = np.full((N + 1, 2), -np.inf)
+        self.pos_ub = np.full((N + 1, 2), np.inf)
+        self.pos_lb[0] = self.pos_ub[0] = x0[[ix, iy]]
         if p.workspace is not None:
             (piece,) = p.workspace.pieces
             F = piece.H.shape[0]
-            rows.add(np.repeat(P[1:], F, axis=0), np.tile(piece.H, (N, 1)), -np.inf, np.tile(piece.k, N))
+            if self.axis:
+                lo_ws, hi_ws = _face_bounds(piece.H, np.broadcast_to(piece.k, (N, F)))
+                self.pos_lb[1:] = np.maximum(self.pos_lb[1:], lo_ws)
+                self.pos_ub[1:] = np.minimum(self.pos_ub[1:], hi_ws)
+            else:
+                rows.add(np.repeat(P[1:], F, axis=0), np.tile(piece.H, (N, 1)), -np.inf, np.tile(piece.k, N))
         if p.loop:
             target = x0[[ix, iy]] if p.loop_position is None else np.asarray(p.loop_position, dtype=float)
             rows.add(P[N][:, None], np.ones((2, 1)), target, target)
         # dwell rows, all free at first: (task, t, face)
         self.dwell_rows: list[np.ndarray] = []
-        for task in self.tasks:
+        for task in (() if self.axis else self.tasks):
             F = task.piece.H.shape[0]
             idx = rows.add(np.repeat(P, F, axis=0), np.tile(task.piece.H, (N + 1, 1)), -np.inf, np.inf)
             self.dwell_rows.append(idx.reshape(N + 1, F))
@@ -532,16 +595,36 @@ class _Relaxed:
                     F = piece.H.shape[0]
                     off = (times[:, None] * p.dt) * region.velocity[None, :]
                     k = piece.k[None, :] + off @ piece.H.T  # (T, F)
-                    idx = rows.add(np.repeat(P[times], F, axis=0), np.tile(piece.H, (times.size, 1)),
-                                   -np.inf, np.inf).reshape(times.size, F)
+                    if self.axis and _axis_faces(piece.H) is not None:
+                        idx = None  # a side is a bound of a position column
+                    else:
+                        idx = rows.add(np.repeat(P[times], F, axis=0), np.tile(piece.H, (times.size, 1)),
+                                       -np.inf, np.inf).reshape(times.size, F)
                     self.obstacles.append((name, times, piece.H, k, idx))
         A, lo, hi = rows.matrix(n_cols)
+        if split:  # the u- columns: minus the u+ columns (dynamics rows only)
+            A = A.tocsc()
+            first = n_cols - sum(neg.size for _, neg in split)
+            A = sp.hstack([A[:, :first]] + [-A[:, U[:, j]] for j, _ in split], format="csr")
+        if self.axis:
+            lb[P], ub[P] = self.pos_lb, self.pos_ub
         self.lp = _Lp(cost, A, lo, hi, lb, ub)
         self.reach = reach_table(v, N)
         self.n_cols = n_cols
 
+    def inputs(self, x: np.ndarray) -> np.ndarray:
+        """The inputs (N, m) of an LP solution (u = u+ - u- for the split ones)."""
+        u = x[self.U].copy()
+        for j, neg in self.split:
+            u[:, j] -= x[neg]
+        return u
+
     def box_rows(self, i: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
-        """Upper bounds (N+1, F) of task i's dwell rows for starts in [lo, hi]."""
+        """Task i's dwell rows and their upper bounds for starts in [lo, hi] (row mode)."""
+        return self.dwell_rows[i].ravel(), self.box_bounds(i, lo, hi).ravel()
+
+    def box_bounds(self, i: int, lo: int, hi: int) -> np.ndarray:
+        """Upper bounds (N+1, F) of task i's dwell rows H p(t) <= ub(t) for starts in [lo, hi]."""
         task = self.tasks[i]
         H, k = task.piece.H, task.piece.k
         L = task.length
@@ -553,16 +636,36 @@ class _Relaxed:
             np.abs(H[:, 1])[None, :] * self.reach[1, delta][:, None]
         with np.errstate(invalid="ignore"):
             ub = k[None, :] + slack
-        ub = np.where(inside[:, None] & np.isfinite(ub), ub, np.inf)
-        return self.dwell_rows[i].ravel(), ub.ravel()
+        return np.where(inside[:, None] & np.isfinite(ub), ub, np.inf)
 
     def solve_box(self, boxes, sides=()) -> tuple[str, float | None, np.ndarray | None]:
         """The node LP: dwell rows of the boxes, and ``sides`` = ((obstacle, sample index,
         face), ...): the position beyond that face of that obstacle piece at that sample."""
-        for i, (lo, hi) in enumerate(boxes):
+        if self.axis:
+            plo, phi = self.pos_lb.copy(), self.pos_ub.copy()
+            for i, (lo, hi) in enumerate(boxes):
+                blo, bhi = _face_bounds(self.tasks[i].piece.H, self.box_bounds(i, lo, hi))
+                np.maximum(plo, blo, out=plo)
+                np.minimum(phi, bhi, out=phi)
+            for o, ti, f in sides:  # beyond face f: scale * p_a >= k, a bound on p_a
+                _, times, H, k, idx = self.obstacles[o]
+                if idx is None:
+                    axis, scale = _axis_faces(H)
+                    t, a, v = times[ti], axis[f], k[ti, f] / scale[f]
+                    if scale[f] > 0:
+                        plo[t, a] = max(plo[t, a], v)
+                    else:
+                        phi[t, a] = min(phi[t, a], v)
+            if np.any(plo > phi + 1e-9):  # two boxes (or a box and the start) disagree
+                self.lp.solves += 1
+                return "infeasible", None, None
+            self.lp.set_cols(self.P.ravel(), plo.ravel(), np.maximum(phi, plo).ravel())
+        for i, (lo, hi) in enumerate(() if self.axis else boxes):
             idx, ub = self.box_rows(i, lo, hi)
             self.lp.set_rows(idx, np.full(idx.size, -np.inf), ub)
         for o, (_, times, H, k, idx) in enumerate(self.obstacles):
+            if idx is None:
+                continue
             lo = np.full(k.shape, -np.inf)
             for oo, ti, f in sides:
                 if oo == o:
@@ -625,6 +728,7 @@ def task_bound(
     node_limit: int = 200_000,
     relaxation: TaskRelaxation | None = None,
     obstacles: bool = False,
+    obstacle_time: float | None = None,
 ) -> TaskBound:
     """Lower bound on the optimum of ``problem`` by branch and bound on the dwell starts of its
     obstacle-free relaxation (module docstring). Raises NotApplicable when not covered.
@@ -635,7 +739,15 @@ def task_bound(
     regions the specification always avoids, at the samples (not between them): once a node's
     trajectory does every task, the sample deepest inside such a region is given one child per
     face of its convex piece (the position beyond that face there), so the relaxation keeps the
-    sampled obstacle avoidance too (a tighter bound, more nodes)."""
+    sampled obstacle avoidance too (a tighter bound, more nodes). ``obstacle_time``: with
+    ``obstacles``, the seconds the search may go on after the first trajectory that does every
+    task (obstacles aside) without finding one that also avoids them (default: as long as it took
+    to find that first one, at least 1 s); it then stops with status ``limit``, the smallest open bound,
+    and that first trajectory (its starts and states; ``relaxed_objective`` None) for the
+    restriction of :mod:`encoders.task_decomposition`: when obstacles split the workspace into
+    corridors (ws2) sampled branching does not converge, and the bound so far is still valid."""
+    if obstacle_time is not None and not (isinstance(obstacle_time, (int, float)) and obstacle_time > 0):
+        raise ValueError(f"obstacle_time must be a positive number of seconds, got {obstacle_time!r}")
     if not (isinstance(gap, (int, float)) and 0 <= gap < 1):
         raise ValueError(f"gap must be a relative gap in [0, 1), got {gap!r}")
     if not (isinstance(time_limit, (int, float)) and time_limit > 0):
@@ -667,12 +779,14 @@ def task_bound(
     root = propagate(tuple((t.first, t.last) for t in tasks))
     dropped = [str(f) for f in relax.dropped]
 
-    def result(bound, status, best, nodes, root_bound):
+    def result(bound, status, best, nodes, root_bound, free=None):
         val, x, starts = best if best is not None else (None, None, None)
+        if best is None and free is not None:  # obstacles aside only: its trajectory, no value
+            _, x, starts = free
         states = inputs = None
         if x is not None:
             states = x[rel.X]
-            inputs = x[rel.U]
+            inputs = rel.inputs(x)
         if math.isfinite(bound):
             bound = bound - BOUND_SAFETY * max(abs(bound), 1e-9)
         return TaskBound(bound=bound, status=status, relaxed_objective=val, states=states,
@@ -690,15 +804,18 @@ def task_bound(
     heap: list = [(val, 0, root, (), x)]
     counter = 1
     best = None  # (value, x, starts)
+    free = None  # the first node doing every task with obstacles aside, and when it came
+    free_at = math.inf
     nodes = 0
     floor = math.inf  # bounds of boxes left unresolved (numerical trouble): still count
     while heap:
         val, _, boxes, sides, x = heap[0]
         if best is not None and best[0] - val <= gap * abs(best[0]):
             break
-        if time.perf_counter() - t0 > time_limit or nodes >= node_limit:
+        now = time.perf_counter() - t0
+        if now > time_limit or nodes >= node_limit or (best is None and now > free_at):
             lowest = min(val, best[0]) if best is not None else val
-            return result(min(lowest, floor), "limit", best, nodes, root_bound)
+            return result(min(lowest, floor), "limit", best, nodes, root_bound, free)
         heapq.heappop(heap)
         nodes += 1
         starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
@@ -718,6 +835,10 @@ def task_bound(
                     children.append((b, sides))
         else:
             hit = rel.worst_collision(x) if rel.obstacles else None
+            if hit is not None and free is None:
+                free = (val, x, starts)
+                spent = time.perf_counter() - t0
+                free_at = spent + (obstacle_time if obstacle_time is not None else max(1.0, spent))
             if hit is None:
                 if best is None or val < best[0]:
                     best = (val, x, starts)

@@ -37,13 +37,20 @@ class EncoderOptions:
     the same face, so the straight segment misses the region too.
     ``reachability``: prune binaries for regions the vehicle cannot reach at a step, and
     tighten every big-M to the reachable box of that step.
-    ``task_bound`` (:mod:`encoders.bounds`, default ``off`` until the lead decides): ``cut``
+    ``task_bound`` (:mod:`encoders.bounds`; ``off`` here, the planner's default for the default
+    encoding is ``prove``, :data:`mission_server.planner.DEFAULT_TASK_BOUND`): ``cut``
     runs the branch and bound on the dwell starts of the obstacle-free relaxation while
     encoding (at most ``task_bound_time`` seconds) and adds the valid row cost >= bound, so the
     MILP's root bound is that bound instead of ~0; ``prove`` leaves the MILP as it is and asks
     the solve to go through :func:`encoders.task_decomposition.solve_with_task_bound` (bound,
     MILP restricted to the relaxation's dwell starts, then the full MILP with the cut).
-    ``task_obstacles``: the bound also branches on the always-avoided regions at the samples.
+    ``task_obstacles`` (default on): the bound also branches on the always-avoided regions at
+    the samples, so that the relaxation's best trajectory, whose dwell starts and obstacle sides
+    restrict the MILP, avoids them at the samples (on ws1-double_integrator-phi1 the restricted
+    MILP then proves the optimum in 2.2 s instead of 31 s through the full MILP, whose choice
+    of an obstacle-free optimum among equal ones was unlucky); where that branching does not
+    converge it stops after as long again as the obstacle-free part took
+    (:func:`encoders.bounds.task_bound`, ``obstacle_time``).
     """
 
     encoding: str = "default"
@@ -54,7 +61,7 @@ class EncoderOptions:
     mode_hull: bool = True  # car: convex-hull (disaggregated) selection of the linearization
     task_bound: str = "off"
     task_bound_time: float = 30.0
-    task_obstacles: bool = False
+    task_obstacles: bool = True
 
     def __post_init__(self) -> None:
         if self.encoding not in ENCODINGS:

@@ -1,4 +1,4 @@
-"""The reach table's shortcuts (one LP block, one sign) and the bench's first plan of a proving run."""
+"""The task bound's shortcuts (reach table: one LP block, one sign; axis-aligned boxes as column bounds) and the bench's first plan of a proving run."""
 
 from __future__ import annotations
 
@@ -102,3 +102,67 @@ def test_bench_first_plan_of_a_proving_run_is_checked_and_timed():
     # a run that kept no first plan (it came from the full MILP) gets a separate solve
     res.first_x = None
     assert _first_of_prove(sc, settings, enc, full, res) is None
+
+
+ROTATED = """  A: {polygon: [[3.5, 0.5], [4.5, 0.5], [4.5, 1.5], [3.5, 1.5]]}
+  B: {polygon: [[3.5, 3.5], [4.5, 3.5], [4.5, 4.5], [3.5, 4.5]]}
+  D: {polygon: [[1.0, 3.0], [1.8, 3.8], [1.0, 4.6], [0.2, 3.8]]}
+"""
+
+
+@pytest.mark.parametrize("spec", ["F G[0,1] A & F G[0,1] B", "F G[0,1] A & F D & (!B U A)"])
+def test_column_bound_mode_gives_the_row_mode_bound(tmp_path, monkeypatch, spec):
+    """Axis-aligned dwell boxes become bounds of the position columns: the same LPs, so the
+    same bound and relaxed optimum as the dwell rows (forced by declaring no face
+    axis-aligned); with the diamond D the row mode is used by itself."""
+    import encoders.bounds as bounds
+
+    text = (f"name: axis\ndt: 0.5\nhorizon: 14\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
+            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
+            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
+            f"regions:\n{ROTATED}spec: \"{spec}\"\n")
+    path = tmp_path / "axis.yaml"
+    path.write_text(text)
+    sc = load_scenario(str(path))
+    problem = _problem(sc, sc.horizon)
+    relax = bounds.task_relaxation(problem)
+    axis = bounds._Relaxed(relax).axis
+    assert axis == ("D" not in spec)
+    fast = bounds.task_bound(problem, gap=1e-6)
+    monkeypatch.setattr(bounds, "_axis_faces", lambda H: None)
+    assert not bounds._Relaxed(relax).axis
+    rows = bounds.task_bound(problem, gap=1e-6)
+    assert fast.status == rows.status == "optimal"
+    assert fast.bound == pytest.approx(rows.bound, rel=1e-6, abs=1e-9)
+    assert fast.relaxed_objective == pytest.approx(rows.relaxed_objective, rel=1e-6, abs=1e-9)
+
+
+WALLED = """  A: {polygon: [[3.5, 0.5], [4.5, 0.5], [4.5, 1.5], [3.5, 1.5]]}
+  B: {polygon: [[3.5, 3.5], [4.5, 3.5], [4.5, 4.5], [3.5, 4.5]]}
+  W: {polygon: [[2.5, 2.2], [5.0, 2.2], [5.0, 2.6], [2.5, 2.6]]}
+"""
+
+
+def test_obstacle_branching_gives_up_after_its_time_with_the_obstacle_free_trajectory(tmp_path):
+    """The wall W is in the way of the obstacle-free best trajectory: with no time left for
+    obstacle branching the search stops at once with a valid bound (status limit) and that
+    trajectory's starts for the restriction, without claiming a relaxed optimum."""
+    import encoders.bounds as bounds
+
+    text = (f"name: walled\ndt: 0.5\nhorizon: 16\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
+            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
+            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
+            f"regions:\n{WALLED}spec: \"F G[0,1] A & F G[0,1] B & G !W\"\n")
+    path = tmp_path / "walled.yaml"
+    path.write_text(text)
+    problem = _problem(load_scenario(str(path)), 16)
+    full = bounds.task_bound(problem, gap=1e-6, obstacles=True)
+    free = bounds.task_bound(problem, gap=1e-6, obstacles=False)
+    cut = bounds.task_bound(problem, gap=1e-6, obstacles=True, obstacle_time=1e-9)
+    assert full.status == "optimal" and free.status == "optimal"
+    assert full.bound > free.bound * (1 + 1e-4)  # the wall costs something
+    assert cut.status == "limit" and cut.relaxed_objective is None
+    assert cut.starts is not None and cut.states is not None
+    assert free.bound * (1 - 1e-6) <= cut.bound <= full.bound * (1 + 1e-6)
+    with pytest.raises(ValueError, match="obstacle_time"):
+        bounds.task_bound(problem, obstacles=True, obstacle_time=0)
