@@ -519,7 +519,7 @@ def _face_bounds(H: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 class _Relaxed:
     """The relaxation's LP with one row block per (task, sample, face) for the dwell rows."""
 
-    def __init__(self, relax: TaskRelaxation, obstacles: bool = False):
+    def __init__(self, relax: TaskRelaxation, obstacles: bool = False, intersample: bool = True):
         p = relax.problem
         v = p.vehicle
         N = p.horizon
@@ -583,6 +583,7 @@ class _Relaxed:
             self.dwell_rows.append(idx.reshape(N + 1, F))
         # obstacle rows, all free at first: per (region piece) a (T, F) block over its window
         self.obstacles: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.intersample = intersample  # obstacle branching on segments (else on samples)
         if obstacles:
             from encoders.safety import always_avoided  # noqa: PLC0415
 
@@ -639,23 +640,25 @@ class _Relaxed:
         return np.where(inside[:, None] & np.isfinite(ub), ub, np.inf)
 
     def solve_box(self, boxes, sides=()) -> tuple[str, float | None, np.ndarray | None]:
-        """The node LP: dwell rows of the boxes, and ``sides`` = ((obstacle, sample index,
-        face), ...): the position beyond that face of that obstacle piece at that sample."""
+        """The node LP: dwell rows of the boxes, and ``sides`` = ((obstacle, segment, face),
+        ...): both ends of that segment of the obstacle piece's window beyond that face (each
+        at its own time; :meth:`worst_collision`)."""
         if self.axis:
             plo, phi = self.pos_lb.copy(), self.pos_ub.copy()
             for i, (lo, hi) in enumerate(boxes):
                 blo, bhi = _face_bounds(self.tasks[i].piece.H, self.box_bounds(i, lo, hi))
                 np.maximum(plo, blo, out=plo)
                 np.minimum(phi, bhi, out=phi)
-            for o, ti, f in sides:  # beyond face f: scale * p_a >= k, a bound on p_a
+            for o, j, f in sides:  # both ends beyond face f: scale * p_a >= k, a bound on p_a
                 _, times, H, k, idx = self.obstacles[o]
                 if idx is None:
                     axis, scale = _axis_faces(H)
-                    t, a, v = times[ti], axis[f], k[ti, f] / scale[f]
-                    if scale[f] > 0:
-                        plo[t, a] = max(plo[t, a], v)
-                    else:
-                        phi[t, a] = min(phi[t, a], v)
+                    for ti in self.ends(times.size, j):
+                        t, a, v = times[ti], axis[f], k[ti, f] / scale[f]
+                        if scale[f] > 0:
+                            plo[t, a] = max(plo[t, a], v)
+                        else:
+                            phi[t, a] = min(phi[t, a], v)
             if np.any(plo > phi + 1e-9):  # two boxes (or a box and the start) disagree
                 self.lp.solves += 1
                 return "infeasible", None, None
@@ -667,23 +670,35 @@ class _Relaxed:
             if idx is None:
                 continue
             lo = np.full(k.shape, -np.inf)
-            for oo, ti, f in sides:
+            for oo, j, f in sides:
                 if oo == o:
-                    lo[ti, f] = k[ti, f]
+                    for ti in self.ends(times.size, j):
+                        lo[ti, f] = k[ti, f]
             self.lp.set_rows(idx.ravel(), lo.ravel(), np.full(idx.size, np.inf))
         return self.lp.solve()
 
     def worst_collision(self, x: np.ndarray) -> tuple[int, int] | None:
-        """(obstacle piece, sample index) where the LP trajectory is deepest inside an always
-        avoided region (beyond no face), or None when it avoids them at every sample."""
+        """(obstacle piece, segment) where the LP trajectory cuts deepest into an always avoided
+        region, or None when it avoids them on every segment. Segment j of a piece's window
+        joins its samples j and j + 1 (a one-sample window has the one segment (0, 0)), and a
+        segment avoids the piece when both ends lie beyond one face (each at its own time), as
+        the encoding asks (``intersample``): depth = -max_f min(h_f p(a) - k_f(a), h_f p(b) - k_f(b)).
+        Without ``intersample`` the segments are the samples themselves."""
         pos = x[self.P]
         worst, where = DWELL_TOL, None
         for o, (_, times, H, k, _) in enumerate(self.obstacles):
-            depth = -np.max(pos[times] @ H.T - k, axis=1)  # > 0: inside
+            clear = pos[times] @ H.T - k  # (T, F): > 0 beyond that face
+            if self.intersample and times.size > 1:
+                clear = np.minimum(clear[:-1], clear[1:])
+            depth = -np.max(clear, axis=1)  # > 0: no face separates the segment
             j = int(np.argmax(depth))
             if depth[j] > worst:
                 worst, where = depth[j], (o, j)
         return where
+
+    def ends(self, T: int, j: int) -> tuple[int, ...]:
+        """The sample indices of segment j of a T-sample obstacle window."""
+        return (j, j + 1) if self.intersample and T > 1 else (j,)
 
     def dwell_start(self, x: np.ndarray, i: int, lo: int, hi: int) -> int | None:
         task = self.tasks[i]
@@ -729,6 +744,7 @@ def task_bound(
     relaxation: TaskRelaxation | None = None,
     obstacles: bool = False,
     obstacle_time: float | None = None,
+    intersample: bool = True,
 ) -> TaskBound:
     """Lower bound on the optimum of ``problem`` by branch and bound on the dwell starts of its
     obstacle-free relaxation (module docstring). Raises NotApplicable when not covered.
@@ -736,10 +752,12 @@ def task_bound(
     ``gap``: stop when the smallest open bound is within this relative gap of the best
     trajectory of the relaxation; ``time_limit`` seconds and ``node_limit`` boxes cap the search
     (the bound is then the smallest open one, still valid). ``obstacles``: also branch on the
-    regions the specification always avoids, at the samples (not between them): once a node's
-    trajectory does every task, the sample deepest inside such a region is given one child per
-    face of its convex piece (the position beyond that face there), so the relaxation keeps the
-    sampled obstacle avoidance too (a tighter bound, more nodes). ``obstacle_time``: with
+    regions the specification always avoids: once a node's trajectory does every task, the
+    segment between two samples that cuts deepest into such a region is given one child per
+    face of its convex piece (both ends beyond that face, each at its own time: the encoding's
+    inter-sample rows; with ``intersample`` False, as for an encoding without them, the sample
+    deepest inside), so the relaxation keeps the obstacle avoidance too (a tighter bound, more
+    nodes; segments from the first sample after the start, a subset of the encoding's). ``obstacle_time``: with
     ``obstacles``, the seconds the search may go on after the first trajectory that does every
     task (obstacles aside) without finding one that also avoids them (default: as long as it took
     to find that first one, at least 1 s); it then stops with status ``limit``, the smallest open bound,
@@ -754,7 +772,7 @@ def task_bound(
         raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
     t0 = time.perf_counter()
     relax = relaxation or task_relaxation(problem)
-    rel = _Relaxed(relax, obstacles=obstacles)
+    rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample)
     tasks = relax.tasks
     orders = relax.orders
 

@@ -124,7 +124,8 @@ def _task_bound_cut(problem: PlanningProblem, options: EncoderOptions, ctx: Mode
     from encoders.bounds import NotApplicable, add_cost_cut, task_bound
 
     try:
-        tb = task_bound(problem, time_limit=options.task_bound_time, obstacles=options.task_obstacles)
+        tb = task_bound(problem, time_limit=options.task_bound_time, obstacles=options.task_obstacles,
+                        intersample=options.intersample)
     except NotApplicable as exc:
         return None, [f"task bound not applicable: {exc}"]
     if tb.status == "infeasible":

@@ -146,7 +146,8 @@ def solve_with_task_bound(
     try:
         tb = task_bound(encoding.problem, gap=bound_gap_share * gap,
                         time_limit=max(min(bound_share * limit, limit), 0.1) if math.isfinite(limit) else 3600.0,
-                        obstacles=encoding.options.task_obstacles)
+                        obstacles=encoding.options.task_obstacles,
+                        intersample=encoding.options.intersample)
     except NotApplicable as exc:
         res = backend.solve(encoding.model, settings)
         res.message = f"task bound not applicable ({exc}); " + res.message

@@ -166,3 +166,44 @@ def test_obstacle_branching_gives_up_after_its_time_with_the_obstacle_free_traje
     assert free.bound * (1 - 1e-6) <= cut.bound <= full.bound * (1 + 1e-6)
     with pytest.raises(ValueError, match="obstacle_time"):
         bounds.task_bound(problem, obstacles=True, obstacle_time=0)
+
+
+def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
+    """Thin walls the vehicle could jump between two samples (0.2 m thick, 1 m per step at
+    full speed) and a moving obstacle: the bound with obstacle branching on segments stays
+    below the exact MILP optimum (which keeps the segments clear) and above the obstacle-free
+    bound, on random instances."""
+    import encoders.bounds as bounds
+
+    rng = np.random.default_rng(11)
+    checked = tighter = 0
+    for k in range(8):
+        (ax, ay), (bx, by) = rng.uniform(0.3, 3.7, size=(2, 2))
+        wy = rng.uniform(1.8, 3.0)
+        regs = (f"  A: {{polygon: [[{ax:.3f}, {ay:.3f}], [{ax + 1:.3f}, {ay:.3f}], [{ax + 1:.3f}, {ay + 1:.3f}], [{ax:.3f}, {ay + 1:.3f}]]}}\n"
+                f"  B: {{polygon: [[{bx:.3f}, {by:.3f}], [{bx + 1:.3f}, {by:.3f}], [{bx + 1:.3f}, {by + 1:.3f}], [{bx:.3f}, {by + 1:.3f}]]}}\n"
+                f"  W: {{polygon: [[0.0, {wy:.3f}], [3.8, {wy:.3f}], [3.8, {wy + 0.2:.3f}], [0.0, {wy + 0.2:.3f}]]}}\n"
+                "  M: {polygon: [[5.0, 0.0], [5.6, 0.0], [5.6, 0.6], [5.0, 0.6]], velocity: [-0.5, 0.3]}\n")
+        text = (f"name: seg{k}\ndt: 0.5\nhorizon: 20\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
+                "vehicle:\n  model: double_integrator\n  initial_state: {x: 4.5, y: 0.5}\n"
+                "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
+                f"regions:\n{regs}spec: \"F G[0,1] A & F G[0,1] B & G !(W | M)\"\n")
+        path = tmp_path / f"seg{k}.yaml"
+        path.write_text(text)
+        sc = load_scenario(str(path))
+        if any(sc.regions["W"].polygon.intersects(sc.regions[r].polygon) for r in "AB"):
+            continue
+        problem = _problem(sc, sc.horizon)
+        enc = encode(problem, EncoderOptions())
+        exact = get_backend("scip").solve(enc.model, SolveSettings(time_limit=40, relative_gap=1e-6, threads=1))
+        seg = bounds.task_bound(problem, gap=0.0, time_limit=20, obstacles=True)
+        free = bounds.task_bound(problem, gap=0.0, time_limit=20)
+        if exact.status == "infeasible":
+            continue
+        assert exact.status == "optimal", (k, exact.status)
+        assert seg.bound <= exact.objective + 1e-6 * max(1.0, exact.objective)
+        assert seg.bound >= free.bound - 1e-6 * max(1.0, free.bound)
+        checked += 1
+        tighter += seg.bound > free.bound * (1 + 1e-3)
+    assert checked >= 2
+    assert tighter >= 1  # the walls cost something on some instance: the branching was used
