@@ -878,7 +878,8 @@ class MissionManager:
         if pm.ok:
             r = pm.plan
             what = f"cycle {cycle} plan" if cycle is not None else "plan found"
-            self._status(SEVERITY_INFO, f"{what}: cost {r.objective:.3g}, {pm.planning.horizon} steps of "
+            proven = f", <= {r.gap:.1%} above optimal" if r.gap is not None else ""
+            self._status(SEVERITY_INFO, f"{what}: cost {r.objective:.3g}{proven}, {pm.planning.horizon} steps of "
                                         f"{pm.planning.dt:g} s ({pm.wall_time:.1f} s to plan)"
                                         + ("" if in_flight else "; ready"))
         else:
@@ -923,7 +924,8 @@ class MissionManager:
         }
         if pm.ok:
             r = pm.plan
-            rec.update({"cost": r.objective, "steps": int(pm.planning.horizon), "dt": float(pm.planning.dt),
+            rec.update({"cost": r.objective, "bound": r.bound, "gap": r.gap,
+                        "steps": int(pm.planning.horizon), "dt": float(pm.planning.dt),
                         "spec": pm.planning.spec_text, "backend": r.backend, "verified": bool(r.verified),
                         "altitude": pm.altitude, "positions": np.asarray(r.positions, dtype=float)})
         self._store_call("write_record", "plan", rec)

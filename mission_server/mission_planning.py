@@ -43,6 +43,33 @@ def _traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any,
     return pic.obstacles(t0, altitude, horizon=max(float(duration), 0.0), area=scenario.workspace.polygon)
 
 
+#: seconds at most for the task-structure bound of a plan (encoders.bounds)
+TASK_BOUND_TIME = 5.0
+
+
+def _task_bound(planning: Any, horizon: int, budget: float, gap: float) -> float | None:
+    """A lower bound on the cost of any plan of ``planning`` over ``horizon`` steps, from
+    :func:`encoders.bounds.task_bound` (the dwell tasks and the obstacles of the spec, without
+    the flight margins and the stop at the end: a relaxation, so the bound holds for the plan
+    the manager flies), or None when it does not apply (piecewise-affine car, no dwell task)
+    or there is no time for it."""
+    from encoders.bounds import NotApplicable, task_bound
+
+    if budget < 0.2:
+        return None
+    try:
+        tb = task_bound(_problem(planning, horizon=horizon), gap=0.75 * gap, time_limit=budget,
+                        obstacles=True, obstacle_time=budget / 2)
+    except NotApplicable as exc:
+        log.debug("no task bound: %s", exc)
+        return None
+    except Exception:  # noqa: BLE001 - a bound is a bonus: the plan stands without it
+        log.exception("the task bound failed")
+        return None
+    log.info("task bound %.6g (%s, %d boxes, %.2f s)", tb.bound, tb.status, tb.nodes, tb.time)
+    return float(tb.bound) if np.isfinite(tb.bound) else None
+
+
 class MissionPlanner:
     """Plans the current plans of a mission manager (its :meth:`plan`).
 
@@ -188,6 +215,8 @@ class MissionPlanner:
         (verified by :func:`~mission_server.verification.check_plan`), or the full MILP's
         better plan found with it as hint before ``deadline`` (ending in the staged plan's
         final state, at rest, when ``keep_end``)."""
+        from encoders.backends import relative_gap
+        from encoders.bounds import add_cost_cut
         from encoders.encoder import encode
         from mission_server.planner import PlanResult, PlanSettings, solve_encoding
         from mission_server.verification import always_avoided_windows, check_plan
@@ -215,6 +244,16 @@ class MissionPlanner:
             times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
             verification=report, obstacles=list(windows))
         left = min(deadline - time.monotonic(), s.improve_time)
+        bound = _task_bound(planning, n, min(max(left, 0.0) / 2, TASK_BOUND_TIME), s.gap)
+        if bound is not None:
+            best.bound = bound
+            best.gap = relative_gap(cost, bound)
+            if best.gap is not None and best.gap <= s.gap:
+                best.status = "optimal"  # the staged plan is within the gap of the bound
+                left = 0.0
+            else:
+                add_cost_cut(enc.model, bound)  # the MILP's root bound is the bound, not ~0
+                left = min(deadline - time.monotonic(), s.improve_time)
         if left >= 1.0:
             settings = PlanSettings(backend=s.replan_backend, time_limit=left, gap=s.gap, threads=s.threads,
                                     clearance=max(s.margin, 1e-3))
@@ -225,6 +264,11 @@ class MissionPlanner:
                 r = None
             if r is not None and r.has_plan and r.verified and (not best.verified or r.objective < cost - 1e-9):
                 r.backend = f"staged/{s.backend} + {s.replan_backend}"
+                if bound is not None:
+                    r.bound = bound if r.bound is None else max(r.bound, bound)
+                    r.gap = relative_gap(r.objective, r.bound)
+                    if r.gap is not None and r.gap <= s.gap:
+                        r.status = "optimal"
                 best = r
         best.solve_time = time.monotonic() - t0 if best.solve_time == 0.0 else best.solve_time
         return best, planning, check

@@ -1,0 +1,42 @@
+"""The mission manager proves how far its plans are from the optimum (encoders.bounds)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from mission_server.manager_settings import ManagerSettings
+from mission_server.mission_planning import _task_bound
+from mission_server.scenario import load_scenario
+from tests.loopback import Rig, one_task_mission
+
+
+def test_task_bound_of_a_planning_problem():
+    quad = load_scenario("mission_server/scenarios/ws1-quadrotor-phi1.yaml")
+    b = _task_bound(quad, quad.horizon, 10.0, 0.01)
+    # the proven optimum of this scenario is 0.013978 (bench): the bound is just below it
+    assert b is not None and 0.0139 <= b <= 0.013978
+    car = load_scenario("mission_server/scenarios/ws1-car-phi1.yaml")
+    assert _task_bound(car, car.horizon, 10.0, 0.01) is None  # piecewise affine: not covered
+    assert _task_bound(quad, quad.horizon, 0.05, 0.01) is None  # no time for it
+
+
+def test_plan_found_says_how_far_from_the_optimum_it_is():
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, speedup=None)
+    rig = Rig(settings, speedup=4.0)
+    try:
+        rig.upload(one_task_mission(2.5, 1.0))
+        assert rig.manager.wait_state(["ready", "refused", "failed"], 40), rig.manager.events
+        assert rig.manager.state == "ready", rig.manager.events
+        plan = rig.manager.planned.plan
+        assert plan.verified and plan.bound is not None
+        assert plan.bound <= plan.objective + 1e-9
+        assert plan.gap == pytest.approx((plan.objective - plan.bound) / plan.objective, abs=1e-6)
+        # STATUSTEXT comes in chunks of 50 bytes: look in the joined text
+        deadline = time.monotonic() + 5
+        while "above optimal" not in "".join(rig.gcs.texts()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert f"{plan.gap:.1%} above optimal" in "".join(rig.gcs.texts()), rig.gcs.texts()
+    finally:
+        rig.close()
