@@ -52,6 +52,7 @@ import heapq
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -62,6 +63,7 @@ from encoders.problem import PlanningProblem
 from encoders.regions import ConvexPiece
 
 __all__ = [
+    "TaskBoundSearch",
     "add_cost_cut",
     "NotApplicable",
     "DwellTask",
@@ -757,31 +759,80 @@ def task_bound(
     face of its convex piece (both ends beyond that face, each at its own time: the encoding's
     inter-sample rows; with ``intersample`` False, as for an encoding without them, the sample
     deepest inside), so the relaxation keeps the obstacle avoidance too (a tighter bound, more
-    nodes; segments from the first sample after the start, a subset of the encoding's). ``obstacle_time``: with
-    ``obstacles``, the seconds the search may go on after the first trajectory that does every
+    nodes; segments from the first sample after the start, a subset of the encoding's).
+    ``obstacle_time``: with ``obstacles``, the seconds the search may go on after the first trajectory that does every
     task (obstacles aside) without finding one that also avoids them (default: as long as it took
     to find that first one, at least 1 s); it then stops with status ``limit``, the smallest open bound,
     and that first trajectory (its starts and states; ``relaxed_objective`` None) for the
     restriction of :mod:`encoders.task_decomposition`: when obstacles split the workspace into
-    corridors (ws2) sampled branching does not converge, and the bound so far is still valid."""
-    if obstacle_time is not None and not (isinstance(obstacle_time, (int, float)) and obstacle_time > 0):
-        raise ValueError(f"obstacle_time must be a positive number of seconds, got {obstacle_time!r}")
-    if not (isinstance(gap, (int, float)) and 0 <= gap < 1):
-        raise ValueError(f"gap must be a relative gap in [0, 1), got {gap!r}")
-    if not (isinstance(time_limit, (int, float)) and time_limit > 0):
-        raise ValueError(f"time_limit must be a positive number of seconds, got {time_limit!r}")
-    t0 = time.perf_counter()
-    relax = relaxation or task_relaxation(problem)
-    rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample)
-    tasks = relax.tasks
-    orders = relax.orders
+    corridors (ws2) the branching takes long, and the bound so far is still valid;
+    :class:`TaskBoundSearch` can then go on from where it stopped."""
+    return TaskBoundSearch(problem, gap=gap, node_limit=node_limit, relaxation=relaxation,
+                           obstacles=obstacles, intersample=intersample).run(time_limit, obstacle_time)
 
-    def propagate(boxes):
+
+def _check_seconds(name: str, value, optional: bool = False) -> None:
+    if optional and value is None:
+        return
+    if isinstance(value, bool) or not (isinstance(value, (int, float)) and value > 0):
+        raise ValueError(f"{name} must be a positive number of seconds, got {value!r}")
+
+
+class TaskBoundSearch:
+    """The branch and bound of :func:`task_bound`, resumable: :meth:`run` searches for at most
+    ``time_limit`` seconds and returns the :class:`TaskBound` so far; a later :meth:`run`
+    goes on with the same tree (the bound only rises, the best trajectory only improves).
+    The arguments are those of :func:`task_bound`."""
+
+    def __init__(self, problem: PlanningProblem, gap: float = 0.005, node_limit: int = 200_000,
+                 relaxation: TaskRelaxation | None = None, obstacles: bool = False,
+                 intersample: bool = True) -> None:
+        if not (isinstance(gap, (int, float)) and 0 <= gap < 1):
+            raise ValueError(f"gap must be a relative gap in [0, 1), got {gap!r}")
+        self.t_spent = 0.0
+        t0 = time.perf_counter()
+        self.gap = gap
+        self.node_limit = node_limit
+        relax = relaxation or task_relaxation(problem)
+        self.rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample)
+        self.tasks = relax.tasks
+        self.orders = relax.orders
+        self.dropped = [str(f) for f in relax.dropped]
+        self.heap: list = []
+        self.counter = 0
+        self.best = None  # (value, x, starts)
+        self.free = None  # the first node doing every task with obstacles aside
+        self.nodes = 0
+        self.floor = math.inf  # bounds of boxes left unresolved (numerical trouble): still count
+        self.root_bound = math.inf
+        self.done: TaskBound | None = None  # the final answer once the search has ended
+        #: called with the smallest open bound (valid so far) at most every ``progress_every`` s
+        self.progress: Callable[[float], None] | None = None
+        self.progress_every = 0.5
+        root = self._propagate(tuple((t.first, t.last) for t in self.tasks))
+        if root is None or any(lo > hi for lo, hi in root):
+            self.done = self._result(math.inf, "infeasible")
+        else:
+            status, val, x = self.rel.solve_box(root)
+            if status == "infeasible":
+                self.nodes = 1
+                self.done = self._result(math.inf, "infeasible")
+            elif status != "optimal":
+                self.root_bound = 0.0
+                self.nodes = 1
+                self.done = self._result(0.0, "limit")
+            else:
+                self.root_bound = val
+                self.heap = [(val, 0, root, (), x)]
+                self.counter = 1
+        self.t_spent += time.perf_counter() - t0
+
+    def _propagate(self, boxes):
         """Tighten the boxes by the orders s_j >= s_i + g to a fixpoint; None when empty."""
         b = [list(x) for x in boxes]
         for _ in range(len(b) + 1):
             changed = False
-            for i, j, g in orders:
+            for i, j, g in self.orders:
                 if b[j][0] < b[i][0] + g:
                     b[j][0] = b[i][0] + g
                     changed = True
@@ -794,13 +845,11 @@ def task_bound(
                 break
         return tuple(tuple(x) for x in b)
 
-    root = propagate(tuple((t.first, t.last) for t in tasks))
-    dropped = [str(f) for f in relax.dropped]
-
-    def result(bound, status, best, nodes, root_bound, free=None):
+    def _result(self, bound: float, status: str, spent: float = 0.0) -> TaskBound:
+        rel, best = self.rel, self.best
         val, x, starts = best if best is not None else (None, None, None)
-        if best is None and free is not None:  # obstacles aside only: its trajectory, no value
-            _, x, starts = free
+        if best is None and self.free is not None:  # obstacles aside only: its trajectory, no value
+            _, x, starts = self.free
         states = inputs = None
         if x is not None:
             states = x[rel.X]
@@ -808,78 +857,95 @@ def task_bound(
         if math.isfinite(bound):
             bound = bound - BOUND_SAFETY * max(abs(bound), 1e-9)
         return TaskBound(bound=bound, status=status, relaxed_objective=val, states=states,
-                         inputs=inputs, starts=starts, tasks=tasks, nodes=nodes, lps=rel.lp.solves,
-                         root_bound=root_bound, time=time.perf_counter() - t0, dropped=dropped)
+                         inputs=inputs, starts=starts, tasks=self.tasks, nodes=self.nodes, lps=rel.lp.solves,
+                         root_bound=self.root_bound, time=self.t_spent + spent, dropped=self.dropped)
 
-    if root is None or any(lo > hi for lo, hi in root):
-        return result(math.inf, "infeasible", None, 0, math.inf)
-    status, val, x = rel.solve_box(root)
-    if status == "infeasible":
-        return result(math.inf, "infeasible", None, 1, math.inf)
-    if status != "optimal":
-        return result(0.0, "limit", None, 1, 0.0)
-    root_bound = val
-    heap: list = [(val, 0, root, (), x)]
-    counter = 1
-    best = None  # (value, x, starts)
-    free = None  # the first node doing every task with obstacles aside, and when it came
-    free_at = math.inf
-    nodes = 0
-    floor = math.inf  # bounds of boxes left unresolved (numerical trouble): still count
-    while heap:
-        val, _, boxes, sides, x = heap[0]
-        if best is not None and best[0] - val <= gap * abs(best[0]):
-            break
-        now = time.perf_counter() - t0
-        if now > time_limit or nodes >= node_limit or (best is None and now > free_at):
-            lowest = min(val, best[0]) if best is not None else val
-            return result(min(lowest, floor), "limit", best, nodes, root_bound, free)
-        heapq.heappop(heap)
-        nodes += 1
-        starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
-        violated = [i for i, s in enumerate(starts) if s is None]
-        children: list[tuple[tuple, tuple]] = []
-        if violated:
-            i, mid = _branch(rel, x, boxes, violated)
-            lo, hi = boxes[i]
-            if lo == hi:  # the rows force the dwell: only round-off gets here; keep its bound
-                floor = min(floor, val)
-                continue
-            for child in ((lo, mid), (mid + 1, hi)):
-                b = list(boxes)
-                b[i] = child
-                b = propagate(tuple(b))
-                if b is not None:
-                    children.append((b, sides))
-        else:
-            hit = rel.worst_collision(x) if rel.obstacles else None
-            if hit is not None and free is None:
-                free = (val, x, starts)
-                spent = time.perf_counter() - t0
-                free_at = spent + (obstacle_time if obstacle_time is not None else max(1.0, spent))
-            if hit is None:
-                if best is None or val < best[0]:
-                    best = (val, x, starts)
-                continue
-            o, j = hit
-            if any(oo == o and jj == j for oo, jj, _ in sides):  # round-off: keep its bound
-                floor = min(floor, val)
-                continue
-            F = rel.obstacles[o][2].shape[0]
-            children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
-        for b, sd in children:
-            # warm start from the last LP solved (restarting from the parent's basis, with
-            # HiGHS's setBasis, was measured 3x slower on the quadrotor)
-            status, v2, x2 = rel.solve_box(b, sd)
-            if status == "optimal" and (best is None or v2 < best[0]):
-                counter += 1
-                heapq.heappush(heap, (max(v2, val), counter, b, sd, x2))
-            elif status == "error":  # numerical trouble: keep the box with its parent's bound
-                counter += 1
-                heapq.heappush(heap, (val, counter, b, sd, x))
-    if best is None:
-        if math.isfinite(floor):
-            return result(floor, "limit", None, nodes, root_bound)
-        return result(math.inf, "infeasible", None, nodes, root_bound)
-    lowest = min(heap[0][0], best[0]) if heap else best[0]
-    return result(min(lowest, floor), "optimal" if floor >= lowest else "limit", best, nodes, root_bound)
+    def run(self, time_limit: float = 60.0, obstacle_time: float | None = None) -> TaskBound:
+        """Search for at most ``time_limit`` s more (see :func:`task_bound` for
+        ``obstacle_time``, which counts from the first obstacle-free trajectory found by this
+        run, or from its start when an earlier run found it)."""
+        _check_seconds("time_limit", time_limit)
+        _check_seconds("obstacle_time", obstacle_time, optional=True)
+        if self.done is not None:
+            return self.done
+        t0 = time.perf_counter()
+        rel, gap, heap = self.rel, self.gap, self.heap
+        free_at = math.inf
+        if self.free is not None and self.best is None:
+            free_at = obstacle_time if obstacle_time is not None else math.inf
+        try:
+            return self._search(t0, time_limit, obstacle_time, free_at, rel, gap, heap)
+        finally:
+            self.t_spent += time.perf_counter() - t0
+
+    def _search(self, t0, time_limit, obstacle_time, free_at, rel, gap, heap) -> TaskBound:
+        reported = time.perf_counter()
+        while heap:
+            val, _, boxes, sides, x = heap[0]
+            if self.progress is not None and time.perf_counter() - reported >= self.progress_every:
+                reported = time.perf_counter()
+                self.progress(min(val, self.floor) - BOUND_SAFETY * max(abs(val), 1e-9))
+            best = self.best
+            if best is not None and best[0] - val <= gap * abs(best[0]):
+                break
+            now = time.perf_counter() - t0
+            if now > time_limit or self.nodes >= self.node_limit or (best is None and now > free_at):
+                lowest = min(val, best[0]) if best is not None else val
+                return self._result(min(lowest, self.floor), "limit", now)
+            heapq.heappop(heap)
+            self.nodes += 1
+            starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
+            violated = [i for i, s in enumerate(starts) if s is None]
+            children: list[tuple[tuple, tuple]] = []
+            if violated:
+                i, mid = _branch(rel, x, boxes, violated)
+                lo, hi = boxes[i]
+                if lo == hi:  # the rows force the dwell: only round-off gets here; keep its bound
+                    self.floor = min(self.floor, val)
+                    continue
+                for child in ((lo, mid), (mid + 1, hi)):
+                    b = list(boxes)
+                    b[i] = child
+                    b = self._propagate(tuple(b))
+                    if b is not None:
+                        children.append((b, sides))
+            else:
+                hit = rel.worst_collision(x) if rel.obstacles else None
+                if hit is not None and self.free is None:
+                    self.free = (val, x, starts)
+                    spent = time.perf_counter() - t0
+                    free_at = spent + (obstacle_time if obstacle_time is not None
+                                       else max(1.0, self.t_spent + spent))
+                if hit is None:
+                    if best is None or val < best[0]:
+                        self.best = (val, x, starts)
+                    continue
+                o, j = hit
+                if any(oo == o and jj == j for oo, jj, _ in sides):  # round-off: keep its bound
+                    self.floor = min(self.floor, val)
+                    continue
+                F = rel.obstacles[o][2].shape[0]
+                children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
+            for b, sd in children:
+                # warm start from the last LP solved (restarting from the parent's basis, with
+                # HiGHS's setBasis, was measured 3x slower on the quadrotor)
+                status, v2, x2 = rel.solve_box(b, sd)
+                if status == "optimal" and (self.best is None or v2 < self.best[0]):
+                    self.counter += 1
+                    heapq.heappush(heap, (max(v2, val), self.counter, b, sd, x2))
+                elif status == "error":  # numerical trouble: keep the box with its parent's bound
+                    self.counter += 1
+                    heapq.heappush(heap, (val, self.counter, b, sd, x))
+        spent = time.perf_counter() - t0
+        if self.best is None:
+            if math.isfinite(self.floor):
+                self.done = self._result(self.floor, "limit", spent)
+            else:
+                self.done = self._result(math.inf, "infeasible", spent)
+            return self.done
+        lowest = min(heap[0][0], self.best[0]) if heap else self.best[0]
+        status = "optimal" if self.floor >= lowest else "limit"
+        out = self._result(min(lowest, self.floor), status, spent)
+        if status == "optimal" or not heap:
+            self.done = out
+        return out

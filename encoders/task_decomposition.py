@@ -34,8 +34,8 @@ import time
 
 import numpy as np
 
-from encoders.backends import Backend, SolveResult, SolveSettings, relative_gap
-from encoders.bounds import NotApplicable, TaskBound, task_bound
+from encoders.backends import Backend, Progress, SolveResult, SolveSettings, relative_gap
+from encoders.bounds import NotApplicable, TaskBound, TaskBoundSearch
 from encoders.bounds import add_cost_cut as _cut
 from encoders.core import SOLVER_MARGIN
 from encoders.encoder import Encoding, encode
@@ -124,6 +124,44 @@ def _hint(encoding: Encoding, tb: TaskBound) -> np.ndarray | None:
     return encoding.hint_from(tb.states, tb.inputs)
 
 
+def _within(x, obj: float, bound: float, gap: float) -> bool:
+    g = relative_gap(obj if x is not None else None, bound)
+    return x is not None and g is not None and g <= gap
+
+
+def _restricted(encoding: Encoding, backend: Backend, settings: SolveSettings, tb: TaskBound, plain,
+                gap: float, left, notes: list[str]) -> tuple[np.ndarray | None, float]:
+    """Step 2: the MILP restricted to ``tb``'s dwell starts and obstacle sides, then (when that
+    has no plan within the gap of the bound) to its starts alone; (plan, cost) or (None, inf)."""
+    if tb.starts is None:
+        return None, math.inf
+    fallback: tuple[np.ndarray | None, float] = (None, math.inf)
+    for sides in (True, False):
+        if left() <= 0:
+            break
+        restricted = encode(encoding.problem, plain)
+        if restricted.model.num_variables != encoding.model.num_variables:
+            break
+        restrict_to_starts(restricted, tb)
+        if sides:
+            restrict_to_sides(restricted, tb.states)
+        what = "restricted MILP at the relaxation's starts" + (" and obstacle sides" if sides else "")
+        # any plan within the gap of the bound proves the optimum: stop at the first one
+        rs = dataclasses.replace(settings, time_limit=max(left(), 0.01), hint=_hint(restricted, tb),
+                                 relative_gap=gap / 2, stop_at_first=False, progress=None,
+                                 objective_limit=bound_target(tb.bound, gap))
+        r = _solve(backend, restricted.model, rs)
+        if r.has_solution and encoding.model.violation(r.x) <= FEASIBILITY_TOL:
+            obj = encoding.model.objective_value(r.x)
+            notes.append(f"{what}: {obj:.6g} ({r.status}, {r.solve_time:.2f} s)")
+            if not sides or _within(r.x, obj, tb.bound, gap):
+                return (r.x, obj) if obj < fallback[1] else fallback
+            fallback = (r.x, obj)  # not good enough: let the starts-only restriction try
+        else:
+            notes.append(f"{what}: no plan ({r.status}, {r.solve_time:.2f} s)")
+    return fallback
+
+
 def solve_with_task_bound(
     encoding: Encoding,
     backend: Backend,
@@ -143,53 +181,51 @@ def solve_with_task_bound(
     left = lambda: limit - (time.perf_counter() - t0)  # noqa: E731
     gap = settings.relative_gap
     plain = dataclasses.replace(encoding.options, task_bound="off")
+    share = max(min(bound_share * limit, limit), 0.1) if math.isfinite(limit) else 3600.0
     try:
-        tb = task_bound(encoding.problem, gap=bound_gap_share * gap,
-                        time_limit=max(min(bound_share * limit, limit), 0.1) if math.isfinite(limit) else 3600.0,
-                        obstacles=encoding.options.task_obstacles,
-                        intersample=encoding.options.intersample)
+        search = TaskBoundSearch(encoding.problem, gap=bound_gap_share * gap,
+                                 obstacles=encoding.options.task_obstacles,
+                                 intersample=encoding.options.intersample)
     except NotApplicable as exc:
         res = backend.solve(encoding.model, settings)
         res.message = f"task bound not applicable ({exc}); " + res.message
         return res, None
+    best_seen = [None]  # the best plan's cost so far, for the progress reports
+
+    def report(bound: float | None, incumbent: float | None = None) -> None:
+        if incumbent is not None:
+            best_seen[0] = incumbent if best_seen[0] is None else min(best_seen[0], incumbent)
+        if settings.progress is not None:
+            settings.progress(Progress(time.perf_counter() - t0, best_seen[0], bound))
+
+    search.progress = report
+    tb = search.run(max(share - search.t_spent, 0.01))
     notes = [f"task bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.lps} LPs, {tb.time:.2f} s)"]
     if tb.status == "infeasible":
         return SolveResult(status="infeasible", x=None, objective=None, bound=None,
                            solve_time=time.perf_counter() - t0, backend=backend.name,
                            message="; ".join(notes + ["the obstacle-free relaxation has no solution"])), tb
-    best_x, best_obj = None, math.inf
-    first: float | None = None
     # step 2: the MILP restricted to the relaxation's dwell starts (first also to the sides of
     # the obstacles that its trajectory passes on: nearly an LP), with that trajectory as a hint
-    if tb.starts is not None:
-        for sides in (True, False):
-            if left() <= 0 or best_x is not None:
-                break
-            restricted = encode(encoding.problem, plain)
-            if restricted.model.num_variables != encoding.model.num_variables:
-                break
-            restrict_to_starts(restricted, tb)
-            if sides:
-                restrict_to_sides(restricted, tb.states)
-            what = "restricted MILP at the relaxation's starts" + (" and obstacle sides" if sides else "")
-            # any plan within the gap of the bound proves the optimum: stop at the first one
-            rs = dataclasses.replace(settings, time_limit=max(left(), 0.01), hint=_hint(restricted, tb),
-                                     relative_gap=gap / 2, stop_at_first=False, progress=None,
-                                     objective_limit=bound_target(tb.bound, gap))
-            r = _solve(backend, restricted.model, rs)
-            if r.has_solution and encoding.model.violation(r.x) <= FEASIBILITY_TOL:
-                best_x, best_obj = r.x, encoding.model.objective_value(r.x)
-                first = time.perf_counter() - t0
-                notes.append(f"{what}: {best_obj:.6g} ({r.status}, {r.solve_time:.2f} s)")
-                g = relative_gap(best_obj, tb.bound)
-                if sides and (g is None or g > gap):
-                    best_x = None  # not good enough: let the starts-only restriction try
-                    best_obj = math.inf
-            else:
-                notes.append(f"{what}: no plan ({r.status}, {r.solve_time:.2f} s)")
+    best_x, best_obj = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
+    first: float | None = time.perf_counter() - t0 if best_x is not None else None
+    report(tb.bound, best_obj if best_x is not None else None)
+    # step 2b: the obstacle branching stopped early (its first trajectory still hit an
+    # obstacle): go on with the same tree for the rest of the bound's share, then restrict
+    # to the new best trajectory (ws2-quadrotor-phi3 is proven this way, in ~2 min)
+    more = share - tb.time
+    if tb.status == "limit" and tb.relaxed_objective is None and more > 0.5 and left() > 0.5 and \
+            not _within(best_x, best_obj, tb.bound, gap):
+        tb = search.run(min(more, left()), obstacle_time=math.inf)
+        notes.append(f"task bound continued: {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
+        if tb.relaxed_objective is not None and tb.starts is not None:
+            x2, obj2 = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
+            if x2 is not None and obj2 < best_obj:
+                best_x, best_obj = x2, obj2
+                first = first if first is not None else time.perf_counter() - t0
+        report(tb.bound, best_obj if best_x is not None else None)
     bound = tb.bound
-    g = relative_gap(best_obj if best_x is not None else None, bound)
-    if best_x is not None and g is not None and g <= gap:
+    if _within(best_x, best_obj, bound, gap):
         notes.append("proven by the task bound")
         return SolveResult(status="optimal", x=best_x, objective=best_obj, bound=bound,
                            solve_time=time.perf_counter() - t0, backend=backend.name,
@@ -206,6 +242,13 @@ def solve_with_task_bound(
     fs = dataclasses.replace(settings, time_limit=max(left(), 0.01),
                              hint=best_x if best_x is not None else (settings.hint if settings.hint is not None else _hint(full, tb)))
     t_full = time.perf_counter() - t0
+    if settings.progress is not None:  # on the clock of the whole, with the bound and plan so far
+        def full_progress(p: Progress) -> None:
+            inc = p.incumbent if best_x is None or p.incumbent is None else min(p.incumbent, best_obj)
+            settings.progress(Progress(t_full + p.elapsed, inc if inc is not None else best_seen[0],
+                                       bound if p.bound is None else max(p.bound, bound)))
+
+        fs = dataclasses.replace(fs, progress=full_progress)
     r = _solve(backend, full.model, fs)
     final_bound = bound if r.bound is None else max(bound, r.bound)
     x, obj = best_x, best_obj

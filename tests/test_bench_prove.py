@@ -207,3 +207,34 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
         tighter += seg.bound > free.bound * (1 + 1e-3)
     assert checked >= 2
     assert tighter >= 1  # the walls cost something on some instance: the branching was used
+
+
+def test_a_search_resumed_ends_where_one_run_ends(tmp_path):
+    """TaskBoundSearch.run in slices: the bound never falls between slices and the search
+    ends at the one-run answer (the same tree, the same order)."""
+    import encoders.bounds as bounds
+
+    text = (f"name: walled\ndt: 0.5\nhorizon: 16\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
+            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
+            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
+            f"regions:\n{WALLED}spec: \"F G[0,1] A & F G[0,1] B & G !W\"\n")
+    path = tmp_path / "walled.yaml"
+    path.write_text(text)
+    problem = _problem(load_scenario(str(path)), 16)
+    once = bounds.task_bound(problem, gap=1e-6, obstacles=True, time_limit=60)
+    search = bounds.TaskBoundSearch(problem, gap=1e-6, obstacles=True)
+    first = search.run(60, obstacle_time=1e-9)  # stops at the first obstacle-free trajectory
+    assert first.status == "limit" and first.relaxed_objective is None
+    seen = [first.bound]
+    for _ in range(10_000):
+        tb = search.run(0.02, obstacle_time=math.inf)
+        seen.append(tb.bound)
+        if tb.status == "optimal":
+            break
+    assert tb.status == "optimal"
+    assert all(b2 >= b1 - 1e-12 for b1, b2 in zip(seen, seen[1:]))
+    assert tb.bound == pytest.approx(once.bound, rel=1e-9)
+    assert tb.relaxed_objective == pytest.approx(once.relaxed_objective, rel=1e-9)
+    assert search.run(1.0) is tb  # ended: the same answer again
+    with pytest.raises(ValueError, match="time_limit"):
+        search.run(0)
