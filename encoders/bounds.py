@@ -39,7 +39,9 @@ changing them: |u| of a signed input is u+ + u- (two bounded columns instead of 
 step), and when every dwell piece and the workspace have axis-aligned faces (x <= c, y >= c, ...:
 the shared scenarios) the dwell rows, the workspace rows and the obstacle sides are bounds of
 the position columns, so that a node changes column bounds and the LP keeps only the dynamics
-rows (ws1-quadrotor-phi1: 3.7 -> 1.3 ms per LP, 1.6 -> 1.1 s for the bound).
+rows (ws1-quadrotor-phi1: 3.7 -> 1.3 ms per LP, 1.6 -> 1.1 s for the bound). The LP then
+separates into independent blocks (the quadrotor's x, y and z chains), each its own HiGHS
+instance re-solved only when its bounds changed (:class:`_BlockLp`).
 
 The bound covers full-horizon problems (start 0, no window, no reference tail) of LTI models
 with at least one dwell task on a static region; :func:`task_relaxation` raises
@@ -305,6 +307,7 @@ class _Lp:
         self.col_lb = np.asarray(lp.col_lower_, dtype=float).copy()
         self.col_ub = np.asarray(lp.col_upper_, dtype=float).copy()
         self.solves = 0
+        self.changes = 0  # bound changes so far (a block of a _BlockLp is re-solved after one)
 
     def set_rows(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
         lo = np.where(np.isfinite(lo), lo, -self.inf)
@@ -313,6 +316,7 @@ class _Lp:
         if np.any(changed):
             i = idx[changed].astype(np.int32)
             self.h.changeRowsBounds(i.size, i, lo[changed], hi[changed])
+            self.changes += 1
             self.row_lo[idx] = lo
             self.row_hi[idx] = hi
 
@@ -324,6 +328,7 @@ class _Lp:
         if np.any(changed):
             i = idx[changed].astype(np.int32)
             self.h.changeColsBounds(i.size, i, lb[changed], ub[changed])
+            self.changes += 1
             self.col_lb[idx] = lb
             self.col_ub[idx] = ub
 
@@ -348,6 +353,79 @@ class _Lp:
             if status == ms.kInfeasible:
                 return "infeasible", None, None
         return "error", None, None
+
+
+class _BlockLp:
+    """An LP that separates into independent blocks, solved block by block.
+
+    When no row couples two groups of columns (``A`` block diagonal after a permutation), the
+    LP min c.x s.t. lo <= A x <= hi, lb <= x <= ub is the sum of one LP per block: its optimum
+    is the sum of theirs, and it is infeasible iff one of them is. With axis-aligned pieces the
+    hover quadrotor's task relaxation splits into its x, y and z chains: the z block never
+    changes (solved once), and an obstacle side, a bound on x or on y, re-solves one block.
+    Same interface as :class:`_Lp` (``set_rows``, ``set_cols``, ``solve``, ``solves``)."""
+
+    def __init__(self, c, A: sp.csr_matrix, lo, hi, lb, ub):
+        c, lo, hi = (np.asarray(v, dtype=float) for v in (c, lo, hi))
+        lb, ub = np.asarray(lb, dtype=float), np.asarray(ub, dtype=float)
+        count, label = _components(A)
+        A = A.tocsr()
+        # a row lies in the block of its columns; a row without any is 0 in [lo, hi]
+        row_block = np.full(A.shape[0], -1)
+        nz = np.flatnonzero(np.diff(A.indptr))
+        row_block[nz] = label[A.indices[A.indptr[nz]]]
+        empty = row_block < 0
+        self.infeasible = bool(np.any(empty & ((lo > 1e-9) | (hi < -1e-9))))
+        self.row_block, self.col_block = row_block, label
+        self.local_row = np.full(A.shape[0], -1)
+        self.local_col = np.full(A.shape[1], -1)
+        self.n = A.shape[1]
+        self.cols: list[np.ndarray] = []
+        self.blocks: list[_Lp] = []
+        for b in range(count):
+            cols = np.flatnonzero(label == b)
+            rows = np.flatnonzero(row_block == b)
+            self.local_row[rows] = np.arange(rows.size)
+            self.local_col[cols] = np.arange(cols.size)
+            self.cols.append(cols)
+            self.blocks.append(_Lp(c[cols], A[rows][:, cols], lo[rows], hi[rows], lb[cols], ub[cols]))
+        self.last: list[tuple | None] = [None] * count
+        self.seen = [-1] * count  # each block's change count at its last solve
+        self.solves = 0
+
+    def _split(self, which: np.ndarray, idx: np.ndarray):
+        blk = which[idx]
+        for b in np.unique(blk):
+            if b >= 0:
+                yield b, blk == b
+
+    def set_rows(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        idx, lo, hi = np.asarray(idx), np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        for b, sel in self._split(self.row_block, idx):
+            self.blocks[b].set_rows(self.local_row[idx[sel]], lo[sel], hi[sel])
+
+    def set_cols(self, idx: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
+        idx, lb, ub = np.asarray(idx), np.asarray(lb, dtype=float), np.asarray(ub, dtype=float)
+        for b, sel in self._split(self.col_block, idx):
+            self.blocks[b].set_cols(self.local_col[idx[sel]], lb[sel], ub[sel])
+
+    def solve(self) -> tuple[str, float | None, np.ndarray | None]:
+        """(status, objective, x) as :meth:`_Lp.solve`, over all blocks."""
+        self.solves += 1
+        if self.infeasible:
+            return "infeasible", None, None
+        x = np.zeros(self.n)
+        total = 0.0
+        for b, lp in enumerate(self.blocks):
+            if self.last[b] is None or self.seen[b] != lp.changes:
+                self.last[b] = lp.solve()
+                self.seen[b] = lp.changes
+            status, val, xb = self.last[b]
+            if status != "optimal":
+                return status, None, None
+            total += val
+            x[self.cols[b]] = xb
+        return "optimal", total, x
 
 
 class _Rows:
@@ -611,7 +689,9 @@ class _Relaxed:
             A = sp.hstack([A[:, :first]] + [-A[:, U[:, j]] for j, _ in split], format="csr")
         if self.axis:
             lb[P], ub[P] = self.pos_lb, self.pos_ub
-        self.lp = _Lp(cost, A, lo, hi, lb, ub)
+        self.lp = _BlockLp(cost, A, lo, hi, lb, ub)
+        self._box_cache: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._obstacle_faces = [_axis_faces(H) for _, _, H, _, _ in self.obstacles]
         self.reach = reach_table(v, N)
         self.n_cols = n_cols
 
@@ -648,13 +728,16 @@ class _Relaxed:
         if self.axis:
             plo, phi = self.pos_lb.copy(), self.pos_ub.copy()
             for i, (lo, hi) in enumerate(boxes):
-                blo, bhi = _face_bounds(self.tasks[i].piece.H, self.box_bounds(i, lo, hi))
-                np.maximum(plo, blo, out=plo)
-                np.minimum(phi, bhi, out=phi)
+                key = (i, lo, hi)
+                got = self._box_cache.get(key)
+                if got is None:  # boxes recur in many nodes: their bounds are kept
+                    got = self._box_cache[key] = _face_bounds(self.tasks[i].piece.H, self.box_bounds(i, lo, hi))
+                np.maximum(plo, got[0], out=plo)
+                np.minimum(phi, got[1], out=phi)
             for o, j, f in sides:  # both ends beyond face f: scale * p_a >= k, a bound on p_a
                 _, times, H, k, idx = self.obstacles[o]
                 if idx is None:
-                    axis, scale = _axis_faces(H)
+                    axis, scale = self._obstacle_faces[o]
                     for ti in self.ends(times.size, j):
                         t, a, v = times[ti], axis[f], k[ti, f] / scale[f]
                         if scale[f] > 0:
