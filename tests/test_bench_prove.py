@@ -238,3 +238,32 @@ def test_a_search_resumed_ends_where_one_run_ends(tmp_path):
     assert search.run(1.0) is tb  # ended: the same answer again
     with pytest.raises(ValueError, match="time_limit"):
         search.run(0)
+
+
+def test_the_decomposition_reports_progress_on_one_clock(tmp_path, monkeypatch):
+    """Progress reports of a proving run: one clock (elapsed never goes back), every bound
+    valid (at most the proven optimum), the incumbent the cost of a plan once one exists."""
+    text = (f"name: walled\ndt: 0.5\nhorizon: 16\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
+            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
+            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
+            f"regions:\n{WALLED}spec: \"F G[0,1] A & F G[0,1] B & G !W\"\n")
+    path = tmp_path / "walled.yaml"
+    path.write_text(text)
+    problem = _problem(load_scenario(str(path)), 16)
+    enc = encode(problem, EncoderOptions(task_bound="prove"))
+    seen = []
+    import encoders.bounds as bounds
+
+    real = bounds.TaskBoundSearch.__init__
+
+    def eager(self, *a, **k):  # report at every node, so that even this small search reports
+        real(self, *a, **k)
+        self.progress_every = 0.0
+
+    monkeypatch.setattr(bounds.TaskBoundSearch, "__init__", eager)
+    res, tb = solve_with_task_bound(enc, get_backend("scip"),
+                                    SolveSettings(time_limit=60, relative_gap=0.01, progress=seen.append))
+    assert res.status == "optimal" and len(seen) >= 2
+    assert all(b.elapsed >= a.elapsed for a, b in zip(seen, seen[1:]))
+    assert all(p.bound is None or p.bound <= res.objective + 1e-9 for p in seen)
+    assert seen[-1].incumbent == pytest.approx(res.objective)
