@@ -1,8 +1,9 @@
-"""End to end on 127.0.0.1: the stub vehicle process, the mission server with its manager, and
-the real ``mavsdk`` package as the ground station (MissionRaw), plus a pymavlink listener on
-the ground-station port that records what the vehicle reports (LOCAL_POSITION_NED,
-MISSION_ITEM_REACHED, STATUSTEXT). Then the ``demo`` command itself, and its clean-up on
-Ctrl-C. Free ports, bounded waits, every process stopped at the end.
+"""End to end on 127.0.0.1: the ``demo`` command (the stub vehicle process, the mission server
+with its manager, and the real ``mavsdk`` package as the ground station, MissionRaw), flown
+once and checked from its output, from what its MAVSDK ground station got, and from a
+pymavlink listener on the ground-station port that records what the vehicle reports
+(LOCAL_POSITION_NED, MISSION_ITEM_REACHED, STATUSTEXT); then the command as a process and its
+clean-up on Ctrl-C. Free ports, bounded waits, every process stopped at the end.
 """
 
 from __future__ import annotations
@@ -29,15 +30,11 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-mavsdk = pytest.importorskip("mavsdk")
-from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.plugins.mission_raw import MissionRaw, MissionRawResult  # noqa: E402
+mavsdk = pytest.importorskip("mavsdk")  # the demo's ground station
 
-from mission_server.demo import _bounded, _raw_items, _Stub, demo_config, free_udp_port  # noqa: E402
 from mission_server.geodesy import LocalFrame  # noqa: E402
 from mission_server.mission_files import load_plan_file  # noqa: E402
-from mission_server.mission_manager import ManagerSettings, MissionManager  # noqa: E402
-from mission_server.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mission_manager import MissionManager  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAN = ROOT / "mission_server" / "missions" / "ws1.plan"
@@ -111,55 +108,80 @@ def local_polygons(fence, frame: LocalFrame):
 
 
 @pytest.mark.slow
-def test_mavsdk_uploads_starts_and_follows_the_ws1_mission_to_the_end():
-    mf = load_plan_file(PLAN)
-    vport, gport = free_udp_port(), free_udp_port()
-    stub = _Stub("quadrotor", vport, mf.home, SPEEDUP)
-    server = manager = sdk = listener = None
-    try:
-        stub.wait_ready(20)
-        settings = ManagerSettings.from_config(demo_config())
-        settings.moving_obstacles = tuple(mf.moving_obstacles)
-        server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vport}", gcs=f"udpin:127.0.0.1:{gport}"))
-        server.start()
-        manager = MissionManager(server, settings).attach().start()
-        assert server.vehicle_seen.wait(15)
-        listener = Listener(gport)
-        sdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
-        sdk.add_any_connection(f"udpout://127.0.0.1:{gport}")
-        system = _bounded(sdk.first_autopilot, 15.0)
-        assert system is not None
-        raw = MissionRaw(system)
-        mission, fence, rally = _raw_items(mf.mission, True), _raw_items(mf.fence, False), _raw_items(mf.rally, False)
-        assert _bounded(raw.upload_mission, mission) == MissionRawResult.SUCCESS
-        assert _bounded(raw.upload_geofence, fence) == MissionRawResult.SUCCESS
-        assert _bounded(raw.upload_rally_points, rally) == MissionRawResult.SUCCESS
-        assert_same_items(_bounded(raw.download_mission), mission)
-        assert_same_items(_bounded(raw.download_geofence), fence)
-        assert_same_items(_bounded(raw.download_rallypoints), rally)
+def test_demo_command_mavsdk_uploads_starts_and_follows_the_ws1_mission_to_the_end(tmp_path, monkeypatch, capsys):
+    """One flight of the ws1 mission, checked three ways: the ``demo`` command (through the
+    command line's ``main`` in this process: exit status, summary, plot, flight log, wall
+    time, the stub's port freed), its MAVSDK ground station (the plans it downloaded back,
+    field by field, and its mission progress), and a pymavlink listener on the server's
+    ground-station port together with the manager's record (geometry of the flown
+    LOCAL_POSITION_NED built here from the uploaded items, the moving obstacle)."""
+    from mission_server import demo as demo_module
+    from mission_server import mission_manager as mm_module
+    from mission_server.cli import main
 
-        progress: list[tuple[int, int]] = []
-        raw.subscribe_mission_progress(lambda p, _ud: progress.append((p.current, p.total)))
-        assert manager.wait_state(["ready", "refused"], 90), manager.state
-        assert manager.state == "ready", manager.planned.message
-        assert _bounded(raw.start_mission) == MissionRawResult.SUCCESS
-        deadline = time.monotonic() + 120
-        while not (progress and progress[-1] == (5, 5)) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert progress and progress[-1] == (5, 5), (progress[-5:], manager.state, manager.events[-5:],
-                                                    manager.flight and manager.flight.stream_max_gap)
-        assert manager.wait_state(["complete"], 5), manager.events
-        time.sleep(0.5)
+    downloads: list[tuple[list, list]] = []  # (MAVSDK download, what it uploaded), per plan type
+    real_same = demo_module._same
+
+    def recording_same(got, sent):
+        downloads.append((got, sent))
+        return real_same(got, sent)
+
+    seen: dict = {}
+
+    class RecordedManager(MissionManager):
+        """The demo's manager, kept; the listener joins the server's ground-station port as
+        soon as the server is up (before MAVSDK connects)."""
+
+        def __init__(self, server, settings):
+            super().__init__(server, settings)
+            seen["manager"] = self
+            seen["listener"] = Listener(int(server.config.gcs.rsplit(":", 1)[1]))
+
+    monkeypatch.setattr(demo_module, "_same", recording_same)
+    monkeypatch.setattr(mm_module, "MissionManager", RecordedManager)
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    try:
+        rc = main(["demo", "--speedup", str(SPEEDUP), "--out", str(out), "--timeout", "170"])
     finally:
-        for close in (lambda: sdk and sdk.destroy(), lambda: listener and listener.close(),
-                      lambda: manager and manager.stop(), lambda: server and server.stop(), stub.stop):
-            close()
+        if "listener" in seen:
+            seen["listener"].close()
+    wall = time.monotonic() - t0
+    captured = capsys.readouterr()
+    text = captured.out
+    print(text)  # the demo's own lines and summary, shown when an assertion below fails
+    assert rc == 0, text[-3000:] + captured.err[-3000:]
+
+    # the command's output and files
+    assert "demo summary" in text and re.search(r"flown spec\s+satisfied", text), text[-2000:]
+    for name in ("task T1", "task T2", "task T3", "clearance O1", "clearance M1", "wall time"):
+        assert name in text
+    assert "NOT done" not in text
+    assert wall < 120, f"the demo took {wall:.0f} s"
+    png = (out / "demo.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
+    log = json.loads((out / "demo_flight.json").read_text())
+    assert log["satisfied"] is True and set(log["tasks_done"]) == {"T1", "T2", "T3"}
+    port = int(re.search(r"ready on udpin:127\.0\.0\.1:(\d+)", text).group(1))
+    assert _port_free(port), "the stub vehicle still holds its port"
+
+    # MAVSDK: the three plans downloaded back equal the uploaded ones (``current`` included),
+    # and its mission progress ended on the last item
+    assert len(downloads) == 3 and "downloaded back: mission identical, fence identical, rally identical" in text
+    mf = load_plan_file(PLAN)
+    for (got, sent), items in zip(downloads, (mf.mission, mf.fence, mf.rally)):
+        assert len(sent) == len(items)
+        assert_same_items(got, sent)
+    progress = [(int(c), int(t)) for c, t in re.findall(r"mission progress: current item (-?\d+) of (-?\d+)", text)]
+    assert progress and progress[-1] == (5, 5), progress[-5:]
+    assert [c for c, _ in progress].count(5) >= 1 and all(t == 5 for _, t in progress)
 
     # what the ground station saw
+    manager, listener = seen["manager"], seen["listener"]
+    assert manager.state == "complete", manager.events
     assert sorted(set(listener.reached) & {1, 2, 3}) == [1, 2, 3] and listener.reached[-1] == 4
     assert any(t.startswith("plan found") for t in listener.texts)
     assert any(t.startswith("mission complete") for t in listener.texts)
-    assert [c for c, _ in progress].count(5) >= 1 and all(t == 5 for _, t in progress)
 
     # the flown LOCAL_POSITION_NED, checked on geometry built here from the uploaded items
     frame = LocalFrame(*mf.home)
@@ -168,9 +190,11 @@ def test_mavsdk_uploads_starts_and_follows_the_ws1_mission_to_the_end():
     flying = P[P[:, 3] < -0.3]  # above 0.3 m: after take-off, before touch-down
     assert len(flying) > 100
     pts = shapely.points(flying[:, 2], flying[:, 1])  # (east, north)
-    for k, poly in enumerate(excl):
-        d = shapely.distance(poly, pts)
-        assert d.min() > 0.05, f"flew into exclusion fence {k} ({d.min():.3f} m)"
+    closest = [float(shapely.distance(poly, pts).min()) for poly in excl]
+    print(f"\nws1 flown in {wall:.0f} s: closest approach to the exclusion fences "
+          + ", ".join(f"{d:.3f}" for d in closest) + " m (planned margin 0.2 m)")
+    for k, d in enumerate(closest):
+        assert d > 0.05, f"flew into exclusion fence {k} ({d:.3f} m)"
     for poly in incl:
         assert np.all(shapely.contains(poly, pts)), "left the inclusion fence"
     for it in mf.mission:
@@ -197,28 +221,6 @@ def _port_free(port: int) -> bool:
             return True
         except OSError:
             return False
-
-
-@pytest.mark.slow
-def test_demo_command_completes_with_a_summary_and_a_plot(tmp_path):
-    out = tmp_path / "demo"
-    t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-m", "mission_server", "demo", "--speedup", "4", "--out", str(out)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=170)
-    wall = time.monotonic() - t0
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    text = proc.stdout
-    assert "demo summary" in text and re.search(r"flown spec\s+satisfied", text), text[-2000:]
-    for name in ("task T1", "task T2", "task T3", "clearance O1", "clearance M1", "wall time"):
-        assert name in text
-    assert "NOT done" not in text
-    assert wall < 120, f"the demo took {wall:.0f} s"
-    png = (out / "demo.png").read_bytes()
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 20_000
-    log = json.loads((out / "demo_flight.json").read_text())
-    assert log["satisfied"] is True and set(log["tasks_done"]) == {"T1", "T2", "T3"}
-    port = int(re.search(r"ready on udpin:127\.0\.0\.1:(\d+)", text).group(1))
-    assert _port_free(port), "the stub vehicle still holds its port"
 
 
 def test_demo_cleans_up_on_ctrl_c(tmp_path):

@@ -135,12 +135,12 @@ def test_replans_that_crash_or_hang_leave_the_stream_on_the_last_verified_plan(m
             raise RuntimeError("injected solver crash")
         if calls["n"] == 3:
             calls["hang"] += 1
-            time.sleep(4.0)  # far past its deadline (a fraction of a second)
+            time.sleep(3.0)  # far past its deadline (a fraction of a second), past "stuck" (2 s)
         return real(self, k, x, history)
 
     monkeypatch.setattr(RecedingHorizonPlanner, "make_step", faulty)
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, window=4, late_report_period=0.0)
-    rig = FailureRig(settings, speedup=2.0, proxy=False)
+    rig = FailureRig(settings, speedup=4.0, proxy=False)
     try:
         _fly(rig, task_mission([(3.0, 0.0), (3.0, 3.0)]))
         assert rig.manager.wait_state(["complete", "aborted"], 120), rig.manager.events
@@ -159,7 +159,7 @@ def test_replans_that_crash_or_hang_leave_the_stream_on_the_last_verified_plan(m
         assert c.accepted >= 1  # replans went on after the hung one returned
         gap = _stream_gap(rig)
         n_sp = len(rig.stub.setpoint_walls)
-        print(f"replans: {calls['n']} calls, {calls['crash']} crashed, {calls['hang']} hung 4 s; "
+        print(f"replans: {calls['n']} calls, {calls['crash']} crashed, {calls['hang']} hung 3 s; "
               f"{c.replans} recorded ({c.accepted} accepted, {c.late} late); setpoints at the vehicle {n_sp}, "
               f"max gap {gap * 1000:.0f} ms; robustness {c.robustness:.3f} m")
         assert n_sp > 100 and gap < MAX_GAP, gap
@@ -188,12 +188,12 @@ def _faulty_first_plans(monkeypatch, manager: MissionManager, faults: dict[int, 
 
 @pytest.mark.slow
 def test_the_first_plan_of_a_cycle_crashes_then_hangs_the_vehicle_holds_then_flies_it(monkeypatch):
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=6, solver_grace=1.0, preplan_delay=0.2, resurvey=2,
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=4, solver_grace=1.0, preplan_delay=0.2, resurvey=2,
                                cycle_plan_tries=3, cycle_retry_wait=1.0, end_action="land")
-    rig = FailureRig(settings, speedup=2.0, proxy=False)
+    rig = FailureRig(settings, speedup=4.0, proxy=False)
     watch = Watch(lambda: (rig.stub.mode, *rig.stub.position_ned), 0.05)
     try:
-        calls = _faulty_first_plans(monkeypatch, rig.manager, {2: "crash", 3: "hang"}, hang=9.0)
+        calls = _faulty_first_plans(monkeypatch, rig.manager, {2: "crash", 3: "hang"}, hang=6.5)  # > 4 + 1 s
         _fly(rig, one_task_mission(2.5, 0.0))
         assert rig.manager.wait_state(["complete", "aborted"], 150), rig.manager.events
         events = rig.manager.events
@@ -233,7 +233,7 @@ def test_the_first_plan_of_a_cycle_crashes_then_hangs_the_vehicle_holds_then_fli
 def test_a_cycle_that_can_never_be_planned_holds_at_home_then_the_loop_ends(monkeypatch):
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=6, preplan_delay=0.2, resurvey=3, cycle_plan_tries=2,
                                cycle_retry_wait=0.5, end_action="land")
-    rig = FailureRig(settings, speedup=3.0, proxy=False)
+    rig = FailureRig(settings, speedup=4.0, proxy=False)
     try:
         _faulty_first_plans(monkeypatch, rig.manager, {0: "crash"}, hang=0.0)  # every plan after the first
         _fly(rig, one_task_mission(2.0, 1.0))
@@ -276,7 +276,7 @@ def _mission_current(rig: FailureRig, start: int = 0) -> list[tuple[float, int, 
 def test_vehicle_link_lost_mid_cycle_stops_commanding_then_the_rest_is_replanned():
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, resurvey=2,
                                vehicle_link_timeout=1.5, vehicle_link_wait=30, end_action="land")
-    rig = FailureRig(settings, speedup=2.0)
+    rig = FailureRig(settings, speedup=4.0)
     try:
         _fly(rig, task_mission([(3.0, 0.0), (3.0, 3.0)]))
         i, text = wait_text(rig.gcs, lambda t: t.startswith("task T"), 90)
@@ -284,7 +284,7 @@ def test_vehicle_link_lost_mid_cycle_stops_commanding_then_the_rest_is_replanned
         first = text.split()[1]
         second = {"T1": "T2", "T2": "T1"}[first]
         second_seq = {"T1": 1, "T2": 2}[second]
-        time.sleep(0.5)
+        time.sleep(0.25)  # 1 s of vehicle time on the way to the second task (~6 s away)
         t_cut = rig.cut()  # (only the vehicle link: the ground station hears what the server says)
         lost = None
         deadline = time.monotonic() + 15
@@ -377,7 +377,7 @@ def test_vehicle_link_lost_while_idle_refuses_a_start_and_sends_nothing():
 def test_a_vehicle_link_that_stays_away_aborts_the_mission_and_the_vehicle_is_not_taken_back():
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=2.0,
                                vehicle_link_wait=3.0)
-    rig = FailureRig(settings, speedup=2.0)
+    rig = FailureRig(settings, speedup=4.0)
     try:
         _fly(rig, task_mission([(3.0, 0.0), (3.0, 3.0)]))
         i, _ = wait_text(rig.gcs, lambda t: t.startswith("task T"), 90)
@@ -411,13 +411,13 @@ def _wait_offboard(rig: FailureRig, start: int, timeout: float):
 def test_a_link_silence_too_short_to_be_a_loss_that_trips_the_failsafe_is_recovered():
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=3.0,
                                end_action="land")
-    rig = FailureRig(settings, speedup=2.0)
+    rig = FailureRig(settings, speedup=4.0)
     try:
         _fly(rig, task_mission([(3.0, 0.0), (3.0, 3.0)]))
         i, _ = wait_text(rig.gcs, lambda t: t.startswith("task T"), 90)
         assert i >= 0, texts(rig.gcs)
         rig.cut()
-        time.sleep(1.2)  # > the stub's 0.5 s wall failsafe, < the 3 s link timeout
+        time.sleep(1.2)  # > the stub's 0.25 s wall failsafe (1 s at speedup 4), < the 3 s link timeout
         rig.restore()
         assert rig.manager.wait_state(["complete", "aborted"], 120), rig.manager.events
         events = rig.manager.events

@@ -498,9 +498,13 @@ def test_cli_exits_2_with_one_message(tmp_path, run):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # hypothesis: .example() outside a test is for exploration
         cases = _cli_cases(tmp_path, run)
+    from concurrent.futures import ThreadPoolExecutor
+
+    # two processes at a time (each is one busy core for about a second, mostly imports)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        runs = list(pool.map(lambda case: rig.run_cli(case[1], tmp_path, timeout=120), cases))
     took = []
-    for label, argv, path in cases:
-        proc, seconds = rig.run_cli(argv, tmp_path, timeout=120)
+    for (label, argv, path), (proc, seconds) in zip(cases, runs):
         took.append(seconds)
         rig.check_cli_refusal(proc, path)
     print(f"\n[malformed inputs] CLI ({run}): {len(cases)} refused files, exit 2 each, "

@@ -269,11 +269,26 @@ def test_cli_bad_input_and_infeasible_initial_plan(tmp_path, capsys):
 # --------------------------------------------------------------------------- shared scenarios (slow)
 
 
+def _initial_plan_within(sc: Scenario, settings: SimulateSettings, fallback: float):
+    """The closed loop's initial plan made within ``settings.time_limit``, or, when a loaded
+    machine found no verified plan by then, within ``fallback`` seconds.
+
+    The ws1 initial plans never reach the 1 % gap (issue 7), so the solver always runs to its
+    limit; their first verified plan comes within a few seconds (unloaded: quadrotor ~7 s,
+    double integrator ~4 s), and the closed loop checks the flight, not the plan's optimality.
+    """
+    plan = initial_plan(sc, settings)
+    if not (plan.has_plan and plan.verified):
+        plan = initial_plan(sc, dataclasses.replace(settings, time_limit=fallback))
+    return plan
+
+
 @pytest.mark.slow
 def test_double_integrator_ws1_linear_closed_loop():
     sc = load_scenario(resolve_scenario("ws1-double_integrator-phi1"))
-    # the initial plan never reaches the 1% gap (issue 7): the limit bounds it (first plan ~12 s)
-    r = run_closed_loop(sc, SimulateSettings(window=10, time_limit=40))
+    settings = SimulateSettings(window=10, time_limit=15)
+    plan = _initial_plan_within(sc, settings, fallback=40)
+    r = run_closed_loop(sc, settings, plan=plan)
     assert r.satisfied and r.robustness > 0 and r.inside_workspace
     assert r.flown_cost <= r.reference_cost * (1 + 1e-6)  # no disturbance: the plan or cheaper
 
@@ -281,7 +296,10 @@ def test_double_integrator_ws1_linear_closed_loop():
 @pytest.mark.slow
 def test_quadrotor_ws1_nonlinear_with_small_disturbance():
     sc = load_scenario(resolve_scenario("ws1-quadrotor-phi1"))
-    r = run_closed_loop(sc, SimulateSettings(window=20, plant="nonlinear", disturbance=0.02,
-                                             time_limit=75))  # first plan ~25-30 s
+    # window 10: replans of ~0.05 s within their 0.8 dt deadline even on a loaded machine
+    # (window 20 took ~0.4 s each, at the deadline, and missed it under load)
+    settings = SimulateSettings(window=10, plant="nonlinear", disturbance=0.02, time_limit=20)
+    plan = _initial_plan_within(sc, settings, fallback=75)
+    r = run_closed_loop(sc, settings, plan=plan)
     assert r.satisfied and r.robustness > 0, r.robustness
     assert r.accepted_replans > 0

@@ -4,14 +4,16 @@ server's memory and open files steady and no accepted plan lost.
 Processes on 127.0.0.1 with free ports, every wait bounded, every process stopped at the end:
 the stub vehicle (``python -m sitl_stubs.vehicle``, speedup 4), ``python -m mission_server
 serve --resurvey --state-dir D`` and a pymavlink ground station (this process). For
-``MTL_SOAK_SECONDS`` (default 60) wall seconds the ground station: uploads a one-task mission
+``MTL_SOAK_SECONDS`` (default 40) wall seconds, and at least 6 cycles (a slow machine goes on
+for up to 120 s more), the ground station: uploads a one-task mission
 and starts the loop; at every cycle start uploads another mission (accepted for the next cycle)
 and downloads it back (it must equal what was sent, opaque id included), and asks for a start
 (refused while flying: TEMPORARILY_REJECTED); every fourth cycle it clears the mission (the loop
 ends with that cycle, the vehicle holds) and starts again with a new upload. Every 5 s the
 resident memory (psutil if installed, else /proc/PID/status VmRSS), the open file descriptors
 (/proc/PID/fd) and the threads of the server process are sampled: after a warm-up (the first
-two cycles) they must stay within bounds; the figures are printed.
+two cycles, and at least 15 s: the server's memory settles within ~10 s) they must stay within
+bounds; the figures are printed.
 """
 
 from __future__ import annotations
@@ -29,7 +31,10 @@ from tests.failures_rig import proc_fds, proc_rss_kib
 from tests.loopback import Gcs, free_udp_port, one_task_mission
 from tests.resurvey_rig import StubProcess
 
-SOAK_SECONDS = float(os.environ.get("MTL_SOAK_SECONDS", "60"))
+SOAK_SECONDS = float(os.environ.get("MTL_SOAK_SECONDS", "40"))
+MIN_CYCLES = 6
+EXTRA_SECONDS = 120.0  # at most this much longer than SOAK_SECONDS to reach MIN_CYCLES
+WARM_UP_SECONDS = 15.0
 RSS_GROWTH_MIB = 25.0   # after the warm-up
 FD_GROWTH = 4
 THREAD_GROWTH = 4
@@ -142,7 +147,13 @@ def test_soak_resurvey_with_uploads_starts_and_clears_keeps_memory_and_files_ste
             raise AssertionError(f"no such STATUSTEXT within {timeout} s; last: {texts.all[-8:]}")
 
         cycles_done = 0
-        while time.monotonic() - t0 < SOAK_SECONDS:
+        warm_until = None  # seconds since t0 when the warm-up is over
+
+        def soaking() -> bool:
+            elapsed = time.monotonic() - t0
+            return (elapsed < SOAK_SECONDS or cycles_done < MIN_CYCLES) and elapsed < SOAK_SECONDS + EXTRA_SECONDS
+
+        while soaking():
             # a new loop: upload, plan, start
             put(one_task_mission(*POINTS[variant % len(POINTS)]))
             variant += 1
@@ -166,7 +177,7 @@ def test_soak_resurvey_with_uploads_starts_and_clears_keeps_memory_and_files_ste
                 ack = _ack(gcs, n, 300, 10)
                 assert ack is not None and ack.result == 1, ack  # TEMPORARILY_REJECTED
                 refused_starts += 1
-                if in_loop >= 4 or time.monotonic() - t0 >= SOAK_SECONDS:
+                if in_loop >= 4 or not soaking():
                     n = len(gcs.msgs)
                     gcs.conn.mav.mission_clear_all_send(1, 1, 0)
                     ack = gcs.wait(lambda m: m.get_type() == "MISSION_ACK" and m.mission_type == 0, 10)
@@ -179,6 +190,8 @@ def test_soak_resurvey_with_uploads_starts_and_clears_keeps_memory_and_files_ste
                 done = wait_for(lambda t: t.startswith("cycle ") and " complete: " in t, 90)
                 assert "spec satisfied" in done, done
                 cycles_done += 1
+                if cycles_done == 2:
+                    warm_until = max(WARM_UP_SECONDS, time.monotonic() - t0)
             wait_for(lambda t: t.startswith("holding at the end of the mission"), 30)
         sample()
         duration = time.monotonic() - t0
@@ -186,7 +199,7 @@ def test_soak_resurvey_with_uploads_starts_and_clears_keeps_memory_and_files_ste
         recs = StateStore(state).records("cycle")
         assert len(recs) == cycles_done and all(r["satisfied"] for r in recs), [r["message"] for r in recs]
         # the figures
-        warm = next(i for i, s in enumerate(samples) if s[0] >= samples[0][0] + 30.0) if len(samples) > 5 else 0
+        warm = next((i for i, s in enumerate(samples) if warm_until is not None and s[0] >= warm_until), 0)
         base = samples[warm]
         rss_max = max(s[1] for s in samples[warm:])
         fd_max = max(s[2] for s in samples[warm:])
@@ -200,7 +213,7 @@ def test_soak_resurvey_with_uploads_starts_and_clears_keeps_memory_and_files_ste
               f"{len(samples)} samples")
         print("samples (s, RSS MiB, fds, threads): " + ", ".join(
             f"({t:.0f}, {r / 1024:.1f}, {f}, {th})" for t, r, f, th in samples))
-        assert cycles_done >= 6 and uploads >= 6 and clears >= 1, (cycles_done, uploads, clears)
+        assert cycles_done >= MIN_CYCLES and uploads >= 6 and clears >= 1, (cycles_done, uploads, clears)
         assert (rss_max - base[1]) / 1024 < RSS_GROWTH_MIB, (rss_max, base)
         assert fd_max - base[2] <= FD_GROWTH and last[2] - base[2] <= FD_GROWTH, samples
         assert th_max - base[3] <= THREAD_GROWTH, samples
