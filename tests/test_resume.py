@@ -137,8 +137,15 @@ def test_sigkill_mid_cycle_then_restart_resumes_the_cycle_and_finishes_the_loop(
         j, text = wait_text(gcs, lambda t: t.startswith("resuming cycle"), 60, n)
         assert j >= 0, (texts(gcs)[-10:], servers[1].output()[-3000:])
         t_resume = time.monotonic()
-        _, hb = _wait_heartbeat(gcs, lambda hb: True, 10, n)  # what the restarted server found
-        assert hb is not None and hb.base_mode & 128 and px4_main_mode(hb) != 6, hb  # armed, out of OFFBOARD
+        _, hb = _wait_heartbeat(gcs, lambda hb: True, 10, n)
+        assert hb is not None and hb.base_mode & 128, hb  # the vehicle kept flying, armed
+        # what the restarted server found: the stub's offboard failsafe hold (out of OFFBOARD).
+        # Seen only when a heartbeat reached the ground station before the resume decision: the
+        # server forwards once it hears the ground station, and a fast resume can switch back
+        # to OFFBOARD before the next 1 Hz heartbeat
+        before = [h for i, h in vehicle_heartbeats(list(gcs.msgs)) if n <= i < j]
+        if before:
+            assert before[-1].base_mode & 128 and px4_main_mode(before[-1]) != 6, before[-1]
         assert text == f"resuming cycle 1/2 after restart: tasks done {first}", text
         k, _ = _wait_heartbeat(gcs, lambda hb: px4_main_mode(hb) == 6 and hb.base_mode & 128, 60, j)
         assert k >= 0, servers[1].output()[-3000:]
