@@ -188,12 +188,13 @@ def _faulty_first_plans(monkeypatch, manager: MissionManager, faults: dict[int, 
 
 @pytest.mark.slow
 def test_the_first_plan_of_a_cycle_crashes_then_hangs_the_vehicle_holds_then_flies_it(monkeypatch):
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=4, solver_grace=1.0, preplan_delay=0.2, resurvey=2,
+    # (time limit 4 s, hang 6.5 s and speedup 4 aborted once in CI: kept at the timings of before)
+    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=6, solver_grace=1.0, preplan_delay=0.2, resurvey=2,
                                cycle_plan_tries=3, cycle_retry_wait=1.0, end_action="land")
-    rig = FailureRig(settings, speedup=4.0, proxy=False)
+    rig = FailureRig(settings, speedup=2.0, proxy=False)
     watch = Watch(lambda: (rig.stub.mode, *rig.stub.position_ned), 0.05)
     try:
-        calls = _faulty_first_plans(monkeypatch, rig.manager, {2: "crash", 3: "hang"}, hang=6.5)  # > 4 + 1 s
+        calls = _faulty_first_plans(monkeypatch, rig.manager, {2: "crash", 3: "hang"}, hang=9.0)  # > 6 + 1 s
         _fly(rig, one_task_mission(2.5, 0.0))
         assert rig.manager.wait_state(["complete", "aborted"], 150), rig.manager.events
         events = rig.manager.events
