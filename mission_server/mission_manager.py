@@ -878,7 +878,8 @@ class MissionManager:
         if pm.ok:
             r = pm.plan
             what = f"cycle {cycle} plan" if cycle is not None else "plan found"
-            proven = f", <= {r.gap:.1%} above optimal" if r.gap is not None else ""
+            # the relative gap (cost - bound) / cost: 0 % is proven optimal
+            proven = f", gap {r.gap:.1%} to the bound" if r.gap is not None else ""
             self._status(SEVERITY_INFO, f"{what}: cost {r.objective:.3g}{proven}, {pm.planning.horizon} steps of "
                                         f"{pm.planning.dt:g} s ({pm.wall_time:.1f} s to plan)"
                                         + ("" if in_flight else "; ready"))

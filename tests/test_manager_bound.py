@@ -22,7 +22,7 @@ def test_task_bound_of_a_planning_problem():
     assert _task_bound(quad, quad.horizon, 0.05, 0.01) is None  # no time for it
 
 
-def test_plan_found_says_how_far_from_the_optimum_it_is():
+def test_plan_found_says_its_gap_to_the_bound():
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, speedup=None)
     rig = Rig(settings, speedup=4.0)
     try:
@@ -35,8 +35,8 @@ def test_plan_found_says_how_far_from_the_optimum_it_is():
         assert plan.gap == pytest.approx((plan.objective - plan.bound) / plan.objective, abs=1e-6)
         # STATUSTEXT comes in chunks of 50 bytes: look in the joined text
         deadline = time.monotonic() + 5
-        while "above optimal" not in "".join(rig.gcs.texts()) and time.monotonic() < deadline:
+        while "to the bound" not in "".join(rig.gcs.texts()) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert f"{plan.gap:.1%} above optimal" in "".join(rig.gcs.texts()), rig.gcs.texts()
+        assert f"gap {plan.gap:.1%} to the bound" in "".join(rig.gcs.texts()), rig.gcs.texts()
     finally:
         rig.close()
