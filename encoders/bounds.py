@@ -492,6 +492,20 @@ def _vehicle_key(vehicle, steps: int) -> tuple:
     return (steps, tuple(vehicle.position_index)) + tuple(np.asarray(a, dtype=float).tobytes() for a in arrays)
 
 
+def _displacement_lp(vehicle, steps: int):
+    """(X, A, lo, hi, lb, ub): the rows and bounds of a ``steps``-step trajectory from any
+    state within the bounds, the positions free but p(0) = 0 (so p(k) is the displacement);
+    X (steps+1, n) its state columns."""
+    rows = _Rows()
+    X, _, lb, ub, n_cols = _trajectory_rows(vehicle, steps, rows, None)
+    for a in vehicle.position_index:
+        lb[X[:, a]] = -np.inf
+        ub[X[:, a]] = np.inf
+        lb[X[0, a]] = ub[X[0, a]] = 0.0
+    A, lo, hi = rows.matrix(n_cols)
+    return X, A, lo, hi, lb, ub
+
+
 def reach_table(vehicle, steps: int) -> np.ndarray:
     """r[a, k] (a = x, y; k = 0..steps): the largest |p_a(t + k) - p_a(t)| over k-step
     trajectories of ``vehicle`` that keep every sample within the state bounds and every input
@@ -510,14 +524,8 @@ def reach_table(vehicle, steps: int) -> np.ndarray:
     r = np.zeros((2, steps + 1))
     if steps == 0:
         return r
-    rows = _Rows()
-    X, U, lb, ub, n_cols = _trajectory_rows(vehicle, steps, rows, None)
+    X, A, lo, hi, lb, ub = _displacement_lp(vehicle, steps)
     ix, iy = vehicle.position_index
-    for a in (ix, iy):
-        lb[X[:, a]] = -np.inf
-        ub[X[:, a]] = np.inf
-        lb[X[0, a]] = ub[X[0, a]] = 0.0
-    A, lo, hi = rows.matrix(n_cols)
     _, label = _components(A)
     A = A.tocsr()
     for axis, a in enumerate((ix, iy)):

@@ -9,25 +9,21 @@ import pytest
 import scipy.sparse as sp
 
 from encoders.backends import SolveSettings, get_backend
-from encoders.bounds import _Lp, _Rows, _trajectory_rows, reach_table
+from encoders.bounds import _displacement_lp, _Lp, reach_table
 from encoders.encoder import encode
 from encoders.problem import EncoderOptions
 from encoders.task_decomposition import solve_with_task_bound
 from mission_server.bench import _first_of_prove
 from mission_server.planner import PlanSettings, _problem, _result
 from mission_server.scenario import load_scenario
+from tests.test_bounds import DI_VEHICLE, _scenario
 
 
 def _reach_by_full_lp(vehicle, steps: int) -> np.ndarray:
     """The reach table the slow way: the whole trajectory LP, both signs, every k."""
-    rows = _Rows()
-    X, U, lb, ub, n_cols = _trajectory_rows(vehicle, steps, rows, None)
+    X, A, lo, hi, lb, ub = _displacement_lp(vehicle, steps)
+    n_cols = A.shape[1]
     ix, iy = vehicle.position_index
-    for a in (ix, iy):
-        lb[X[:, a]] = -np.inf
-        ub[X[:, a]] = np.inf
-        lb[X[0, a]] = ub[X[0, a]] = 0.0
-    A, lo, hi = rows.matrix(n_cols)
     lp = _Lp(np.zeros(n_cols), sp.csr_matrix(A), lo, hi, lb, ub)
     r = np.zeros((2, steps + 1))
     for axis, a in enumerate((ix, iy)):
@@ -117,13 +113,7 @@ def test_column_bound_mode_gives_the_row_mode_bound(tmp_path, monkeypatch, spec)
     axis-aligned); with the diamond D the row mode is used by itself."""
     import encoders.bounds as bounds
 
-    text = (f"name: axis\ndt: 0.5\nhorizon: 14\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
-            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
-            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
-            f"regions:\n{ROTATED}spec: \"{spec}\"\n")
-    path = tmp_path / "axis.yaml"
-    path.write_text(text)
-    sc = load_scenario(str(path))
+    sc = _scenario(tmp_path, "axis", ROTATED, spec, 14)
     problem = _problem(sc, sc.horizon)
     relax = bounds.task_relaxation(problem)
     axis = bounds._Relaxed(relax).axis
@@ -143,19 +133,19 @@ WALLED = """  A: {polygon: [[3.5, 0.5], [4.5, 0.5], [4.5, 1.5], [3.5, 1.5]]}
 """
 
 
+def _walled(tmp_path):
+    """A and B on either side of the thin wall W (16 steps of the test double integrator)."""
+    sc = _scenario(tmp_path, "walled", WALLED, "F G[0,1] A & F G[0,1] B & G !W", 16)
+    return _problem(sc, sc.horizon)
+
+
 def test_obstacle_branching_gives_up_after_its_time_with_the_obstacle_free_trajectory(tmp_path):
     """The wall W is in the way of the obstacle-free best trajectory: with no time left for
     obstacle branching the search stops at once with a valid bound (status limit) and that
     trajectory's starts for the restriction, without claiming a relaxed optimum."""
     import encoders.bounds as bounds
 
-    text = (f"name: walled\ndt: 0.5\nhorizon: 16\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
-            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
-            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
-            f"regions:\n{WALLED}spec: \"F G[0,1] A & F G[0,1] B & G !W\"\n")
-    path = tmp_path / "walled.yaml"
-    path.write_text(text)
-    problem = _problem(load_scenario(str(path)), 16)
+    problem = _walled(tmp_path)
     full = bounds.task_bound(problem, gap=1e-6, obstacles=True)
     free = bounds.task_bound(problem, gap=1e-6, obstacles=False)
     cut = bounds.task_bound(problem, gap=1e-6, obstacles=True, obstacle_time=1e-9)
@@ -184,13 +174,8 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
                 f"  B: {{polygon: [[{bx:.3f}, {by:.3f}], [{bx + 1:.3f}, {by:.3f}], [{bx + 1:.3f}, {by + 1:.3f}], [{bx:.3f}, {by + 1:.3f}]]}}\n"
                 f"  W: {{polygon: [[0.0, {wy:.3f}], [3.8, {wy:.3f}], [3.8, {wy + 0.2:.3f}], [0.0, {wy + 0.2:.3f}]]}}\n"
                 "  M: {polygon: [[5.0, 0.0], [5.6, 0.0], [5.6, 0.6], [5.0, 0.6]], velocity: [-0.5, 0.3]}\n")
-        text = (f"name: seg{k}\ndt: 0.5\nhorizon: 20\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
-                "vehicle:\n  model: double_integrator\n  initial_state: {x: 4.5, y: 0.5}\n"
-                "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
-                f"regions:\n{regs}spec: \"F G[0,1] A & F G[0,1] B & G !(W | M)\"\n")
-        path = tmp_path / f"seg{k}.yaml"
-        path.write_text(text)
-        sc = load_scenario(str(path))
+        sc = _scenario(tmp_path, f"seg{k}", regs, "F G[0,1] A & F G[0,1] B & G !(W | M)", 20,
+                       vehicle=DI_VEHICLE.replace("{x: 0.5, y: 0.5}", "{x: 4.5, y: 0.5}"))
         if any(sc.regions["W"].polygon.intersects(sc.regions[r].polygon) for r in "AB"):
             continue
         problem = _problem(sc, sc.horizon)
@@ -214,13 +199,7 @@ def test_a_search_resumed_ends_where_one_run_ends(tmp_path):
     ends at the one-run answer (the same tree, the same order)."""
     import encoders.bounds as bounds
 
-    text = (f"name: walled\ndt: 0.5\nhorizon: 16\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
-            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
-            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
-            f"regions:\n{WALLED}spec: \"F G[0,1] A & F G[0,1] B & G !W\"\n")
-    path = tmp_path / "walled.yaml"
-    path.write_text(text)
-    problem = _problem(load_scenario(str(path)), 16)
+    problem = _walled(tmp_path)
     once = bounds.task_bound(problem, gap=1e-6, obstacles=True, time_limit=60)
     search = bounds.TaskBoundSearch(problem, gap=1e-6, obstacles=True)
     first = search.run(60, obstacle_time=1e-9)  # stops at the first obstacle-free trajectory
@@ -243,13 +222,7 @@ def test_a_search_resumed_ends_where_one_run_ends(tmp_path):
 def test_the_decomposition_reports_progress_on_one_clock(tmp_path, monkeypatch):
     """Progress reports of a proving run: one clock (elapsed never goes back), every bound
     valid (at most the proven optimum), the incumbent the cost of a plan once one exists."""
-    text = (f"name: walled\ndt: 0.5\nhorizon: 16\nworkspace:\n  polygon: [[0, 0], [5, 0], [5, 5], [0, 5]]\n"
-            "vehicle:\n  model: double_integrator\n  initial_state: {x: 0.5, y: 0.5}\n"
-            "  bounds: {velocity: 2.0, acceleration: 2.0}\ncost:\n  input_l1: [1.0, 1.0]\n"
-            f"regions:\n{WALLED}spec: \"F G[0,1] A & F G[0,1] B & G !W\"\n")
-    path = tmp_path / "walled.yaml"
-    path.write_text(text)
-    problem = _problem(load_scenario(str(path)), 16)
+    problem = _walled(tmp_path)
     enc = encode(problem, EncoderOptions(task_bound="prove"))
     seen = []
     import encoders.bounds as bounds
