@@ -40,9 +40,12 @@ from encoders.bounds import add_cost_cut as _cut
 from encoders.core import SOLVER_MARGIN
 from encoders.encoder import Encoding, encode
 
-__all__ = ["solve_with_task_bound", "restrict_to_starts", "restrict_to_sides", "add_cost_cut",
+__all__ = ["BOUND_GAP_SHARE", "solve_with_task_bound", "restrict_to_starts", "restrict_to_sides", "add_cost_cut",
            "bound_target"]
 
+#: the bound's search stops at this share of the requested gap, leaving the plan room (it
+#: costs a little more than the relaxation's best when the obstacles bind)
+BOUND_GAP_SHARE = 0.75
 #: largest violation of the caller's MILP tolerated for a plan of the restricted MILP
 FEASIBILITY_TOL = 1e-6
 
@@ -167,7 +170,7 @@ def solve_with_task_bound(
     backend: Backend,
     settings: SolveSettings,
     bound_share: float = 0.5,
-    bound_gap_share: float = 0.75,
+    bound_gap_share: float = BOUND_GAP_SHARE,
 ) -> tuple[SolveResult, TaskBound | None]:
     """Solve ``encoding``'s MILP by the three steps of the module docstring.
 

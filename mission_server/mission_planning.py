@@ -47,19 +47,24 @@ def _traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any,
 TASK_BOUND_TIME = 5.0
 
 
-def _task_bound(planning: Any, horizon: int, budget: float, gap: float) -> float | None:
+def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options: Any = None) -> float | None:
     """A lower bound on the cost of any plan of ``planning`` over ``horizon`` steps, from
     :func:`encoders.bounds.task_bound` (the dwell tasks and the obstacles of the spec, without
     the flight margins and the stop at the end: a relaxation, so the bound holds for the plan
     the manager flies), or None when it does not apply (piecewise-affine car, no dwell task)
-    or there is no time for it."""
+    or there is no time for it. ``options``: the :class:`~encoders.problem.EncoderOptions` of
+    the plan's encoding (obstacle branching and inter-sample segments as it has them)."""
     from encoders.bounds import NotApplicable, task_bound
+    from encoders.problem import EncoderOptions
+    from encoders.task_decomposition import BOUND_GAP_SHARE
 
+    options = options if options is not None else EncoderOptions()
     if budget < 0.2:
         return None
     try:
-        tb = task_bound(_problem(planning, horizon=horizon), gap=0.75 * gap, time_limit=budget,
-                        obstacles=True, obstacle_time=budget / 2)
+        tb = task_bound(_problem(planning, horizon=horizon), gap=BOUND_GAP_SHARE * gap, time_limit=budget,
+                        obstacles=options.task_obstacles, obstacle_time=budget / 2,
+                        intersample=options.intersample)
     except NotApplicable as exc:
         log.debug("no task bound: %s", exc)
         return None
@@ -244,7 +249,7 @@ class MissionPlanner:
             times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
             verification=report, obstacles=list(windows))
         left = min(deadline - time.monotonic(), s.improve_time)
-        bound = _task_bound(planning, n, min(max(left, 0.0) / 2, TASK_BOUND_TIME), s.gap)
+        bound = _task_bound(planning, n, min(max(left, 0.0) / 2, TASK_BOUND_TIME), s.gap, options)
         if bound is not None:
             best.bound = bound
             best.gap = relative_gap(cost, bound)
