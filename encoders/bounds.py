@@ -953,23 +953,23 @@ class TaskBoundSearch:
 
     def run(self, time_limit: float = 60.0, obstacle_time: float | None = None) -> TaskBound:
         """Search for at most ``time_limit`` s more (see :func:`task_bound` for
-        ``obstacle_time``, which counts from the first obstacle-free trajectory found by this
-        run, or from its start when an earlier run found it)."""
+        ``obstacle_time``, which counts from the first trajectory doing every task, obstacles
+        aside, found by this run, or from this run's start when an earlier run found it)."""
         _check_seconds("time_limit", time_limit)
         _check_seconds("obstacle_time", obstacle_time, optional=True)
         if self.done is not None:
             return self.done
         t0 = time.perf_counter()
-        rel, gap, heap = self.rel, self.gap, self.heap
         free_at = math.inf
         if self.free is not None and self.best is None:
             free_at = obstacle_time if obstacle_time is not None else math.inf
         try:
-            return self._search(t0, time_limit, obstacle_time, free_at, rel, gap, heap)
+            return self._search(t0, time_limit, obstacle_time, free_at)
         finally:
             self.t_spent += time.perf_counter() - t0
 
-    def _search(self, t0, time_limit, obstacle_time, free_at, rel, gap, heap) -> TaskBound:
+    def _search(self, t0: float, time_limit: float, obstacle_time: float | None, free_at: float) -> TaskBound:
+        rel, gap, heap = self.rel, self.gap, self.heap
         reported = time.perf_counter()
         while heap:
             val, _, boxes, sides, x = heap[0]
