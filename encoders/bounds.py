@@ -41,7 +41,8 @@ the shared scenarios) the dwell rows, the workspace rows and the obstacle sides 
 the position columns, so that a node changes column bounds and the LP keeps only the dynamics
 rows (ws1-quadrotor-phi1: 3.7 -> 1.3 ms per LP, 1.6 -> 1.1 s for the bound). The LP then
 separates into independent blocks (the quadrotor's x, y and z chains), each its own HiGHS
-instance re-solved only when its bounds changed (:class:`_BlockLp`).
+instance re-solved only when its bounds changed, and the block LPs already solved are kept by
+their bounds, since a block's bounds recur in many nodes (:class:`_BlockLp`).
 
 The bound covers full-horizon problems (start 0, no window, no reference tail) of LTI models
 with at least one dwell task on a static region; :func:`task_relaxation` raises
@@ -50,6 +51,8 @@ with at least one dwell task on a static region; :func:`task_relaxation` raises
 
 from __future__ import annotations
 
+import collections
+import hashlib
 import heapq
 import math
 import time
@@ -74,12 +77,15 @@ __all__ = [
     "task_relaxation",
     "reach_table",
     "task_bound",
+    "encoding_options",
 ]
 
 #: LP feasibility tolerance used to accept an LP trajectory as dwelling in a region (metres)
 DWELL_TOL = 1e-6
 #: the bound reported is lowered by this relative amount (LP round-off); it stays valid
 BOUND_SAFETY = 1e-7
+#: memory for the memo of block LP solutions (bytes, about: the solutions themselves)
+MEMO_BYTES = 64e6
 
 
 class NotApplicable(ValueError):
@@ -349,10 +355,33 @@ class _Lp:
             status = self.h.getModelStatus()
             if status == ms.kOptimal:
                 x = np.asarray(self.h.getSolution().col_value)
-                return "optimal", float(self.h.getInfo().objective_function_value), x
+                return "optimal", float(self.h.getObjectiveValue()), x
             if status == ms.kInfeasible:
                 return "infeasible", None, None
         return "error", None, None
+
+
+class _Memo:
+    """The block LPs solved so far, by block and bounds (a digest of them), least recently used
+    dropped first."""
+
+    def __init__(self, count: int, entries: int) -> None:
+        self.blocks = [collections.OrderedDict() for _ in range(count)]
+        self.entries = entries
+        self.hits = 0
+
+    def get(self, b: int, key: bytes):
+        got = self.blocks[b].get(key)
+        if got is not None:
+            self.blocks[b].move_to_end(key)
+            self.hits += 1
+        return got
+
+    def put(self, b: int, key: bytes, value) -> None:
+        memo = self.blocks[b]
+        memo[key] = value
+        if len(memo) > self.entries:
+            memo.popitem(last=False)
 
 
 class _BlockLp:
@@ -391,6 +420,11 @@ class _BlockLp:
             self.blocks.append(_Lp(c[cols], A[rows][:, cols], lo[rows], hi[rows], lb[cols], ub[cols]))
         self.last: list[tuple | None] = [None] * count
         self.seen = [-1] * count  # each block's change count at its last solve
+        # the block LPs solved so far, by their bounds (least recently used dropped first): a
+        # block's bounds recur in many nodes (an obstacle side on y leaves the x block as it
+        # was in the parent, whose LP was since replaced by others); ws2-quadrotor-phi3: 38 %
+        # of the block LPs, bound 57 -> 42 s
+        self.memo = _Memo(count, int(MEMO_BYTES / (8 * max(self.n, 1))))
         self.solves = 0
 
     def _split(self, which: np.ndarray, idx: np.ndarray):
@@ -409,6 +443,19 @@ class _BlockLp:
         for b, sel in self._split(self.col_block, idx):
             self.blocks[b].set_cols(self.local_col[idx[sel]], lb[sel], ub[sel])
 
+    def _solve_block(self, b: int) -> tuple[str, float | None, np.ndarray | None]:
+        """Block b's LP at its current bounds: from the memo when these bounds were seen before
+        (the same LP, so the same optimum), else solved by HiGHS and remembered."""
+        lp = self.blocks[b]
+        key = hashlib.blake2b(b"".join(v.tobytes() for v in (lp.col_lb, lp.col_ub, lp.row_lo, lp.row_hi)),
+                              digest_size=16).digest()
+        got = self.memo.get(b, key)
+        if got is None:
+            got = lp.solve()
+            if got[0] != "error":  # numerical trouble: another basis may do better next time
+                self.memo.put(b, key, got)
+        return got
+
     def solve(self) -> tuple[str, float | None, np.ndarray | None]:
         """(status, objective, x) as :meth:`_Lp.solve`, over all blocks."""
         self.solves += 1
@@ -418,7 +465,7 @@ class _BlockLp:
         total = 0.0
         for b, lp in enumerate(self.blocks):
             if self.last[b] is None or self.seen[b] != lp.changes:
-                self.last[b] = lp.solve()
+                self.last[b] = self._solve_block(b)
                 self.seen[b] = lp.changes
             status, val, xb = self.last[b]
             if status != "optimal":
@@ -607,7 +654,8 @@ def _face_bounds(H: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 class _Relaxed:
     """The relaxation's LP with one row block per (task, sample, face) for the dwell rows."""
 
-    def __init__(self, relax: TaskRelaxation, obstacles: bool = False, intersample: bool = True):
+    def __init__(self, relax: TaskRelaxation, obstacles: bool = False, intersample: bool = True,
+                 clearance: float = 0.0):
         p = relax.problem
         v = p.vehicle
         N = p.horizon
@@ -683,7 +731,8 @@ class _Relaxed:
                 for piece in region.pieces:
                     F = piece.H.shape[0]
                     off = (times[:, None] * p.dt) * region.velocity[None, :]
-                    k = piece.k[None, :] + off @ piece.H.T  # (T, F)
+                    # beyond a face means at least ``clearance`` beyond it, as in the encoding
+                    k = piece.k[None, :] + off @ piece.H.T + clearance  # (T, F)
                     if self.axis and _axis_faces(piece.H) is not None:
                         idx = None  # a side is a bound of a position column
                     else:
@@ -838,6 +887,7 @@ def task_bound(
     obstacles: bool = False,
     obstacle_time: float | None = None,
     intersample: bool = True,
+    clearance: float = 0.0,
 ) -> TaskBound:
     """Lower bound on the optimum of ``problem`` by branch and bound on the dwell starts of its
     obstacle-free relaxation (module docstring). Raises NotApplicable when not covered.
@@ -851,6 +901,10 @@ def task_bound(
     inter-sample rows; with ``intersample`` False, as for an encoding without them, the sample
     deepest inside), so the relaxation keeps the obstacle avoidance too (a tighter bound, more
     nodes; segments from the first sample after the start, a subset of the encoding's).
+    ``clearance`` (metres): an obstacle side means at least this far beyond the face, as in
+    the encoding (:attr:`EncoderOptions.clearance <encoders.problem.EncoderOptions>`), so the
+    bound is the encoded problem's; a face whose far side leaves the workspace by then (the walls
+    along the workspace's edge in ws2) gives an infeasible child without an LP.
     ``obstacle_time``: with ``obstacles``, the seconds the search may go on after the first trajectory that does every
     task (obstacles aside) without finding one that also avoids them (default: as long as it took
     to find that first one, at least 1 s); it then stops with status ``limit``, the smallest open bound,
@@ -859,7 +913,17 @@ def task_bound(
     corridors (ws2) the branching takes long, and the bound so far is still valid;
     :class:`TaskBoundSearch` can then go on from where it stopped."""
     return TaskBoundSearch(problem, gap=gap, node_limit=node_limit, relaxation=relaxation,
-                           obstacles=obstacles, intersample=intersample).run(time_limit, obstacle_time)
+                           obstacles=obstacles, intersample=intersample,
+                           clearance=clearance).run(time_limit, obstacle_time)
+
+
+def encoding_options(options) -> dict:
+    """The keyword arguments of :func:`task_bound` and :class:`TaskBoundSearch` that follow an
+    encoding's :class:`~encoders.problem.EncoderOptions`: obstacle branching
+    (``task_obstacles``), inter-sample segments and the clearance, so that the bound is that of
+    the MILP so encoded."""
+    return {"obstacles": options.task_obstacles, "intersample": options.intersample,
+            "clearance": options.clearance}
 
 
 def _check_seconds(name: str, value, optional: bool = False) -> None:
@@ -877,7 +941,7 @@ class TaskBoundSearch:
 
     def __init__(self, problem: PlanningProblem, gap: float = 0.005, node_limit: int = 200_000,
                  relaxation: TaskRelaxation | None = None, obstacles: bool = False,
-                 intersample: bool = True) -> None:
+                 intersample: bool = True, clearance: float = 0.0) -> None:
         if not (isinstance(gap, (int, float)) and 0 <= gap < 1):
             raise ValueError(f"gap must be a relative gap in [0, 1), got {gap!r}")
         self.t_spent = 0.0
@@ -885,7 +949,9 @@ class TaskBoundSearch:
         self.gap = gap
         self.node_limit = node_limit
         relax = relaxation or task_relaxation(problem)
-        self.rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample)
+        if not (isinstance(clearance, (int, float)) and clearance >= 0):
+            raise ValueError(f"clearance must be >= 0 metres, got {clearance!r}")
+        self.rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample, clearance=float(clearance))
         self.tasks = relax.tasks
         self.orders = relax.orders
         self.dropped = [str(f) for f in relax.dropped]
@@ -968,15 +1034,59 @@ class TaskBoundSearch:
         finally:
             self.t_spent += time.perf_counter() - t0
 
+    def _expand(self, val: float, boxes, sides, x):
+        """Expand one node (the search's state is left as it is): ("floor", val) for a node
+        left unresolved, ("leaf", (val, x, starts)) for a trajectory of the relaxation, else the
+        children as a list of (bound, boxes, sides, x), or ("free", (val, x, starts, children))
+        for the first node that does every task but hits an obstacle."""
+        rel = self.rel
+        starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
+        violated = [i for i, s in enumerate(starts) if s is None]
+        children: list[tuple[tuple, tuple]] = []
+        free = False
+        if violated:
+            i, mid = _branch(rel, x, boxes, violated)
+            lo, hi = boxes[i]
+            if lo == hi:  # the rows force the dwell: only round-off gets here; keep its bound
+                return "floor", val
+            for child in ((lo, mid), (mid + 1, hi)):
+                b = list(boxes)
+                b[i] = child
+                b = self._propagate(tuple(b))
+                if b is not None:
+                    children.append((b, sides))
+        else:
+            hit = rel.worst_collision(x) if rel.obstacles else None
+            if hit is None:
+                return "leaf", (val, x, starts)
+            free = self.free is None
+            o, j = hit
+            if any(oo == o and jj == j for oo, jj, _ in sides):  # round-off: keep its bound
+                return "floor", val
+            F = rel.obstacles[o][2].shape[0]
+            children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
+        out = []
+        for b, sd in children:
+            # warm start from the last LP solved (restarting from the parent's basis, with
+            # HiGHS's setBasis, was measured 3x slower on the quadrotor)
+            status, v2, x2 = rel.solve_box(b, sd)
+            best = self.best
+            if status == "optimal" and (best is None or v2 < best[0]):
+                out.append((max(v2, val), b, sd, x2))
+            elif status == "error":  # numerical trouble: keep the box with its parent's bound
+                out.append((val, b, sd, x))
+        return ("free", (val, x, starts, out)) if free else out
+
     def _search(self, t0: float, time_limit: float, obstacle_time: float | None, free_at: float) -> TaskBound:
-        rel, gap, heap = self.rel, self.gap, self.heap
+        gap, heap = self.gap, self.heap
         reported = time.perf_counter()
         while heap:
             val, _, boxes, sides, x = heap[0]
-            if self.progress is not None and time.perf_counter() - reported >= self.progress_every:
-                reported = time.perf_counter()
-                self.progress(min(val, self.floor) - BOUND_SAFETY * max(abs(val), 1e-9))
             best = self.best
+            if self.progress is not None and time.perf_counter() - reported >= self.progress_every:
+                reported = time.perf_counter()  # the best leaf bounds its own part of the tree
+                low = min(val, self.floor, best[0] if best is not None else math.inf)
+                self.progress(low - BOUND_SAFETY * max(abs(low), 1e-9))
             if best is not None and best[0] - val <= gap * abs(best[0]):
                 break
             now = time.perf_counter() - t0
@@ -985,48 +1095,24 @@ class TaskBoundSearch:
                 return self._result(min(lowest, self.floor), "limit", now)
             heapq.heappop(heap)
             self.nodes += 1
-            starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
-            violated = [i for i, s in enumerate(starts) if s is None]
-            children: list[tuple[tuple, tuple]] = []
-            if violated:
-                i, mid = _branch(rel, x, boxes, violated)
-                lo, hi = boxes[i]
-                if lo == hi:  # the rows force the dwell: only round-off gets here; keep its bound
-                    self.floor = min(self.floor, val)
-                    continue
-                for child in ((lo, mid), (mid + 1, hi)):
-                    b = list(boxes)
-                    b[i] = child
-                    b = self._propagate(tuple(b))
-                    if b is not None:
-                        children.append((b, sides))
-            else:
-                hit = rel.worst_collision(x) if rel.obstacles else None
-                if hit is not None and self.free is None:
-                    self.free = (val, x, starts)
+            out = self._expand(val, boxes, sides, x)
+            if not isinstance(out, list):
+                kind, item = out
+                if kind == "floor":
+                    self.floor = min(self.floor, item)
+                elif kind == "leaf":
+                    if self.best is None or item[0] < self.best[0]:
+                        self.best = item
+                else:  # "free"
+                    self.free = item[:3]
                     spent = time.perf_counter() - t0
                     free_at = spent + (obstacle_time if obstacle_time is not None
                                        else max(1.0, self.t_spent + spent))
-                if hit is None:
-                    if best is None or val < best[0]:
-                        self.best = (val, x, starts)
-                    continue
-                o, j = hit
-                if any(oo == o and jj == j for oo, jj, _ in sides):  # round-off: keep its bound
-                    self.floor = min(self.floor, val)
-                    continue
-                F = rel.obstacles[o][2].shape[0]
-                children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
-            for b, sd in children:
-                # warm start from the last LP solved (restarting from the parent's basis, with
-                # HiGHS's setBasis, was measured 3x slower on the quadrotor)
-                status, v2, x2 = rel.solve_box(b, sd)
-                if status == "optimal" and (self.best is None or v2 < self.best[0]):
-                    self.counter += 1
-                    heapq.heappush(heap, (max(v2, val), self.counter, b, sd, x2))
-                elif status == "error":  # numerical trouble: keep the box with its parent's bound
-                    self.counter += 1
-                    heapq.heappush(heap, (val, self.counter, b, sd, x))
+                out = item[3] if kind == "free" else []
+            for key, b, sd, xx in out:
+                self.counter += 1
+                heapq.heappush(heap, (key, self.counter, b, sd, xx))
+        heap = self.heap
         spent = time.perf_counter() - t0
         if self.best is None:
             if math.isfinite(self.floor):

@@ -121,11 +121,10 @@ def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> E
 
 def _task_bound_cut(problem: PlanningProblem, options: EncoderOptions, ctx: ModelContext):
     """options.task_bound == "cut": the row cost >= task bound (:mod:`encoders.bounds`)."""
-    from encoders.bounds import NotApplicable, add_cost_cut, task_bound
+    from encoders.bounds import NotApplicable, add_cost_cut, encoding_options, task_bound
 
     try:
-        tb = task_bound(problem, time_limit=options.task_bound_time, obstacles=options.task_obstacles,
-                        intersample=options.intersample)
+        tb = task_bound(problem, time_limit=options.task_bound_time, **encoding_options(options))
     except NotApplicable as exc:
         return None, [f"task bound not applicable: {exc}"]
     if tb.status == "infeasible":

@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 from encoders.backends import Backend, Progress, SolveResult, SolveSettings, relative_gap
-from encoders.bounds import NotApplicable, TaskBound, TaskBoundSearch
+from encoders.bounds import NotApplicable, TaskBound, TaskBoundSearch, encoding_options
 from encoders.bounds import add_cost_cut as _cut
 from encoders.core import SOLVER_MARGIN
 from encoders.encoder import Encoding, encode
@@ -187,8 +187,7 @@ def solve_with_task_bound(
     share = max(min(bound_share * limit, limit), 0.1) if math.isfinite(limit) else 3600.0
     try:
         search = TaskBoundSearch(encoding.problem, gap=bound_gap_share * gap,
-                                 obstacles=encoding.options.task_obstacles,
-                                 intersample=encoding.options.intersample)
+                                 **encoding_options(encoding.options))
     except NotApplicable as exc:
         res = backend.solve(encoding.model, settings)
         res.message = f"task bound not applicable ({exc}); " + res.message

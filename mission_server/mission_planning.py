@@ -54,7 +54,7 @@ def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options:
     the manager flies), or None when it does not apply (piecewise-affine car, no dwell task)
     or there is no time for it. ``options``: the :class:`~encoders.problem.EncoderOptions` of
     the plan's encoding (obstacle branching and inter-sample segments as it has them)."""
-    from encoders.bounds import NotApplicable, task_bound
+    from encoders.bounds import NotApplicable, encoding_options, task_bound
     from encoders.problem import EncoderOptions
     from encoders.task_decomposition import BOUND_GAP_SHARE
 
@@ -63,8 +63,7 @@ def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options:
         return None
     try:
         tb = task_bound(_problem(planning, horizon=horizon), gap=BOUND_GAP_SHARE * gap, time_limit=budget,
-                        obstacles=options.task_obstacles, obstacle_time=budget / 2,
-                        intersample=options.intersample)
+                        obstacle_time=budget / 2, **encoding_options(options))
     except NotApplicable as exc:
         log.debug("no task bound: %s", exc)
         return None

@@ -183,10 +183,13 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
         exact = get_backend("scip").solve(enc.model, SolveSettings(time_limit=40, relative_gap=1e-6, threads=1))
         seg = bounds.task_bound(problem, gap=0.0, time_limit=20, obstacles=True)
         free = bounds.task_bound(problem, gap=0.0, time_limit=20)
+        # the sides at the encoding's clearance: between the two, and still below the optimum
+        clear = bounds.task_bound(problem, gap=0.0, time_limit=20, **bounds.encoding_options(enc.options))
         if exact.status == "infeasible":
             continue
         assert exact.status == "optimal", (k, exact.status)
-        assert seg.bound <= exact.objective + 1e-6 * max(1.0, exact.objective)
+        assert clear.bound <= exact.objective + 1e-6 * max(1.0, exact.objective)
+        assert clear.bound >= seg.bound - 1e-6 * max(1.0, seg.bound)
         assert seg.bound >= free.bound - 1e-6 * max(1.0, free.bound)
         checked += 1
         tighter += seg.bound > free.bound * (1 + 1e-3)
@@ -240,3 +243,41 @@ def test_the_decomposition_reports_progress_on_one_clock(tmp_path, monkeypatch):
     assert all(b.elapsed >= a.elapsed for a, b in zip(seen, seen[1:]))
     assert all(p.bound is None or p.bound <= res.objective + 1e-9 for p in seen)
     assert seen[-1].incumbent == pytest.approx(res.objective)
+
+
+def test_the_block_lp_memo_changes_nothing_but_the_time(tmp_path, monkeypatch):
+    """Block LPs whose bounds were seen before come from the memo: the search gives the same
+    bound and relaxed optimum with the memo as without it (MEMO_BYTES 0 keeps nothing), and the
+    memo was used."""
+    import encoders.bounds as bounds
+
+    problem = _walled(tmp_path)
+    kw = dict(gap=1e-6, time_limit=60, obstacles=True, clearance=1e-3)
+    search = bounds.TaskBoundSearch(problem, **{k: v for k, v in kw.items() if k != "time_limit"})
+    with_memo = search.run(60)
+    assert search.rel.lp.memo.hits > 0
+    monkeypatch.setattr(bounds, "MEMO_BYTES", 0)
+    bare = bounds.TaskBoundSearch(problem, **{k: v for k, v in kw.items() if k != "time_limit"})
+    without = bare.run(60)
+    assert bare.rel.lp.memo.hits == 0
+    assert with_memo.status == without.status == "optimal"
+    assert with_memo.bound == pytest.approx(without.bound, rel=1e-9)
+    assert with_memo.relaxed_objective == pytest.approx(without.relaxed_objective, rel=1e-9)
+
+
+def test_a_face_beyond_the_workspace_at_the_clearance_is_no_way_around(tmp_path):
+    """The wall W runs from the workspace's edge: with clearance 0 the relaxation may slip
+    along the edge (on W's face, which the encoding forbids), with the encoding's clearance it
+    may not, and the bound rises to the MILP's optimum (proven by it, within 0.1 %)."""
+    import encoders.bounds as bounds
+
+    problem = _walled(tmp_path)
+    enc = encode(problem, EncoderOptions())
+    exact = get_backend("scip").solve(enc.model, SolveSettings(time_limit=60, relative_gap=1e-6, threads=1))
+    loose = bounds.task_bound(problem, gap=1e-6, obstacles=True)
+    tight = bounds.task_bound(problem, gap=1e-6, **bounds.encoding_options(enc.options))
+    assert exact.status == "optimal"
+    assert loose.bound < tight.bound <= exact.objective + 1e-6 * max(1.0, exact.objective)
+    assert tight.bound >= exact.objective * (1 - 1e-3)
+    with pytest.raises(ValueError, match="clearance"):
+        bounds.TaskBoundSearch(problem, obstacles=True, clearance=-1.0)
