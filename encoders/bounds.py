@@ -655,7 +655,7 @@ class _Relaxed:
     """The relaxation's LP with one row block per (task, sample, face) for the dwell rows."""
 
     def __init__(self, relax: TaskRelaxation, obstacles: bool = False, intersample: bool = True,
-                 clearance: float = 0.0):
+                 clearance: float = 0.0, skip: frozenset = frozenset()):
         p = relax.problem
         v = p.vehicle
         N = p.horizon
@@ -724,6 +724,8 @@ class _Relaxed:
             from encoders.safety import always_avoided  # noqa: PLC0415
 
             for name, (first, last) in always_avoided(to_nnf(p.spec), p.dt, N).items():
+                if name in skip:  # left out: a relaxation still
+                    continue
                 region = p.regions[name]
                 times = np.arange(max(first, 1), min(last, N) + 1)
                 if times.size == 0:
@@ -941,7 +943,7 @@ class TaskBoundSearch:
 
     def __init__(self, problem: PlanningProblem, gap: float = 0.005, node_limit: int = 200_000,
                  relaxation: TaskRelaxation | None = None, obstacles: bool = False,
-                 intersample: bool = True, clearance: float = 0.0) -> None:
+                 intersample: bool = True, clearance: float = 0.0, symmetry: bool = True) -> None:
         if not (isinstance(gap, (int, float)) and 0 <= gap < 1):
             raise ValueError(f"gap must be a relative gap in [0, 1), got {gap!r}")
         self.t_spent = 0.0
@@ -951,10 +953,19 @@ class TaskBoundSearch:
         relax = relaxation or task_relaxation(problem)
         if not (isinstance(clearance, (int, float)) and clearance >= 0):
             raise ValueError(f"clearance must be >= 0 metres, got {clearance!r}")
-        self.rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample, clearance=float(clearance))
+        # a mirror symmetry of the relaxation: the order it allows halves the start boxes
+        from encoders.safety import always_avoided  # noqa: PLC0415
+        from encoders.task_symmetry import find_mirror  # noqa: PLC0415
+
+        avoided = always_avoided(to_nnf(problem.spec), problem.dt, problem.horizon) if obstacles else {}
+        self.mirror = find_mirror(relax, avoided) if symmetry else None
+        skip = frozenset(self.mirror.dropped) if self.mirror is not None else frozenset()
+        self.rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample, clearance=float(clearance),
+                            skip=skip)
         self.tasks = relax.tasks
-        self.orders = relax.orders
-        self.dropped = [str(f) for f in relax.dropped]
+        self.orders = list(relax.orders) + ([self.mirror.order] if self.mirror is not None else [])
+        self.dropped = [str(f) for f in relax.dropped] + \
+            [f"G !{name} (no mirror image: left out for the mirror symmetry)" for name in sorted(skip)]
         self.heap: list = []
         self.counter = 0
         self.best = None  # (value, x, starts)
