@@ -6,7 +6,8 @@ computes a lower bound that *is* valid for the exact MILP, from the task structu
 
 **The relaxation.** Take the top-level conjuncts of the NNF specification that are dwell tasks
 
-    F[a,b] G[c1,c2] R      (R a static region; ``F[a,b] R`` is the case c1 = c2 = 0)
+    F[a,b] G[c1,c2] R      (R a static region; ``F[a,b] R`` is the case c1 = c2 = 0; an end
+                            in R, ``F G R``, is the one-sample task at N)
 
 i.e. "for some start s in [a, b] (steps), the position is in R at the c2 - c1 + 1 consecutive
 samples s + c1 .. s + c2", and drop every other conjunct (the obstacles ``G !O``, orderings
@@ -185,9 +186,16 @@ def _dwell_of(f: Formula, dt: float, horizon: int) -> tuple[str, int, int, int] 
         name = arg.name
     elif isinstance(arg, Always) and isinstance(arg.arg, Atom):
         c1, c2 = arg.interval.steps(dt)
-        if c2 is None:
-            return None
         name = arg.arg.name
+        if c2 is None:
+            # F[a,b] G[c1,inf] R: some s in [a, b] (s <= N) has R at every sample from s + c1
+            # to N. When even the latest s leaves sample N in that range, R holds at N: the
+            # one-sample task at N (an end at the rally point, "F G RALLY"); otherwise G may
+            # hold vacuously (s + c1 > N) and there is no task
+            latest = horizon if b is None else min(b, horizon)
+            if a > horizon or latest + c1 > horizon:
+                return None
+            return name, 1, horizon, horizon
     else:
         return None
     last_start = horizon - c2 if b is None else min(b, horizon - c2)

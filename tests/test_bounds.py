@@ -62,7 +62,22 @@ CASES = [
     ("three", "F G[0,1] A & F G[0,1] B & F C & G !(O | W | M)", 18),
     pytest.param("until", "F G[0,1] A & F G[0,1] B & G !(O | M) & (!A U B)", 16, marks=pytest.mark.slow),
     ("window", "F[0,4] G[0,1] A & F[3,7] B & G !O", 12),
+    # the end in C ("F G C": the last sample in C, a one-sample task at N)
+    ("end", "F G[0,1] A & F G C & G !O", 14),
 ]
+
+
+def test_an_end_in_a_region_is_a_task_at_the_last_sample(tmp_path):
+    """F G R (and F[a,b] G[c,inf] R when even the latest start reaches N) holds only with
+    the last sample in R: a one-sample task at N; where G may hold vacuously, no task."""
+    from encoders.bounds import task_relaxation
+
+    for spec, expect in (("F G[0,1] A & F G C", (1, 14, 14)), ("F G[0,1] A & F[0,5] G[2,inf] C", (1, 14, 14)),
+                         ("F G[0,1] A & F G[2,inf] C", None), ("F G[0,1] A & F[0,7] G[1,inf] C", None)):
+        sc = _scenario(tmp_path, "ends", TWO_TASKS, spec, 14)
+        tasks = [t for t in task_relaxation(_problem(sc, sc.horizon)).tasks if t.region == "C"]
+        got = (tasks[0].length, tasks[0].first, tasks[0].last) if tasks else None
+        assert got == expect, spec
 
 
 @pytest.mark.parametrize("name,spec,horizon", CASES)
