@@ -90,6 +90,9 @@ DWELL_TOL = 1e-6
 BOUND_SAFETY = 1e-7
 #: memory for the memo of block LP solutions (bytes, about: the solutions themselves)
 MEMO_BYTES = 64e6
+#: memory for the open boxes (bytes, about: each keeps its LP trajectory); the search stops
+#: with the bound so far (status ``limit``) rather than grow past it
+OPEN_BYTES = 1e9
 
 
 class NotApplicable(ValueError):
@@ -906,8 +909,9 @@ def task_bound(
     obstacle-free relaxation (module docstring). Raises NotApplicable when not covered.
 
     ``gap``: stop when the smallest open bound is within this relative gap of the best
-    trajectory of the relaxation; ``time_limit`` seconds and ``node_limit`` boxes cap the search
-    (the bound is then the smallest open one, still valid). ``obstacles``: also branch on the
+    trajectory of the relaxation; ``time_limit`` seconds and ``node_limit`` boxes cap the search,
+    as does the memory of the open boxes (:data:`OPEN_BYTES`; the bound is then the smallest
+    open one, still valid). ``obstacles``: also branch on the
     regions the specification always avoids: once a node's trajectory does every task, the
     segment between two samples that cuts deepest into such a region is given one child per
     face of its convex piece (both ends beyond that face, each at its own time: the encoding's
@@ -966,6 +970,7 @@ class TaskBoundSearch:
         t0 = time.perf_counter()
         self.gap = gap
         self.node_limit = node_limit
+        self.open_limit = 0  # set with the LP below
         relax = relaxation or task_relaxation(problem)
         if not (isinstance(clearance, (int, float)) and clearance >= 0):
             raise ValueError(f"clearance must be >= 0 metres, got {clearance!r}")
@@ -978,6 +983,7 @@ class TaskBoundSearch:
         skip = frozenset(self.mirror.dropped) if self.mirror is not None else frozenset()
         self.rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample, clearance=float(clearance),
                             skip=skip)
+        self.open_limit = max(100, int(OPEN_BYTES / (8 * self.rel.n_cols + 400)))
         self.tasks = relax.tasks
         self.orders = list(relax.orders) + ([self.mirror.order] if self.mirror is not None else [])
         self.dropped = [str(f) for f in relax.dropped] + \
@@ -1074,7 +1080,8 @@ class TaskBoundSearch:
             if best is not None and best[0] - val <= gap * abs(best[0]):
                 break
             now = time.perf_counter() - t0
-            if now > time_limit or self.nodes >= self.node_limit or (best is None and now > free_at):
+            if now > time_limit or self.nodes >= self.node_limit or len(heap) > self.open_limit or \
+                    (best is None and now > free_at):
                 lowest = min(val, best[0]) if best is not None else val
                 return self._result(min(lowest, self.floor), "limit", now)
             heapq.heappop(heap)

@@ -124,7 +124,10 @@ def _task_bound_cut(problem: PlanningProblem, options: EncoderOptions, ctx: Mode
     from encoders.bounds import NotApplicable, add_cost_cut, encoding_options, task_bound
 
     try:
-        tb = task_bound(problem, time_limit=options.task_bound_time, **encoding_options(options))
+        # only the bound is used here: the obstacle branching may take the whole time (there is
+        # no restricted MILP waiting for an early trajectory, as in the decomposition)
+        tb = task_bound(problem, time_limit=options.task_bound_time, obstacle_time=options.task_bound_time,
+                        **encoding_options(options))
     except NotApplicable as exc:
         return None, [f"task bound not applicable: {exc}"]
     if tb.status == "infeasible":

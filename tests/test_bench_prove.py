@@ -181,10 +181,11 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
         problem = _problem(sc, sc.horizon)
         enc = encode(problem, EncoderOptions())
         exact = get_backend("scip").solve(enc.model, SolveSettings(time_limit=40, relative_gap=1e-6, threads=1))
-        seg = bounds.task_bound(problem, gap=0.0, time_limit=20, obstacles=True)
+        seg = bounds.task_bound(problem, gap=0.0, time_limit=20, obstacles=True, obstacle_time=20)
         free = bounds.task_bound(problem, gap=0.0, time_limit=20)
         # the sides at the encoding's clearance: between the two, and still below the optimum
-        clear = bounds.task_bound(problem, gap=0.0, time_limit=20, **bounds.encoding_options(enc.options))
+        clear = bounds.task_bound(problem, gap=0.0, time_limit=20, obstacle_time=20,
+                                  **bounds.encoding_options(enc.options))
         if exact.status == "infeasible":
             continue
         assert exact.status == "optimal", (k, exact.status)
@@ -254,11 +255,11 @@ def test_the_block_lp_memo_changes_nothing_but_the_time(tmp_path, monkeypatch):
     problem = _walled(tmp_path)
     kw = dict(gap=1e-6, time_limit=60, obstacles=True, clearance=1e-3)
     search = bounds.TaskBoundSearch(problem, **{k: v for k, v in kw.items() if k != "time_limit"})
-    with_memo = search.run(60)
+    with_memo = search.run(60, obstacle_time=60)
     assert search.rel.lp.memo.hits > 0
     monkeypatch.setattr(bounds, "MEMO_BYTES", 0)
     bare = bounds.TaskBoundSearch(problem, **{k: v for k, v in kw.items() if k != "time_limit"})
-    without = bare.run(60)
+    without = bare.run(60, obstacle_time=60)
     assert bare.rel.lp.memo.hits == 0
     assert with_memo.status == without.status == "optimal"
     assert with_memo.bound == pytest.approx(without.bound, rel=1e-9)
@@ -274,10 +275,26 @@ def test_a_face_beyond_the_workspace_at_the_clearance_is_no_way_around(tmp_path)
     problem = _walled(tmp_path)
     enc = encode(problem, EncoderOptions())
     exact = get_backend("scip").solve(enc.model, SolveSettings(time_limit=60, relative_gap=1e-6, threads=1))
-    loose = bounds.task_bound(problem, gap=1e-6, obstacles=True)
-    tight = bounds.task_bound(problem, gap=1e-6, **bounds.encoding_options(enc.options))
+    loose = bounds.task_bound(problem, gap=1e-6, obstacles=True, obstacle_time=60)
+    tight = bounds.task_bound(problem, gap=1e-6, obstacle_time=60, **bounds.encoding_options(enc.options))
     assert exact.status == "optimal"
     assert loose.bound < tight.bound <= exact.objective + 1e-6 * max(1.0, exact.objective)
     assert tight.bound >= exact.objective * (1 - 1e-3)
     with pytest.raises(ValueError, match="clearance"):
         bounds.TaskBoundSearch(problem, obstacles=True, clearance=-1.0)
+
+
+def test_the_open_boxes_are_capped_by_memory(tmp_path, monkeypatch):
+    """With room for few open boxes the search stops early with status limit and a bound that
+    is still valid (at most the full search's)."""
+    import encoders.bounds as bounds
+
+    problem = _walled(tmp_path)
+    full = bounds.task_bound(problem, gap=1e-6, obstacles=True, clearance=1e-3, obstacle_time=60)
+    monkeypatch.setattr(bounds, "OPEN_BYTES", 0)  # the floor: 100 open boxes
+    search = bounds.TaskBoundSearch(problem, gap=1e-6, obstacles=True, clearance=1e-3)
+    assert search.open_limit == 100
+    search.open_limit = 3
+    capped = search.run(60)
+    assert full.status == "optimal" and capped.status == "limit"
+    assert capped.bound <= full.bound * (1 + 1e-9)

@@ -88,7 +88,7 @@ def test_bound_below_the_exact_optimum_and_decomposition_finds_it(tmp_path, name
     assert exact.status == "optimal", exact.message
     opt = exact.objective
     for obstacles in (False, True):
-        tb = task_bound(problem, gap=0.0, time_limit=30, obstacles=obstacles)
+        tb = task_bound(problem, gap=0.0, time_limit=30, obstacles=obstacles, obstacle_time=30)
         assert tb.status == "optimal"
         # valid: never above the exact optimum (the MILP plans with margins inside the regions)
         assert tb.bound <= opt + TOL * max(1.0, abs(opt)), (obstacles, tb.bound, opt)
@@ -127,7 +127,7 @@ def test_obstacle_branching_never_lowers_the_bound(tmp_path):
     sc = _scenario(tmp_path, "obs", TWO_TASKS, "F G[0,1] A & F G[0,1] B & G !(O | W)", 20)
     problem = _problem(sc, sc.horizon)
     free = task_bound(problem, gap=0.0, time_limit=30)
-    obs = task_bound(problem, gap=0.0, time_limit=30, obstacles=True)
+    obs = task_bound(problem, gap=0.0, time_limit=30, obstacles=True, obstacle_time=30)
     assert obs.bound >= free.bound - 1e-6 * max(1.0, free.bound)
     # W is a wall between A and B: the obstacle-free relaxation goes through it, the other not
     pos = obs.states[:, list(sc.vehicle.position_index)]

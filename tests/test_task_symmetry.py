@@ -78,14 +78,14 @@ def test_the_mirror_order_keeps_the_bound(tmp_path, seed):
     sym = TaskBoundSearch(static, **kw)
     plain = TaskBoundSearch(static, symmetry=False, **kw)
     assert sym.mirror is not None and plain.mirror is None
-    a, b = sym.run(60), plain.run(60)
+    a, b = sym.run(60, obstacle_time=60), plain.run(60, obstacle_time=60)
     assert a.status == b.status == "optimal"
     assert a.bound == pytest.approx(b.bound, rel=1e-7)
     assert a.nodes <= b.nodes
     moving = _mirrored(tmp_path, f"m{seed}", ax, ay, oh, "F G[0,1] A & F G[0,1] B & G !(O | M)")
     search = TaskBoundSearch(moving, **kw)
     assert search.mirror is not None and search.mirror.dropped == ("M",)
-    assert any("M" in d for d in search.run(60).dropped)
+    assert any("M" in d for d in search.run(60, obstacle_time=60).dropped)
     enc = encode(moving, EncoderOptions())
     exact = get_backend("scip").solve(enc.model, SolveSettings(time_limit=60, relative_gap=1e-6, threads=1))
     assert exact.status == "optimal"
