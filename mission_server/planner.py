@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from encoders.backends import BACKENDS, Progress, SolveResult, SolveSettings, get_backend
+from encoders.backends import BACKENDS, Progress, SolveResult, SolveSettings, get_backend, relative_gap
 from encoders.encoder import Encoding, encode
 from encoders.mtl.syntax import (
     Always,
@@ -360,6 +360,13 @@ def _result(scenario, settings: PlanSettings, enc: Encoding, res: SolveResult, h
         out.verification = check_plan(scenario, out.states, out.inputs, avoided=windows)
         out.verified = out.verification.ok
         out.x = np.asarray(res.x)
+        # the plan's cost is that of its inputs, sum_t w . |u(t)|: the MILP's objective sum w . S
+        # with S >= |u| can be a little above it where S is not tight (a CP-SAT plan on its
+        # quantum grid: 7.096 for inputs costing 7.088), and the gap follows the plan
+        cost = float(np.sum(np.abs(out.inputs) @ enc.problem.weights))
+        if cost < out.objective:
+            out.objective = cost
+            out.gap = relative_gap(cost, out.bound)
     return out
 
 
