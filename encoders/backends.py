@@ -202,6 +202,11 @@ class Backend:
             stats = data.mip_stats
             inc = stats.primal_bound if math.isfinite(stats.primal_bound) else None
             bnd = stats.dual_bound if math.isfinite(stats.dual_bound) else None
+            if not (stats.primal_bound or stats.dual_bound or stats.explored_nodes or stats.simplex_iterations
+                    or stats.number_of_solutions_found):
+                # statistics not filled in (gSCIP's event for a solution from the hint, before its
+                # search: all zeros), not an incumbent 0 with a bound 0
+                inc = bnd = None
             if data.event == callback_pb2.CALLBACK_EVENT_MIP_SOLUTION and not first:
                 first.append(time.perf_counter() - start)
             p = Progress(time.perf_counter() - start, inc, bnd)

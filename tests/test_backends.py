@@ -323,3 +323,24 @@ def test_model_proto_has_the_model():
     assert len(proto.linear_constraints.ids) == model.num_constraints == 1
     assert len(proto.linear_constraint_matrix.coefficients) == model.matrix.nnz
     assert list(to_model_proto(model, integer=False).variables.integers) == [False] * 5
+
+
+def test_progress_never_reports_an_incumbent_below_the_optimum_from_a_hint(tmp_path):
+    """gSCIP's event for a solution from the hint comes before its statistics: all zeros. It
+    was reported as incumbent 0 and bound 0 (the GCS and `plan` showed cost 0 for a moment);
+    now every reported incumbent is the cost of a plan and every bound at most the optimum."""
+    from encoders.encoder import encode
+    from encoders.problem import EncoderOptions
+    from tests.test_bench_prove import _walled
+
+    enc = encode(_walled(tmp_path), EncoderOptions())
+    first = get_backend("scip").solve(enc.model, SolveSettings(time_limit=30, relative_gap=1e-6))
+    assert first.status == "optimal"
+    seen = []
+    again = get_backend("scip").solve(enc.model, SolveSettings(time_limit=30, relative_gap=1e-6, hint=first.x,
+                                                               progress=seen.append))
+    assert again.status == "optimal" and seen
+    opt = again.objective
+    assert all(p.incumbent is None or p.incumbent >= opt - 1e-6 * max(1.0, opt) for p in seen)
+    assert all(p.bound is None or p.bound <= opt + 1e-6 * max(1.0, opt) for p in seen)
+    assert any(p.incumbent is not None for p in seen)
