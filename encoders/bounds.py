@@ -666,10 +666,12 @@ def _face_bounds(H: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 class _Relaxed:
-    """The relaxation's LP with one row block per (task, sample, face) for the dwell rows."""
+    """The relaxation's LP with one row block per (task, sample, face) for the dwell rows.
+    ``avoided``: the always avoided regions to branch on (name -> window of samples, as
+    :func:`encoders.safety.always_avoided`; None: no obstacle branching)."""
 
-    def __init__(self, relax: TaskRelaxation, obstacles: bool = False, intersample: bool = True,
-                 clearance: float = 0.0, skip: frozenset = frozenset()):
+    def __init__(self, relax: TaskRelaxation, avoided: dict[str, tuple[int, int]] | None = None,
+                 intersample: bool = True, clearance: float = 0.0):
         p = relax.problem
         v = p.vehicle
         N = p.horizon
@@ -734,12 +736,8 @@ class _Relaxed:
         # obstacle rows, all free at first: per (region piece) a (T, F) block over its window
         self.obstacles: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self.intersample = intersample  # obstacle branching on segments (else on samples)
-        if obstacles:
-            from encoders.safety import always_avoided  # noqa: PLC0415
-
-            for name, (first, last) in always_avoided(to_nnf(p.spec), p.dt, N).items():
-                if name in skip:  # left out: a relaxation still
-                    continue
+        if avoided:
+            for name, (first, last) in avoided.items():
                 region = p.regions[name]
                 times = np.arange(max(first, 1), min(last, N) + 1)
                 if times.size == 0:
@@ -970,7 +968,6 @@ class TaskBoundSearch:
         t0 = time.perf_counter()
         self.gap = gap
         self.node_limit = node_limit
-        self.open_limit = 0  # set with the LP below
         relax = relaxation or task_relaxation(problem)
         if not (isinstance(clearance, (int, float)) and clearance >= 0):
             raise ValueError(f"clearance must be >= 0 metres, got {clearance!r}")
@@ -981,8 +978,9 @@ class TaskBoundSearch:
         avoided = always_avoided(to_nnf(problem.spec), problem.dt, problem.horizon) if obstacles else {}
         self.mirror = find_mirror(relax, avoided) if symmetry else None
         skip = frozenset(self.mirror.dropped) if self.mirror is not None else frozenset()
-        self.rel = _Relaxed(relax, obstacles=obstacles, intersample=intersample, clearance=float(clearance),
-                            skip=skip)
+        kept = {name: window for name, window in avoided.items() if name not in skip}  # a relaxation still
+        self.rel = _Relaxed(relax, avoided=kept if obstacles else None, intersample=intersample,
+                            clearance=float(clearance))
         self.open_limit = max(100, int(OPEN_BYTES / (8 * self.rel.n_cols + 400)))
         self.tasks = relax.tasks
         self.orders = list(relax.orders) + ([self.mirror.order] if self.mirror is not None else [])
