@@ -47,6 +47,8 @@ their bounds, since a block's bounds recur in many nodes (:class:`_BlockLp`).
 
 A mirror symmetry of the relaxation (:mod:`encoders.task_symmetry`) lets the search keep only
 the boxes where a task's dwell comes before its image's, half of them.
+With ``workers`` > 1 the boxes are expanded (branched, their children's LPs solved) in worker
+processes (:mod:`encoders.bound_workers`).
 
 The bound covers full-horizon problems (start 0, no window, no reference tail) of LTI models
 with at least one dwell task on a static region; :func:`task_relaxation` raises
@@ -90,6 +92,9 @@ DWELL_TOL = 1e-6
 BOUND_SAFETY = 1e-7
 #: memory for the memo of block LP solutions (bytes, about: the solutions themselves)
 MEMO_BYTES = 64e6
+#: with workers > 1, the search starts its worker processes once it has run this long (s): the
+#: processes take about 0.5 s to start, small searches are done before
+PARALLEL_AFTER = 1.5
 #: memory for the open boxes (bytes, about: each keeps its LP trajectory); the search stops
 #: with the bound so far (status ``limit``) rather than grow past it
 OPEN_BYTES = 1e9
@@ -409,6 +414,7 @@ class _BlockLp:
     Same interface as :class:`_Lp` (``set_rows``, ``set_cols``, ``solve``, ``solves``)."""
 
     def __init__(self, c, A: sp.csr_matrix, lo, hi, lb, ub):
+        self._args = (c, A, lo, hi, lb, ub)  # to rebuild it in another process (pickle)
         c, lo, hi = (np.asarray(v, dtype=float) for v in (c, lo, hi))
         lb, ub = np.asarray(lb, dtype=float), np.asarray(ub, dtype=float)
         count, label = _components(A)
@@ -440,6 +446,14 @@ class _BlockLp:
         # of the block LPs, bound 57 -> 42 s
         self.memo = _Memo(count, int(MEMO_BYTES / (8 * max(self.n, 1))))
         self.solves = 0
+
+    def __getstate__(self):
+        """Pickled as the LP it was built from (HiGHS instances do not pickle): the copy starts
+        cold, its own memo empty."""
+        return self._args
+
+    def __setstate__(self, args) -> None:
+        self.__init__(*args)
 
     def _split(self, which: np.ndarray, idx: np.ndarray):
         blk = which[idx]
@@ -766,6 +780,11 @@ class _Relaxed:
         self.reach = reach_table(v, N)
         self.n_cols = n_cols
 
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_box_cache"] = {}  # rebuilt on demand
+        return state
+
     def inputs(self, x: np.ndarray) -> np.ndarray:
         """The inputs (N, m) of an LP solution (u = u+ - u- for the split ones)."""
         u = x[self.U].copy()
@@ -892,6 +911,107 @@ def _branch(rel: _Relaxed, x: np.ndarray, boxes, violated: list[int]) -> tuple[i
     return i, mid
 
 
+@dataclass
+class Expansion:
+    """What expanding one open box gave. ``kind``: ``children`` (``children`` to push, each
+    (bound, boxes, sides, x)), ``leaf`` (its LP trajectory does every task and avoids the
+    obstacles: a trajectory of the relaxation) or ``floor`` (round-off left it unresolved: its
+    bound is kept as a floor). ``free``: it does every task, obstacles aside. ``starts``: its
+    dwell starts (None for a task not done). ``lps``: the LPs solved for it in another
+    process (0 when counted by the caller's own LP)."""
+
+    kind: str
+    starts: list
+    free: bool = False
+    children: list = field(default_factory=list)
+    lps: int = 0
+    worker: int | None = None  # the worker process that solved the children's LPs
+
+
+def _pop(heap: list, i: int):
+    """Remove and return entry i of the heap (0: the smallest)."""
+    if i == 0:
+        return heapq.heappop(heap)
+    last = heap.pop()
+    if i == len(heap):
+        return last
+    got, heap[i] = heap[i], last
+    heapq._siftup(heap, i)  # noqa: SLF001 - the standard library's own re-heapify of one entry
+    heapq._siftdown(heap, 0, i)  # noqa: SLF001
+    return got
+
+
+class Expander:
+    """The step of the branch and bound that costs: branch an open box and solve the LPs of its
+    children. Holds the relaxation's LP and the orders between dwell starts; it pickles (the
+    LP is rebuilt cold), so that worker processes can expand boxes too
+    (:mod:`encoders.bound_workers`)."""
+
+    def __init__(self, rel: _Relaxed, orders: list[tuple[int, int, int]]) -> None:
+        self.rel = rel
+        self.orders = orders
+
+    def propagate(self, boxes):
+        """Tighten the boxes by the orders s_j >= s_i + g to a fixpoint; None when empty."""
+        b = [list(x) for x in boxes]
+        for _ in range(len(b) + 1):
+            changed = False
+            for i, j, g in self.orders:
+                if b[j][0] < b[i][0] + g:
+                    b[j][0] = b[i][0] + g
+                    changed = True
+                if b[i][1] > b[j][1] - g:
+                    b[i][1] = b[j][1] - g
+                    changed = True
+            if any(lo > hi for lo, hi in b):
+                return None
+            if not changed:
+                break
+        return tuple(tuple(x) for x in b)
+
+    def expand(self, val: float, boxes, sides, x: np.ndarray, best: float | None) -> Expansion:
+        """Expand the open box (boxes, sides) of bound ``val`` and LP trajectory ``x``: a
+        violated task's box is split in two (:func:`_branch`); a trajectory that does every
+        task but cuts into an avoided region gets one child per face of that piece; children
+        at least ``best`` (the best leaf's value) are pruned."""
+        rel = self.rel
+        starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
+        violated = [i for i, s in enumerate(starts) if s is None]
+        children: list[tuple[tuple, tuple]] = []
+        free = False
+        if violated:
+            i, mid = _branch(rel, x, boxes, violated)
+            lo, hi = boxes[i]
+            if lo == hi:  # the rows force the dwell: only round-off gets here; keep its bound
+                return Expansion("floor", starts)
+            for child in ((lo, mid), (mid + 1, hi)):
+                b = list(boxes)
+                b[i] = child
+                b = self.propagate(tuple(b))
+                if b is not None:
+                    children.append((b, sides))
+        else:
+            hit = rel.worst_collision(x) if rel.obstacles else None
+            if hit is None:
+                return Expansion("leaf", starts)
+            free = True
+            o, j = hit
+            if any(oo == o and jj == j for oo, jj, _ in sides):  # round-off: keep its bound
+                return Expansion("floor", starts, free=True)
+            F = rel.obstacles[o][2].shape[0]
+            children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
+        out = Expansion("children", starts, free=free)
+        for b, sd in children:
+            # warm start from the last LP solved (restarting from the parent's basis, with
+            # HiGHS's setBasis, was measured 3x slower on the quadrotor)
+            status, v2, x2 = rel.solve_box(b, sd)
+            if status == "optimal" and (best is None or v2 < best):
+                out.children.append((max(v2, val), b, sd, x2))
+            elif status == "error":  # numerical trouble: keep the box with its parent's bound
+                out.children.append((val, b, sd, x))
+        return out
+
+
 def task_bound(
     problem: PlanningProblem,
     gap: float = 0.005,
@@ -957,13 +1077,22 @@ class TaskBoundSearch:
     ws2's left-right one) the search keeps the order it allows, which halves the start boxes
     (ws2-quadrotor-phi3: 13,211 -> 6,578 boxes, 39 -> 22.6 s, the same bound); the moving
     avoided regions it has no image for are left out (listed in ``dropped``), the bound stays
-    valid. ``mirror`` is the symmetry used, or None."""
+    valid. ``mirror`` is the symmetry used, or None. ``workers`` > 1: once a run has taken
+    :data:`PARALLEL_AFTER` s, the boxes are expanded by that many worker processes
+    (:mod:`encoders.bound_workers`), as many out at once; the bound is the same (within the
+    gap), the order of the boxes and so their count may differ a little from run to run
+    (ws2-quadrotor-phi3: 23 -> 15-17 s on two cores). :meth:`close` stops them (done at the end
+    of the search, and when the search is garbage collected)."""
 
     def __init__(self, problem: PlanningProblem, gap: float = 0.005, node_limit: int = 200_000,
                  relaxation: TaskRelaxation | None = None, obstacles: bool = False,
-                 intersample: bool = True, clearance: float = 0.0, symmetry: bool = True) -> None:
+                 intersample: bool = True, clearance: float = 0.0, symmetry: bool = True,
+                 workers: int = 1) -> None:
         if not (isinstance(gap, (int, float)) and 0 <= gap < 1):
             raise ValueError(f"gap must be a relative gap in [0, 1), got {gap!r}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be a positive number of processes, got {workers!r}")
+        self.workers = workers
         self.t_spent = 0.0
         t0 = time.perf_counter()
         self.gap = gap
@@ -984,6 +1113,14 @@ class TaskBoundSearch:
         self.open_limit = max(100, int(OPEN_BYTES / (8 * self.rel.n_cols + 400)))
         self.tasks = relax.tasks
         self.orders = list(relax.orders) + ([self.mirror.order] if self.mirror is not None else [])
+        self.expander = Expander(self.rel, self.orders)
+        self._inline = _Inline(self.expander)
+        self._pool = None  # the worker processes (encoders.bound_workers), once started
+        self.lps_elsewhere = 0  # LPs solved by the workers
+        self._interrupted = False  # interrupt(): the run under way stops
+        self._owner: dict[int, int] = {}  # open box (its counter) -> the worker that solved its LP
+        self._free_at = math.inf  # (s into a run) when the obstacle branching gives up
+        self._t_run = t0
         self.dropped = [str(f) for f in relax.dropped] + \
             [f"G !{name} (no mirror image: left out for the mirror symmetry)" for name in sorted(skip)]
         self.heap: list = []
@@ -1016,22 +1153,7 @@ class TaskBoundSearch:
         self.t_spent += time.perf_counter() - t0
 
     def _propagate(self, boxes):
-        """Tighten the boxes by the orders s_j >= s_i + g to a fixpoint; None when empty."""
-        b = [list(x) for x in boxes]
-        for _ in range(len(b) + 1):
-            changed = False
-            for i, j, g in self.orders:
-                if b[j][0] < b[i][0] + g:
-                    b[j][0] = b[i][0] + g
-                    changed = True
-                if b[i][1] > b[j][1] - g:
-                    b[i][1] = b[j][1] - g
-                    changed = True
-            if any(lo > hi for lo, hi in b):
-                return None
-            if not changed:
-                break
-        return tuple(tuple(x) for x in b)
+        return self.expander.propagate(boxes)
 
     def _result(self, bound: float, status: str, spent: float = 0.0) -> TaskBound:
         rel, best = self.rel, self.best
@@ -1045,7 +1167,7 @@ class TaskBoundSearch:
         if math.isfinite(bound):
             bound = bound - BOUND_SAFETY * max(abs(bound), 1e-9)
         return TaskBound(bound=bound, status=status, relaxed_objective=val, states=states,
-                         inputs=inputs, starts=starts, tasks=self.tasks, nodes=self.nodes, lps=rel.lp.solves,
+                         inputs=inputs, starts=starts, tasks=self.tasks, nodes=self.nodes, lps=rel.lp.solves + self.lps_elsewhere,
                          root_bound=self.root_bound, time=self.t_spent + spent, dropped=self.dropped)
 
     def run(self, time_limit: float = 60.0, obstacle_time: float | None = None) -> TaskBound:
@@ -1057,75 +1179,91 @@ class TaskBoundSearch:
         if self.done is not None:
             return self.done
         t0 = time.perf_counter()
-        free_at = math.inf
+        self._free_at = math.inf
         if self.free is not None and self.best is None:
-            free_at = obstacle_time if obstacle_time is not None else math.inf
+            self._free_at = obstacle_time if obstacle_time is not None else math.inf
         try:
-            return self._search(t0, time_limit, obstacle_time, free_at)
+            out = self._search(t0, time_limit, obstacle_time)
         finally:
             self.t_spent += time.perf_counter() - t0
+            self._interrupted = False
+        if self.done is not None:
+            self.close()
+        return out
 
-    def _search(self, t0: float, time_limit: float, obstacle_time: float | None, free_at: float) -> TaskBound:
-        rel, gap, heap = self.rel, self.gap, self.heap
+    def interrupt(self) -> None:
+        """Make the :meth:`run` under way (or the next one) stop soon with status ``limit``, as
+        at its time limit (for a caller in another thread)."""
+        self._interrupted = True
+
+    def close(self) -> None:
+        """Stop the worker processes, if any (the search goes on in this process)."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+    def _executor(self):
+        """The worker pool once it is up, else this process (:class:`_Inline`); the pool is
+        started when the search has run :data:`PARALLEL_AFTER` s with ``workers`` > 1 (small
+        searches never pay for it)."""
+        if self._inline.busy():
+            return self._inline
+        pool = self._pool
+        if pool is None:
+            if self.workers > 1 and self.t_spent + time.perf_counter() - self._t_run >= PARALLEL_AFTER:
+                from encoders.bound_workers import ExpansionPool  # noqa: PLC0415
+
+                self._pool = ExpansionPool(self.expander, self.workers)
+            return self._inline
+        if pool.failed:  # a worker died or could not start: its boxes go back, the search goes on here
+            for node in pool.take_back():
+                heapq.heappush(self.heap, node)
+                self.nodes -= 1
+            self.close()
+            self.workers = 1
+            return self._inline
+        return pool if pool.ready() else self._inline
+
+    def _search(self, t0: float, time_limit: float, obstacle_time: float | None) -> TaskBound:
+        """Best-first: pop the smallest open bound and expand it (here or in a worker
+        process); with workers, as many boxes are out at once as there are workers, and the
+        bound so far is the smallest of the open and the outstanding ones."""
+        gap, heap = self.gap, self.heap
         reported = time.perf_counter()
-        while heap:
-            val, _, boxes, sides, x = heap[0]
+        self._t_run = t0
+        stop = None
+        while True:
+            ex = self._executor()
             best = self.best
-            if self.progress is not None and time.perf_counter() - reported >= self.progress_every:
-                reported = time.perf_counter()  # the best leaf bounds its own part of the tree
-                low = min(val, self.floor, best[0] if best is not None else math.inf)
-                self.progress(low - BOUND_SAFETY * max(abs(low), 1e-9))
-            if best is not None and best[0] - val <= gap * abs(best[0]):
-                break
-            now = time.perf_counter() - t0
-            if now > time_limit or self.nodes >= self.node_limit or len(heap) > self.open_limit or \
-                    (best is None and now > free_at):
-                lowest = min(val, best[0]) if best is not None else val
+            stop = None
+            if heap:
+                val = heap[0][0]
+                if self.progress is not None and time.perf_counter() - reported >= self.progress_every:
+                    reported = time.perf_counter()  # the best leaf bounds its own part of the tree
+                    low = min(val, ex.lowest(), self.floor, best[0] if best is not None else math.inf)
+                    self.progress(low - BOUND_SAFETY * max(abs(low), 1e-9))
+                now = time.perf_counter() - t0
+                if best is not None and best[0] - val <= gap * abs(best[0]):
+                    stop = "gap"
+                elif now > time_limit or self.nodes >= self.node_limit or len(heap) > self.open_limit or \
+                        (best is None and now > self._free_at) or self._interrupted:
+                    stop = "limit"
+            if stop is None and heap and ex.room():
+                node = _pop(heap, ex.pick(heap, self._owner))
+                self._owner.pop(node[1], None)
+                self.nodes += 1
+                ex.submit(node, best[0] if best is not None else None)
+                continue
+            if ex.busy():
+                for node, out in ex.collect():
+                    self._apply(node, out, t0, obstacle_time)
+                continue
+            if stop == "limit":
+                now = time.perf_counter() - t0
+                val = heap[0][0]
+                lowest = min(val, self.best[0]) if self.best is not None else val
                 return self._result(min(lowest, self.floor), "limit", now)
-            heapq.heappop(heap)
-            self.nodes += 1
-            starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
-            violated = [i for i, s in enumerate(starts) if s is None]
-            children: list[tuple[tuple, tuple]] = []
-            if violated:
-                i, mid = _branch(rel, x, boxes, violated)
-                lo, hi = boxes[i]
-                if lo == hi:  # the rows force the dwell: only round-off gets here; keep its bound
-                    self.floor = min(self.floor, val)
-                    continue
-                for child in ((lo, mid), (mid + 1, hi)):
-                    b = list(boxes)
-                    b[i] = child
-                    b = self._propagate(tuple(b))
-                    if b is not None:
-                        children.append((b, sides))
-            else:
-                hit = rel.worst_collision(x) if rel.obstacles else None
-                if hit is not None and self.free is None:
-                    self.free = (val, x, starts)
-                    spent = time.perf_counter() - t0
-                    free_at = spent + (obstacle_time if obstacle_time is not None
-                                       else max(1.0, self.t_spent + spent))
-                if hit is None:
-                    if best is None or val < best[0]:
-                        self.best = (val, x, starts)
-                    continue
-                o, j = hit
-                if any(oo == o and jj == j for oo, jj, _ in sides):  # round-off: keep its bound
-                    self.floor = min(self.floor, val)
-                    continue
-                F = rel.obstacles[o][2].shape[0]
-                children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
-            for b, sd in children:
-                # warm start from the last LP solved (restarting from the parent's basis, with
-                # HiGHS's setBasis, was measured 3x slower on the quadrotor)
-                status, v2, x2 = rel.solve_box(b, sd)
-                if status == "optimal" and (self.best is None or v2 < self.best[0]):
-                    self.counter += 1
-                    heapq.heappush(heap, (max(v2, val), self.counter, b, sd, x2))
-                elif status == "error":  # numerical trouble: keep the box with its parent's bound
-                    self.counter += 1
-                    heapq.heappush(heap, (val, self.counter, b, sd, x))
+            break
         spent = time.perf_counter() - t0
         if self.best is None:
             if math.isfinite(self.floor):
@@ -1138,4 +1276,57 @@ class TaskBoundSearch:
         out = self._result(min(lowest, self.floor), status, spent)
         if status == "optimal" or not heap:
             self.done = out
+        return out
+
+    def _apply(self, node, out: Expansion, t0: float, obstacle_time: float | None) -> None:
+        """Take in the expansion of an open box: a leaf may be the best trajectory, a floor is
+        kept, children go on the heap (those not below the best leaf are pruned)."""
+        val, _, boxes, sides, x = node
+        self.lps_elsewhere += out.lps
+        worker = out.worker
+        if out.free and self.free is None:
+            self.free = (val, x, out.starts)
+            spent = time.perf_counter() - t0
+            self._free_at = spent + (obstacle_time if obstacle_time is not None
+                                     else max(1.0, self.t_spent + spent))
+        if out.kind == "floor":
+            self.floor = min(self.floor, val)
+        elif out.kind == "leaf":
+            if self.best is None or val < self.best[0]:
+                self.best = (val, x, out.starts)
+        else:
+            for v, b, sd, x2 in out.children:
+                if self.best is None or v < self.best[0]:
+                    self.counter += 1
+                    heapq.heappush(self.heap, (v, self.counter, b, sd, x2))
+                    if worker is not None:
+                        self._owner[self.counter] = worker
+
+
+class _Inline:
+    """Expands boxes in this process, one at a time (the executor interface of
+    :class:`encoders.bound_workers.ExpansionPool`)."""
+
+    def __init__(self, expander: Expander) -> None:
+        self.expander = expander
+        self.pending: list = []
+
+    def room(self) -> bool:
+        return not self.pending
+
+    def busy(self) -> bool:
+        return bool(self.pending)
+
+    def lowest(self) -> float:
+        return min((node[0] for node, _ in self.pending), default=math.inf)
+
+    def pick(self, heap: list, owner: dict) -> int:
+        return 0
+
+    def submit(self, node, best: float | None) -> None:
+        val, _, boxes, sides, x = node
+        self.pending.append((node, self.expander.expand(val, boxes, sides, x, best)))
+
+    def collect(self) -> list:
+        out, self.pending = self.pending, []
         return out

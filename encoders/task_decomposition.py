@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 
 import numpy as np
@@ -186,7 +187,7 @@ def solve_with_task_bound(
     plain = dataclasses.replace(encoding.options, task_bound="off")
     share = max(min(bound_share * limit, limit), 0.1) if math.isfinite(limit) else 3600.0
     try:
-        search = TaskBoundSearch(encoding.problem, gap=bound_gap_share * gap,
+        search = TaskBoundSearch(encoding.problem, gap=bound_gap_share * gap, workers=max(settings.threads, 1),
                                  **encoding_options(encoding.options))
     except NotApplicable as exc:
         res = backend.solve(encoding.model, settings)
@@ -201,24 +202,70 @@ def solve_with_task_bound(
             settings.progress(Progress(time.perf_counter() - t0, best_seen[0], bound))
 
     search.progress = report
+    try:
+        return _solve_with_search(encoding, backend, settings, search, report, best_seen, t0, limit, left,
+                                  share, gap, plain)
+    finally:
+        search.close()  # its worker processes, if any
+
+
+class _Background:
+    """``fn(*args, **kwargs)`` in a thread of its own; :meth:`result` waits for it (and raises
+    what it raised)."""
+
+    def __init__(self, fn, *args, **kwargs) -> None:
+        self._out: list = []
+
+        def run() -> None:
+            try:
+                self._out.append((True, fn(*args, **kwargs)))
+            except BaseException as exc:  # noqa: BLE001 - re-raised by result()
+                self._out.append((False, exc))
+
+        self._thread = threading.Thread(target=run, daemon=True, name="task-bound-search")
+        self._thread.start()
+
+    def wait(self) -> None:
+        self._thread.join()
+
+    def result(self):
+        self._thread.join()
+        ok, value = self._out[0]
+        if not ok:
+            raise value
+        return value
+
+
+def _solve_with_search(encoding: Encoding, backend: Backend, settings: SolveSettings, search: TaskBoundSearch,
+                       report, best_seen, t0: float, limit: float, left, share: float, gap: float,
+                       plain) -> tuple[SolveResult, TaskBound | None]:
     tb = search.run(max(share - search.t_spent, 0.01))
     notes = [f"task bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.lps} LPs, {tb.time:.2f} s)"]
     if tb.status == "infeasible":
         return SolveResult(status="infeasible", x=None, objective=None, bound=None,
                            solve_time=time.perf_counter() - t0, backend=backend.name,
                            message="; ".join(notes + ["the obstacle-free relaxation has no solution"])), tb
+    # step 2b (below) begins now when the search has worker processes: the obstacle branching
+    # stopped early (its first trajectory still hit an obstacle), and it goes on with the same
+    # tree for the rest of the bound's share in the workers while this process solves step 2
+    more = share - tb.time
+    go_on = tb.status == "limit" and tb.relaxed_objective is None and more > 0.5 and left() > 0.5
+    ahead = _Background(search.run, min(more, left()), obstacle_time=math.inf) if go_on and search.workers > 1 else None
     # step 2: the MILP restricted to the relaxation's dwell starts (first also to the sides of
     # the obstacles that its trajectory passes on: nearly an LP), with that trajectory as a hint
-    best_x, best_obj = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
+    try:
+        best_x, best_obj = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
+    except BaseException:
+        if ahead is not None:  # the search is not needed now, and its workers are about to close
+            search.interrupt()
+            ahead.wait()
+        raise
     first: float | None = time.perf_counter() - t0 if best_x is not None else None
     report(tb.bound, best_obj if best_x is not None else None)
-    # step 2b: the obstacle branching stopped early (its first trajectory still hit an
-    # obstacle): go on with the same tree for the rest of the bound's share, then restrict
-    # to the new best trajectory (ws2-quadrotor-phi3 is proven this way, in ~2 min)
-    more = share - tb.time
-    if tb.status == "limit" and tb.relaxed_objective is None and more > 0.5 and left() > 0.5 and \
-            not _within(best_x, best_obj, tb.bound, gap):
-        tb = search.run(min(more, left()), obstacle_time=math.inf)
+    # step 2b: go on with the search (already going when it has workers), then restrict to the
+    # new best trajectory (ws2-quadrotor-phi3 is proven this way)
+    if go_on and not _within(best_x, best_obj, tb.bound, gap):
+        tb = ahead.result() if ahead is not None else search.run(min(more, left()), obstacle_time=math.inf)
         notes.append(f"task bound continued: {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
         if tb.relaxed_objective is not None and tb.starts is not None:
             x2, obj2 = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
@@ -226,6 +273,9 @@ def solve_with_task_bound(
                 best_x, best_obj = x2, obj2
                 first = first if first is not None else time.perf_counter() - t0
         report(tb.bound, best_obj if best_x is not None else None)
+    elif ahead is not None:  # the restricted plan is within the gap already: the search is not needed
+        search.interrupt()
+        ahead.result()
     bound = tb.bound
     if _within(best_x, best_obj, bound, gap):
         notes.append("proven by the task bound")
