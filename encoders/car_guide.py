@@ -274,7 +274,7 @@ def tracking_lp(
     HiGHS; the states are then recomputed by ``model.simulate``. None when the LP has no
     solution (the corridor cannot be followed with these modes)."""
     model = problem.vehicle
-    N, dt = problem.horizon, problem.dt
+    N = problem.horizon
     n, m = model.n_states, model.n_inputs
     ix, iy = model.position_index
     ref = np.asarray(reference, dtype=float)

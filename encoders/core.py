@@ -121,7 +121,6 @@ class ModelContext:
         if W == 0:
             self.mode_vars = None
             return
-        n = v.n_states
         if v.is_lti:
             self._affine_rows(np.arange(W), v.modes[0], None)
             self.mode_vars = None
