@@ -28,9 +28,10 @@ says which step decided it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
-import threading
+from concurrent.futures import ThreadPoolExecutor
 import time
 
 import numpy as np
@@ -202,123 +203,91 @@ def solve_with_task_bound(
             settings.progress(Progress(time.perf_counter() - t0, best_seen[0], bound))
 
     search.progress = report
-    try:
-        return _solve_with_search(encoding, backend, settings, search, report, best_seen, t0, limit, left,
-                                  share, gap, plain)
-    finally:
-        search.close()  # its worker processes, if any
-
-
-class _Background:
-    """``fn(*args, **kwargs)`` in a thread of its own; :meth:`result` waits for it (and raises
-    what it raised)."""
-
-    def __init__(self, fn, *args, **kwargs) -> None:
-        self._out: list = []
-
-        def run() -> None:
-            try:
-                self._out.append((True, fn(*args, **kwargs)))
-            except BaseException as exc:  # noqa: BLE001 - re-raised by result()
-                self._out.append((False, exc))
-
-        self._thread = threading.Thread(target=run, daemon=True, name="task-bound-search")
-        self._thread.start()
-
-    def wait(self) -> None:
-        self._thread.join()
-
-    def result(self):
-        self._thread.join()
-        ok, value = self._out[0]
-        if not ok:
-            raise value
-        return value
-
-
-def _solve_with_search(encoding: Encoding, backend: Backend, settings: SolveSettings, search: TaskBoundSearch,
-                       report, best_seen, t0: float, limit: float, left, share: float, gap: float,
-                       plain) -> tuple[SolveResult, TaskBound | None]:
-    tb = search.run(max(share - search.t_spent, 0.01))
-    notes = [f"task bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.lps} LPs, {tb.time:.2f} s)"]
-    if tb.status == "infeasible":
-        return SolveResult(status="infeasible", x=None, objective=None, bound=None,
-                           solve_time=time.perf_counter() - t0, backend=backend.name,
-                           message="; ".join(notes + ["the obstacle-free relaxation has no solution"])), tb
-    # step 2b (below) begins now when the search has worker processes: the obstacle branching
-    # stopped early (its first trajectory still hit an obstacle), and it goes on with the same
-    # tree for the rest of the bound's share in the workers while this process solves step 2
-    more = share - tb.time
-    go_on = tb.status == "limit" and tb.relaxed_objective is None and more > 0.5 and left() > 0.5
-    ahead = _Background(search.run, min(more, left()), obstacle_time=math.inf) if go_on and search.workers > 1 else None
-    # step 2: the MILP restricted to the relaxation's dwell starts (first also to the sides of
-    # the obstacles that its trajectory passes on: nearly an LP), with that trajectory as a hint
-    try:
-        best_x, best_obj = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
-    except BaseException:
-        if ahead is not None:  # the search is not needed now, and its workers are about to close
-            search.interrupt()
-            ahead.wait()
-        raise
-    first: float | None = time.perf_counter() - t0 if best_x is not None else None
-    report(tb.bound, best_obj if best_x is not None else None)
-    # step 2b: go on with the search (already going when it has workers), then restrict to the
-    # new best trajectory (ws2-quadrotor-phi3 is proven this way)
-    if go_on and not _within(best_x, best_obj, tb.bound, gap):
-        tb = ahead.result() if ahead is not None else search.run(min(more, left()), obstacle_time=math.inf)
-        notes.append(f"task bound continued: {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
-        if tb.relaxed_objective is not None and tb.starts is not None:
-            x2, obj2 = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
-            if x2 is not None and obj2 < best_obj:
-                best_x, best_obj = x2, obj2
-                first = first if first is not None else time.perf_counter() - t0
+    with contextlib.closing(search):  # its worker processes, if any, end with the solve
+        tb = search.run(max(share - search.t_spent, 0.01))
+        notes = [f"task bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.lps} LPs, {tb.time:.2f} s)"]
+        if tb.status == "infeasible":
+            return SolveResult(status="infeasible", x=None, objective=None, bound=None,
+                               solve_time=time.perf_counter() - t0, backend=backend.name,
+                               message="; ".join(notes + ["the obstacle-free relaxation has no solution"])), tb
+        # step 2b (below) begins now when the search has worker processes: the obstacle branching
+        # stopped early (its first trajectory still hit an obstacle), and it goes on with the same
+        # tree for the rest of the bound's share in the workers while this process solves step 2
+        more = share - tb.time
+        go_on = tb.status == "limit" and tb.relaxed_objective is None and more > 0.5 and left() > 0.5
+        ahead = None  # that search's Future
+        if go_on and search.workers > 1:
+            background = ThreadPoolExecutor(1, thread_name_prefix="task-bound-search")
+            ahead = background.submit(search.run, min(more, left()), obstacle_time=math.inf)
+            background.shutdown(wait=False)  # its one thread ends with that run
+        # step 2: the MILP restricted to the relaxation's dwell starts (first also to the sides of
+        # the obstacles that its trajectory passes on: nearly an LP), with that trajectory as a hint
+        try:
+            best_x, best_obj = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
+        except BaseException:
+            if ahead is not None:  # the search is not needed now, and its workers are about to close
+                search.interrupt()
+                ahead.exception()  # waits for it, without raising what it raised
+            raise
+        first: float | None = time.perf_counter() - t0 if best_x is not None else None
         report(tb.bound, best_obj if best_x is not None else None)
-    elif ahead is not None:  # the restricted plan is within the gap already: the search is not needed
-        search.interrupt()
-        ahead.result()
-    bound = tb.bound
-    if _within(best_x, best_obj, bound, gap):
-        notes.append("proven by the task bound")
-        return SolveResult(status="optimal", x=best_x, objective=best_obj, bound=bound,
-                           solve_time=time.perf_counter() - t0, backend=backend.name,
-                           message="; ".join(notes), time_to_first=first, first_x=best_x), tb
-    # step 3: the full MILP with the bound as a cut and the plan as a hint
-    if left() <= 0:
-        status = "feasible" if best_x is not None else "unknown"
-        return SolveResult(status=status, x=best_x, objective=best_obj if best_x is not None else None,
-                           bound=bound, solve_time=time.perf_counter() - t0, backend=backend.name,
-                           message="; ".join(notes + ["time limit"]), time_to_first=first,
-                           first_x=best_x), tb
-    full = encode(encoding.problem, plain)
-    add_cost_cut(full, bound)
-    fs = dataclasses.replace(settings, time_limit=max(left(), 0.01),
-                             hint=best_x if best_x is not None else (settings.hint if settings.hint is not None else _hint(full, tb)))
-    t_full = time.perf_counter() - t0
-    if settings.progress is not None:  # on the clock of the whole, with the bound and plan so far
-        def full_progress(p: Progress) -> None:
-            inc = p.incumbent if best_x is None or p.incumbent is None else min(p.incumbent, best_obj)
-            settings.progress(Progress(t_full + p.elapsed, inc if inc is not None else best_seen[0],
-                                       bound if p.bound is None else max(p.bound, bound)))
+        # step 2b: go on with the search (already going when it has workers), then restrict to the
+        # new best trajectory (ws2-quadrotor-phi3 is proven this way)
+        if go_on and not _within(best_x, best_obj, tb.bound, gap):
+            tb = ahead.result() if ahead is not None else search.run(min(more, left()), obstacle_time=math.inf)
+            notes.append(f"task bound continued: {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
+            if tb.relaxed_objective is not None and tb.starts is not None:
+                x2, obj2 = _restricted(encoding, backend, settings, tb, plain, gap, left, notes)
+                if x2 is not None and obj2 < best_obj:
+                    best_x, best_obj = x2, obj2
+                    first = first if first is not None else time.perf_counter() - t0
+            report(tb.bound, best_obj if best_x is not None else None)
+        elif ahead is not None:  # the restricted plan is within the gap already: the search is not needed
+            search.interrupt()
+            ahead.result()
+        bound = tb.bound
+        if _within(best_x, best_obj, bound, gap):
+            notes.append("proven by the task bound")
+            return SolveResult(status="optimal", x=best_x, objective=best_obj, bound=bound,
+                               solve_time=time.perf_counter() - t0, backend=backend.name,
+                               message="; ".join(notes), time_to_first=first, first_x=best_x), tb
+        # step 3: the full MILP with the bound as a cut and the plan as a hint
+        if left() <= 0:
+            status = "feasible" if best_x is not None else "unknown"
+            return SolveResult(status=status, x=best_x, objective=best_obj if best_x is not None else None,
+                               bound=bound, solve_time=time.perf_counter() - t0, backend=backend.name,
+                               message="; ".join(notes + ["time limit"]), time_to_first=first,
+                               first_x=best_x), tb
+        full = encode(encoding.problem, plain)
+        add_cost_cut(full, bound)
+        fs = dataclasses.replace(settings, time_limit=max(left(), 0.01),
+                                 hint=best_x if best_x is not None else (settings.hint if settings.hint is not None else _hint(full, tb)))
+        t_full = time.perf_counter() - t0
+        if settings.progress is not None:  # on the clock of the whole, with the bound and plan so far
+            def full_progress(p: Progress) -> None:
+                inc = p.incumbent if best_x is None or p.incumbent is None else min(p.incumbent, best_obj)
+                settings.progress(Progress(t_full + p.elapsed, inc if inc is not None else best_seen[0],
+                                           bound if p.bound is None else max(p.bound, bound)))
 
-        fs = dataclasses.replace(fs, progress=full_progress)
-    r = _solve(backend, full.model, fs)
-    final_bound = bound if r.bound is None else max(bound, r.bound)
-    x, obj = best_x, best_obj
-    if r.has_solution and r.x.shape[0] >= encoding.model.num_variables:
-        xr = r.x[: encoding.model.num_variables]
-        if encoding.model.violation(xr) <= FEASIBILITY_TOL and encoding.model.objective_value(xr) < obj:
-            x, obj = xr, encoding.model.objective_value(xr)
-            if first is None:  # the full MILP's first incumbent (not kept: first_x stays None)
-                first = t_full + (r.time_to_first if r.time_to_first is not None else r.solve_time)
-    notes.append(f"full MILP with the cut cost >= bound: {r.status} ({r.solve_time:.2f} s)")
-    if r.status == "infeasible" and x is None:
-        status = "infeasible"
-    elif x is None:
-        status = "unknown"
-    else:
-        gg = relative_gap(obj, final_bound)
-        status = "optimal" if (gg is not None and gg <= gap) or r.status == "optimal" else "feasible"
-    return SolveResult(status=status, x=x, objective=None if x is None else obj, bound=final_bound,
-                       solve_time=time.perf_counter() - t0, backend=backend.name,
-                       message="; ".join(notes), time_to_first=first,
-                       first_x=best_x), tb
+            fs = dataclasses.replace(fs, progress=full_progress)
+        r = _solve(backend, full.model, fs)
+        final_bound = bound if r.bound is None else max(bound, r.bound)
+        x, obj = best_x, best_obj
+        if r.has_solution and r.x.shape[0] >= encoding.model.num_variables:
+            xr = r.x[: encoding.model.num_variables]
+            if encoding.model.violation(xr) <= FEASIBILITY_TOL and encoding.model.objective_value(xr) < obj:
+                x, obj = xr, encoding.model.objective_value(xr)
+                if first is None:  # the full MILP's first incumbent (not kept: first_x stays None)
+                    first = t_full + (r.time_to_first if r.time_to_first is not None else r.solve_time)
+        notes.append(f"full MILP with the cut cost >= bound: {r.status} ({r.solve_time:.2f} s)")
+        if r.status == "infeasible" and x is None:
+            status = "infeasible"
+        elif x is None:
+            status = "unknown"
+        else:
+            gg = relative_gap(obj, final_bound)
+            status = "optimal" if (gg is not None and gg <= gap) or r.status == "optimal" else "feasible"
+        return SolveResult(status=status, x=x, objective=None if x is None else obj, bound=final_bound,
+                           solve_time=time.perf_counter() - t0, backend=backend.name,
+                           message="; ".join(notes), time_to_first=first,
+                           first_x=best_x), tb
