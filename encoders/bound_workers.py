@@ -29,6 +29,7 @@ its outstanding boxes back (:meth:`ExpansionPool.take_back`) and goes on in its 
 
 from __future__ import annotations
 
+import collections
 import os
 import pickle
 import select
@@ -50,6 +51,9 @@ EXPAND_TIMEOUT = 120.0
 
 #: relative bound difference within which a worker is given a box it solved over the smallest
 AFFINITY = 0.01
+#: boxes given to one worker at a time: the next one waits in its pipe, so that the worker
+#: does not idle while this process takes in its last expansion and picks the next box
+DEPTH = 2
 
 _HEADER = struct.Struct(">Q")
 
@@ -85,7 +89,7 @@ class _Worker:
     def __init__(self, proc: subprocess.Popen) -> None:
         self.proc = proc
         self.fd = proc.stdout.fileno()
-        self.node = None  # the box it is expanding
+        self.nodes: collections.deque = collections.deque()  # the boxes given to it, in order
 
 
 def _stop(procs: list) -> None:
@@ -176,20 +180,24 @@ class ExpansionPool:
         return self._ready.is_set() and not self.failed
 
     def room(self) -> bool:
-        return any(w.node is None for w in self._workers)
+        return any(len(w.nodes) < DEPTH for w in self._workers)
 
     def busy(self) -> bool:
-        return any(w.node is not None for w in self._workers)
+        return any(w.nodes for w in self._workers)
 
     def lowest(self) -> float:
         """The smallest bound among the boxes out (inf when none): still open."""
-        return min((w.node[0] for w in self._workers if w.node is not None), default=float("inf"))
+        return min((node[0] for w in self._workers for node in w.nodes), default=float("inf"))
+
+    def _next(self) -> int:
+        """The worker to give the next box: the one with the fewest boxes out."""
+        return min(range(len(self._workers)), key=lambda i: len(self._workers[i].nodes))
 
     def pick(self, heap: list, owner: dict) -> int:
-        """Which heap entry the next idle worker should expand: the smallest, unless one of
-        the two next in line is within :data:`AFFINITY` of it and was solved by that worker
-        (whose LP then starts nearer, and whose memo has its blocks)."""
-        w = next(i for i, wk in enumerate(self._workers) if wk.node is None)
+        """Which heap entry the next worker (:meth:`_next`) should expand: the smallest, unless
+        one of the two next in line is within :data:`AFFINITY` of it and was solved by that
+        worker (whose LP then starts nearer, and whose memo has its blocks)."""
+        w = self._next()
         if owner.get(heap[0][1]) == w:
             return 0
         top = heap[0][0]
@@ -199,22 +207,25 @@ class ExpansionPool:
         return 0
 
     def submit(self, node, best: float | None) -> None:
-        """Give the box ``node`` (a heap entry of the search) to an idle worker."""
-        w = next(w for w in self._workers if w.node is None)
-        w.node = node
+        """Give the box ``node`` (a heap entry of the search) to the worker of :meth:`_next`."""
+        w = self._workers[self._next()]
+        w.nodes.append(node)
         try:
             _write(w.proc.stdin, (node, best))
         except OSError as exc:
             self._fail(f"a worker stopped: {exc}")
 
-    def collect(self) -> list:
-        """Wait for at least one outstanding expansion; [(node, Expansion), ...]."""
-        busy = [w for w in self._workers if w.node is not None]
+    def collect(self, timeout: float = EXPAND_TIMEOUT) -> list:
+        """The expansions that are in, waiting up to ``timeout`` s for a first one (0: only
+        those already in); [(node, Expansion), ...]. Waiting :data:`EXPAND_TIMEOUT` in vain
+        counts as a failure."""
+        busy = [w for w in self._workers if w.nodes]
         if not busy or self.failed:
             return []
-        readable = select.select([w.fd for w in busy], [], [], EXPAND_TIMEOUT)[0]
+        readable = select.select([w.fd for w in busy], [], [], timeout)[0]
         if not readable:
-            self._fail(f"no worker answered within {EXPAND_TIMEOUT:g} s")
+            if timeout >= EXPAND_TIMEOUT:
+                self._fail(f"no worker answered within {EXPAND_TIMEOUT:g} s")
             return []
         out = []
         for w in busy:
@@ -228,15 +239,14 @@ class ExpansionPool:
                 self._fail("a worker exited" if got is None else f"a worker failed: {got[1]}")
                 continue
             got.worker = self._workers.index(w)
-            out.append((w.node, got))
-            w.node = None
+            out.append((w.nodes.popleft(), got))
         return out
 
     def take_back(self) -> list:
         """The boxes still out (their expansions will not be taken in)."""
-        nodes = [w.node for w in self._workers if w.node is not None]
+        nodes = [node for w in self._workers for node in w.nodes]
         for w in self._workers:
-            w.node = None
+            w.nodes.clear()
         return nodes
 
     def close(self) -> None:

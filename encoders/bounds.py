@@ -94,7 +94,11 @@ BOUND_SAFETY = 1e-7
 MEMO_BYTES = 64e6
 #: with workers > 1, the search starts its worker processes once it has run this long (s): the
 #: processes take about 0.5 s to start, small searches are done before
-PARALLEL_AFTER = 1.5
+PARALLEL_AFTER = 0.25
+#: seconds this process waits for a worker's expansion when it does not expand boxes itself
+EXPAND_WAIT = 0.05
+#: LP bases kept for the open boxes whose LPs this process solved (a few KB each)
+BASES_KEPT = 50_000
 #: memory for the open boxes (bytes, about: each keeps its LP trajectory); the search stops
 #: with the bound so far (status ``limit``) rather than grow past it
 OPEN_BYTES = 1e9
@@ -303,6 +307,10 @@ def _highs():
         _BANNER_SHOWN = True
     h.setOptionValue("output_flag", False)
     h.setOptionValue("threads", 1)
+    # devex pricing: a child box's LP starts from its parent's basis (setBasis), after which
+    # the dual steepest-edge weights of the default would be computed afresh, at more than the
+    # few iterations left cost (ws2-quadrotor-phi3: 0.75 -> 0.47 ms per LP, 8.9 -> 9.8 iterations)
+    h.setOptionValue("simplex_dual_edge_weight_strategy", 1)
     return highspy, h
 
 
@@ -335,8 +343,9 @@ class _Lp:
         self.changes = 0  # bound changes so far (a block of a _BlockLp is re-solved after one)
 
     def set_rows(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
-        lo = np.where(np.isfinite(lo), lo, -self.inf)
-        hi = np.where(np.isfinite(hi), hi, self.inf)
+        if self.inf != math.inf:  # HiGHS's infinity is inf (kHighsInf): nothing to map
+            lo = np.where(np.isfinite(lo), lo, -self.inf)
+            hi = np.where(np.isfinite(hi), hi, self.inf)
         changed = (self.row_lo[idx] != lo) | (self.row_hi[idx] != hi)
         if np.any(changed):
             i = idx[changed].astype(np.int32)
@@ -347,8 +356,9 @@ class _Lp:
 
     def set_cols(self, idx: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
         """Change the bounds of the columns ``idx`` (only those that differ are sent)."""
-        lb = np.where(np.isfinite(lb), lb, -self.inf)
-        ub = np.where(np.isfinite(ub), ub, self.inf)
+        if self.inf != math.inf:
+            lb = np.where(np.isfinite(lb), lb, -self.inf)
+            ub = np.where(np.isfinite(ub), ub, self.inf)
         changed = (self.col_lb[idx] != lb) | (self.col_ub[idx] != ub)
         if np.any(changed):
             i = idx[changed].astype(np.int32)
@@ -438,6 +448,7 @@ class _BlockLp:
             self.local_col[cols] = np.arange(cols.size)
             self.cols.append(cols)
             self.blocks.append(_Lp(c[cols], A[rows][:, cols], lo[rows], hi[rows], lb[cols], ub[cols]))
+        self._splits: dict = {}
         self.last: list[tuple | None] = [None] * count
         self.seen = [-1] * count  # each block's change count at its last solve
         # the block LPs solved so far, by their bounds (least recently used dropped first): a
@@ -455,11 +466,17 @@ class _BlockLp:
     def __setstate__(self, args) -> None:
         self.__init__(*args)
 
-    def _split(self, which: np.ndarray, idx: np.ndarray):
-        blk = which[idx]
-        for b in np.unique(blk):
-            if b >= 0:
-                yield b, blk == b
+    def _split(self, which: np.ndarray, idx: np.ndarray) -> list:
+        """[(block, mask of idx in it), ...]; kept per index array (the search sets the same
+        position columns again and again)."""
+        key = (which is self.row_block, idx.tobytes())
+        got = self._splits.get(key)
+        if got is None:
+            blk = which[idx]
+            got = self._splits[key] = [(b, blk == b) for b in np.unique(blk) if b >= 0]
+            if len(self._splits) > 64:
+                self._splits.pop(next(iter(self._splits)))
+        return got
 
     def set_rows(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
         idx, lo, hi = np.asarray(idx), np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
@@ -480,6 +497,8 @@ class _BlockLp:
         got = self.memo.get(b, key)
         if got is None:
             got = lp.solve()
+            if got[0] == "optimal":
+                got = got + (lp.h.getBasis(),)
             if got[0] != "error":  # numerical trouble: another basis may do better next time
                 self.memo.put(b, key, got)
         return got
@@ -495,12 +514,24 @@ class _BlockLp:
             if self.last[b] is None or self.seen[b] != lp.changes:
                 self.last[b] = self._solve_block(b)
                 self.seen[b] = lp.changes
-            status, val, xb = self.last[b]
+            status, val, xb = self.last[b][:3]
             if status != "optimal":
                 return status, None, None
             total += val
             x[self.cols[b]] = xb
         return "optimal", total, x
+
+    def bases(self) -> tuple:
+        """The HiGHS bases of the blocks' solutions of the last :meth:`solve` (optimal): the
+        start for an LP that differs from it in a few bounds (a child box). They belong to
+        this process's HiGHS instances and do not pickle."""
+        return tuple(last[3] if last is not None and len(last) > 3 else None for last in self.last)
+
+    def warm(self, bases: tuple) -> None:
+        """Start the next solve of each block from its basis in ``bases`` (from :meth:`bases`)."""
+        for lp, basis in zip(self.blocks, bases):
+            if basis is not None:
+                lp.h.setBasis(basis)
 
 
 class _Rows:
@@ -876,14 +907,18 @@ class _Relaxed:
         return (j, j + 1) if self.intersample and T > 1 else (j,)
 
     def dwell_start(self, x: np.ndarray, i: int, lo: int, hi: int) -> int | None:
+        """The first start s in [lo, hi] from which the trajectory ``x`` dwells in task i's
+        piece (samples s .. s + L - 1, all within the horizon), or None."""
         task = self.tasks[i]
-        pos = x[self.P]
-        inside = np.all(pos @ task.piece.H.T <= task.piece.k + DWELL_TOL, axis=1)
+        inside = np.all(x[self.P] @ task.piece.H.T <= task.piece.k + DWELL_TOL, axis=1)
         L = task.length
-        for s in range(lo, hi + 1):
-            if s + L - 1 <= self.N and inside[s : s + L].all():
-                return s
-        return None
+        hi = min(hi, self.N - L + 1)
+        if hi < lo:
+            return None
+        count = np.concatenate(([0], np.cumsum(inside)))  # count[t] = samples inside before t
+        s = np.arange(lo, hi + 1)
+        ok = np.flatnonzero(count[s + L] - count[s] == L)
+        return int(s[ok[0]]) if ok.size else None
 
 
 def _dwell_violation(rel: _Relaxed, x: np.ndarray, j: int, lo: int, hi: int) -> np.ndarray:
@@ -950,6 +985,19 @@ class Expander:
     def __init__(self, rel: _Relaxed, orders: list[tuple[int, int, int]]) -> None:
         self.rel = rel
         self.orders = orders
+        #: (boxes, sides) -> the LP bases of a box whose LP this process solved: its children
+        #: start from them (ws2-quadrotor-phi3: 30.6 -> 12.7 dual simplex iterations per LP)
+        self.bases: collections.OrderedDict = collections.OrderedDict()
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["bases"] = collections.OrderedDict()  # HiGHS bases of this process's instances
+        return state
+
+    def _keep(self, key, bases: tuple) -> None:
+        self.bases[key] = bases
+        if len(self.bases) > BASES_KEPT:
+            self.bases.popitem(last=False)
 
     def propagate(self, boxes):
         """Tighten the boxes by the orders s_j >= s_i + g to a fixpoint; None when empty."""
@@ -1001,12 +1049,14 @@ class Expander:
             F = rel.obstacles[o][2].shape[0]
             children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
         out = Expansion("children", starts, free=free)
+        bases = self.bases.pop((boxes, sides), None)
         for b, sd in children:
-            # warm start from the last LP solved (restarting from the parent's basis, with
-            # HiGHS's setBasis, was measured 3x slower on the quadrotor)
+            if bases is not None:  # from the parent's basis, else from the last LP solved
+                rel.lp.warm(bases)
             status, v2, x2 = rel.solve_box(b, sd)
             if status == "optimal" and (best is None or v2 < best):
                 out.children.append((max(v2, val), b, sd, x2))
+                self._keep((b, sd), rel.lp.bases())
             elif status == "error":  # numerical trouble: keep the box with its parent's bound
                 out.children.append((val, b, sd, x))
         return out
@@ -1114,8 +1164,10 @@ class TaskBoundSearch:
         self.tasks = relax.tasks
         self.orders = list(relax.orders) + ([self.mirror.order] if self.mirror is not None else [])
         self.expander = Expander(self.rel, self.orders)
-        self._inline = _Inline(self.expander)
         self._pool = None  # the worker processes (encoders.bound_workers), once started
+        #: with worker processes up, this process expands boxes too (False: it only keeps them
+        #: supplied, leaving its core to whatever else runs, e.g. a MILP solve)
+        self.expand_here = True
         self.lps_elsewhere = 0  # LPs solved by the workers
         self._interrupted = False  # interrupt(): the run under way stops
         self._owner: dict[int, int] = {}  # open box (its counter) -> the worker that solved its LP
@@ -1202,45 +1254,46 @@ class TaskBoundSearch:
             self._pool.close()
             self._pool = None
 
-    def _executor(self):
-        """The worker pool once it is up, else this process (:class:`_Inline`); the pool is
-        started when the search has run :data:`PARALLEL_AFTER` s with ``workers`` > 1 (small
-        searches never pay for it)."""
-        if self._inline.busy():
-            return self._inline
+    def _pool_up(self):
+        """The worker pool once it is up, else None; it is started (``workers`` - 1 processes)
+        when the search has run :data:`PARALLEL_AFTER` s with ``workers`` > 1. A pool that
+        failed gives its boxes back and the search goes on in this process alone."""
         pool = self._pool
         if pool is None:
             if self.workers > 1 and self.t_spent + time.perf_counter() - self._t_run >= PARALLEL_AFTER:
                 from encoders.bound_workers import ExpansionPool  # noqa: PLC0415
 
-                self._pool = ExpansionPool(self.expander, self.workers)
-            return self._inline
+                self._pool = ExpansionPool(self.expander, self.workers - 1)
+            return None
         if pool.failed:  # a worker died or could not start: its boxes go back, the search goes on here
             for node in pool.take_back():
                 heapq.heappush(self.heap, node)
                 self.nodes -= 1
             self.close()
             self.workers = 1
-            return self._inline
-        return pool if pool.ready() else self._inline
+            return None
+        return pool if pool.ready() else None
 
     def _search(self, t0: float, time_limit: float, obstacle_time: float | None) -> TaskBound:
-        """Best-first: pop the smallest open bound and expand it (here or in a worker
-        process); with workers, as many boxes are out at once as there are workers, and the
-        bound so far is the smallest of the open and the outstanding ones."""
+        """Best-first: pop the smallest open bound and expand it. With worker processes, this
+        process keeps each of them :data:`encoders.bound_workers.DEPTH` boxes ahead, expands
+        the next box itself meanwhile, and takes their expansions in between its own; the
+        bound so far is the smallest of the open and the outstanding boxes."""
         gap, heap = self.gap, self.heap
         reported = time.perf_counter()
         self._t_run = t0
         stop = None
         while True:
-            ex = self._executor()
+            pool = self._pool_up()
             best = self.best
+            cut = best[0] if best is not None else None
             stop = None
             if heap:
                 val = heap[0][0]
                 if self.progress is not None and time.perf_counter() - reported >= self.progress_every:
                     reported = time.perf_counter()  # the best leaf bounds its own part of the tree
-                    low = min(val, ex.lowest(), self.floor, best[0] if best is not None else math.inf)
+                    low = min(val, pool.lowest() if pool is not None else math.inf, self.floor,
+                              cut if cut is not None else math.inf)
                     self.progress(low - BOUND_SAFETY * max(abs(low), 1e-9))
                 now = time.perf_counter() - t0
                 if best is not None and best[0] - val <= gap * abs(best[0]):
@@ -1248,14 +1301,27 @@ class TaskBoundSearch:
                 elif now > time_limit or self.nodes >= self.node_limit or len(heap) > self.open_limit or \
                         (best is None and now > self._free_at) or self._interrupted:
                     stop = "limit"
-            if stop is None and heap and ex.room():
-                node = _pop(heap, ex.pick(heap, self._owner))
+            busy = pool is not None and pool.busy()
+            if stop is None and heap:
+                if pool is not None and pool.room():  # keep the workers supplied first
+                    node = _pop(heap, pool.pick(heap, self._owner))
+                    self._owner.pop(node[1], None)
+                    self.nodes += 1
+                    pool.submit(node, cut)
+                    continue
+                got = pool.collect(timeout=0.0 if self.expand_here else EXPAND_WAIT) if busy else []
+                if got or (busy and not self.expand_here):
+                    for node, out in got:
+                        self._apply(node, out, t0, obstacle_time)
+                    continue
+                node = heapq.heappop(heap)  # and expand the next box here
                 self._owner.pop(node[1], None)
                 self.nodes += 1
-                ex.submit(node, best[0] if best is not None else None)
+                val, _, boxes, sides, x = node
+                self._apply(node, self.expander.expand(val, boxes, sides, x, cut), t0, obstacle_time)
                 continue
-            if ex.busy():
-                for node, out in ex.collect():
+            if busy:  # stopping, or nothing open: the outstanding boxes are taken in first
+                for node, out in pool.collect():
                     self._apply(node, out, t0, obstacle_time)
                 continue
             if stop == "limit":
@@ -1301,32 +1367,3 @@ class TaskBoundSearch:
                     heapq.heappush(self.heap, (v, self.counter, b, sd, x2))
                     if worker is not None:
                         self._owner[self.counter] = worker
-
-
-class _Inline:
-    """Expands boxes in this process, one at a time (the executor interface of
-    :class:`encoders.bound_workers.ExpansionPool`)."""
-
-    def __init__(self, expander: Expander) -> None:
-        self.expander = expander
-        self.pending: list = []
-
-    def room(self) -> bool:
-        return not self.pending
-
-    def busy(self) -> bool:
-        return bool(self.pending)
-
-    def lowest(self) -> float:
-        return min((node[0] for node, _ in self.pending), default=math.inf)
-
-    def pick(self, heap: list, owner: dict) -> int:
-        return 0
-
-    def submit(self, node, best: float | None) -> None:
-        val, _, boxes, sides, x = node
-        self.pending.append((node, self.expander.expand(val, boxes, sides, x, best)))
-
-    def collect(self) -> list:
-        out, self.pending = self.pending, []
-        return out

@@ -217,6 +217,7 @@ def solve_with_task_bound(
         go_on = tb.status == "limit" and tb.relaxed_objective is None and more > 0.5 and left() > 0.5
         ahead = None  # that search's Future
         if go_on and search.workers > 1:
+            search.expand_here = False  # its workers search; this process solves the MILP
             background = ThreadPoolExecutor(1, thread_name_prefix="task-bound-search")
             ahead = background.submit(search.run, min(more, left()), obstacle_time=math.inf)
             background.shutdown(wait=False)  # its one thread ends with that run
@@ -229,6 +230,7 @@ def solve_with_task_bound(
                 search.interrupt()
                 ahead.exception()  # waits for it, without raising what it raised
             raise
+        search.expand_here = True
         first: float | None = time.perf_counter() - t0 if best_x is not None else None
         report(tb.bound, best_obj if best_x is not None else None)
         # step 2b: go on with the search (already going when it has workers), then restrict to the
