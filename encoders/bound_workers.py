@@ -2,15 +2,20 @@
 
 The search is best-first over boxes of dwell starts, and nearly all of its time goes to one
 step: branching an open box and solving the LPs of its children (:meth:`Expander.expand
-<encoders.bounds.Expander.expand>`; HiGHS, about 0.9 ms per LP on ws2-quadrotor-phi3). With
-``workers`` > 1 the search keeps that many boxes out at once, each expanded by a Python process
-of its own (``python -m encoders.bound_workers``), and takes the results in as they come.
-Processes rather than threads: the LPs are short and the Python around them holds the
-interpreter lock, so two threads on one tree gave only 5-7 %.
+<encoders.bounds.Expander.expand>`; HiGHS, about 0.5 ms per LP on ws2-quadrotor-phi3). With
+``workers`` = K > 1 the search starts K - 1 Python processes of their own (``python -m
+encoders.bound_workers``) and keeps each of them :data:`DEPTH` boxes ahead, so that a worker
+never waits for the search to take in its last expansion; the search's own process expands
+the next boxes meanwhile (K processes on K cores, none of them only dispatching), and takes
+the workers' expansions in between its own. Processes rather than threads: the LPs are short
+and the Python around them holds the interpreter lock, so two threads on one tree gave only
+5-7 %. A child box's LP starts from its parent's basis, which only the process that solved
+the parent has: each process is given, among the boxes near the smallest, those it solved
+(:func:`encoders.bounds.pick_own`).
 
 Every box whose bound is below the optimum has to be expanded whatever the order, so the work
-divides between the workers; the price is a few boxes expanded while a better leaf was
-already on its way (at most one per worker and step), and a tree whose order, not its bound,
+divides between the processes; the price is a few boxes expanded while a better leaf was
+already on its way (at most :data:`DEPTH` per worker), and a tree whose order, not its bound,
 changes from run to run.
 
 The protocol, frames of an 8-byte big-endian length and a pickle:
@@ -49,8 +54,6 @@ START_TIMEOUT = 60.0
 #: seconds one box's expansion may take before the pool counts as failed (one takes ms)
 EXPAND_TIMEOUT = 120.0
 
-#: relative bound difference within which a worker is given a box it solved over the smallest
-AFFINITY = 0.01
 #: boxes given to one worker at a time: the next one waits in its pipe, so that the worker
 #: does not idle while this process takes in its last expansion and picks the next box
 DEPTH = 2
@@ -116,9 +119,9 @@ def _stop(procs: list) -> None:
 
 
 class ExpansionPool:
-    """``workers`` processes that expand open boxes (the executor interface of the search:
-    ``ready``, ``room``, ``busy``, ``lowest``, ``submit``, ``collect``). They are started in a
-    background thread, so the search goes on in its own process meanwhile."""
+    """``workers`` processes that expand open boxes for the search (``ready``, ``room``,
+    ``busy``, ``lowest``, ``pick``, ``submit``, ``collect``, ``take_back``). They are started
+    in a background thread, so the search goes on in its own process meanwhile."""
 
     def __init__(self, expander, workers: int) -> None:
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -194,17 +197,11 @@ class ExpansionPool:
         return min(range(len(self._workers)), key=lambda i: len(self._workers[i].nodes))
 
     def pick(self, heap: list, owner: dict) -> int:
-        """Which heap entry the next worker (:meth:`_next`) should expand: the smallest, unless
-        one of the two next in line is within :data:`AFFINITY` of it and was solved by that
-        worker (whose LP then starts nearer, and whose memo has its blocks)."""
-        w = self._next()
-        if owner.get(heap[0][1]) == w:
-            return 0
-        top = heap[0][0]
-        for i in (1, 2):
-            if i < len(heap) and owner.get(heap[i][1]) == w and heap[i][0] <= top + AFFINITY * abs(top):
-                return i
-        return 0
+        """Which heap entry the next worker (:meth:`_next`) should expand
+        (:func:`encoders.bounds.pick_own`: one it solved, if near the smallest)."""
+        from encoders.bounds import pick_own  # noqa: PLC0415 - that module imports this one lazily
+
+        return pick_own(heap, owner, self._next())
 
     def submit(self, node, best: float | None) -> None:
         """Give the box ``node`` (a heap entry of the search) to the worker of :meth:`_next`."""

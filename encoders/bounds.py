@@ -34,8 +34,10 @@ otherwise the box of a violated task is split in two (:func:`_branch`: the task 
 dwelling, split after the start that comes closest). Best-first order: the smallest open
 bound is the global lower bound, and the search stops when it is within ``gap`` of the best
 leaf. Boxes of disjoint regions that overlap in time make the LP
-infeasible and are pruned. The LPs are small (the trajectory only) and are re-solved by HiGHS
-from the previous basis after a change of bounds. Two reformulations make them cheaper without
+infeasible and are pruned. The LPs are small (the trajectory only); a child's LP is re-solved
+by HiGHS's dual simplex from its parent's basis (a few bounds differ), with devex pricing
+(ws2-quadrotor-phi3: 30.6 -> 9.8 iterations and 0.85 -> 0.47 ms per LP, against a restart
+from the last LP solved with the default pricing). Two reformulations make them cheaper without
 changing them: |u| of a signed input is u+ + u- (two bounded columns instead of two rows per
 step), and when every dwell piece and the workspace have axis-aligned faces (x <= c, y >= c, ...:
 the shared scenarios) the dwell rows, the workspace rows and the obstacle sides are bounds of
@@ -47,8 +49,8 @@ their bounds, since a block's bounds recur in many nodes (:class:`_BlockLp`).
 
 A mirror symmetry of the relaxation (:mod:`encoders.task_symmetry`) lets the search keep only
 the boxes where a task's dwell comes before its image's, half of them.
-With ``workers`` > 1 the boxes are expanded (branched, their children's LPs solved) in worker
-processes (:mod:`encoders.bound_workers`).
+With ``workers`` = K > 1 the boxes are expanded (branched, their children's LPs solved) by K
+processes: this one and K - 1 workers (:mod:`encoders.bound_workers`).
 
 The bound covers full-horizon problems (start 0, no window, no reference tail) of LTI models
 with at least one dwell task on a static region; :func:`task_relaxation` raises
@@ -97,8 +99,14 @@ MEMO_BYTES = 64e6
 PARALLEL_AFTER = 0.25
 #: seconds this process waits for a worker's expansion when it does not expand boxes itself
 EXPAND_WAIT = 0.05
-#: LP bases kept for the open boxes whose LPs this process solved (a few KB each)
-BASES_KEPT = 50_000
+#: relative bound difference within which a process is given a box it solved over the smallest
+AFFINITY = 0.02
+#: how many entries after the smallest :func:`pick_own` looks at
+OWN_SCAN = 8
+#: the owner (:func:`pick_own`) of the boxes whose LPs the search's own process solved
+HERE = -1
+#: LP bases kept for the open boxes whose LPs this process solved (ws2-quadrotor-phi3: 2.2 KB each)
+BASES_KEPT = 20_000
 #: memory for the open boxes (bytes, about: each keeps its LP trajectory); the search stops
 #: with the bound so far (status ``limit``) rather than grow past it
 OPEN_BYTES = 1e9
@@ -963,6 +971,20 @@ class Expansion:
     worker: int | None = None  # the worker process that solved the children's LPs
 
 
+def pick_own(heap: list, owner: dict, me: int) -> int:
+    """Which entry of the heap (of open boxes) the process ``me`` should expand: the smallest,
+    unless one of the next :data:`OWN_SCAN` in line is within :data:`AFFINITY` of it and had
+    its LP solved by ``me`` (``owner``: box counter -> process), whose children then start
+    from its basis (:attr:`Expander.bases`) and whose memo has its blocks."""
+    if owner.get(heap[0][1]) == me:
+        return 0
+    top = heap[0][0]
+    for i in range(1, min(OWN_SCAN + 1, len(heap))):
+        if owner.get(heap[i][1]) == me and heap[i][0] <= top + AFFINITY * abs(top):
+            return i
+    return 0
+
+
 def _pop(heap: list, i: int):
     """Remove and return entry i of the heap (0: the smallest)."""
     if i == 0:
@@ -978,9 +1000,9 @@ def _pop(heap: list, i: int):
 
 class Expander:
     """The step of the branch and bound that costs: branch an open box and solve the LPs of its
-    children. Holds the relaxation's LP and the orders between dwell starts; it pickles (the
-    LP is rebuilt cold), so that worker processes can expand boxes too
-    (:mod:`encoders.bound_workers`)."""
+    children. Holds the relaxation's LP, the orders between dwell starts and the LP bases of
+    the boxes it solved (:attr:`bases`); it pickles (the LP is rebuilt cold, without bases),
+    so that worker processes can expand boxes too (:mod:`encoders.bound_workers`)."""
 
     def __init__(self, rel: _Relaxed, orders: list[tuple[int, int, int]]) -> None:
         self.rel = rel
@@ -1127,11 +1149,13 @@ class TaskBoundSearch:
     ws2's left-right one) the search keeps the order it allows, which halves the start boxes
     (ws2-quadrotor-phi3: 13,211 -> 6,578 boxes, 39 -> 22.6 s, the same bound); the moving
     avoided regions it has no image for are left out (listed in ``dropped``), the bound stays
-    valid. ``mirror`` is the symmetry used, or None. ``workers`` > 1: once a run has taken
-    :data:`PARALLEL_AFTER` s, the boxes are expanded by that many worker processes
-    (:mod:`encoders.bound_workers`), as many out at once; the bound is the same (within the
-    gap), the order of the boxes and so their count may differ a little from run to run
-    (ws2-quadrotor-phi3: 23 -> 15-17 s on two cores). :meth:`close` stops them (done at the end
+    valid. ``mirror`` is the symmetry used, or None. ``workers`` = K > 1: once a run has
+    taken :data:`PARALLEL_AFTER` s, K - 1 worker processes (:mod:`encoders.bound_workers`)
+    expand boxes beside this one; the bound is the same (within the gap), the order of the
+    boxes and so their count may differ a little from run to run (ws2-quadrotor-phi3: 13.6 ->
+    9-9.7 s on two cores). With :attr:`expand_here` False this process only keeps the
+    workers supplied (the decomposition sets it while it solves a MILP beside the search).
+    :meth:`close` stops them (done at the end
     of the search, and when the search is garbage collected)."""
 
     def __init__(self, problem: PlanningProblem, gap: float = 0.005, node_limit: int = 200_000,
@@ -1314,11 +1338,15 @@ class TaskBoundSearch:
                     for node, out in got:
                         self._apply(node, out, t0, obstacle_time)
                     continue
-                node = heapq.heappop(heap)  # and expand the next box here
+                # and expand the next box here
+                node = _pop(heap, pick_own(heap, self._owner, HERE) if pool is not None else 0)
                 self._owner.pop(node[1], None)
                 self.nodes += 1
                 val, _, boxes, sides, x = node
-                self._apply(node, self.expander.expand(val, boxes, sides, x, cut), t0, obstacle_time)
+                out = self.expander.expand(val, boxes, sides, x, cut)
+                if pool is not None:
+                    out.worker = HERE
+                self._apply(node, out, t0, obstacle_time)
                 continue
             if busy:  # stopping, or nothing open: the outstanding boxes are taken in first
                 for node, out in pool.collect():

@@ -45,6 +45,25 @@ def test_the_expander_pickles_with_a_cold_lp(tmp_path):
     assert a[0] == b[0] == "optimal" and a[1] == pytest.approx(b[1], rel=1e-9)
 
 
+def test_children_from_the_parents_basis_have_the_values_of_a_cold_solve(tmp_path):
+    """The warm start changes where the dual simplex starts, not the LP: a box expanded from
+    its parent's basis, and the same box by a cold copy (no bases, fresh HiGHS instances),
+    give the same children with the same values."""
+    search = bounds.TaskBoundSearch(_walled(tmp_path), **KW)
+    search.run(60, obstacle_time=60)
+    warm = search.expander
+    assert warm.bases  # the search kept the bases of the open boxes it solved
+    node = next(n for n in search.heap if (n[2], n[3]) in warm.bases)
+    cold = pickle.loads(pickle.dumps(warm))
+    assert not cold.bases
+    val, _, boxes, sides, x = node
+    a = warm.expand(val, boxes, sides, x, None)
+    b = cold.expand(val, boxes, sides, x, None)
+    assert a.kind == b.kind and len(a.children) == len(b.children)
+    for ca, cb in zip(a.children, b.children):
+        assert ca[1:3] == cb[1:3] and ca[0] == pytest.approx(cb[0], rel=1e-7, abs=1e-9)
+
+
 def test_workers_give_the_bound_of_the_search_in_one_process(tmp_path, monkeypatch):
     problem = _walled(tmp_path)
     alone = bounds.TaskBoundSearch(problem, **KW).run(60, obstacle_time=60)
