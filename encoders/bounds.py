@@ -94,8 +94,11 @@ DWELL_TOL = 1e-6
 BOUND_SAFETY = 1e-7
 #: memory for the memo of block LP solutions (bytes, about: the solutions themselves)
 MEMO_BYTES = 64e6
-#: with workers > 1, the search starts its worker processes once it has run this long (s): the
-#: processes take about 0.5 s to start, small searches are done before
+#: with workers > 1, the search starts its worker processes once it has run this long (s). A
+#: worker takes about 0.5 s of a core to start; with K processes on K cores it starts on a core
+#: the search leaves idle, so only the smallest searches (done in a fraction of a second) are
+#: spared it (ws2-quadrotor-phi3 with 1.5 s: 14.4-14.6 s, with 0.25 s: 14.0-14.1 s, before
+#: the warm starts from the parent's basis)
 PARALLEL_AFTER = 0.25
 #: seconds this process waits for a worker's expansion when it does not expand boxes itself
 EXPAND_WAIT = 0.05
