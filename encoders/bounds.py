@@ -60,6 +60,7 @@ with at least one dwell task on a static region; :func:`task_relaxation` raises
 from __future__ import annotations
 
 import collections
+import dataclasses
 import hashlib
 import heapq
 import math
@@ -85,6 +86,7 @@ __all__ = [
     "task_relaxation",
     "reach_table",
     "task_bound",
+    "trajectory_at_starts",
     "encoding_options",
 ]
 
@@ -1125,6 +1127,26 @@ def task_bound(
     return TaskBoundSearch(problem, gap=gap, node_limit=node_limit, relaxation=relaxation,
                            obstacles=obstacles, intersample=intersample,
                            clearance=clearance).run(time_limit, obstacle_time)
+
+
+def trajectory_at_starts(problem: PlanningProblem, starts, time_limit: float = 2.0,
+                         relaxation: TaskRelaxation | None = None, obstacles: bool = True,
+                         intersample: bool = True, clearance: float = 0.0) -> TaskBound:
+    """The relaxation's optimum with every dwell fixed at its start in ``starts`` (first dwell
+    samples, as :attr:`TaskBound.starts`), the always avoided regions branched on (all of
+    them: no symmetry, which would leave the moving ones out) to the end or ``time_limit``
+    seconds. Its trajectory (``states``, when ``relaxed_objective`` is not None) does the tasks
+    at those starts and passes every obstacle: the sides that the restricted MILP of
+    :mod:`encoders.task_decomposition` needs when the search stopped with a trajectory that
+    still cuts through one (ws2-quadrotor-phi3: 10 boxes, against a 2.6 s SCIP solve of the
+    MILP restricted to the starts alone). Its bound holds for those starts only."""
+    relax = relaxation or task_relaxation(problem)
+    if starts is None or len(starts) != len(relax.tasks):
+        raise ValueError(f"expected {len(relax.tasks)} dwell starts, got {starts!r}")
+    tasks = [dataclasses.replace(t, first=int(s), last=int(s)) for t, s in zip(relax.tasks, starts)]
+    fixed = dataclasses.replace(relax, tasks=tasks)
+    return TaskBoundSearch(problem, gap=0.0, relaxation=fixed, obstacles=obstacles, intersample=intersample,
+                           clearance=clearance, symmetry=False).run(time_limit, obstacle_time=math.inf)
 
 
 def encoding_options(options) -> dict:

@@ -13,8 +13,13 @@ equally cheap trajectory goes around the obstacles. :func:`solve_with_task_bound
    margins, :func:`restrict_to_starts`) and, first, also both ends of every segment beyond the
    face of each always-avoided region that this trajectory clears most
    (:func:`restrict_to_sides`: what is left is almost an LP, a fraction of a second), with
-   that trajectory as a partial hint; if that fails or is not within the gap, the dwell
-   starts alone (the obstacle choices are left to the solver). The solver stops at the first
+   that trajectory as a partial hint. When the search stopped with a trajectory that still
+   cuts through an obstacle (ws2: its obstacle branching takes long), the sides are those of
+   the relaxation's optimum at the same starts, past every obstacle
+   (:func:`encoders.bounds.trajectory_at_starts`; ws2-quadrotor-phi3: 10 boxes and a 0.2 s
+   MILP, where the starts alone took SCIP 2.6 s to the same plan). If that fails or is not
+   within the gap, the dwell starts alone (the obstacle choices are left to the solver),
+   unless the bound at those starts shows that they cannot do better. The solver stops at the first
    plan within the gap of the bound (``objective_limit``). Its plan is a plan of the full MILP
    (the same variables, fewer rows), of cost ``UB``.
 3. If (UB - LB) / UB <= gap the plan is proven optimal within the gap. Otherwise the full MILP
@@ -37,7 +42,7 @@ import time
 import numpy as np
 
 from encoders.backends import Backend, Progress, SolveResult, SolveSettings, relative_gap
-from encoders.bounds import NotApplicable, TaskBound, TaskBoundSearch, encoding_options
+from encoders.bounds import NotApplicable, TaskBound, TaskBoundSearch, encoding_options, trajectory_at_starts
 from encoders.bounds import add_cost_cut as _cut
 from encoders.core import SOLVER_MARGIN
 from encoders.encoder import Encoding, encode
@@ -48,6 +53,9 @@ __all__ = ["BOUND_GAP_SHARE", "solve_with_task_bound", "restrict_to_starts", "re
 #: the bound's search stops at this share of the requested gap, leaving the plan room (it
 #: costs a little more than the relaxation's best when the obstacles bind)
 BOUND_GAP_SHARE = 0.75
+#: seconds for the relaxation's trajectory at the starts of a search that stopped early
+#: (:func:`encoders.bounds.trajectory_at_starts`), whose obstacle sides restrict the MILP
+STARTS_TIME = 2.0
 #: largest violation of the caller's MILP tolerated for a plan of the restricted MILP
 FEASIBILITY_TOL = 1e-6
 
@@ -141,6 +149,20 @@ def _restricted(encoding: Encoding, backend: Backend, settings: SolveSettings, t
     if tb.starts is None:
         return None, math.inf
     fallback: tuple[np.ndarray | None, float] = (None, math.inf)
+    passing = tb.states  # the trajectory whose obstacle sides are taken
+    at_starts = None  # a lower bound on the MILP restricted to the starts alone, when known
+    if tb.relaxed_objective is None and tb.states is not None and left() > 0:
+        # the search stopped with a trajectory that still cuts through an obstacle: the
+        # relaxation's best one at the same starts, past every obstacle, gives the sides
+        try:
+            at = trajectory_at_starts(encoding.problem, tb.starts, time_limit=min(STARTS_TIME, left()),
+                                      **encoding_options(encoding.options))
+        except NotApplicable:
+            at = None
+        if at is not None and at.relaxed_objective is not None:
+            passing = at.states
+            at_starts = at.bound if at.status == "optimal" else None
+            notes.append(f"obstacle sides of the relaxation at those starts ({at.nodes} boxes, {at.time:.2f} s)")
     for sides in (True, False):
         if left() <= 0:
             break
@@ -149,7 +171,7 @@ def _restricted(encoding: Encoding, backend: Backend, settings: SolveSettings, t
             break
         restrict_to_starts(restricted, tb)
         if sides:
-            restrict_to_sides(restricted, tb.states)
+            restrict_to_sides(restricted, passing)
         what = "restricted MILP at the relaxation's starts" + (" and obstacle sides" if sides else "")
         # any plan within the gap of the bound proves the optimum: stop at the first one
         rs = dataclasses.replace(settings, time_limit=max(left(), 0.01), hint=_hint(restricted, tb),
@@ -159,7 +181,9 @@ def _restricted(encoding: Encoding, backend: Backend, settings: SolveSettings, t
         if r.has_solution and encoding.model.violation(r.x) <= FEASIBILITY_TOL:
             obj = encoding.model.objective_value(r.x)
             notes.append(f"{what}: {obj:.6g} ({r.status}, {r.solve_time:.2f} s)")
-            if not sides or _within(r.x, obj, tb.bound, gap):
+            # the starts alone cannot do better than the gap when their bound is that close
+            if not sides or _within(r.x, obj, tb.bound, gap) or \
+                    (at_starts is not None and _within(r.x, obj, at_starts, gap)):
                 return (r.x, obj) if obj < fallback[1] else fallback
             fallback = (r.x, obj)  # not good enough: let the starts-only restriction try
         else:

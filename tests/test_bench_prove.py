@@ -158,6 +158,27 @@ def test_obstacle_branching_gives_up_after_its_time_with_the_obstacle_free_traje
         bounds.task_bound(problem, obstacles=True, obstacle_time=0)
 
 
+def test_the_trajectory_at_given_starts_passes_the_obstacles(tmp_path):
+    """trajectory_at_starts: at the optimal starts of the relaxation with obstacles, the
+    relaxation's optimum at those starts is that optimum (same value and starts, its bound
+    no higher); at the obstacle-free trajectory's starts, either no trajectory past the wall
+    or one that costs at least the bound of the search that stopped there; and the number of
+    starts must match the tasks."""
+    import encoders.bounds as bounds
+
+    problem = _walled(tmp_path)
+    full = bounds.task_bound(problem, gap=0.0, obstacles=True)
+    at = bounds.trajectory_at_starts(problem, full.starts)
+    assert at.status == "optimal" and at.starts == full.starts
+    assert at.relaxed_objective == pytest.approx(full.relaxed_objective, rel=1e-6)
+    assert at.bound <= at.relaxed_objective + 1e-9
+    cut = bounds.task_bound(problem, gap=1e-6, obstacles=True, obstacle_time=1e-9)
+    there = bounds.trajectory_at_starts(problem, cut.starts)
+    assert there.relaxed_objective is None or there.relaxed_objective >= cut.bound - 1e-9
+    with pytest.raises(ValueError, match="dwell starts"):
+        bounds.trajectory_at_starts(problem, full.starts[:1])
+
+
 def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
     """Thin walls the vehicle could jump between two samples (0.2 m thick, 1 m per step at
     full speed) and a moving obstacle: the bound with obstacle branching on segments stays

@@ -128,7 +128,7 @@ def test_the_decomposition_searches_on_while_it_solves_the_restricted_milp(tmp_p
     runs = []
 
     def first_gives_up(self, time_limit=60.0, obstacle_time=None):
-        runs.append(obstacle_time)
+        runs.append(self)  # the decomposition's search first (then, maybe, the one at its starts)
         return real(self, time_limit, 1e-9 if len(runs) == 1 else obstacle_time)
 
     monkeypatch.setattr(bounds.TaskBoundSearch, "run", first_gives_up)
@@ -138,7 +138,7 @@ def test_the_decomposition_searches_on_while_it_solves_the_restricted_milp(tmp_p
         runs.clear()
         res, tb = solve_with_task_bound(enc, get_backend("scip"),
                                         SolveSettings(time_limit=60, relative_gap=0.01, threads=threads))
-        assert "task bound continued" in res.message and len(runs) == 2
+        assert "task bound continued" in res.message and runs.count(runs[0]) == 2
         assert res.status == "optimal" and enc.model.violation(res.x) <= 1e-6
         results[threads] = res
     assert results[2].objective == pytest.approx(results[1].objective, rel=0.01)
