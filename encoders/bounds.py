@@ -925,13 +925,10 @@ class _Relaxed:
         task = self.tasks[i]
         inside = np.all(x[self.P] @ task.piece.H.T <= task.piece.k + DWELL_TOL, axis=1)
         L = task.length
-        hi = min(hi, self.N - L + 1)
-        if hi < lo:
-            return None
-        count = np.concatenate(([0], np.cumsum(inside)))  # count[t] = samples inside before t
-        s = np.arange(lo, hi + 1)
-        ok = np.flatnonzero(count[s + L] - count[s] == L)
-        return int(s[ok[0]]) if ok.size else None
+        for s in range(lo, min(hi, self.N - L + 1) + 1):
+            if inside[s : s + L].all():
+                return s
+        return None
 
 
 def _dwell_violation(rel: _Relaxed, x: np.ndarray, j: int, lo: int, hi: int) -> np.ndarray:
