@@ -1010,7 +1010,8 @@ class Expander:
         self.rel = rel
         self.orders = orders
         #: (boxes, sides) -> the LP bases of a box whose LP this process solved: its children
-        #: start from them (ws2-quadrotor-phi3: 30.6 -> 12.7 dual simplex iterations per LP)
+        #: start from them (ws2-quadrotor-phi3: 30.6 -> 9.8 dual simplex iterations per LP, with
+        #: the devex pricing of :func:`_highs`)
         self.bases: collections.OrderedDict = collections.OrderedDict()
 
     def __getstate__(self):
