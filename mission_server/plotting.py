@@ -225,8 +225,11 @@ def plot_plan(
     def add_faces(faces: list[np.ndarray], color: str, alpha: float) -> None:
         faces = [f for f in faces if _inside_box(f, lo, hi)]
         if faces:
+            # autolim=False: the limits are set below; matplotlib pads faces of unequal vertex
+            # counts (a prism's caps and sides) with uninitialized memory and would scale the
+            # axes to it (now and then an overflow, "Axis limits cannot be NaN or Inf")
             ax3.add_collection3d(Poly3DCollection(faces, facecolor=color, edgecolor=color, linewidths=0.2,
-                                                  alpha=alpha))
+                                                  alpha=alpha), autolim=False)
 
     ws3 = np.vstack([ws, ws[:1]])
     ax3.plot(ws3[:, 0], ws3[:, 1], np.full(len(ws3), t_start), color=WORKSPACE_COLOR, linewidth=1.0)

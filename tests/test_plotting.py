@@ -52,6 +52,34 @@ def test_plot_car_with_headings_and_explicit_obstacles(tmp_path):
     assert out.stat().st_size > 20_000
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # the overflow of scaling to that padding
+def test_plot_ignores_the_padding_of_ragged_faces(tmp_path, monkeypatch):
+    """matplotlib pads the faces of a Poly3DCollection with unequal vertex counts (a prism's
+    caps and sides) with np.empty, uninitialized memory; scaling the axes to it failed now and
+    then ("Axis limits cannot be NaN or Inf", seen in CI). Here that padding is the largest
+    floats of both signs every time, and the plot is still drawn."""
+    from mpl_toolkits.mplot3d import art3d
+
+    real_empty = np.empty
+
+    def garbage_empty(shape, *args, **kwargs):
+        out = real_empty(shape, *args, **kwargs)
+        if out.dtype.kind == "f":  # the worst garbage: the largest floats of both signs
+            big = np.finfo(out.dtype).max
+            out.flat[::2], out.flat[1::2] = big, -big
+        return out
+
+    text = open(resolve_scenario("ws1-quadrotor-phi1")).read()
+    square = "A: {polygon: [[1.0, 7.5], [2.5, 7.5], [2.5, 9.0], [1.0, 9.0]]}"
+    assert square in text
+    hexagon = "A: {polygon: [[1.5, 7.5], [2.5, 7.5], [3.0, 8.25], [2.5, 9.0], [1.5, 9.0], [1.0, 8.25]]}"
+    (tmp_path / "hexagon.yaml").write_text(text.replace(square, hexagon))
+    sc = load_scenario(str(tmp_path / "hexagon.yaml"))  # its prism: 6-vertex caps, 4-vertex sides
+    positions, times = straight_line(sc, [0.5, 0.5], [9.5, 9.5])
+    monkeypatch.setattr(art3d.np, "empty", garbage_empty)
+    read_png(plot_plan(sc, positions, times, tmp_path / "hexagon.png"))
+
+
 def test_plot_a_single_sample(tmp_path):
     sc = load_scenario(resolve_scenario("ws1-car-phi1"))
     out = plot_plan(sc, sc.initial_position[None, :], [0.0], tmp_path / "one.png")
