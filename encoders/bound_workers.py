@@ -47,6 +47,9 @@ import traceback
 import weakref
 from typing import BinaryIO
 
+# encoders.bounds imports this module only inside a function, once it is itself loaded
+from encoders.bounds import pick_own
+
 __all__ = ["ExpansionPool", "main"]
 
 #: seconds a worker may take to start and build its LP before the pool counts as failed
@@ -199,8 +202,6 @@ class ExpansionPool:
     def pick(self, heap: list, owner: dict) -> int:
         """Which heap entry the next worker (:meth:`_next`) should expand
         (:func:`encoders.bounds.pick_own`: one it solved, if near the smallest)."""
-        from encoders.bounds import pick_own  # noqa: PLC0415 - that module imports this one lazily
-
         return pick_own(heap, owner, self._next())
 
     def submit(self, node, best: float | None) -> None:

@@ -501,17 +501,17 @@ class _BlockLp:
         for b, sel in self._split(self.col_block, idx):
             self.blocks[b].set_cols(self.local_col[idx[sel]], lb[sel], ub[sel])
 
-    def _solve_block(self, b: int) -> tuple[str, float | None, np.ndarray | None]:
-        """Block b's LP at its current bounds: from the memo when these bounds were seen before
-        (the same LP, so the same optimum), else solved by HiGHS and remembered."""
+    def _solve_block(self, b: int) -> tuple[str, float | None, np.ndarray | None, object]:
+        """Block b's LP at its current bounds, (status, objective, x, basis: None unless
+        optimal): from the memo when these bounds were seen before (the same LP, so the same
+        optimum), else solved by HiGHS and remembered."""
         lp = self.blocks[b]
         key = hashlib.blake2b(b"".join(v.tobytes() for v in (lp.col_lb, lp.col_ub, lp.row_lo, lp.row_hi)),
                               digest_size=16).digest()
         got = self.memo.get(b, key)
         if got is None:
             got = lp.solve()
-            if got[0] == "optimal":
-                got = got + (lp.h.getBasis(),)
+            got = got + (lp.h.getBasis() if got[0] == "optimal" else None,)
             if got[0] != "error":  # numerical trouble: another basis may do better next time
                 self.memo.put(b, key, got)
         return got
@@ -527,7 +527,7 @@ class _BlockLp:
             if self.last[b] is None or self.seen[b] != lp.changes:
                 self.last[b] = self._solve_block(b)
                 self.seen[b] = lp.changes
-            status, val, xb = self.last[b][:3]
+            status, val, xb, _ = self.last[b]
             if status != "optimal":
                 return status, None, None
             total += val
@@ -538,7 +538,7 @@ class _BlockLp:
         """The HiGHS bases of the blocks' solutions of the last :meth:`solve` (optimal): the
         start for an LP that differs from it in a few bounds (a child box). They belong to
         this process's HiGHS instances and do not pickle."""
-        return tuple(last[3] if last is not None and len(last) > 3 else None for last in self.last)
+        return tuple(last[3] if last is not None else None for last in self.last)
 
     def warm(self, bases: tuple) -> None:
         """Start the next solve of each block from its basis in ``bases`` (from :meth:`bases`)."""
@@ -1048,6 +1048,7 @@ class Expander:
         task but cuts into an avoided region gets one child per face of that piece; children
         at least ``best`` (the best leaf's value) are pruned."""
         rel = self.rel
+        bases = self.bases.pop((boxes, sides), None)  # its own, kept when this process solved it
         starts = [rel.dwell_start(x, i, lo, hi) for i, (lo, hi) in enumerate(boxes)]
         violated = [i for i, s in enumerate(starts) if s is None]
         children: list[tuple[tuple, tuple]] = []
@@ -1074,7 +1075,6 @@ class Expander:
             F = rel.obstacles[o][2].shape[0]
             children = [(boxes, sides + ((o, j, f),)) for f in range(F)]
         out = Expansion("children", starts, free=free)
-        bases = self.bases.pop((boxes, sides), None)
         for b, sd in children:
             if bases is not None:  # from the parent's basis, else from the last LP solved
                 rel.lp.warm(bases)
