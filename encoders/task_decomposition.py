@@ -46,6 +46,7 @@ from encoders.bounds import NotApplicable, TaskBound, TaskBoundSearch, encoding_
 from encoders.bounds import add_cost_cut as _cut
 from encoders.core import SOLVER_MARGIN
 from encoders.encoder import Encoding, encode
+from encoders.side_search import restrict_to_sides
 
 __all__ = ["BOUND_GAP_SHARE", "solve_with_task_bound", "restrict_to_starts", "restrict_to_sides", "add_cost_cut",
            "bound_target"]
@@ -84,36 +85,6 @@ def restrict_to_starts(encoding: Encoding, tb: TaskBound) -> None:
         F = H.shape[0]
         encoding.model.add_rows(np.repeat(P, F, axis=0), np.tile(H, (times.size, 1)),
                                 hi=np.tile(k - ctx_margin, times.size), name=f"restrict_{task.region}")
-
-
-def restrict_to_sides(encoding: Encoding, states: np.ndarray) -> None:
-    """Hard rows: for every region the spec always avoids and each convex piece of it, both
-    ends of every segment of its window beyond the one face that the trajectory ``states``
-    (N+1, n) clears most on that segment, by the encoder's clearance (for a moving region,
-    each end at its own time). With the dwell starts fixed as well, what is left of the MILP
-    is an LP in all but name: a plan of the full MILP near the given trajectory."""
-    p = encoding.problem
-    ix, iy = p.vehicle.position_index
-    pos = np.asarray(states, dtype=float)[:, [ix, iy]]
-    eps = encoding.options.clearance
-    for name, (first, last) in encoding.avoided.items():
-        region = p.regions[name]
-        lo, hi = max(first, p.start), min(last, p.end)
-        if hi <= lo:
-            continue
-        seg = np.arange(lo, hi)  # segments seg -> seg + 1
-        for piece in region.pieces:
-            k0 = piece.k[None, :] + ((seg[:, None] * p.dt) * region.velocity[None, :]) @ piece.H.T
-            k1 = piece.k[None, :] + (((seg + 1)[:, None] * p.dt) * region.velocity[None, :]) @ piece.H.T
-            clear = np.minimum(pos[seg] @ piece.H.T - k0, pos[seg + 1] @ piece.H.T - k1)  # (S, F)
-            f = np.argmax(clear, axis=1)
-            for ends, k in ((seg, k0), (seg + 1, k1)):
-                keep = ends > p.start  # the initial sample is data
-                if not np.any(keep):
-                    continue
-                P = encoding.states[ends[keep] - p.start][:, [ix, iy]]
-                H = piece.H[f[keep]]
-                encoding.model.add_rows(P, H, lo=k[keep, f[keep]] + eps, name=f"side_{name}")
 
 
 def bound_target(bound: float, gap: float) -> float | None:

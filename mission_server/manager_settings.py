@@ -27,9 +27,9 @@ class ManagerSettings:
     ``moving_obstacles``: :class:`~mission_server.mission_spec.MovingObstacle` list;
     ``home``: (lat, lon, alt) used when the vehicle tells none. ``backend``, ``time_limit``
     (s, everything included), ``gap``, ``threads``: the initial full-horizon plan;
-    ``first_plan``: ``staged`` (:func:`staged_plan`, then the full MILP improves it with the
-    staged plan as hint for at most ``improve_time`` s with ``replan_backend``; stages of at
-    most ``stage_time`` s) or ``milp`` (the full MILP alone). ``margin`` (m) and ``derate``
+    ``first_plan``: ``staged`` (:func:`staged_plan`, then it is improved for at most
+    ``improve_time`` s with ``replan_backend``: its obstacle sides kept, then the full MILP,
+    :func:`encoders.side_search.solve_near`; stages of at most ``stage_time`` s) or ``milp`` (the full MILP alone). ``margin`` (m) and ``derate``
     (factor in (0, 1]): the flight margins. ``replan`` with ``replan_backend`` and ``window``
     (steps). ``speedup``: vehicle seconds per wall second (None: measured). ``setpoint_rate``:
     setpoints per vehicle second. ``type_mask``: 3072 (position, velocity, acceleration; the
@@ -70,7 +70,7 @@ class ManagerSettings:
     time_limit: float = 30.0
     first_plan: str = "staged"
     stage_time: float = 3.0
-    improve_time: float = 5.0
+    improve_time: float = 15.0
     gap: float = 0.05
     threads: int = 1
     margin: float = 0.2

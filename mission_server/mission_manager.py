@@ -16,8 +16,10 @@ Life cycle
    altitude) and plans it with the flight margins (below) within ``time_limit`` seconds:
    first :func:`staged_plan` (the tasks one at a time, nearest first, each a small MILP, then
    a stop at rest in the end region; seconds where the whole MILP takes minutes to find any
-   plan), then the whole MILP at that horizon with the staged plan as hint for at most
-   ``improve_time`` s (kept when it is cheaper and verified); the whole MILP alone when the
+   plan), then improved at that horizon for at most ``improve_time`` s (kept when it is
+   cheaper and verified): the MILP with the staged plan's obstacle sides fixed, round after
+   round from each new plan's sides, then the whole MILP from the best one
+   (:mod:`encoders.side_search`); the whole MILP alone when the
    staged plan fails. Every plan flown has passed :func:`~mission_server.verification.
    check_plan`. STATUSTEXT says ``plan found: cost C, N steps of dt s`` or why there is none
    (``mission infeasible: ...``, ``mission refused: ...`` for a mission the translation

@@ -45,6 +45,9 @@ def _traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any,
 
 #: seconds at most for the task-structure bound of a plan (encoders.bounds)
 TASK_BOUND_TIME = 5.0
+#: seconds of the time limit that the staged plan leaves to its improvement at least (it
+#: returns as soon as it has a plan: 3 s for the demo's quadrotor, 14 s for its car)
+STAGED_RESERVE = 5.0
 
 
 def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options: Any = None) -> float | None:
@@ -171,7 +174,8 @@ class MissionPlanner:
         rest = _rest_at_end(planning, truth.end_region, alt)
         if s.first_plan == "staged":  # it chooses the horizon (at most the user's)
             staged = staged_plan(planning, options, s.backend, stage_time=s.stage_time,
-                                 deadline=t0 + max(s.time_limit - s.improve_time, 0.5 * s.time_limit), rest=rest,
+                                 deadline=t0 + max(s.time_limit - min(s.improve_time, STAGED_RESERVE),
+                                                   0.5 * s.time_limit), rest=rest,
                                  max_horizon=planning.horizon if fixed_horizon else None)
             log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
                      time.monotonic() - t0)
@@ -248,7 +252,7 @@ class MissionPlanner:
             times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
             verification=report, obstacles=list(windows))
         left = min(deadline - time.monotonic(), s.improve_time)
-        bound = _task_bound(planning, n, min(max(left, 0.0) / 2, TASK_BOUND_TIME), s.gap, options)
+        bound = _task_bound(planning, n, min(max(left, 0.0) / 4, TASK_BOUND_TIME), s.gap, options)
         if bound is not None:
             best.bound = bound
             best.gap = relative_gap(cost, bound)
@@ -261,8 +265,8 @@ class MissionPlanner:
         if left >= 1.0:
             settings = PlanSettings(backend=s.replan_backend, time_limit=left, gap=s.gap, threads=s.threads,
                                     clearance=max(s.margin, 1e-3))
-            try:
-                r = solve_encoding(check, settings, enc, hint=enc.hint_from(X, U))
+            try:  # the staged plan's obstacle sides first (encoders.side_search), then the full MILP
+                r = solve_encoding(check, settings, enc, hint=enc.hint_from(X, U), near=X, bound=bound)
             except Exception:  # noqa: BLE001 - the staged plan stands
                 log.exception("improving the staged plan failed")
                 r = None

@@ -303,9 +303,13 @@ def solve_encoding(
     hint: np.ndarray | None = None,
     stop_at_first: bool = False,
     progress_every: float = 1.0,
+    near: np.ndarray | None = None,
+    bound: float | None = None,
 ) -> PlanResult:
     """Solve an encoding of ``scenario`` (from :func:`encode_scenario`), decode and verify;
-    the arguments are those of :func:`plan_scenario`."""
+    the arguments are those of :func:`plan_scenario`. ``near``: the states (N+1, n) of a plan
+    to start from (:func:`encoders.side_search.solve_near`: its obstacle sides first, then the
+    full MILP), with ``bound`` a valid lower bound on the cost when known."""
     backend = get_backend(settings.backend)
     solve_settings = SolveSettings(
         time_limit=settings.time_limit,
@@ -315,7 +319,11 @@ def solve_encoding(
         progress=_Throttle(progress, progress_every) if progress is not None else None,
         stop_at_first=stop_at_first,
     )
-    if enc.options.task_bound == "prove" and hint is None and not stop_at_first:
+    if near is not None and not stop_at_first:
+        from encoders.side_search import solve_near
+
+        res = solve_near(enc, backend, solve_settings, near, hint, bound=bound)
+    elif enc.options.task_bound == "prove" and hint is None and not stop_at_first:
         from encoders.task_decomposition import solve_with_task_bound
 
         res, _ = solve_with_task_bound(enc, backend, solve_settings)

@@ -44,6 +44,11 @@ from encoders.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.regions import Region, labels
 
 
+#: off the current plan, a window plan that is not proven optimal and costs more than this
+#: many times the current plan over the same window is refused (the current plan is kept)
+COSTLIER = 3.0
+
+
 @dataclass
 class RecedingSettings:
     """Settings of the receding-horizon planner."""
@@ -192,6 +197,17 @@ class RecedingHorizonPlanner:
             )
         if not res.has_solution:
             return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, None, False, res.message)
+        planned = float(np.sum(np.abs(self.plan_inputs[k:end]) @ sc.cost_weights.reshape(-1)))
+        if not on_plan and res.status != "optimal" and res.objective > COSTLIER * planned:
+            # off the plan, a solve cut short by its deadline can return a plan far from any
+            # optimum (the demo: 0.16 where the plan's window costs about 0.01, flown fast
+            # through the 0.1 m gap between O3 and the fence); the verified plan is kept and
+            # the tracking controller brings the vehicle back onto it
+            return ReplanRecord(
+                k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False,
+                f"a plan {res.objective / max(planned, 1e-12):.1f}x as costly as the current one over the window, "
+                "not proven optimal; kept the current plan", plan_still_valid=True,
+            )
         traj = enc.decode(res.x)
         states = self.plan_states.copy()
         inputs = self.plan_inputs.copy()

@@ -40,3 +40,49 @@ def test_plan_found_says_its_gap_to_the_bound():
         assert f"gap {plan.gap:.1%} to the bound" in "".join(rig.gcs.texts()), rig.gcs.texts()
     finally:
         rig.close()
+
+
+@pytest.mark.slow
+def test_the_staged_plan_is_improved_by_its_obstacle_sides(monkeypatch):
+    """The demo's mission and settings: the staged first plan (0.0456 when measured) is
+    improved, the MILP with its obstacle sides fixed round after round and then the full MILP
+    (encoders.side_search; 0.0096 when measured), within the manager's time limit; the plan
+    is verified and costs at most half the staged one."""
+    from importlib import resources
+
+    import numpy as np
+
+    import mission_server.mission_planning as mp
+    from mission_server.demo import demo_config
+    from mission_server.mission_files import load_plan_file
+
+    staged: list = []
+    real = mp.staged_plan
+
+    def recording(*args, **kw):
+        got = real(*args, **kw)
+        staged.append(got)
+        return got
+
+    monkeypatch.setattr(mp, "staged_plan", recording)
+    mf = load_plan_file(str(resources.files("mission_server") / "missions" / "ws1.plan"))
+    settings = ManagerSettings.from_config(demo_config())
+    settings.moving_obstacles, settings.home = tuple(mf.moving_obstacles), tuple(mf.home)
+
+    class Clock:
+        def now(self):
+            return None
+
+    planner = mp.MissionPlanner(settings, Clock(), lambda: None, lambda: None)
+    t0 = time.monotonic()
+    pm = planner.plan((tuple(mf.mission), tuple(mf.fence), tuple(mf.rally)), mf.home, ("k",), np.zeros(2))
+    wall = time.monotonic() - t0
+    assert pm.status == "ok", pm.message
+    assert len(staged) == 1 and staged[0] is not None
+    X, U = staged[0]
+    staged_cost = float(np.sum(np.abs(U) @ pm.planning.cost_weights))
+    plan = pm.plan
+    assert plan.verified and "+ scip" in plan.backend, plan.backend
+    assert plan.objective <= 0.5 * staged_cost, (plan.objective, staged_cost)
+    assert plan.horizon == U.shape[0]
+    assert wall <= settings.time_limit + 5.0

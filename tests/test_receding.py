@@ -210,3 +210,36 @@ def test_new_prediction_on_plan_is_not_ignored(corridor):
     sc, regions, planner, history, k, rec = _replan_after_new_prediction(corridor, dy=0.0)
     positions = flown_and_planned(planner, history, k)
     assert not labels(regions, positions, sc.dt)["M"].any(), rec
+
+
+@pytest.mark.parametrize("status", ["feasible", "optimal"])
+def test_off_the_plan_a_costly_unproven_window_plan_is_refused(corridor, monkeypatch, status):
+    """Off the plan, a window solve cut short (status feasible) whose plan costs more than
+    COSTLIER times the current plan over the window is refused and the current plan kept (the
+    demo once flew such a plan, 16x the cost, fast past an obstacle and out of the fence); the
+    same plan proven optimal is taken."""
+    import mission_server.receding as receding
+
+    sc, plan = corridor
+    k = 3
+    planner = RecedingHorizonPlanner(sc, RecedingSettings(window=8, deadline=10.0), plan.states, plan.inputs)
+    before = planner.plan_states.copy()
+    planned = float(np.sum(np.abs(plan.inputs[k:k + 8]) @ sc.cost_weights.reshape(-1)))
+    real = planner.backend.solve
+
+    def cut_short(model, settings):
+        res = real(model, settings)
+        assert res.has_solution
+        res.status = status
+        res.objective = (receding.COSTLIER + 1.0) * planned  # as if far from the optimum
+        return res
+
+    monkeypatch.setattr(planner.backend, "solve", cut_short)
+    rec = planner.make_step(k, nudged(plan.states[k]), plan.positions[:k])
+    if status == "feasible":
+        assert not rec.accepted and rec.plan_still_valid and rec.kind == "kept", rec
+        assert "as costly as the current one" in rec.message
+        assert np.array_equal(planner.plan_states, before)  # still the verified plan
+    else:
+        assert rec.accepted and rec.kind == "window", rec
+        assert not np.array_equal(planner.plan_states, before)
