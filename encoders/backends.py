@@ -61,6 +61,13 @@ class SolveSettings:
     seed: int = 0
     heuristics: str | None = None  # None (solver default), "low", "medium", "high", "very_high"
     objective_limit: float | None = None  # stop at the first solution at least this good
+    #: register the solver's callbacks for the progress history and the time to the first
+    #: solution (without them that time is the solve time); internal solves that read
+    #: neither turn this off (OR-Tools' gSCIP event
+    #: handler prints "SCIPcatchEvent does not support variable or row change events" and
+    #: "Error <-9>" on stderr for some models when a callback is registered). A ``progress``
+    #: callback, or an objective limit the solver lacks, registers them anyway.
+    callbacks: bool = True
 
 
 @dataclass
@@ -224,7 +231,8 @@ class Backend:
 
         reg = callback_pb2.CallbackRegistrationProto()
         user_cb = None
-        if self.supports_callbacks:
+        emulated_limit = settings.objective_limit is not None and not self.supports_objective_limit
+        if self.supports_callbacks and (settings.callbacks or settings.progress is not None or emulated_limit):
             reg.request_registration.extend(
                 [getattr(callback_pb2, 'CALLBACK_EVENT_' + e) for e in self.callback_events]
             )

@@ -115,7 +115,7 @@ def improve_by_sides(encoding: Encoding, backend: Backend, settings: SolveSettin
             break
         restrict_to_sides(restricted, sides_of)
         rs = dataclasses.replace(settings, time_limit=max(left(), 0.05), hint=hint, stop_at_first=False,
-                                 progress=None, objective_limit=None)
+                                 progress=None, objective_limit=None, callbacks=False)
         r = backend.solve(restricted.model, rs)
         rounds += 1
         ok = r.has_solution and encoding.model.violation(r.x) <= FEASIBILITY_TOL

@@ -188,6 +188,7 @@ class RecedingHorizonPlanner:
             threads=self.settings.threads,
             hint=hint,
             objective_limit=None if current is None else current * (1 - self.settings.gap),
+            callbacks=False,  # (the objective limit registers them when SCIP needs them for it)
         )
         res = self.backend.solve(enc.model, settings)
         if on_plan and (not res.has_solution or res.objective >= current * (1 - 1e-6)):

@@ -121,7 +121,7 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
         tl = stage_time if deadline is None else min(stage_time, deadline - time.monotonic())
         if tl <= 0.05:
             return None
-        r = be.solve(enc.model, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1))
+        r = be.solve(enc.model, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1, callbacks=False))
         if r.x is None:
             return None
         tr = enc.decode(r.x)

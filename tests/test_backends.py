@@ -287,6 +287,23 @@ def test_scip_reports_progress():
     assert all(b.elapsed >= a.elapsed for a, b in zip(seen, seen[1:]))
 
 
+def test_scip_without_callbacks_has_no_history_unless_it_needs_them():
+    """callbacks=False: the same optimum, no progress history (the time to the first plan is
+    then the solve time); a progress callback or the objective limit (emulated by SCIP's callback) registers them."""
+    model = market_split(m=2, n=16, seed=4, slack=True)
+    scip = get_backend("scip")
+    on = scip.solve(model, SolveSettings(relative_gap=0.0))
+    off = scip.solve(model, SolveSettings(relative_gap=0.0, callbacks=False))
+    assert on.status == off.status == "optimal" and off.objective == pytest.approx(on.objective)
+    assert on.history and on.time_to_first is not None
+    assert off.history == [] and off.time_to_first == pytest.approx(off.solve_time, abs=0.05)
+    seen = []
+    forced = scip.solve(model, SolveSettings(relative_gap=0.0, callbacks=False, progress=seen.append))
+    assert seen and forced.history == seen
+    limited = scip.solve(model, SolveSettings(callbacks=False, objective_limit=on.objective + 1e6))
+    assert limited.has_solution and limited.history  # stopped by the callback at a plan that good
+
+
 def test_log_callback_gets_solver_output():
     model, _, _, _ = knapsack(n=8)
     lines: list[str] = []
