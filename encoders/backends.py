@@ -63,10 +63,10 @@ class SolveSettings:
     objective_limit: float | None = None  # stop at the first solution at least this good
     #: register the solver's callbacks for the progress history and the time to the first
     #: solution (without them that time is the solve time); internal solves that read
-    #: neither turn this off (OR-Tools' gSCIP event
-    #: handler prints "SCIPcatchEvent does not support variable or row change events" and
-    #: "Error <-9>" on stderr for some models when a callback is registered). A ``progress``
-    #: callback, or an objective limit the solver lacks, registers them anyway.
+    #: neither turn this off (OR-Tools' gSCIP event handler prints "SCIPcatchEvent does not
+    #: support variable or row change events" and "Error <-9>" on stderr for some models
+    #: when a callback is registered). A ``progress`` callback, or an objective limit the
+    #: solver lacks, registers them anyway.
     callbacks: bool = True
 
 

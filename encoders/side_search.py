@@ -1,9 +1,9 @@
 """Improving a plan by its obstacle sides: a large-neighbourhood search, then the full MILP.
 
 A plan x of an encoding passes every always-avoided obstacle on some side. Fix those sides
-(:func:`restrict_to_sides`: both ends of every segment beyond the
-face that the plan clears most) and the MILP keeps only its task binaries (which sample is in
-which area when, in what order): a small MILP, with the plan itself as a feasible hint. Its
+(:func:`restrict_to_sides`: both ends of every segment beyond the face that the plan clears
+most) and the MILP keeps only its task binaries (which sample is in which area when, in what
+order): a small MILP, with the plan itself as a feasible hint. Its
 optimum is at least as cheap as the plan, and its trajectory clears other faces where it moved,
 so the next round restricts to those:
 
@@ -168,7 +168,10 @@ def solve_near(encoding: Encoding, backend: Backend, settings: SolveSettings, st
         status = "infeasible" if r.status == "infeasible" else "unknown"
     else:
         gg = relative_gap(obj, final_bound)
-        status = "optimal" if r.status == "optimal" or (gg is not None and gg <= settings.relative_gap) else "feasible"
+        # the solver's proof covers this plan when it is no worse than the solver's own
+        proven = r.status == "optimal" and r.objective is not None and \
+            obj <= r.objective + settings.relative_gap * abs(r.objective) + 1e-9
+        status = "optimal" if proven or (gg is not None and gg <= settings.relative_gap) else "feasible"
     first = ls.first if ls.x is not None else (
         ls.time + r.time_to_first if r.has_solution and r.time_to_first is not None else None)
     return SolveResult(status=status, x=x, objective=None if x is None else obj, bound=final_bound,

@@ -29,7 +29,8 @@ class ManagerSettings:
     (s, everything included), ``gap``, ``threads``: the initial full-horizon plan;
     ``first_plan``: ``staged`` (:func:`staged_plan`, then it is improved for at most
     ``improve_time`` s with ``replan_backend``: its obstacle sides kept, then the full MILP,
-    :func:`encoders.side_search.solve_near`; stages of at most ``stage_time`` s) or ``milp`` (the full MILP alone). ``margin`` (m) and ``derate``
+    :func:`encoders.side_search.solve_near`; stages of at most ``stage_time`` s) or ``milp``
+    (the full MILP alone). ``margin`` (m) and ``derate``
     (factor in (0, 1]): the flight margins. ``replan`` with ``replan_backend`` and ``window``
     (steps). ``speedup``: vehicle seconds per wall second (None: measured). ``setpoint_rate``:
     setpoints per vehicle second. ``type_mask``: 3072 (position, velocity, acceleration; the

@@ -26,7 +26,9 @@ disturbance, x(k) differs from the plan and the window may be unable to rejoin t
 steps; with new predictions the tail itself may collide. Then the planner replans the whole
 remaining horizon (no tail; longer deadline), and if that also fails it keeps the last
 verified plan, which the tracking controller goes on flying. A solve that misses its deadline
-also keeps the last verified plan: the vehicle is never without one.
+also keeps the last verified plan: the vehicle is never without one. So does, off the plan, a
+window plan not proven optimal that costs more than :data:`COSTLIER` times the current plan
+over the same window (a solve cut short can return one far from any optimum).
 """
 
 from __future__ import annotations
@@ -206,8 +208,8 @@ class RecedingHorizonPlanner:
             # the tracking controller brings the vehicle back onto it
             return ReplanRecord(
                 k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False,
-                f"a plan {res.objective / max(planned, 1e-12):.1f}x as costly as the current one over the window, "
-                "not proven optimal; kept the current plan", plan_still_valid=True,
+                f"a plan of cost {res.objective:.4g}, not proven optimal, where the current one costs "
+                f"{planned:.4g} over the window; kept the current plan", plan_still_valid=True,
             )
         traj = enc.decode(res.x)
         states = self.plan_states.copy()

@@ -238,7 +238,7 @@ def test_off_the_plan_a_costly_unproven_window_plan_is_refused(corridor, monkeyp
     rec = planner.make_step(k, nudged(plan.states[k]), plan.positions[:k])
     if status == "feasible":
         assert not rec.accepted and rec.plan_still_valid and rec.kind == "kept", rec
-        assert "as costly as the current one" in rec.message
+        assert "not proven optimal, where the current one costs" in rec.message
         assert np.array_equal(planner.plan_states, before)  # still the verified plan
     else:
         assert rec.accepted and rec.kind == "window", rec
