@@ -102,6 +102,11 @@ MEMO_BYTES = 64e6
 #: spared it (ws2-quadrotor-phi3 with 1.5 s: 14.4-14.6 s, with 0.25 s: 14.0-14.1 s, before
 #: the warm starts from the parent's basis)
 PARALLEL_AFTER = 0.25
+#: seconds a warm-started block LP may take before it is solved again from scratch. From its
+#: parent's basis with devex pricing, HiGHS once took 8.0 s (76 iterations, status unknown) on
+#: an LP that its other solves finish in 2-340 iterations, under 0.04 s (the manager's 93-step
+#: plan of the ws1 mission: a 3.6 s bound search ran 9.9 s)
+WARM_LP_TIME = 0.5
 #: seconds this process waits for a worker's expansion when it does not expand boxes itself
 EXPAND_WAIT = 0.05
 #: relative bound difference within which a process is given a box it solved over the smallest
@@ -387,12 +392,15 @@ class _Lp:
     def solve(self) -> tuple[str, float | None, np.ndarray | None]:
         """(status, objective, x): ``optimal``, ``infeasible`` or ``error``. A warm-started run
         that ends in any other state (HiGHS reports ``kUnknown`` now and then after many bound
-        changes, or cannot tell infeasible from unbounded) is repeated from scratch."""
+        changes, or cannot tell infeasible from unbounded) or takes more than
+        :data:`WARM_LP_TIME` s is repeated from scratch, without a time limit."""
         self.solves += 1
         ms = self.highspy.HighsModelStatus
         for attempt in range(2):
             if attempt:
                 self.h.clearSolver()
+            # HiGHS's time limit counts the instance's whole run time, hence the offset
+            self.h.setOptionValue("time_limit", self.h.getRunTime() + WARM_LP_TIME if not attempt else self.inf)
             self.h.run()
             status = self.h.getModelStatus()
             if status == ms.kOptimal:
@@ -1122,9 +1130,10 @@ def task_bound(
     restriction of :mod:`encoders.task_decomposition`: when obstacles split the workspace into
     corridors (ws2) the branching takes long, and the bound so far is still valid;
     :class:`TaskBoundSearch` can then go on from where it stopped."""
-    return TaskBoundSearch(problem, gap=gap, node_limit=node_limit, relaxation=relaxation,
-                           obstacles=obstacles, intersample=intersample,
-                           clearance=clearance).run(time_limit, obstacle_time)
+    search = TaskBoundSearch(problem, gap=gap, node_limit=node_limit, relaxation=relaxation,
+                             obstacles=obstacles, intersample=intersample, clearance=clearance)
+    # the time limit covers building the relaxation too (the manager's 93-step plans: 5 s)
+    return search.run(max(time_limit - search.t_spent, 0.01), obstacle_time)
 
 
 def trajectory_at_starts(problem: PlanningProblem, starts, time_limit: float = 2.0,

@@ -240,3 +240,39 @@ def test_options_are_validated():
         parse_options("task_bound")
     with pytest.raises(BenchError, match="task_bound"):
         parse_options("task_bound=sometimes")
+
+
+def test_a_warm_lp_over_its_time_is_solved_again_from_scratch(monkeypatch):
+    """A block LP whose first run exceeds WARM_LP_TIME is re-solved cold, without a time
+    limit: with a limit no run can meet, the solve still ends optimal at the value of an
+    unhurried solve, and the cold retry did happen (HiGHS's time limit counts the instance's
+    whole run time: the limit is offset by it, and lifted for the retry)."""
+    import scipy.sparse as sp
+
+    import encoders.bounds as bounds
+
+    n = 300  # big enough that HiGHS checks its clock before the optimum
+    A = sp.random(n, n, density=0.05, random_state=1, format="csr") + sp.eye(n, format="csr")
+    args = (np.random.default_rng(1).random(n), A, np.ones(n), np.full(n, np.inf), np.zeros(n), np.full(n, 10.0))
+    status, ref, _ = bounds._Lp(*args).solve()
+    assert status == "optimal"
+
+    class Counting:
+        """The HiGHS instance, counting the cold restarts."""
+
+        def __init__(self, h):
+            self.h, self.clears = h, 0
+
+        def clearSolver(self):
+            self.clears += 1
+            return self.h.clearSolver()
+
+        def __getattr__(self, name):
+            return getattr(self.h, name)
+
+    monkeypatch.setattr(bounds, "WARM_LP_TIME", 1e-9)
+    lp = bounds._Lp(*args)
+    lp.h = Counting(lp.h)
+    status, val, x = lp.solve()
+    assert status == "optimal" and x is not None and val == pytest.approx(ref, rel=1e-9)
+    assert lp.h.clears == 1
