@@ -1132,7 +1132,7 @@ def task_bound(
     :class:`TaskBoundSearch` can then go on from where it stopped."""
     search = TaskBoundSearch(problem, gap=gap, node_limit=node_limit, relaxation=relaxation,
                              obstacles=obstacles, intersample=intersample, clearance=clearance)
-    # the time limit covers building the relaxation too (the manager's 93-step plans: 5 s)
+    # the time limit covers building the relaxation too (0.14 s for the manager's 93-step plans)
     return search.run(max(time_limit - search.t_spent, 0.01), obstacle_time)
 
 
