@@ -1360,10 +1360,7 @@ class TaskBoundSearch:
             busy = pool is not None and pool.busy()
             if stop is None and heap:
                 if pool is not None and pool.room():  # keep the workers supplied first
-                    node = _pop(heap, pool.pick(heap, self._owner))
-                    self._owner.pop(node[1], None)
-                    self.nodes += 1
-                    pool.submit(node, cut)
+                    pool.submit(self._take(pool.pick(heap, self._owner)), cut)
                     continue
                 got = pool.collect(timeout=0.0 if self.expand_here else EXPAND_WAIT) if busy else []
                 if got or (busy and not self.expand_here):
@@ -1371,9 +1368,7 @@ class TaskBoundSearch:
                         self._apply(node, out, t0, obstacle_time)
                     continue
                 # and expand the next box here
-                node = _pop(heap, pick_own(heap, self._owner, HERE) if pool is not None else 0)
-                self._owner.pop(node[1], None)
-                self.nodes += 1
+                node = self._take(pick_own(heap, self._owner, HERE) if pool is not None else 0)
                 val, _, boxes, sides, x = node
                 out = self.expander.expand(val, boxes, sides, x, cut)
                 if pool is not None:
@@ -1403,6 +1398,13 @@ class TaskBoundSearch:
         if status == "optimal" or not heap:
             self.done = out
         return out
+
+    def _take(self, i: int):
+        """Remove open box i from the heap to expand it (counted; its owner forgotten)."""
+        node = _pop(self.heap, i)
+        self._owner.pop(node[1], None)
+        self.nodes += 1
+        return node
 
     def _apply(self, node, out: Expansion, t0: float, obstacle_time: float | None) -> None:
         """Take in the expansion of an open box: a leaf may be the best trajectory, a floor is

@@ -35,7 +35,8 @@ __all__ = ["MIN_GAIN", "SideSearch", "improve_by_sides", "restrict_to_sides", "s
 
 #: a round that lowers the cost by less than this share ends the search
 MIN_GAIN = 1e-3
-#: largest row violation of a restricted plan accepted as a plan of the full MILP
+#: largest violation of the full MILP accepted for a plan of a restricted one (here and in
+#: :mod:`encoders.task_decomposition`)
 FEASIBILITY_TOL = 1e-6
 #: share of the time limit the rounds may take in :func:`solve_near` (the full MILP has the rest)
 ROUNDS_SHARE = 0.6

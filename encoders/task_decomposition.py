@@ -46,7 +46,8 @@ from encoders.bounds import NotApplicable, TaskBound, TaskBoundSearch, encoding_
 from encoders.bounds import add_cost_cut as _cut
 from encoders.core import SOLVER_MARGIN
 from encoders.encoder import Encoding, encode
-from encoders.side_search import restrict_to_sides
+# FEASIBILITY_TOL: the largest violation of the caller's MILP tolerated for a restricted plan
+from encoders.side_search import FEASIBILITY_TOL, restrict_to_sides
 
 __all__ = ["BOUND_GAP_SHARE", "solve_with_task_bound", "restrict_to_starts", "restrict_to_sides", "add_cost_cut",
            "bound_target"]
@@ -57,8 +58,6 @@ BOUND_GAP_SHARE = 0.75
 #: seconds for the relaxation's trajectory at the starts of a search that stopped early
 #: (:func:`encoders.bounds.trajectory_at_starts`), whose obstacle sides restrict the MILP
 STARTS_TIME = 2.0
-#: largest violation of the caller's MILP tolerated for a plan of the restricted MILP
-FEASIBILITY_TOL = 1e-6
 
 
 def add_cost_cut(encoding: Encoding, bound: float) -> None:

@@ -183,7 +183,9 @@ class RecedingHorizonPlanner:
         # the current plan still counts only if it satisfies the spec under the current
         # predictions (update_predictions may have moved an obstacle onto it)
         on_plan = np.allclose(x_meas, self.plan_states[k], atol=1e-6) and self._plan_holds(k, history)
-        current = float(np.sum(np.abs(self.plan_inputs[k:end]) @ sc.cost_weights.reshape(-1))) if on_plan else None
+        # the current plan's cost over the window
+        planned = float(np.sum(np.abs(self.plan_inputs[k:end]) @ sc.cost_weights.reshape(-1)))
+        current = planned if on_plan else None
         settings = SolveSettings(
             time_limit=max(deadline - build, 0.02),
             relative_gap=self.settings.gap,
@@ -200,7 +202,6 @@ class RecedingHorizonPlanner:
             )
         if not res.has_solution:
             return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, None, False, res.message)
-        planned = float(np.sum(np.abs(self.plan_inputs[k:end]) @ sc.cost_weights.reshape(-1)))
         if not on_plan and res.status != "optimal" and res.objective > COSTLIER * planned:
             # off the plan, a solve cut short by its deadline can return a plan far from any
             # optimum (the demo: 0.16 where the plan's window costs about 0.01, flown fast
