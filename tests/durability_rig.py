@@ -20,8 +20,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from mission_server.mavlink_links import extension_fields, mavlink  # noqa: E402
-from mission_server.mission_items import MissionItem, MissionResult  # noqa: E402
+from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
+from mission_server.missions.items import MissionItem, MissionResult  # noqa: E402
 from tests.loopback import Gcs, deg  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -21,9 +21,9 @@ from typing import Any, Sequence
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.mission_items import MissionItem  # noqa: E402
-from mission_server.mission_manager import ManagerSettings, MissionManager  # noqa: E402
-from mission_server.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
+from mission_server.flight.manager import ManagerSettings, MissionManager  # noqa: E402
+from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from sitl_stubs import StubVehicle  # noqa: E402
 from sitl_stubs.lossy_proxy import LossyProxy  # noqa: E402
 from tests.loopback import HOME, free_udp_port  # noqa: E402

@@ -15,10 +15,10 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from mission_server.geodesy import LocalFrame  # noqa: E402
-from mission_server.mission_items import MissionItem  # noqa: E402
-from mission_server.mission_manager import ManagerSettings, MissionManager  # noqa: E402
-from mission_server.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.missions.geodesy import LocalFrame  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
+from mission_server.flight.manager import ManagerSettings, MissionManager  # noqa: E402
+from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 
 HOME = (47.397742, 8.545594, 488.0)
 NAN = float("nan")

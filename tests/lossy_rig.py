@@ -1,6 +1,6 @@
 """Helpers of the lossy-link tests (``tests/test_lossy_links.py``).
 
-* :class:`LossyRig`: the stub vehicle and a :class:`~mission_server.server.MissionServer` on
+* :class:`LossyRig`: the stub vehicle and a :class:`~mission_server.mavlink.server.MissionServer` on
   127.0.0.1, the server's ground-station port behind a
   :class:`~sitl_stubs.lossy_proxy.LossyProxy`, and a :class:`PlanWatch` that records every
   plan the server installs and samples the stored plans while transfers run.
@@ -30,9 +30,9 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from mission_server.mavlink_links import extension_fields, mavlink  # noqa: E402
-from mission_server.mission_items import MissionItem, MissionResult, plan_crc32  # noqa: E402
-from mission_server.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
+from mission_server.missions.items import MissionItem, MissionResult, plan_crc32  # noqa: E402
+from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from sitl_stubs.lossy_proxy import Faults, LossyProxy  # noqa: E402
 from tests.loopback import HOME, deg, free_udp_port  # noqa: E402
 

@@ -588,7 +588,7 @@ def first_line(text: str) -> str:
 
 def check_scenario_error(err: Exception, path: Path) -> None:
     """The properties of a refused scenario (in-process)."""
-    from mission_server.scenario import ScenarioError
+    from mission_server.planning.scenario import ScenarioError
 
     assert isinstance(err, ScenarioError), f"{type(err).__name__}: {err}"
     text = str(err)
@@ -607,7 +607,7 @@ def check_scenario_error(err: Exception, path: Path) -> None:
 
 def check_mission_error(err: Exception, path: Path) -> None:
     """A refused mission file (in-process, load_mission_file)."""
-    from mission_server.mission_files import MissionFileError
+    from mission_server.missions.files import MissionFileError
 
     assert isinstance(err, MissionFileError), f"{type(err).__name__}: {err}"
     text = str(err)

@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.mission_items import MissionItem  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
 from tests.loopback import HOME, Gcs, deg  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,7 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from mission_server.mission_items import MissionItem  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
 from tests.loopback import Gcs  # noqa: E402
 
 mavlink = mavutil.mavlink

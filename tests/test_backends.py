@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from encoders.backends import (
+from encoders.solvers.backends import (
     BACKENDS,
     STATUSES,
     Backend,
@@ -26,7 +26,7 @@ from encoders.backends import (
     solve_lp_relaxation,
     to_model_proto,
 )
-from encoders.milp import MilpModel
+from encoders.milp.model import MilpModel
 
 NAMES = ("scip", "highs", "cpsat")
 
@@ -346,8 +346,8 @@ def test_progress_never_reports_an_incumbent_below_the_optimum_from_a_hint(tmp_p
     """gSCIP's event for a solution from the hint comes before its statistics: all zeros. It
     was reported as incumbent 0 and bound 0 (the GCS and `plan` showed cost 0 for a moment);
     now every reported incumbent is the cost of a plan and every bound at most the optimum."""
-    from encoders.encoder import encode
-    from encoders.problem import EncoderOptions
+    from encoders.encoding.encoder import encode
+    from encoders.encoding.problem import EncoderOptions
     from tests.test_bench_prove import _walled
 
     enc = encode(_walled(tmp_path), EncoderOptions())

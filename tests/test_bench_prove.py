@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from encoders.backends import SolveSettings, get_backend
-from encoders.bounds import _displacement_lp, _Lp, reach_table
-from encoders.encoder import encode
-from encoders.problem import EncoderOptions
-from encoders.task_decomposition import solve_with_task_bound
-from mission_server.bench import _first_of_prove
-from mission_server.planner import PlanSettings, _problem, _result
-from mission_server.scenario import load_scenario
+from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.bounds.search import _displacement_lp, _Lp, reach_table
+from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions
+from encoders.bounds.decomposition import solve_with_task_bound
+from mission_server.simulation.bench import _first_of_prove
+from mission_server.planning.planner import PlanSettings, _problem, _result
+from mission_server.planning.scenario import load_scenario
 from tests.test_bounds import DI_VEHICLE, _scenario
 
 
@@ -111,7 +111,7 @@ def test_column_bound_mode_gives_the_row_mode_bound(tmp_path, monkeypatch, spec)
     """Axis-aligned dwell boxes become bounds of the position columns: the same LPs, so the
     same bound and relaxed optimum as the dwell rows (forced by declaring no face
     axis-aligned); with the diamond D the row mode is used by itself."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     sc = _scenario(tmp_path, "axis", ROTATED, spec, 14)
     problem = _problem(sc, sc.horizon)
@@ -143,7 +143,7 @@ def test_obstacle_branching_gives_up_after_its_time_with_the_obstacle_free_traje
     """The wall W is in the way of the obstacle-free best trajectory: with no time left for
     obstacle branching the search stops at once with a valid bound (status limit) and that
     trajectory's starts for the restriction, without claiming a relaxed optimum."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     problem = _walled(tmp_path)
     full = bounds.task_bound(problem, gap=1e-6, obstacles=True)
@@ -164,7 +164,7 @@ def test_the_trajectory_at_given_starts_passes_the_obstacles(tmp_path):
     no higher); at the obstacle-free trajectory's starts, either no trajectory past the wall
     or one that costs at least the bound of the search that stopped there; and the number of
     starts must match the tasks."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     problem = _walled(tmp_path)
     full = bounds.task_bound(problem, gap=0.0, obstacles=True)
@@ -184,7 +184,7 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
     full speed) and a moving obstacle: the bound with obstacle branching on segments stays
     below the exact MILP optimum (which keeps the segments clear) and above the obstacle-free
     bound, on random instances."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     rng = np.random.default_rng(11)
     checked = tighter = 0
@@ -222,7 +222,7 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
 def test_a_search_resumed_ends_where_one_run_ends(tmp_path):
     """TaskBoundSearch.run in slices: the bound never falls between slices and the search
     ends at the one-run answer (the same tree, the same order)."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     problem = _walled(tmp_path)
     once = bounds.task_bound(problem, gap=1e-6, obstacles=True, time_limit=60)
@@ -250,7 +250,7 @@ def test_the_decomposition_reports_progress_on_one_clock(tmp_path, monkeypatch):
     problem = _walled(tmp_path)
     enc = encode(problem, EncoderOptions(task_bound="prove"))
     seen = []
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     real = bounds.TaskBoundSearch.__init__
 
@@ -271,7 +271,7 @@ def test_the_block_lp_memo_changes_nothing_but_the_time(tmp_path, monkeypatch):
     """Block LPs whose bounds were seen before come from the memo: the search gives the same
     bound and relaxed optimum with the memo as without it (MEMO_BYTES 0 keeps nothing), and the
     memo was used."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     problem = _walled(tmp_path)
     kw = dict(gap=1e-6, time_limit=60, obstacles=True, clearance=1e-3)
@@ -291,7 +291,7 @@ def test_a_face_beyond_the_workspace_at_the_clearance_is_no_way_around(tmp_path)
     """The wall W runs from the workspace's edge: with clearance 0 the relaxation may slip
     along the edge (on W's face, which the encoding forbids), with the encoding's clearance it
     may not, and the bound rises to the MILP's optimum (proven by it, within 0.1 %)."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     problem = _walled(tmp_path)
     enc = encode(problem, EncoderOptions())
@@ -308,7 +308,7 @@ def test_a_face_beyond_the_workspace_at_the_clearance_is_no_way_around(tmp_path)
 def test_the_open_boxes_are_capped_by_memory(tmp_path, monkeypatch):
     """With room for few open boxes the search stops early with status limit and a bound that
     is still valid (at most the full search's)."""
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     problem = _walled(tmp_path)
     full = bounds.task_bound(problem, gap=1e-6, obstacles=True, clearance=1e-3, obstacle_time=60)

@@ -1,4 +1,4 @@
-"""The task bound's worker processes (encoders.bound_workers): the same bound as the search in
+"""The task bound's worker processes (encoders.bounds.workers): the same bound as the search in
 one process, a fallback to that search when a worker cannot start or dies, no process left
 behind, and the decomposition that searches on while it solves the restricted MILP."""
 
@@ -11,11 +11,11 @@ import time
 import numpy as np
 import pytest
 
-import encoders.bounds as bounds
-from encoders.backends import SolveSettings, get_backend
-from encoders.encoder import encode
-from encoders.problem import EncoderOptions
-from encoders.task_decomposition import solve_with_task_bound
+import encoders.bounds.search as bounds
+from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions
+from encoders.bounds.decomposition import solve_with_task_bound
 from tests.test_bench_prove import _walled
 
 KW = dict(gap=0.0, obstacles=True, clearance=1e-3)
@@ -147,7 +147,7 @@ def test_the_decomposition_searches_on_while_it_solves_the_restricted_milp(tmp_p
 
 
 def test_a_pool_closed_while_starting_leaves_no_process(tmp_path):
-    from encoders.bound_workers import ExpansionPool
+    from encoders.bounds.workers import ExpansionPool
 
     search = bounds.TaskBoundSearch(_walled(tmp_path), **KW)
     pool = ExpansionPool(search.expander, 2)

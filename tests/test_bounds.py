@@ -1,5 +1,5 @@
-"""The task-structure bound (encoders.bounds) and the decomposition that proves the optimum
-with it (encoders.task_decomposition): every bound is checked against the exact optimum of
+"""The task-structure bound (encoders.bounds.search) and the decomposition that proves the optimum
+with it (encoders.bounds.decomposition): every bound is checked against the exact optimum of
 small instances solved by SCIP to a 1e-6 gap."""
 
 from __future__ import annotations
@@ -9,16 +9,16 @@ import math
 import numpy as np
 import pytest
 
-from encoders.backends import SolveSettings, get_backend
-from encoders.bounds import NotApplicable, reach_table, task_bound, task_relaxation
-from encoders.encoder import encode
-from encoders.problem import EncoderOptions, EncodingError, PlanningProblem
+from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.bounds.search import NotApplicable, reach_table, task_bound, task_relaxation
+from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.regions import labels
-from encoders.task_decomposition import solve_with_task_bound
-from mission_server.bench import BenchError, parse_options, variant_label
-from mission_server.planner import _problem
-from mission_server.scenario import load_scenario
-from mission_server.verification import check_plan
+from encoders.bounds.decomposition import solve_with_task_bound
+from mission_server.simulation.bench import BenchError, parse_options, variant_label
+from mission_server.planning.planner import _problem
+from mission_server.planning.scenario import load_scenario
+from mission_server.planning.verification import check_plan
 
 TOL = 1e-6
 
@@ -70,7 +70,7 @@ CASES = [
 def test_an_end_in_a_region_is_a_task_at_the_last_sample(tmp_path):
     """F G R (and F[a,b] G[c,inf] R when even the latest start reaches N) holds only with
     the last sample in R: a one-sample task at N; where G may hold vacuously, no task."""
-    from encoders.bounds import task_relaxation
+    from encoders.bounds.search import task_relaxation
 
     for spec, expect in (("F G[0,1] A & F G C", (1, 14, 14)), ("F G[0,1] A & F[0,5] G[2,inf] C", (1, 14, 14)),
                          ("F G[0,1] A & F G[2,inf] C", None), ("F G[0,1] A & F[0,7] G[1,inf] C", None)):
@@ -117,7 +117,7 @@ def test_the_cut_keeps_the_optimum(tmp_path):
     assert plain.status == cut.status == "optimal"
     assert cut.objective == pytest.approx(plain.objective, rel=1e-5, abs=1e-7)
     # the cut lifts the root: the LP relaxation is at least the bound
-    from encoders.backends import solve_lp_relaxation
+    from encoders.solvers.backends import solve_lp_relaxation
 
     assert solve_lp_relaxation(enc.model) >= enc.task_bound.bound - 1e-6
     assert solve_lp_relaxation(encode(problem, EncoderOptions()).model) < enc.task_bound.bound
@@ -249,7 +249,7 @@ def test_a_warm_lp_over_its_time_is_solved_again_from_scratch(monkeypatch):
     whole run time: the limit is offset by it, and lifted for the retry)."""
     import scipy.sparse as sp
 
-    import encoders.bounds as bounds
+    import encoders.bounds.search as bounds
 
     n = 300  # big enough that HiGHS checks its clock before the optimum
     A = sp.random(n, n, density=0.05, random_state=1, format="csr") + sp.eye(n, format="csr")

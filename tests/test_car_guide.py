@@ -1,5 +1,5 @@
-"""Tests of encoders/car_guide.py (surrogate + tracking LP first plan for the car) and of the
-windowed sequential plan in encoders/first_plan.py."""
+"""Tests of encoders/heuristics/car_guide.py (surrogate + tracking LP first plan for the car) and of the
+windowed sequential plan in encoders/heuristics/first_plan.py."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from encoders.backends import get_backend
-from encoders.car_guide import (
+from encoders.solvers.backends import get_backend
+from encoders.heuristics.car_guide import (
     GuideSettings,
     car_first_plan,
     guided_hint,
@@ -22,13 +22,13 @@ from encoders.car_guide import (
     robust_literals,
     surrogate_problem,
 )
-from encoders.encoder import encode
-from encoders.first_plan import _task_within, formula_reach, windowed_sequential_plan
+from encoders.encoding.encoder import encode
+from encoders.heuristics.first_plan import _task_within, formula_reach, windowed_sequential_plan
 from encoders.mtl import holds, parse, to_nnf
-from encoders.problem import EncoderOptions, PlanningProblem
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
-from mission_server.scenario import load_scenario, resolve_scenario
-from mission_server.verification import check_plan
+from mission_server.planning.scenario import load_scenario, resolve_scenario
+from mission_server.planning.verification import check_plan
 
 CAR_SCENARIOS = ("ws1-car-phi1", "ws1-car-phi2", "ws2-car-phi3", "ws2-car-phi4")
 
@@ -198,7 +198,7 @@ def test_car_first_plan_shared_scenarios(name):
 
 def test_completion_counts_a_dwell_only_from_the_inset():
     """A stage is cut where its task holds with the encoder's inset, not at the plain label."""
-    from encoders.first_plan import _completion
+    from encoders.heuristics.first_plan import _completion
     from vehicles import build_model
 
     di = build_model("double_integrator", {"bounds": {"velocity": 2.0, "acceleration": 2.0}}, 0.5)

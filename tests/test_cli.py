@@ -1,4 +1,4 @@
-"""Tests of ``python -m mission_server`` (mission_server/cli.py, bench.py), run as a user would:
+"""Tests of ``python -m mission_server`` (mission_server/commands/cli.py, bench.py), run as a user would:
 in a subprocess, checking exit codes, stdout, stderr and the files written."""
 
 from __future__ import annotations

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission_server.mavlink_links import extension_fields, mavlink
-from mission_server.mission_items import MissionResult, MissionType, plan_crc32
-from mission_server.mission_protocol import PlanRejected
-from mission_server.server import (
+from mission_server.mavlink.links import extension_fields, mavlink
+from mission_server.missions.items import MissionResult, MissionType, plan_crc32
+from mission_server.mavlink.protocol import PlanRejected
+from mission_server.mavlink.server import (
     ConfigError,
     MissionServer,
     ServerConfig,
@@ -31,7 +31,7 @@ from mission_server.server import (
     config_from_args,
     run_serve,
 )
-from mission_server.state_store import StateStore, StateStoreError, default_state_dir, to_jsonable
+from mission_server.mavlink.state_store import StateStore, StateStoreError, default_state_dir, to_jsonable
 from tests.durability_rig import (
     ROOT,
     HeartbeatVehicle,
@@ -92,7 +92,7 @@ def test_crash_between_write_and_rename_leaves_the_old_file(tmp_path, monkeypatc
     def crash(*args):
         raise Crash()
 
-    monkeypatch.setattr("mission_server.state_store.os.replace", crash)
+    monkeypatch.setattr("mission_server.mavlink.state_store.os.replace", crash)
     new = survey_mission(6)
     with pytest.raises(Crash):
         store.save_plan(MISSION, new, plan_crc32(new))
@@ -114,8 +114,8 @@ def test_sigkill_during_writes_never_leaves_a_mixed_plan(tmp_path):
     script = textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(ROOT)!r})
-        from mission_server.mission_items import plan_crc32
-        from mission_server.state_store import StateStore
+        from mission_server.missions.items import plan_crc32
+        from mission_server.mavlink.state_store import StateStore
         from tests.durability_rig import survey_mission
         store = StateStore(sys.argv[1])
         plans = [survey_mission(2), survey_mission(60)]
@@ -177,7 +177,7 @@ def test_a_failed_write_names_the_file_and_keeps_the_old_one(tmp_path, monkeypat
     def full(fd):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr("mission_server.state_store.os.fsync", full)
+    monkeypatch.setattr("mission_server.mavlink.state_store.os.fsync", full)
     with pytest.raises(StateStoreError) as err:
         store.save_plan(RALLY, (), 0)
     assert "rally.json" in str(err.value) and "No space left" in str(err.value)
@@ -313,7 +313,7 @@ def test_every_accepted_plan_is_stored_before_the_hook_answers(tmp_path, monkeyp
     def broken(*args):
         raise OSError(errno.EROFS, os.strerror(errno.EROFS))
 
-    monkeypatch.setattr("mission_server.state_store.os.replace", broken)
+    monkeypatch.setattr("mission_server.mavlink.state_store.os.replace", broken)
     seen.clear()
     with pytest.raises(PlanRejected) as err:  # rename failed after the hook agreed
         server.set_plan(MISSION, survey_mission(5), notify=True)

@@ -46,8 +46,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import vehicles
-from encoders.backends import SolveSettings, get_backend
-from encoders.encoder import Encoding, encode
+from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.encoding.encoder import Encoding, encode
 from encoders.mtl import (
     Always,
     And,
@@ -67,7 +67,7 @@ from encoders.mtl import (
     parse,
     to_nnf,
 )
-from encoders.problem import EncoderOptions, PlanningProblem
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
 from vehicles.base import VehicleModel
 

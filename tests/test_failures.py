@@ -29,9 +29,9 @@ import time
 import numpy as np
 import pytest
 
-from mission_server.cycles import traffic_clearance
-from mission_server.mission_manager import ManagerSettings, ManagerSettingsError, MissionManager, _finite, run_serve
-from mission_server.receding import RecedingHorizonPlanner
+from mission_server.flight.cycles import traffic_clearance
+from mission_server.flight.manager import ManagerSettings, ManagerSettingsError, MissionManager, _finite, run_serve
+from mission_server.planning.receding import RecedingHorizonPlanner
 from tests.failures_rig import FailureRig, Watch, max_gap
 from tests.loopback import Gcs, one_task_mission
 from tests.resurvey_rig import px4_main_mode, statustexts, task_mission, texts, vehicle_heartbeats, wait_text

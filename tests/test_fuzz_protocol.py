@@ -9,7 +9,7 @@ duplicates) and retransmissions, downloads, clears, set-current, partial lists, 
 for another vehicle, hooks that veto or crash, and random time steps between ``tick``s.
 
 The oracle is an independent model of the protocol written from the rules in
-``mission_server/mission_protocol.py``'s docstring and the MAVLink spec. Every reply of the
+``mission_server/mavlink/protocol.py``'s docstring and the MAVLink spec. Every reply of the
 handler must be exactly the model's (message type, addressee, MAV_MISSION_RESULT,
 sequence numbers, counts, items, opaque ids), every reply must survive packing and parsing
 (a well-formed frame), and after every step the stored plans must equal the model's: each
@@ -52,8 +52,8 @@ from hypothesis.stateful import (
     run_state_machine_as_test,
 )
 
-from mission_server.mavlink_links import extension_fields, mavlink
-from mission_server.mission_items import (
+from mission_server.mavlink.links import extension_fields, mavlink
+from mission_server.missions.items import (
     ItemError,
     MissionItem,
     MissionResult,
@@ -62,7 +62,7 @@ from mission_server.mission_items import (
     validate_item,
     validate_plan,
 )
-from mission_server.mission_protocol import (
+from mission_server.mavlink.protocol import (
     DUPLICATE_WINDOW_S,
     RECENT_FRAMES_PER_SENDER,
     SESSION_TTL_S,
@@ -593,10 +593,10 @@ class ProtocolMachine(RuleBasedStateMachine):
         self.frames: list[tuple[tuple[int, int], bytes, Any]] = []
         self.hook_calls: list[tuple[int, int]] = []
         self.log = _ExceptionLog()
-        logging.getLogger("mission_server.mission_protocol").addHandler(self.log)
+        logging.getLogger("mission_server.mavlink.protocol").addHandler(self.log)
 
     def teardown(self) -> None:
-        logging.getLogger("mission_server.mission_protocol").removeHandler(self.log)
+        logging.getLogger("mission_server.mavlink.protocol").removeHandler(self.log)
 
     def _hook(self, t: MissionType, items: tuple[MissionItem, ...]) -> None:
         self.hook_calls.append((int(t), len(items)))
@@ -989,7 +989,7 @@ def test_retry_settings_are_validated_and_used():
 
 
 def test_retries_for_loss():
-    from mission_server.mission_protocol import LOSSY_LINK_RETRIES, MAX_RETRIES, retries_for_loss
+    from mission_server.mavlink.protocol import LOSSY_LINK_RETRIES, MAX_RETRIES, retries_for_loss
 
     assert retries_for_loss(0.0) == 0
     assert retries_for_loss(0.2, items=100, failure=0.2) == MAX_RETRIES  # the spec's 5 at 20 %

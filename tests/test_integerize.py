@@ -1,4 +1,4 @@
-"""The integer reduction for CP-SAT (encoders/integerize.py) and the CP-SAT backend on it.
+"""The integer reduction for CP-SAT (encoders/milp/integerize.py) and the CP-SAT backend on it.
 
 Small models check the reduction row by row against brute force over integer boxes: an exact
 row has the same integer solutions as the original, an approximated row only solutions of the
@@ -18,14 +18,14 @@ import numpy as np
 import pytest
 
 import vehicles
-from encoders.backends import BackendError, SolveSettings, get_backend
-from encoders.encoder import encode
-from encoders.integerize import MAX_BOUND, IntegerizeError, integerize, smallest_integer_scale
-from encoders.milp import INF, MilpModel
+from encoders.solvers.backends import BackendError, SolveSettings, get_backend
+from encoders.encoding.encoder import encode
+from encoders.milp.integerize import MAX_BOUND, IntegerizeError, integerize, smallest_integer_scale
+from encoders.milp.model import INF, MilpModel
 from encoders.mtl import holds, parse
-from encoders.problem import PlanningProblem
+from encoders.encoding.problem import PlanningProblem
 from encoders.regions import labels
-from mission_server.scenario import load_scenario
+from mission_server.planning.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "mission_server" / "scenarios"
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "scenarios"

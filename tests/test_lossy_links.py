@@ -211,7 +211,7 @@ def test_proxy_duplicates_reorders_and_delays(echo):
 
 
 def test_proxy_selector_limits_the_faults_to_mavlink_mission_frames(echo):
-    from mission_server.mavlink_links import encode, mavlink
+    from mission_server.mavlink.links import encode, mavlink
 
     heartbeat = encode(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3), 250, 190)
     count = encode(mavlink.MAVLink_mission_count_message(1, 1, 3, 0), 250, 190)

@@ -26,13 +26,13 @@ from hypothesis import strategies as st
 from encoders.mtl import MTLError, MTLSyntaxError, atoms, parse, to_nnf
 from encoders.mtl.parser import MAX_DEPTH
 from encoders.mtl.syntax import KEYWORDS, NAME_RE
-from encoders.problem import EncodingError
-from mission_server.cli import InputError, check_config_file
-from mission_server.mission_files import load_mission_file
-from mission_server.mission_items import ItemError, MissionType, validate_plan
-from mission_server.mission_spec import MissionSpecError, mission_to_scenario, parse_mission_config
-from mission_server.planner import PlanSettings, encode_scenario, plan_scenario
-from mission_server.scenario import ScenarioError, load_scenario, read_yaml
+from encoders.encoding.problem import EncodingError
+from mission_server.commands.cli import InputError, check_config_file
+from mission_server.missions.files import load_mission_file
+from mission_server.missions.items import ItemError, MissionType, validate_plan
+from mission_server.missions.translation import MissionSpecError, mission_to_scenario, parse_mission_config
+from mission_server.planning.planner import PlanSettings, encode_scenario, plan_scenario
+from mission_server.planning.scenario import ScenarioError, load_scenario, read_yaml
 from tests import malformed_rig as rig
 from tests.loopback import free_udp_port
 
@@ -178,7 +178,7 @@ def test_the_limits_are_reported_by_name(tmp_path):
 
 
 def test_unusable_file_names_are_scenario_errors():
-    from mission_server.scenario import resolve_scenario
+    from mission_server.planning.scenario import resolve_scenario
 
     for name in ("a\x00b.yaml", "x" * 5000, "/nonexistent/dir/s.yaml", "/"):
         with pytest.raises(ScenarioError) as info:
@@ -359,8 +359,8 @@ def test_config_mutants(tmp_path, run):
         assert took < BOUND_S
         if err is None:
             stats["accepted"] += 1
-            from mission_server.mission_manager import ManagerSettings
-            from mission_server.server import ServerConfig
+            from mission_server.flight.manager import ManagerSettings
+            from mission_server.mavlink.server import ServerConfig
 
             data, _ = read_yaml(path)
             ServerConfig.from_mapping(data or {}, str(path))

@@ -1,4 +1,4 @@
-"""The mission manager proves how far its plans are from the optimum (encoders.bounds)."""
+"""The mission manager proves how far its plans are from the optimum (encoders.bounds.search)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import time
 
 import pytest
 
-from mission_server.manager_settings import ManagerSettings
-from mission_server.mission_planning import _task_bound
-from mission_server.scenario import load_scenario
+from mission_server.flight.settings import ManagerSettings
+from mission_server.flight.mission_planner import _task_bound
+from mission_server.planning.scenario import load_scenario
 from tests.loopback import Rig, one_task_mission
 
 
@@ -46,15 +46,15 @@ def test_plan_found_says_its_gap_to_the_bound():
 def test_the_staged_plan_is_improved_by_its_obstacle_sides(monkeypatch):
     """The demo's mission and settings: the staged first plan (0.0456 when measured) is
     improved, the MILP with its obstacle sides fixed round after round and then the full MILP
-    (encoders.side_search; 0.0096 when measured), within the manager's time limit; the plan
+    (encoders.heuristics.side_search; 0.0096 when measured), within the manager's time limit; the plan
     is verified and costs at most half the staged one."""
     from importlib import resources
 
     import numpy as np
 
-    import mission_server.mission_planning as mp
-    from mission_server.demo import demo_config
-    from mission_server.mission_files import load_plan_file
+    import mission_server.flight.mission_planner as mp
+    from mission_server.commands.demo import demo_config
+    from mission_server.missions.files import load_plan_file
 
     staged: list = []
     real = mp.staged_plan

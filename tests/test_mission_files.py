@@ -1,5 +1,5 @@
-"""Tests of mission_server/mission_files.py (.plan and QGC WPL 110 files) and of the
-plan-mission command (mission_server/plan_mission.py)."""
+"""Tests of mission_server/missions/files.py (.plan and QGC WPL 110 files) and of the
+plan-mission command (mission_server/commands/plan_mission.py)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission_server import plan_mission
-from mission_server.geodesy import LocalFrame
-from mission_server.mission_files import (
+from mission_server.commands import plan_mission
+from mission_server.missions.geodesy import LocalFrame
+from mission_server.missions.files import (
     MissionFileError,
     WaypointRow,
     from_mavlink_items,
@@ -23,8 +23,8 @@ from mission_server.mission_files import (
     save_wpl,
     to_mavlink_items,
 )
-from mission_server.mission_items import MissionItem, MissionType, validate_plan
-from mission_server.mission_spec import MovingObstacle
+from mission_server.missions.items import MissionItem, MissionType, validate_plan
+from mission_server.missions.translation import MovingObstacle
 
 MISSIONS = Path(__file__).resolve().parents[1] / "mission_server" / "missions"
 PLAN = MISSIONS / "ws1.plan"
@@ -221,8 +221,7 @@ def test_bad_wpl_files(tmp_path):
 
 def _run(argv: list[str]) -> int:
     """Through ``python -m mission_server`` when cli.py lists plan-mission, else the module."""
-    from mission_server import cli
-
+    from mission_server.commands import cli
     if any(c.name == "plan-mission" for c in getattr(cli, "LAZY_COMMANDS", ())):
         return cli.main(["plan-mission", *argv])
     return plan_mission.main(argv)
@@ -305,8 +304,7 @@ def test_plan_mission_ws1_sample_double_integrator(tmp_path):
 
 
 def test_plan_mission_doubles_an_infeasible_estimated_horizon(tmp_path, capsys, monkeypatch):
-    from mission_server import mission_spec
-
+    from mission_server.missions import translation as mission_spec
     monkeypatch.setattr(mission_spec, "estimate_horizon", lambda *a, **k: 4)
     out = tmp_path / "plan.json"
     code = _run([str(_tiny_mission(tmp_path)), "--vehicle", "double_integrator", "--time-limit", "30",
@@ -321,7 +319,7 @@ def test_plan_mission_doubles_an_infeasible_estimated_horizon(tmp_path, capsys, 
 def test_wpl_with_config_obstacles_gives_the_plan_scenario(tmp_path):
     import yaml
 
-    from mission_server.mission_spec import mission_to_scenario, parse_mission_config
+    from mission_server.missions.translation import mission_to_scenario, parse_mission_config
 
     a = load_mission_file(PLAN)
     config = {"mission_spec": {"moving_obstacles": [o.to_mapping() for o in a.moving_obstacles]}}

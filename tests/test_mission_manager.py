@@ -21,9 +21,9 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.mavlink_links import mavlink  # noqa: E402
-from mission_server.mission_items import MissionItem  # noqa: E402
-from mission_server.mission_manager import (  # noqa: E402
+from mission_server.mavlink.links import mavlink  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
+from mission_server.flight.manager import (  # noqa: E402
     ManagerSettings,
     ManagerSettingsError,
     VehicleTelemetry,
@@ -34,7 +34,7 @@ from mission_server.mission_manager import (  # noqa: E402
     staged_plan,
     statustext_messages,
 )
-from mission_server.setpoints import (  # noqa: E402
+from mission_server.flight.setpoints import (  # noqa: E402
     TYPE_MASK_POSITION,
     TYPE_MASK_POSITION_VELOCITY,
     TYPE_MASK_POSITION_VELOCITY_ACCELERATION,
@@ -218,9 +218,9 @@ def test_settings_and_small_pieces():
 
 def test_staged_plan_does_the_tasks_one_by_one_and_stops_in_the_end_region():
     from encoders.mtl import holds
-    from encoders.problem import EncoderOptions
+    from encoders.encoding.problem import EncoderOptions
     from encoders.regions import labels
-    from mission_server.mission_spec import MissionSpecSettings, mission_to_scenario
+    from mission_server.missions.translation import MissionSpecSettings, mission_to_scenario
 
     hx, hy = deg(0.0, 0.0)
     mission = [MissionItem(0, 6, 16, param1=2.0, param2=0.75, x=deg(3.0, 0.0)[0], y=deg(3.0, 0.0)[1], z=1.0),

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mission_server.mavlink_links import extension_fields, mavlink
-from mission_server.mission_items import (
+from mission_server.mavlink.links import extension_fields, mavlink
+from mission_server.missions.items import (
     ItemError,
     MissionItem,
     MissionResult,
@@ -18,7 +18,7 @@ from mission_server.mission_items import (
     validate_item,
     validate_plan,
 )
-from mission_server.mission_protocol import (
+from mission_server.mavlink.protocol import (
     MAX_RETRIES,
     RETRY_INTERVAL_S,
     MissionProtocol,

@@ -1,4 +1,4 @@
-"""Tests of mission_server/geodesy.py and mission_server/mission_spec.py: the local frame, the
+"""Tests of mission_server/missions/geodesy.py and mission_server/missions/translation.py: the local frame, the
 translation of a mission (mission, fence and rally items) into a scenario, and the errors."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from shapely.geometry import Point, Polygon
 
 from encoders.mtl import holds, parse
 from encoders.mtl.syntax import Until, atoms
-from mission_server.geodesy import (
+from mission_server.missions.geodesy import (
     GeodesyError,
     LocalFrame,
     enu_to_ned,
@@ -22,9 +22,9 @@ from mission_server.geodesy import (
     ned_to_enu,
     ned_to_enu_array,
 )
-from mission_server.mission_files import load_mission_file
-from mission_server.mission_items import MissionItem
-from mission_server.mission_spec import (
+from mission_server.missions.files import load_mission_file
+from mission_server.missions.items import MissionItem
+from mission_server.missions.translation import (
     MissionScenario,
     MissionSpecError,
     MissionSpecSettings,
@@ -34,7 +34,7 @@ from mission_server.mission_spec import (
     parse_mission_config,
     regular_polygon,
 )
-from mission_server.scenario import Scenario, load_scenario, resolve_scenario
+from mission_server.planning.scenario import Scenario, load_scenario, resolve_scenario
 
 HOME = (47.397742, 8.545594, 488.0)
 MISSIONS = Path(__file__).resolve().parents[1] / "mission_server" / "missions"

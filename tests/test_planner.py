@@ -1,4 +1,4 @@
-"""Tests of mission_server/planner.py and mission_server/verification.py.
+"""Tests of mission_server/planning/planner.py and mission_server/planning/verification.py.
 
 The tiny scenario (double integrator, N = 10, "F G[0,1] A & G !O") is small enough to be
 solved to optimality by every backend in well under a second; its optimum is the golden
@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 import yaml
 
-from mission_server.planner import (
+from mission_server.planning.planner import (
     PlanSettings,
     PlanSettingsError,
     horizon_lower_bound,
     plan_scenario,
     search_horizon,
 )
-from mission_server.scenario import Scenario, load_scenario, resolve_scenario
-from mission_server.verification import always_avoided_windows, check_plan
+from mission_server.planning.scenario import Scenario, load_scenario, resolve_scenario
+from mission_server.planning.verification import always_avoided_windows, check_plan
 from encoders.mtl import parse
 
 TINY_YAML = """\

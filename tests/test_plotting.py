@@ -1,12 +1,12 @@
-"""Tests of mission_server/plotting.py: one non-empty two-panel PNG per call."""
+"""Tests of mission_server/planning/plotting.py: one non-empty two-panel PNG per call."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mission_server.plotting import default_obstacles, plot_plan
-from mission_server.scenario import load_scenario, resolve_scenario
+from mission_server.planning.plotting import default_obstacles, plot_plan
+from mission_server.planning.scenario import load_scenario, resolve_scenario
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

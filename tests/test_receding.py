@@ -1,4 +1,4 @@
-"""Tests of mission_server/receding.py: the receding-horizon planner with mission history.
+"""Tests of mission_server/planning/receding.py: the receding-horizon planner with mission history.
 
 Hand-made double-integrator scenarios, N = 20 (the deadline test: N = 30), dt = 0.5 s. The
 corridor scenario: start at (0.5, 1.5), task A (x 1..2) near the start, task B (x 8..9) at the
@@ -15,9 +15,9 @@ import yaml
 
 from encoders.mtl import holds
 from encoders.regions import Region, labels
-from mission_server.planner import PlanSettings, plan_scenario
-from mission_server.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
-from mission_server.scenario import Scenario
+from mission_server.planning.planner import PlanSettings, plan_scenario
+from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
+from mission_server.planning.scenario import Scenario
 
 CORRIDOR = """
 name: corridor
@@ -218,7 +218,7 @@ def test_off_the_plan_a_costly_unproven_window_plan_is_refused(corridor, monkeyp
     COSTLIER times the current plan over the window is refused and the current plan kept (the
     demo once flew such a plan, 16x the cost, fast past an obstacle and out of the fence); the
     same plan proven optimal is taken."""
-    import mission_server.receding as receding
+    import mission_server.planning.receding as receding
 
     sc, plan = corridor
     k = 3

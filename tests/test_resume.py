@@ -22,11 +22,11 @@ import time
 
 from pathlib import Path
 
-from mission_server.cycles import make_progress
-from mission_server.mission_items import MissionResult
-from mission_server.mission_manager import ManagerSettings, MissionManager
-from mission_server.server import MissionServer, ServerConfig
-from mission_server.state_store import StateStore
+from mission_server.flight.cycles import make_progress
+from mission_server.missions.items import MissionResult
+from mission_server.flight.manager import ManagerSettings, MissionManager
+from mission_server.mavlink.server import MissionServer, ServerConfig
+from mission_server.mavlink.state_store import StateStore
 from tests.durability_rig import ServeProcess, download, same_items, upload
 from tests.loopback import HOME, Gcs, free_udp_port
 from tests.resurvey_rig import StubProcess, px4_main_mode, task_mission, texts, vehicle_heartbeats, wait_text

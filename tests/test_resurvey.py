@@ -1,6 +1,6 @@
 """The resurvey loop (``serve --resurvey [CYCLES]``, ``mission_manager.resurvey``).
 
-Unit parts (no sockets): the setting, the clearance measurements of :mod:`mission_server.cycles`
+Unit parts (no sockets): the setting, the clearance measurements of :mod:`mission_server.flight.cycles`
 (on samples and between them), the rest-of-cycle specification, traffic added to a scenario,
 braking, progress records. Over MAVLink on 127.0.0.1 (the stub vehicle in a thread, the server
 with its manager, a pymavlink ground station; every wait bounded): three cycles flown without
@@ -21,7 +21,7 @@ from shapely.geometry import box
 
 from encoders.mtl import parse
 from encoders.regions import Region
-from mission_server.cycles import (
+from mission_server.flight.cycles import (
     CycleRecord,
     ResurveyError,
     braking_states,
@@ -35,10 +35,10 @@ from mission_server.cycles import (
     traffic_clearance,
     with_avoided,
 )
-from mission_server.mission_items import MissionResult, plan_crc32
-from mission_server.mission_manager import ManagerSettings, ManagerSettingsError, add_serve_arguments
-from mission_server.mission_spec import MissionSpecSettings, mission_to_scenario
-from mission_server.state_store import StateStore
+from mission_server.missions.items import MissionResult, plan_crc32
+from mission_server.flight.manager import ManagerSettings, ManagerSettingsError, add_serve_arguments
+from mission_server.missions.translation import MissionSpecSettings, mission_to_scenario
+from mission_server.mavlink.state_store import StateStore
 from tests.durability_rig import upload
 from tests.loopback import HOME, Rig, one_task_mission
 from tests.resurvey_rig import exclusion_square, px4_main_mode, task_mission, texts, vehicle_heartbeats, wait_text
@@ -207,7 +207,7 @@ def test_cycle_record_summary_and_json():
 
 
 def _crc(items, mission_type=0):
-    from mission_server.mission_items import MissionItem
+    from mission_server.missions.items import MissionItem
 
     return plan_crc32(tuple(MissionItem(**{**it.to_dict(), "mission_type": mission_type}) for it in items))
 

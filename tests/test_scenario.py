@@ -1,4 +1,4 @@
-"""Tests of mission_server/scenario.py: the shared scenarios load, and every kind of invalid
+"""Tests of mission_server/planning/scenario.py: the shared scenarios load, and every kind of invalid
 scenario (made by editing a copy of a shared file) gives a ScenarioError naming file and key."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import yaml
 
 from encoders.mtl import atoms, parse
 from encoders.mtl.syntax import MTLSyntaxError
-from mission_server.scenario import (
+from mission_server.planning.scenario import (
     Scenario,
     ScenarioError,
     embedded_scenario_names,

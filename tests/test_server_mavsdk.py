@@ -25,10 +25,10 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.mavlink_links import extension_fields, mavlink  # noqa: E402
-from mission_server.mission_items import MissionResult, plan_crc32  # noqa: E402
-from mission_server.mission_items import MissionItem as Item  # noqa: E402
-from mission_server.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
+from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E402
+from mission_server.missions.items import MissionItem as Item  # noqa: E402
+from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
 
 mavsdk = pytest.importorskip("mavsdk")
@@ -522,7 +522,7 @@ def test_server_survives_garbage_and_random_mission_messages(peer_rig, caplog):
 def test_config_file_and_command_line(tmp_path):
     import argparse
 
-    from mission_server.server import ConfigError, add_serve_arguments, config_from_args, run_serve
+    from mission_server.mavlink.server import ConfigError, add_serve_arguments, config_from_args, run_serve
 
     good = tmp_path / "server.yaml"
     good.write_text("server:\n  gcs: udpin:127.0.0.1:15550\n  max_items: 50\nplanner:\n  x: 1\n")

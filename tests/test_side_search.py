@@ -1,4 +1,4 @@
-"""The side search (encoders.side_search): from a costly plan, rounds with the obstacle sides
+"""The side search (encoders.heuristics.side_search): from a costly plan, rounds with the obstacle sides
 fixed give cheaper plans of the same MILP, checked by the monitor, never below its optimum."""
 
 from __future__ import annotations
@@ -8,13 +8,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from encoders.backends import SolveSettings, get_backend
-from encoders.encoder import encode
+from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.encoding.encoder import encode
 from encoders.mtl import parse
-from encoders.problem import EncoderOptions
-from encoders.side_search import improve_by_sides, solve_near
-from mission_server.planner import PlanSettings, _problem, solve_encoding
-from mission_server.verification import check_plan
+from encoders.encoding.problem import EncoderOptions
+from encoders.heuristics.side_search import improve_by_sides, solve_near
+from mission_server.planning.planner import PlanSettings, _problem, solve_encoding
+from mission_server.planning.verification import check_plan
 from tests.test_bounds import TWO_TASKS, _scenario
 
 SPEC = "F G[0,1] A & F G[0,1] B & G !(O | W)"

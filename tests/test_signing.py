@@ -1,4 +1,4 @@
-"""MAVLink 2 signing on the ground-station link (mission_server.signing, issue 6 item 4).
+"""MAVLink 2 signing on the ground-station link (mission_server.mavlink.signing, issue 6 item 4).
 
 Unit tests feed frames straight into a signing link's pymavlink parser; the loopback tests
 run the server in-process on 127.0.0.1 with a pymavlink peer as the vehicle and pymavlink
@@ -25,10 +25,10 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from mission_server.mavlink_links import MavlinkLink  # noqa: E402
-from mission_server.mission_items import MissionItem  # noqa: E402
-from mission_server.server import ConfigError, MissionServer, ServerConfig  # noqa: E402
-from mission_server.signing import (  # noqa: E402
+from mission_server.mavlink.links import MavlinkLink  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
+from mission_server.mavlink.server import ConfigError, MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.signing import (  # noqa: E402
     DEFAULT_UNSIGNED,
     SigningError,
     SigningPolicy,
@@ -120,7 +120,7 @@ def test_bad_key_files_name_the_file(tmp_path: Path, content: str | bytes | None
 
 def test_readable_key_file_warns(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     p = key_file(tmp_path, PASSPHRASE, mode=0o644)
-    with caplog.at_level(logging.WARNING, logger="mission_server.signing"):
+    with caplog.at_level(logging.WARNING, logger="mission_server.mavlink.signing"):
         assert load_signing_key(p) == KEY
     assert "readable by other users" in caplog.text and str(p) in caplog.text
     assert_no_secret(caplog.text, "the log")
@@ -587,7 +587,7 @@ def serve_cmd(*extra: str) -> list[str]:
 
 @pytest.mark.parametrize("content, expected", [(None, "no such file"), ("", "empty"), ("dir", "is a directory")])
 def test_serve_bad_key_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture, content, expected) -> None:
-    from mission_server.cli import main
+    from mission_server.commands.cli import main
 
     if content is None:
         path = tmp_path / "missing.key"
@@ -649,7 +649,7 @@ def test_a_frame_recorded_before_a_restart_is_a_replay_after_it(tmp_path: Path) 
     acted on: a snapshot of the directory right after the upload is what a SIGKILL leaves."""
     import shutil
 
-    from mission_server.state_store import StateStore
+    from mission_server.mavlink.state_store import StateStore
 
     state = tmp_path / "state"
     vp, gp = free_udp_port(), free_udp_port()

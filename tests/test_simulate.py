@@ -1,4 +1,4 @@
-"""Tests of mission_server/tracking.py and mission_server/simulate.py (closed loop, CLI).
+"""Tests of mission_server/simulation/tracking.py and mission_server/simulation/closed_loop.py (closed loop, CLI).
 
 Fast tests use two hand-made double-integrator scenarios with N = 20 (initial plans of a few
 seconds, made once per module); the shared scenarios are flown in the tests marked slow.
@@ -14,10 +14,10 @@ import pytest
 import yaml
 
 from encoders.regions import labels
-from mission_server import simulate
-from mission_server.cli import main
-from mission_server.scenario import Scenario, load_scenario, resolve_scenario
-from mission_server.simulate import (
+from mission_server.simulation import closed_loop as simulate
+from mission_server.commands.cli import main
+from mission_server.planning.scenario import Scenario, load_scenario, resolve_scenario
+from mission_server.simulation.closed_loop import (
     EXIT_VIOLATED,
     InitialPlanError,
     SimulateSettings,
@@ -26,7 +26,7 @@ from mission_server.simulate import (
     run_closed_loop,
     true_regions,
 )
-from mission_server.tracking import TrackingController, bryson_weights
+from mission_server.simulation.tracking import TrackingController, bryson_weights
 
 #: two tasks, a static and a moving obstacle
 TINY = """

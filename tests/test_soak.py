@@ -24,8 +24,8 @@ from pathlib import Path
 
 import pytest
 
-from mission_server.mission_items import MissionItem, MissionResult
-from mission_server.state_store import StateStore
+from mission_server.missions.items import MissionItem, MissionResult
+from mission_server.mavlink.state_store import StateStore
 from tests.durability_rig import ServeProcess, download, same_items, upload
 from tests.failures_rig import proc_fds, proc_rss_kib
 from tests.loopback import Gcs, free_udp_port, one_task_mission

@@ -1,4 +1,4 @@
-"""The mirror symmetry of the task relaxation (encoders/task_symmetry.py): found where the
+"""The mirror symmetry of the task relaxation (encoders/bounds/symmetry.py): found where the
 relaxation is symmetric, not found where it is not, and the bound with the order it allows is
 the bound without it (no region dropped) or below the exact MILP optimum (a moving one
 dropped)."""
@@ -8,14 +8,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from encoders.backends import SolveSettings, get_backend
-from encoders.bounds import TaskBoundSearch, task_relaxation
-from encoders.encoder import encode
-from encoders.problem import EncoderOptions
-from encoders.safety import always_avoided
+from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.bounds.search import TaskBoundSearch, task_relaxation
+from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions
+from encoders.encoding.safety import always_avoided
 from encoders.mtl.nnf import to_nnf
-from encoders.task_symmetry import find_mirror
-from mission_server.planner import _problem
+from encoders.bounds.symmetry import find_mirror
+from mission_server.planning.planner import _problem
 from tests.test_bounds import DI_VEHICLE, _scenario
 
 CENTRED = DI_VEHICLE.replace("{x: 0.5, y: 0.5}", "{x: 2.5, y: 0.5}")

@@ -19,10 +19,10 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from mission_server.mavlink_links import encode, mavlink  # noqa: E402
-from mission_server.mission_items import MissionResult, plan_crc32  # noqa: E402
-from mission_server.server import MissionServer, ServerConfig, add_serve_arguments, config_from_args  # noqa: E402
-from mission_server.tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter, packet_message_id  # noqa: E402
+from mission_server.mavlink.links import encode, mavlink  # noqa: E402
+from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E402
+from mission_server.mavlink.server import MissionServer, ServerConfig, add_serve_arguments, config_from_args  # noqa: E402
+from mission_server.mavlink.tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter, packet_message_id  # noqa: E402
 from tests.durability_rig import HeartbeatVehicle, SignedGcs, survey_mission, upload, wait_new  # noqa: E402
 from tests.loopback import Gcs, free_udp_port  # noqa: E402
 
@@ -111,7 +111,7 @@ def test_open_errors_name_the_file(tmp_path):
 
 @pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
 def test_a_full_disk_warns_once_and_never_raises(caplog):
-    caplog.set_level(logging.WARNING, logger="mission_server.tlog")
+    caplog.set_level(logging.WARNING, logger="mission_server.mavlink.tlog")
     errors: list[str] = []
     w = TlogWriter("/dev/full", flush_interval=0.02, on_error=errors.append).start()
     try:
@@ -130,7 +130,7 @@ def test_a_full_disk_warns_once_and_never_raises(caplog):
 
 
 def test_a_stalled_disk_drops_instead_of_growing_without_bound(caplog):
-    caplog.set_level(logging.WARNING, logger="mission_server.tlog")
+    caplog.set_level(logging.WARNING, logger="mission_server.mavlink.tlog")
     w = TlogWriter("/unused.tlog", max_pending_bytes=1000)  # not started: nothing is written
     for i in range(100):
         w.packet(LINK_GCS, "out", heartbeat(1, 1, i))
@@ -209,7 +209,7 @@ def test_server_tlog_holds_both_links_signed_frames_and_no_secrets(tmp_path):
 
 
 def test_with_signing_on_the_log_has_the_frames_as_signed_on_the_wire(tmp_path):
-    signing = pytest.importorskip("mission_server.signing")
+    signing = pytest.importorskip("mission_server.mavlink.signing")
     key = bytes(range(32))
     path = tmp_path / "signed.tlog"
     vp, gp = free_udp_port(), free_udp_port()

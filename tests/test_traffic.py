@@ -20,8 +20,8 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from pyproj import Geod  # noqa: E402
 from shapely.geometry import Point  # noqa: E402
 
-from mission_server.geodesy import LocalFrame  # noqa: E402
-from mission_server.traffic import Intruder, TrafficError, TrafficPicture, TrafficSettings  # noqa: E402
+from mission_server.missions.geodesy import LocalFrame  # noqa: E402
+from mission_server.flight.traffic import Intruder, TrafficError, TrafficPicture, TrafficSettings  # noqa: E402
 from sitl_stubs import traffic as stub_traffic  # noqa: E402
 from tests.loopback import HOME, free_udp_port  # noqa: E402
 

@@ -21,8 +21,8 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.mission_manager import ManagerSettings  # noqa: E402
-from mission_server.traffic import TrafficSettings  # noqa: E402
+from mission_server.flight.manager import ManagerSettings  # noqa: E402
+from mission_server.flight.traffic import TrafficSettings  # noqa: E402
 from sitl_stubs.geo import LocalFrame as StubFrame  # noqa: E402
 from sitl_stubs.traffic import ScriptedIntruder, TrafficSender, adsb_message  # noqa: E402
 from tests.loopback import HOME, Rig, one_task_mission  # noqa: E402

@@ -1,0 +1,1 @@
+"""The task-structure lower bound and the proofs built on it: the branch and bound over dwell starts and obstacle sides (search), its worker processes (workers), the mirror symmetry that halves it (symmetry), and the decomposition that proves a plan optimal with it (decomposition)."""

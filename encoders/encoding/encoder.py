@@ -1,0 +1,160 @@
+"""Planning problem -> MILP, and MILP solution -> trajectory (cvxpy-style apply / invert).
+
+``encode(problem, options)`` builds the shared part (dynamics, cost, workspace, loop; see
+:mod:`encoders.encoding.context`), the inter-sample safety rows (:mod:`encoders.encoding.safety`) and the
+temporal part, either the default polarity encoding (:mod:`encoders.encoding.polarity`) or the seed
+paper's reference encoding (:mod:`encoders.encoding.paper`). ``Encoding.decode(x)`` inverts: it reads
+the states and inputs of the planned samples back out of a solution vector. With
+``options.task_bound == "cut"`` the task-structure bound of :mod:`encoders.bounds.search` is computed
+and added as the row cost >= bound (``Encoding.task_bound``, ``Encoding.notes``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from encoders.encoding.context import ModelContext
+from encoders.milp.model import MilpModel
+from encoders.mtl.nnf import to_nnf
+from encoders.mtl.syntax import atoms
+from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
+from encoders.encoding.safety import add_intersample_constraints, always_avoided
+from encoders.encoding.static_truth import StaticTruth, literal_truth
+
+
+@dataclass
+class Trajectory:
+    """States x(s) and inputs u(s) of samples s = start..end (inputs one fewer)."""
+
+    start: int
+    dt: float
+    states: np.ndarray  # (W+1, n)
+    inputs: np.ndarray  # (W, m)
+    position_index: tuple[int, int]
+
+    @property
+    def times(self) -> np.ndarray:
+        return (self.start + np.arange(self.states.shape[0])) * self.dt
+
+    @property
+    def positions(self) -> np.ndarray:
+        ix, iy = self.position_index
+        return self.states[:, [ix, iy]]
+
+
+@dataclass
+class Encoding:
+    problem: PlanningProblem
+    options: EncoderOptions
+    model: MilpModel
+    states: np.ndarray  # variable indices (W+1, n)
+    inputs: np.ndarray  # variable indices (W, m)
+    build_time: float
+    infeasible_reasons: list[str] = field(default_factory=list)
+    avoided: dict[str, tuple[int, int]] = field(default_factory=dict)
+    task_bound: object | None = None  # encoders.bounds.search.TaskBound when options.task_bound == "cut"
+    notes: list[str] = field(default_factory=list)
+
+    def decode(self, x: np.ndarray) -> Trajectory:
+        return Trajectory(
+            start=self.problem.start,
+            dt=self.problem.dt,
+            states=np.asarray(x)[self.states],
+            inputs=np.asarray(x)[self.inputs],
+            position_index=self.problem.vehicle.position_index,
+        )
+
+    def hint_from(self, trajectory_states: np.ndarray, trajectory_inputs: np.ndarray) -> np.ndarray:
+        """A partial solution hint: states and inputs given, everything else free (NaN)."""
+        hint = np.full(self.model.num_variables, np.nan)
+        w = min(len(trajectory_states), self.states.shape[0])
+        hint[self.states[:w].ravel()] = np.asarray(trajectory_states)[:w].ravel()
+        wu = min(len(trajectory_inputs), self.inputs.shape[0])
+        hint[self.inputs[:wu].ravel()] = np.asarray(trajectory_inputs)[:wu].ravel()
+        return hint
+
+
+def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> Encoding:
+    """Build the MILP of ``problem``; see the module docstring."""
+    options = options or EncoderOptions()
+    t0 = time.perf_counter()
+    missing = atoms(problem.spec) - set(problem.regions)
+    if missing:
+        raise EncodingError(f"the specification names unknown regions: {', '.join(sorted(missing))}")
+    ctx = ModelContext(problem, options, name=options.encoding)
+    spec = to_nnf(problem.spec)
+    avoided = always_avoided(spec, problem.dt, problem.horizon) if options.intersample else {}
+    covered = add_intersample_constraints(ctx, avoided) if avoided else {}
+    if options.encoding == "paper":
+        from encoders.encoding.paper import PaperEncoder
+
+        PaperEncoder(ctx).encode(problem.spec)
+    else:
+        from encoders.encoding.polarity import PolarityEncoder
+
+        static = static_truth(ctx, spec)
+        if not static.possible(spec)[0]:
+            ctx.infeasible_reasons.append(
+                "the specification cannot hold: some task is out of reach within the horizon "
+                "from the initial state (checked on the reachable boxes)"
+            )
+        PolarityEncoder(ctx, static, skip_literals=covered).encode(spec)
+    tb, notes = None, []
+    if options.task_bound == "cut":
+        tb, notes = _task_bound_cut(problem, options, ctx)
+    return Encoding(
+        problem=problem,
+        options=options,
+        model=ctx.model,
+        states=ctx.X,
+        inputs=ctx.U,
+        build_time=time.perf_counter() - t0,
+        infeasible_reasons=ctx.infeasible_reasons,
+        avoided=avoided,
+        task_bound=tb,
+        notes=notes,
+    )
+
+
+def _task_bound_cut(problem: PlanningProblem, options: EncoderOptions, ctx: ModelContext):
+    """options.task_bound == "cut": the row cost >= task bound (:mod:`encoders.bounds.search`)."""
+    from encoders.bounds.search import NotApplicable, add_cost_cut, encoding_options, task_bound
+
+    try:
+        # only the bound is used here: the obstacle branching may take the whole time (there is
+        # no restricted MILP waiting for an early trajectory, as in the decomposition)
+        tb = task_bound(problem, time_limit=options.task_bound_time, obstacle_time=options.task_bound_time,
+                        **encoding_options(options))
+    except NotApplicable as exc:
+        return None, [f"task bound not applicable: {exc}"]
+    if tb.status == "infeasible":
+        ctx.infeasible_reasons.append("the obstacle-free relaxation of the tasks has no solution")
+    add_cost_cut(ctx.model, tb.bound)
+    return tb, [f"task bound cut: cost >= {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)"]
+
+
+def static_truth(ctx: ModelContext, spec) -> StaticTruth:
+    """Possible / certain truth of the spec's literals, from history and reachable boxes."""
+    p = ctx.problem
+    ix, iy = p.vehicle.position_index
+    first = np.asarray(p.initial_state, dtype=float)[[ix, iy]]
+    boxes = (ctx.pos_lo, ctx.pos_hi)
+    possible, certain = literal_truth(
+        p.regions,
+        set(atoms(spec)),
+        p.horizon,
+        p.dt,
+        p.start,
+        p.end,
+        p.history,
+        boxes[0],
+        boxes[1],
+        first,
+        clearance=ctx.options.clearance,
+        tail=p.tail_positions,
+        inset=ctx.options.inset,
+    )
+    return StaticTruth(possible, certain, p.dt, p.horizon)

@@ -1,0 +1,1 @@
+"""Fast plans given to the solver as complete hints: the task-by-task first plan (first_plan, staged), the car's guide (car_guide), and the improvement of a plan by its obstacle sides (side_search)."""

@@ -1,0 +1,1 @@
+"""The flight: the mission manager and its parts (manager), its settings and records, the vehicle's telemetry, the setpoint stream, receding replans in flight (replans), traffic (traffic, traffic_response), flight margins, the resurvey loop (cycles), and the mission planner that turns uploaded plans into a verified plan (mission_planner)."""

@@ -1,0 +1,306 @@
+"""Planning a mission for the mission manager: :class:`MissionPlanner` turns the uploaded
+mission, fence and rally plans into a verified :class:`~mission_server.flight.records.
+PlannedMission` (the scenario with the flight margins and the traffic, the staged first
+plan improved by the full MILP, or the full MILP alone); ``_traffic_regions`` gives the
+traffic picture's obstacles for a plan."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import logging
+import time
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from encoders.regions import Region
+from mission_server.flight.cycles import rest_spec, shift_moving, with_avoided
+from mission_server.flight.margins import _derate, _with_margin
+from mission_server.flight.records import PlannedMission
+from mission_server.mavlink.autopilot_modes import (
+    _RELATIVE_FRAMES,
+    CMD_NAV_TAKEOFF,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
+)
+from mission_server.flight.settings import ManagerSettings, _finite
+from mission_server.missions.items import MissionItem
+from encoders.heuristics.staged import _problem, _rest_at_end, staged_plan
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MissionPlanner"]
+
+
+def _traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any, duration: float
+                     ) -> dict[str, Region]:
+    """The picture's moving obstacles at plan time 0 = ``t0`` that can reach the scenario's
+    workspace within ``duration`` s ({} without a picture)."""
+    if pic is None or t0 is None:
+        return {}
+    return pic.obstacles(t0, altitude, horizon=max(float(duration), 0.0), area=scenario.workspace.polygon)
+
+
+#: seconds at most for the task-structure bound of a plan (encoders.bounds.search)
+TASK_BOUND_TIME = 5.0
+#: seconds of the time limit that the staged plan leaves to its improvement at least (it
+#: returns as soon as it has a plan: 3 s for the demo's quadrotor, 14 s for its car)
+STAGED_RESERVE = 5.0
+
+
+def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options: Any = None) -> float | None:
+    """A lower bound on the cost of any plan of ``planning`` over ``horizon`` steps, from
+    :func:`encoders.bounds.search.task_bound` (the dwell tasks and the obstacles of the spec, without
+    the flight margins and the stop at the end: a relaxation, so the bound holds for the plan
+    the manager flies), or None when it does not apply (piecewise-affine car, no dwell task)
+    or there is no time for it. ``options``: the :class:`~encoders.encoding.problem.EncoderOptions` of
+    the plan's encoding (obstacle branching and inter-sample segments as it has them)."""
+    from encoders.bounds.search import NotApplicable, encoding_options, task_bound
+    from encoders.encoding.problem import EncoderOptions
+    from encoders.bounds.decomposition import BOUND_GAP_SHARE
+
+    options = options if options is not None else EncoderOptions()
+    if budget < 0.2:
+        return None
+    try:
+        tb = task_bound(_problem(planning, horizon=horizon), gap=BOUND_GAP_SHARE * gap, time_limit=budget,
+                        obstacle_time=budget / 2, **encoding_options(options))
+    except NotApplicable as exc:
+        log.debug("no task bound: %s", exc)
+        return None
+    except Exception:  # noqa: BLE001 - a bound is a bonus: the plan stands without it
+        log.exception("the task bound failed")
+        return None
+    log.info("task bound %.6g (%s, %d boxes, %.2f s)", tb.bound, tb.status, tb.nodes, tb.time)
+    return float(tb.bound) if np.isfinite(tb.bound) else None
+
+
+class MissionPlanner:
+    """Plans the current plans of a mission manager (its :meth:`plan`).
+
+    ``settings``: the manager's :class:`~mission_server.flight.settings.ManagerSettings`;
+    ``telemetry``: its :class:`~mission_server.flight.telemetry.VehicleTelemetry` (the vehicle's
+    time); ``traffic_picture()``: the traffic picture now (None: no traffic); ``epoch()``: the
+    vehicle time of the first cycle's time 0 (None before the first flight), where the
+    moving obstacles are placed from.
+    """
+
+    def __init__(self, settings: ManagerSettings, telemetry: Any, traffic_picture: Callable[[], Any],
+                 epoch: Callable[[], float | None]) -> None:
+        self.settings = settings
+        self.telemetry = telemetry
+        self._traffic_picture = traffic_picture
+        self._epoch = epoch
+
+    def plan(self, items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float], key: tuple,
+             start: np.ndarray, *, t0: float | None = None, done: tuple[str, ...] = ()) -> PlannedMission:
+        """Plan ``items`` (mission, fence, rally) from ``start`` (module docstring of
+        :mod:`mission_server.flight.manager`, Life cycle 1 and Flight margins): the
+        :class:`PlannedMission` says ``ok`` with a verified plan, or why there is none.
+        ``t0``: the vehicle time the plan starts at (moving obstacles and traffic are placed
+        for it); ``done``: tasks already done (a resumed cycle: only the rest is planned)."""
+        plan_t0 = t0  # (t0 is reused below for the wall clock)
+        from encoders.encoding.encoder import encode
+        from encoders.encoding.problem import EncoderOptions, EncodingError
+        from mission_server.missions.translation import MissionSpecError, mission_to_scenario
+        from mission_server.planning.planner import PlanSettings, solve_encoding
+
+        s = self.settings
+        mission, fence, rally = items
+        if not mission:
+            return PlannedMission(key, "refused", MAV_RESULT_DENIED, "mission refused: no mission uploaded", start,
+                                  items=items)
+        spec_settings = s.spec
+        altitude = self._altitude(mission, spec_settings)
+        if altitude is not None:
+            spec_settings = dataclasses.replace(spec_settings, altitude=altitude)
+        block, cost = self._vehicle_block(spec_settings)
+        try:
+            truth = mission_to_scenario(
+                mission, fence, rally, home, dataclasses.replace(spec_settings, vehicle_config=block, cost=cost),
+                s.moving_obstacles, initial_state={"x": float(start[0]), "y": float(start[1])})
+            derated = dataclasses.replace(spec_settings, vehicle_config=_derate(block, s.derate), cost=cost)
+            planning = mission_to_scenario(mission, fence, rally, home, derated, s.moving_obstacles,
+                                           initial_state={"x": float(start[0]), "y": float(start[1])})
+        except MissionSpecError as e:
+            return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, items=items)
+        z_names = list(truth.vehicle.state_names)
+        alt = float(truth.initial_state[z_names.index("z")]) if "z" in z_names else 0.0
+        done = tuple(n for n in done if n in truth.task_items)
+        if done:  # a resumed cycle: only the rest
+            spec = rest_spec(truth.spec, done, truth.task_dwell)
+            truth = dataclasses.replace(truth, spec=spec, spec_text=str(spec))
+            planning = dataclasses.replace(planning, spec=spec, spec_text=str(spec))
+        epoch = self._epoch()
+        if t0 is not None and epoch is not None:  # moving obstacles where they are at t0
+            truth, planning = shift_moving(truth, t0 - epoch), shift_moving(planning, t0 - epoch)
+        try:
+            planning, check = _with_margin(planning, s.margin)
+        except ValueError as e:
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {e}", start, truth,
+                                  items=items)
+        base_planning, base_check = planning, check
+        pic = self._traffic_picture()
+        traffic_version, traffic = 0, {}
+        if pic is not None:
+            now = self.telemetry.now()
+            if now is not None:
+                pic.prune(now)  # aircraft gone silent are dropped before the picture is read
+            traffic_version = pic.version()
+            t_traffic = t0 if t0 is not None else now
+            if t_traffic is not None:
+                traffic = _traffic_regions(pic, t_traffic, alt, planning, planning.horizon * planning.dt + 30.0)
+            planning, check = with_avoided(planning, traffic), with_avoided(check, traffic)
+        if not planning.workspace.contains(np.atleast_2d(start), 0.0)[0]:
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
+                                  f"mission infeasible: the vehicle at ({start[0]:.2f}, {start[1]:.2f}) m is less "
+                                  f"than the flight margin {s.margin:g} m inside the inclusion fence", start,
+                                  truth, planning, items=items)
+        options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
+        t0 = time.monotonic()
+        try:
+            enc = encode(_problem(planning), options)
+        except EncodingError as e:
+            return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth, planning,
+                                  items=items)
+        fixed_horizon = s.spec.horizon is not None
+        reasons = list(enc.infeasible_reasons)
+        if reasons and fixed_horizon:  # a horizon the user set: proven for it
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
+                                  "mission infeasible: " + "; ".join(reasons), start, truth, planning, items=items)
+        result = None
+        rest = _rest_at_end(planning, truth.end_region, alt)
+        if s.first_plan == "staged":  # it chooses the horizon (at most the user's)
+            staged = staged_plan(planning, options, s.backend, stage_time=s.stage_time,
+                                 deadline=t0 + max(s.time_limit - min(s.improve_time, STAGED_RESERVE),
+                                                   0.5 * s.time_limit), rest=rest,
+                                 max_horizon=planning.horizon if fixed_horizon else None)
+            log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
+                     time.monotonic() - t0)
+            if staged is not None:
+                ix, iy = planning.vehicle.position_index
+                result, planning, check = self._improve(planning, check, options, staged, t0 + s.time_limit,
+                                                        keep_end=rest(staged[0][-1, [ix, iy]]) is not None)
+        if result is None and reasons:  # only an estimated horizon, but nothing better found
+            return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
+                                  f"mission infeasible within the estimated {planning.horizon} steps: "
+                                  + "; ".join(reasons), start, truth, planning, items=items)
+        if result is None:
+            left = max(s.time_limit - (time.monotonic() - t0), 1.0)
+            settings = PlanSettings(backend=s.backend, time_limit=left, gap=s.gap, threads=s.threads,
+                                    clearance=max(s.margin, 1e-3))
+            term = rest(np.asarray(start, dtype=float))
+            if term is not None:
+                enc = encode(_problem(planning, tail_positions=np.zeros((0, 2)), terminal_state=term), options)
+            result = solve_encoding(check, settings, enc)
+        if not result.has_plan:
+            if result.status == "infeasible":
+                why = "; ".join(result.infeasible_reasons) or (
+                    f"no trajectory of {planning.horizon} steps satisfies {planning.spec_text} with "
+                    f"{s.margin:g} m margins (proven by {s.backend})")
+                return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {why}", start,
+                                      truth, planning, result, items=items)
+            return PlannedMission(key, "failed", MAV_RESULT_FAILED,
+                                  f"no plan: none found within the time limit of {s.time_limit:g} s "
+                                  f"({result.status}); try a longer horizon or time limit", start, truth, planning,
+                                  result, items=items)
+        if not result.verified:
+            problems = "; ".join(result.verification.problems) if result.verification else "?"
+            return PlannedMission(key, "failed", MAV_RESULT_FAILED,
+                                  f"no plan: internal error, the plan failed its verification: {problems}", start,
+                                  truth, planning, result, items=items)
+        n = planning.horizon
+        return PlannedMission(key, "ok", MAV_RESULT_ACCEPTED, "plan found", start, truth, planning, result, alt,
+                              items=items, check=check, base_planning=base_planning.with_horizon(n),
+                              base_check=base_check.with_horizon(n), t0=plan_t0, traffic_version=traffic_version,
+                              traffic_names=tuple(sorted(traffic)), done=done)
+
+    def _improve(self, planning: Any, check: Any, options: Any, staged: tuple[np.ndarray, np.ndarray],
+                 deadline: float, keep_end: bool = False) -> tuple[Any, Any, Any]:
+        """(PlanResult, planning, check) at the staged plan's horizon: the staged plan itself
+        (verified by :func:`~mission_server.planning.verification.check_plan`), or the full MILP's
+        better plan found with it as hint before ``deadline`` (ending in the staged plan's
+        final state, at rest, when ``keep_end``)."""
+        from encoders.solvers.backends import relative_gap
+        from encoders.bounds.search import add_cost_cut
+        from encoders.encoding.encoder import encode
+        from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
+        from mission_server.planning.verification import always_avoided_windows, check_plan
+
+        s = self.settings
+        X, U = staged
+        n = U.shape[0]
+        planning, check = planning.with_horizon(n), check.with_horizon(n)
+        t0 = time.monotonic()
+        model = planning.vehicle
+        extra = {}
+        if keep_end:  # keep the staged plan's stop at the end
+            extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
+        enc = encode(_problem(planning, **extra), options)
+        ix, iy = model.position_index
+        windows = always_avoided_windows(check.spec, check.dt, n)
+        report = check_plan(check, X, U, avoided=windows)
+        w = np.broadcast_to(np.asarray(planning.cost_weights, dtype=float), (model.n_inputs,))
+        cost = float(np.sum(np.abs(U) @ w))
+        best = PlanResult(
+            scenario=planning.name, status="feasible", verified=report.ok, objective=cost, bound=None, gap=None,
+            backend=f"staged/{s.backend}", encoding=options.encoding, solve_time=0.0, build_time=enc.build_time,
+            time_to_first=0.0, time_limit=s.time_limit, dt=planning.dt, horizon=n, model=enc.model.summary(),
+            state_names=tuple(model.state_names), input_names=tuple(model.input_names),
+            times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
+            verification=report, obstacles=list(windows))
+        left = min(deadline - time.monotonic(), s.improve_time)
+        bound = _task_bound(planning, n, min(max(left, 0.0) / 4, TASK_BOUND_TIME), s.gap, options)
+        if bound is not None:
+            best.bound = bound
+            best.gap = relative_gap(cost, bound)
+            if best.gap is not None and best.gap <= s.gap:
+                best.status = "optimal"  # the staged plan is within the gap of the bound
+                left = 0.0
+            else:
+                add_cost_cut(enc.model, bound)  # the MILP's root bound is the bound, not ~0
+                left = min(deadline - time.monotonic(), s.improve_time)
+        if left >= 1.0:
+            settings = PlanSettings(backend=s.replan_backend, time_limit=left, gap=s.gap, threads=s.threads,
+                                    clearance=max(s.margin, 1e-3))
+            try:  # the staged plan's obstacle sides first (encoders.heuristics.side_search), then the full MILP
+                r = solve_encoding(check, settings, enc, hint=enc.hint_from(X, U), near=X, bound=bound)
+            except Exception:  # noqa: BLE001 - the staged plan stands
+                log.exception("improving the staged plan failed")
+                r = None
+            if r is not None and r.has_plan and r.verified and (not best.verified or r.objective < cost - 1e-9):
+                r.backend = f"staged/{s.backend} + {s.replan_backend}"
+                if bound is not None:
+                    r.bound = bound if r.bound is None else max(r.bound, bound)
+                    r.gap = relative_gap(r.objective, r.bound)
+                    if r.gap is not None and r.gap <= s.gap:
+                        r.status = "optimal"
+                best = r
+        best.solve_time = time.monotonic() - t0 if best.solve_time == 0.0 else best.solve_time
+        return best, planning, check
+
+    def _altitude(self, mission: Sequence[MissionItem], spec_settings: Any) -> float | None:
+        """Take-off altitude (m above home) for the quadrotor (see ManagerSettings)."""
+        if spec_settings.vehicle != "quadrotor":
+            return None
+        if self.settings.takeoff_altitude is not None:
+            alt = self.settings.takeoff_altitude
+        elif spec_settings.altitude is not None:
+            alt = spec_settings.altitude
+        else:
+            cands = [it.z for it in mission if it.command == CMD_NAV_TAKEOFF and it.frame in _RELATIVE_FRAMES]
+            cands += [it.z for it in mission if it.command in (16, 19) and it.frame in _RELATIVE_FRAMES]
+            alt = next((float(z) for z in cands if _finite(z) and z > 0), None)
+            if alt is None:
+                return None
+        return float(alt)
+
+    def _vehicle_block(self, spec_settings: Any) -> tuple[dict, Any]:
+        from mission_server.missions.translation import default_vehicle_block
+
+        if spec_settings.vehicle_config is not None:
+            return copy.deepcopy(dict(spec_settings.vehicle_config)), spec_settings.cost
+        block, cost, _ = default_vehicle_block(spec_settings.vehicle)
+        return copy.deepcopy(block), spec_settings.cost if spec_settings.cost is not None else cost

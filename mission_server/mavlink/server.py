@@ -1,0 +1,870 @@
+"""The mission server: a MAVLink relay between the vehicle and the ground station that
+answers the mission protocol itself.
+
+::
+
+    python -m mission_server serve --vehicle udpout:127.0.0.1:14560 \\
+                                   --gcs udpin:127.0.0.1:14550 [--config server.yaml]
+
+Towards the ground station the server stands in for the autopilot:
+
+* every message of the vehicle is relayed unchanged (heartbeats, telemetry, command acks),
+  except the mission protocol messages, MISSION_CURRENT and MISSION_ITEM_REACHED (the
+  server owns those) and AUTOPILOT_VERSION, whose capabilities get MISSION_INT,
+  MISSION_FENCE, MISSION_RALLY and MAVLINK2 added (MAVSDK refuses mission transfers
+  without MISSION_INT);
+* mission protocol messages addressed to the vehicle (target_system = the vehicle's id,
+  target_component 1, 0 or 190) are answered by :class:`~mission_server.mavlink.protocol.
+  MissionProtocol` with the vehicle's autopilot ids as source (system id learned from the
+  vehicle's heartbeat, default 1; component 1), as MAVSDK expects;
+* MISSION_CURRENT (seq, total, mission_state, mission plan ids) is published at 1 Hz, and
+  at once when the current item changes;
+* commands for the mission manager are answered with COMMAND_ACK by the server:
+  MAV_CMD_MISSION_START (300) -> ``on_mission_start(first, last)``;
+  MAV_CMD_DO_SET_MODE (176) asking for the mission mode (PX4 AUTO.MISSION: custom main mode
+  4, sub mode 4; or MAV_MODE_FLAG_AUTO_ENABLED without a custom mode) ->
+  ``on_mission_mode(base_mode, custom_main_mode, custom_sub_mode)``;
+  MAV_CMD_DO_SET_MISSION_CURRENT (224) and MAV_CMD_REQUEST_MESSAGE (512) for MISSION_CURRENT
+  are answered directly. Other modes and commands go to the vehicle.
+* everything else from the ground station goes to the vehicle unchanged.
+
+Towards the vehicle the server is a companion computer (default ids 1/191): it sends its
+own HEARTBEAT at 1 Hz (so that a vehicle listening with ``udpin`` learns its address).
+
+Signing (``signing_key``, ``serve --signing-key FILE``; :mod:`mission_server.mavlink.signing`): the
+ground-station link speaks MAVLink 2 signing. Everything sent to the ground station is
+signed (relayed vehicle messages too); from it, only correctly signed messages with a fresh
+timestamp are accepted, except unsigned HEARTBEAT / RADIO_STATUS / RADIO. Refused messages
+(unsigned, badly signed, replayed) are dropped, never relayed, counted in
+``server.signing.refusals()``, logged, and reported to the ground station by a STATUSTEXT
+warning at most every 5 s.
+SETUP_SIGNING from a ground station is never relayed (signing on or off), as the spec asks.
+
+State directory (``state_dir``, ``serve --state-dir DIR``; :mod:`mission_server.mavlink.state_store`):
+every accepted mission, fence and rally plan, and every clear, is written there atomically
+BEFORE the final MISSION_ACK ACCEPTED (the file is prepared and synced before the mission
+manager's ``on_plan_changed`` hook is asked, renamed into place after it agreed); when it
+cannot be written the upload gets MISSION_ACK ERROR with a STATUSTEXT saying why, and the old
+plan stays, in memory and on disk. A server started on the directory serves the stored plans
+at once (download and MISSION_CURRENT plan ids: the same items, so the same opaque ids). The
+directory is locked: a second server on it is refused. ``server.state_store`` is the
+:class:`~mission_server.mavlink.state_store.StateStore` (None without a state directory), where the
+mission manager keeps its progress and JSON records. The telemetry log (``tlog``, ``serve
+--tlog FILE``, default ``DIR/logs/<UTC time>.tlog`` with a state directory;
+:mod:`mission_server.mavlink.tlog`) holds every packet received and sent on both links.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+from mission_server.mavlink.links import (
+    MISSION_PROTOCOL_TYPES,
+    LinkError,
+    MavlinkLink,
+    encode,
+    mavlink,
+    wait_readable,
+)
+from mission_server.missions.items import MissionItem, MissionResult, MissionType, plan_crc32, validate_plan
+from mission_server.mavlink.protocol import MissionProtocol, PlanChangedHook, PlanRejected, SetCurrentHook
+from mission_server.mavlink.state_store import StateStore, StateStoreError, default_state_dir, utc_stamp
+from mission_server.mavlink.tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter
+from mission_server.mavlink.signing import SigningError, SigningPolicy, load_signing_key
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "ConfigError",
+    "ServerConfig",
+    "MissionServer",
+    "add_serve_arguments",
+    "run_serve",
+]
+
+DEFAULT_VEHICLE_URL = "udpout:127.0.0.1:14560"
+DEFAULT_GCS_URL = "udpin:127.0.0.1:14550"
+
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_SET_MISSION_CURRENT = 224
+MAV_CMD_MISSION_START = 300
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_ID_MISSION_CURRENT = 42
+
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_AUTO_ENABLED = 4
+PX4_CUSTOM_MAIN_MODE_AUTO = 4
+PX4_CUSTOM_SUB_MODE_AUTO_MISSION = 4
+
+MAV_TYPE_GCS = 6
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+
+MISSION_CAPABILITIES = (
+    4        # MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | 8192   # MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | 16384  # MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    | 32768  # MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+)
+
+_OWN_VEHICLE_SIDE = MISSION_PROTOCOL_TYPES | {"MISSION_CURRENT", "MISSION_ITEM_REACHED"}
+
+MissionStartHook = Callable[[int, int], "int | None"]
+MissionModeHook = Callable[[int, int, int], "int | None"]
+VehicleMessageHook = Callable[[Any], None]
+"""Observer of received messages (vehicle side or ground station side)."""
+
+
+class ConfigError(ValueError):
+    """A configuration file or value the server cannot use."""
+
+
+@dataclass
+class ServerConfig:
+    """Settings of the server. File form (YAML), either top level or under ``server:``::
+
+        server:
+          vehicle: udpout:127.0.0.1:14560    # --vehicle wins over this
+          gcs: udpin:127.0.0.1:14550         # --gcs wins over this
+          vehicle_system_id: 1               # until the vehicle's heartbeat tells
+          server_system_id: 1                # ids of the server towards the vehicle
+          server_component_id: 191
+          max_items: 1000                    # per plan
+          status_rate_hz: 1.0                # MISSION_CURRENT and the server heartbeat
+          mission_retries: 20                # re-requests of a missing item (PX4-like 5 s at
+          mission_retry_interval_s: 0.25     # 0.25 s: uploads survive 20% loss each way)
+          state_dir: ~/mission-state         # plans, records, logs (serve's default:
+                                             # $XDG_STATE_HOME/mtl-mission-server); none: off
+          tlog: flight.tlog                  # default DIR/logs/<UTC time>.tlog with a state
+                                             # directory, else no log; none: off
+          signing_key: ~/.mavlink-key        # MAVLink 2 signing on the ground-station link:
+                                             # a file of 64 hex digits or a passphrase
+
+    In the dataclass ``state_dir`` defaults to None (nothing kept: library use) and ``tlog`` to
+    None (automatic, as above); ``"none"`` (or false) turns either off.
+    """
+
+    vehicle: str = DEFAULT_VEHICLE_URL
+    gcs: str = DEFAULT_GCS_URL
+    vehicle_system_id: int = 1
+    vehicle_component_id: int = 1
+    server_system_id: int = 1
+    server_component_id: int = 191
+    max_items: int = 1000
+    status_rate_hz: float = 1.0
+    mission_retries: int = 20
+    mission_retry_interval_s: float = 0.25
+    state_dir: str | None = None
+    tlog: str | None = None
+    signing_key: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("vehicle_system_id", "server_system_id"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+                raise ConfigError(f"{name} must be an integer 1..255, got {v!r}")
+        for name in ("vehicle_component_id", "server_component_id"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 255:
+                raise ConfigError(f"{name} must be an integer 1..255, got {v!r}")
+        if isinstance(self.max_items, bool) or not isinstance(self.max_items, int) \
+                or not 1 <= self.max_items <= 65535:
+            raise ConfigError(f"max_items must be an integer 1..65535, got {self.max_items!r}")
+        if isinstance(self.status_rate_hz, bool) or not isinstance(self.status_rate_hz, (int, float)) \
+                or not (isinstance(self.status_rate_hz, float) or abs(self.status_rate_hz) <= 1000) \
+                or not 0.1 <= float(self.status_rate_hz) <= 50:
+            raise ConfigError(f"status_rate_hz must be a number in 0.1..50, got {repr(self.status_rate_hz)[:24]}")
+        if isinstance(self.mission_retries, bool) or not isinstance(self.mission_retries, int) \
+                or not 0 <= self.mission_retries <= 1000:
+            raise ConfigError(f"mission_retries must be an integer in 0..1000, got {repr(self.mission_retries)[:24]}")
+        r = self.mission_retry_interval_s
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (isinstance(r, float) or abs(r) <= 1000) \
+                or not 0.01 <= float(r) <= 10:
+            raise ConfigError(f"mission_retry_interval_s must be a number of seconds in 0.01..10, got {repr(r)[:24]}")
+        for name in ("vehicle", "gcs"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise ConfigError(f"{name} must be a MAVLink connection string such as "
+                                  f"'udpin:127.0.0.1:14550'")
+        self.check_storage()
+        self.check_signing()
+
+    def check_signing(self) -> None:
+        """``signing_key``: None (signing off) or the path of a key file (``~`` expanded);
+        raises ConfigError otherwise. The file itself is read by :meth:`MissionServer.start`
+        (and checked by ``serve`` before anything opens)."""
+        v = self.signing_key
+        if v is None:
+            return
+        if isinstance(v, (str, Path)) and str(v).strip():
+            self.signing_key = str(Path(str(v).strip()).expanduser())
+        else:
+            raise ConfigError(f"signing_key must be the path of a key file, got {v!r}")
+
+    def check_storage(self) -> None:
+        """Normalise ``state_dir`` (None or an expanded path) and ``tlog`` (None = automatic,
+        ``"none"`` = off, or an expanded path); raises ConfigError naming the key."""
+        for name in ("state_dir", "tlog"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if v is False or (isinstance(v, str) and v.strip().lower() == "none"):
+                setattr(self, name, None if name == "state_dir" else "none")
+            elif isinstance(v, (str, Path)) and str(v).strip():
+                setattr(self, name, str(Path(str(v).strip()).expanduser()))
+            else:
+                raise ConfigError(f"{name} must be a path or 'none', got {v!r}")
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "config") -> "ServerConfig":
+        section = data.get("server", data) if isinstance(data, Mapping) else data
+        if section is None:
+            section = {}
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"{source}: the server settings must be a mapping")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(section) - known)
+        if unknown and "server" in data:
+            raise ConfigError(f"{source}: unknown key(s) under 'server': {unknown}; "
+                              f"known keys are {sorted(known)}")
+        values = {k: v for k, v in section.items() if k in known}
+        cfg = cls(**values)
+        cfg._given = frozenset(values)  # keys the file set (serve's defaults fill the others)
+        return cfg
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "ServerConfig":
+        import yaml
+
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {p}: {exc.strerror}") from exc
+        try:
+            data = yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{p}: not valid YAML: {exc}") from exc
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{p}: expected a mapping at the top level")
+        return cls.from_mapping(data, str(p))
+
+
+class MissionServer:
+    """The relay + mission protocol server, run in a background thread.
+
+    With ``config.state_dir`` the constructor opens the state directory and installs its plans
+    (StateStoreError when it cannot, e.g. a corrupt plan file), and :meth:`start` locks it and
+    opens the telemetry log (StateStoreError, TlogError).
+
+    Hooks (all optional, all called from the server thread; keep them short):
+
+    ``on_plan_changed(mission_type, items)``
+        a complete valid plan (``()`` = cleared) is about to replace the current one; runs
+        before the MISSION_ACK; raise :class:`~mission_server.mavlink.protocol.PlanRejected`
+        to veto. With a state directory the new plan is already written (not yet in place)
+        when the hook runs, and is put in place only when it agreed.
+    ``on_set_current(seq)``
+        the ground station set the current mission item; raise PlanRejected to refuse.
+    ``on_mission_start(first, last)``
+        MAV_CMD_MISSION_START; return a MAV_RESULT (None = ACCEPTED). Without the hook the
+        command is answered UNSUPPORTED; with an empty mission DENIED.
+    ``on_mission_mode(base_mode, custom_main_mode, custom_sub_mode)``
+        the ground station asks for the mission mode (MAVSDK ``start_mission``); same
+        return convention as ``on_mission_start``.
+    ``on_vehicle_message(msg)``
+        every message received from the vehicle (observer, e.g. telemetry for the manager).
+    ``on_gcs_message(msg)``
+        every message received from a ground station, before it is routed (observer, e.g.
+        to notice a mode change away from the mission that is relayed to the vehicle).
+
+    ``signing``: the :class:`~mission_server.mavlink.signing.SigningPolicy` of the ground-station
+    link (loaded from ``config.signing_key`` by :meth:`start`; may be set before start), or
+    None: no signing.
+    """
+
+    signing: SigningPolicy | None = None
+
+    def __init__(
+        self,
+        config: ServerConfig | None = None,
+        *,
+        on_plan_changed: PlanChangedHook | None = None,
+        on_set_current: SetCurrentHook | None = None,
+        on_mission_start: MissionStartHook | None = None,
+        on_mission_mode: MissionModeHook | None = None,
+        on_vehicle_message: VehicleMessageHook | None = None,
+        on_gcs_message: VehicleMessageHook | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.config = config or ServerConfig()
+        self._plan_hook = on_plan_changed
+        self.protocol = MissionProtocol(
+            self.config.vehicle_system_id, self.config.vehicle_component_id,
+            max_items=self.config.max_items,
+            max_retries=self.config.mission_retries, retry_interval_s=float(self.config.mission_retry_interval_s),
+            on_plan_changed=self._plan_changed, on_set_current=on_set_current,
+        )
+        self.state_store: StateStore | None = None
+        """Plans, progress and records (None without ``config.state_dir``)."""
+        self.tlog_path: Path | None = None
+        """The telemetry log being written (set by :meth:`start`), or None."""
+        self._tlog: TlogWriter | None = None
+        if self.config.state_dir is not None:
+            self.state_store = StateStore(self.config.state_dir)  # StateStoreError
+            self._restore_plans()
+        self.on_mission_start = on_mission_start
+        self.on_mission_mode = on_mission_mode
+        self.on_vehicle_message = on_vehicle_message
+        self.on_gcs_message = on_gcs_message
+        self._clock = clock
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._vehicle: MavlinkLink | None = None
+        self._gcs: MavlinkLink | None = None
+        self._next_status = 0.0
+        self._signing_dirty = False
+        self._next_signing_save = 0.0
+        self.vehicle_seen = threading.Event()
+        """Set once a heartbeat of the vehicle's autopilot arrived."""
+
+    # ------------------------------------------------------------------ hooks
+    @property
+    def on_plan_changed(self) -> PlanChangedHook | None:
+        return self._plan_hook
+
+    @on_plan_changed.setter
+    def on_plan_changed(self, hook: PlanChangedHook | None) -> None:
+        self._plan_hook = hook
+
+    def _plan_changed(self, mission_type: MissionType, items: tuple[MissionItem, ...]) -> None:
+        """The protocol's hook: store the plan (two phases around the user's hook)."""
+        store = self.state_store
+        pending = None
+        if store is not None:
+            try:
+                pending = store.prepare_plan(mission_type, items, plan_crc32(items))
+            except StateStoreError as exc:
+                self._storage_failed(mission_type, exc)
+                raise PlanRejected(MissionResult.ERROR, f"cannot store the plan: {exc}") from exc
+        try:
+            if self._plan_hook is not None:
+                self._plan_hook(mission_type, items)
+        except BaseException:
+            if pending is not None:
+                pending.abort()
+            raise
+        if pending is None:
+            return
+        try:
+            pending.commit()
+        except StateStoreError as exc:
+            self._storage_failed(mission_type, exc)
+            if self._plan_hook is not None:  # it agreed to a change that does not happen
+                try:
+                    self._plan_hook(mission_type, self.protocol.plan(mission_type))
+                except Exception:
+                    log.exception("on_plan_changed hook failed while the old plan was restored")
+            raise PlanRejected(MissionResult.ERROR, f"cannot store the plan: {exc}") from exc
+
+    def _storage_failed(self, mission_type: int, exc: StateStoreError) -> None:
+        name = MissionType(int(mission_type)).name.lower()
+        log.error("%s plan refused: %s", name, exc)
+        why = str(exc.__cause__.strerror) if isinstance(exc.__cause__, OSError) \
+            and exc.__cause__.strerror else exc.reason
+        self._to_gcs([mavlink.MAVLink_statustext_message(
+            3, f"{name} not saved: {why}"[:50].encode("ascii", "replace"))])
+
+    def _restore_plans(self) -> None:
+        """Install the plans of the state directory (StateStoreError when one is unreadable)."""
+        assert self.state_store is not None
+        plans = self.state_store.load_plans()
+        for t, (items, stored_id) in sorted(plans.items()):
+            served = self.protocol.set_plan(t, items)
+            if served != stored_id:
+                log.warning("%s: stored opaque_id %08x does not match its items (edited?); "
+                            "serving it as %08x", self.state_store.plan_path(t), stored_id, served)
+        if plans:
+            log.info("restored from %s: %s", self.state_store.directory,
+                     ", ".join(f"{MissionType(t).name.lower()} ({len(p[0])} items)"
+                               for t, p in sorted(plans.items())))
+
+    @property
+    def on_set_current(self) -> SetCurrentHook | None:
+        return self.protocol.on_set_current
+
+    @on_set_current.setter
+    def on_set_current(self, hook: SetCurrentHook | None) -> None:
+        self.protocol.on_set_current = hook
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> "MissionServer":
+        """Open both links and start the server thread. Raises LinkError (and SigningError
+        when ``config.signing_key`` cannot be read)."""
+        if self._thread is not None:
+            raise RuntimeError("MissionServer already started")
+        if self.signing is None and self.config.signing_key is not None:
+            self.signing = SigningPolicy.from_file(self.config.signing_key)  # SigningError
+        if self.signing is not None:
+            log.info("MAVLink 2 signing on the ground-station link (key %s)", self.signing.fingerprint)
+        self._open_storage()  # StateStoreError (directory in use), TlogError
+        try:
+            self._vehicle = MavlinkLink(self.config.vehicle, self.config.server_system_id,
+                                        self.config.server_component_id, name="vehicle")
+        except LinkError:
+            self._close_storage()
+            raise
+        try:
+            self._gcs = MavlinkLink(self.config.gcs, self.config.vehicle_system_id,
+                                    self.config.vehicle_component_id, name="gcs",
+                                    signing=self.signing)
+        except LinkError:
+            self._vehicle.close()
+            self._close_storage()
+            raise
+        self._restore_signing_streams()
+        if self._tlog is not None:
+            self._vehicle.on_packet = self._tlog.sink(LINK_VEHICLE)
+            self._gcs.on_packet = self._tlog.sink(LINK_GCS)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="mission-server", daemon=True)
+        self._thread.start()
+        log.info("mission server: vehicle %s, ground station %s", self.config.vehicle, self.config.gcs)
+        return self
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread and close the links (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        self._save_signing_streams()
+        for link in (self._vehicle, self._gcs):
+            if link is not None:
+                link.close()
+        self._close_storage()
+
+    def _open_storage(self) -> None:
+        if self.state_store is not None:
+            self.state_store.acquire_lock()
+            log.info("state directory: %s", self.state_store.directory)
+        path = self._tlog_target()
+        if path is None:
+            return
+        try:
+            self._tlog = TlogWriter(path, on_error=self._tlog_failed).start()
+        except TlogError:
+            if self.state_store is not None:
+                self.state_store.release_lock()
+            raise
+        self.tlog_path = path
+
+    def _close_storage(self) -> None:
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+        if self.state_store is not None:
+            self.state_store.release_lock()
+
+    def _tlog_target(self) -> Path | None:
+        tlog = self.config.tlog
+        if tlog == "none":
+            return None
+        if tlog is not None:
+            return Path(tlog)
+        if self.state_store is None:
+            return None
+        stamp = utc_stamp(millis=False)
+        path = self.state_store.logs_dir / f"{stamp}.tlog"
+        n = 1
+        while path.exists():  # a restart within the same second
+            path = self.state_store.logs_dir / f"{stamp}-{n}.tlog"
+            n += 1
+        return path
+
+    def _tlog_failed(self, text: str) -> None:
+        self.send_to_gcs(mavlink.MAVLink_statustext_message(4, text[:50].encode("ascii", "replace")))
+
+    def __enter__(self) -> "MissionServer":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------------ thread-safe API
+    @property
+    def vehicle_system_id(self) -> int:
+        return self.protocol.system_id
+
+    def plan(self, mission_type: int) -> tuple[MissionItem, ...]:
+        with self._lock:
+            return self.protocol.plan(mission_type)
+
+    def opaque_id(self, mission_type: int) -> int:
+        with self._lock:
+            return self.protocol.opaque_id(mission_type)
+
+    def set_plan(self, mission_type: int, items: Any, *, notify: bool = False) -> int:
+        """Install a plan directly; see MissionProtocol.set_plan (ItemError; with ``notify``
+        PlanRejected). With a state directory the plan is stored first (StateStoreError, or
+        PlanRejected with ``notify``: nothing changed)."""
+        with self._lock:
+            if self.state_store is None or notify:
+                return self.protocol.set_plan(mission_type, items, notify=notify)
+            t = MissionType(mission_type)
+            items = tuple(items)
+            validate_plan(items, t)
+            self.state_store.save_plan(t, items, plan_crc32(items))
+            return self.protocol.set_plan(t, items)
+
+    def set_progress(self, seq: int | None = None, state: int | None = None,
+                     mode: int | None = None) -> None:
+        """Mission manager: report the current item / MISSION_STATE / mission mode. A change
+        of the current item is announced with MISSION_CURRENT at once."""
+        with self._lock:
+            before = self.protocol.current_seq
+            self.protocol.set_progress(seq, state, mode)
+            if seq is not None and self.protocol.current_seq != before:
+                self._to_gcs([self.protocol.mission_current_message()])
+
+    def item_reached(self, seq: int) -> None:
+        """Mission manager: announce MISSION_ITEM_REACHED(seq) to the ground station."""
+        with self._lock:
+            self._to_gcs([MissionProtocol.item_reached_message(seq)])
+
+    def send_to_vehicle(self, msg: Any) -> None:
+        """Send a message to the vehicle as the server (companion computer ids)."""
+        with self._lock:
+            if self._vehicle is not None:
+                self._vehicle.send(msg)
+
+    def send_to_gcs(self, msg: Any) -> None:
+        """Send a message to the ground station as the vehicle's autopilot."""
+        with self._lock:
+            self._to_gcs([msg])
+
+    # ------------------------------------------------------------------ loop
+    def _run(self) -> None:
+        assert self._vehicle is not None and self._gcs is not None
+        links = (self._vehicle, self._gcs)
+        while not self._stop.is_set():
+            wait_readable(links, 0.01)
+            try:
+                self._step(self._clock())
+            except Exception:  # the relay must keep running whatever arrives
+                log.exception("mission server: step failed")
+
+    def _step(self, now: float) -> None:
+        assert self._vehicle is not None and self._gcs is not None
+        with self._lock:
+            for msg in self._vehicle.recv():
+                self._guard(self._from_vehicle, msg)
+            for msg in self._gcs.recv():
+                self._guard(self._from_gcs, msg, now)
+            self._signing_warning(now)
+            if self._signing_dirty and now >= self._next_signing_save:
+                self._next_signing_save = now + 1.0
+                self._save_signing_streams()
+            self._to_gcs(self.protocol.tick(now))
+            if now >= self._next_status:
+                self._next_status = now + 1.0 / float(self.config.status_rate_hz)
+                self._to_gcs([self.protocol.mission_current_message()])
+                self._vehicle.send(mavlink.MAVLink_heartbeat_message(
+                    MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3))
+
+    @staticmethod
+    def _guard(fn: Callable[..., None], *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception:
+            log.exception("mission server: cannot process %r", args[0])
+
+    def _to_gcs(self, msgs: list[Any]) -> None:
+        if not msgs or self._gcs is None:
+            return
+        source = (self.protocol.system_id, self.protocol.component_id)
+        for m in msgs:
+            self._gcs.send(m, source=source)
+
+    def _from_vehicle(self, msg: Any) -> None:
+        assert self._gcs is not None
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            self._learn_vehicle(msg)
+        if self.on_vehicle_message is not None:
+            try:
+                self.on_vehicle_message(msg)
+            except Exception:
+                log.exception("on_vehicle_message hook failed")
+        if kind in _OWN_VEHICLE_SIDE:
+            return
+        if kind == "AUTOPILOT_VERSION":
+            msg.capabilities = int(msg.capabilities) | MISSION_CAPABILITIES
+            self._gcs.send_raw(encode(msg, msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq()))
+            return
+        self._gcs.send_raw(bytes(msg.get_msgbuf()))
+
+    def _learn_vehicle(self, msg: Any) -> None:
+        if (msg.get_srcComponent() != self.protocol.component_id
+                or int(msg.autopilot) == MAV_AUTOPILOT_INVALID or int(msg.type) == MAV_TYPE_GCS):
+            return
+        sysid = int(msg.get_srcSystem())
+        if sysid != self.protocol.system_id:
+            log.info("vehicle system id is %d (was %d)", sysid, self.protocol.system_id)
+            self.protocol.system_id = sysid
+        self.vehicle_seen.set()
+
+    def _from_gcs(self, msg: Any, now: float) -> None:
+        assert self._vehicle is not None
+        kind = msg.get_type()
+        if not self._signing_admits(msg, now):
+            return
+        if self.on_gcs_message is not None:
+            try:
+                self.on_gcs_message(msg)
+            except Exception:
+                log.exception("on_gcs_message hook failed")
+        if kind in MISSION_PROTOCOL_TYPES and self.protocol.accepts(msg):
+            self._to_gcs(self.protocol.handle(msg, now))
+            return
+        if kind in ("COMMAND_LONG", "COMMAND_INT") and self._command_for_us(msg):
+            replies = self._handle_command(msg)
+            if replies is not None:
+                self._to_gcs(replies)
+                return
+        self._vehicle.send_raw(bytes(msg.get_msgbuf()))
+
+    def _signing_admits(self, msg: Any, now: float) -> bool:
+        """The signing gate of ground-station messages: False = drop it (see the module
+        docstring)."""
+        policy = self.signing
+        if policy is None:
+            if msg.get_type() == "SETUP_SIGNING":  # carries a key: never forwarded
+                log.warning("SETUP_SIGNING from %d/%d not relayed to the vehicle",
+                            msg.get_srcSystem(), msg.get_srcComponent())
+                return False
+            return True
+        if not policy.admit(msg):
+            return False
+        if msg.get_signed():
+            # a commanding message is acted on only once its timestamp is on disk (no replay
+            # after a restart); telemetry-type ones at most once a second (_step)
+            if policy.allows_unsigned(msg.get_type()):
+                self._signing_dirty = True
+            else:
+                self._save_signing_streams()
+        return True
+
+    def _restore_signing_streams(self) -> None:
+        signer = self._gcs.signer if self._gcs is not None else None
+        if signer is None or self.state_store is None:
+            return
+        streams = self.state_store.load_signing_streams()  # StateStoreError: corrupt file
+        signer.restore(streams)
+        if streams:
+            log.info("signing: %d stream timestamp(s) restored from the state directory", len(streams))
+
+    def _save_signing_streams(self) -> None:
+        signer = self._gcs.signer if self._gcs is not None else None
+        self._signing_dirty = False
+        if signer is None or self.state_store is None:
+            return
+        try:
+            self.state_store.save_signing_streams(signer.streams())
+        except Exception as exc:  # noqa: BLE001 - a full disk must not stop the relay
+            log.warning("signing stream timestamps not saved: %s", exc)
+
+    def _signing_warning(self, now: float) -> None:
+        """The policy's refusal warning (log + STATUSTEXT WARNING), when one is due."""
+        text = self.signing.take_warning(now) if self.signing is not None else None
+        if text is not None:
+            self._to_gcs([mavlink.MAVLink_statustext_message(4, text.encode("ascii", "replace"))])
+
+    def _command_for_us(self, msg: Any) -> bool:
+        return (int(msg.target_system) in (self.protocol.system_id, 0)
+                and int(msg.target_component) in (self.protocol.component_id, 0))
+
+    def _handle_command(self, msg: Any) -> list[Any] | None:
+        """Replies for a command the server answers itself, or None to relay it."""
+        cmd = int(msg.command)
+        p1, p2, p3 = float(msg.param1), float(msg.param2), float(msg.param3)
+        extra: list[Any] = []
+        if cmd == MAV_CMD_MISSION_START:
+            result = self._call_manager(self.on_mission_start, _to_int(p1, 0), _to_int(p2, -1))
+        elif cmd == MAV_CMD_DO_SET_MODE:
+            base, main, sub = _to_int(p1, 0), _to_int(p2, 0), _to_int(p3, 0)
+            if not _is_mission_mode(base, main, sub):
+                return None
+            result = self._call_manager(self.on_mission_mode, base, main, sub)
+        elif cmd == MAV_CMD_DO_SET_MISSION_CURRENT:
+            seq = _to_int(p1, -1)
+            if seq < 0:
+                seq = self.protocol.current_seq
+            extra = self.protocol.request_set_current(seq)
+            ok = bool(extra) and extra[0].get_type() == "MISSION_CURRENT"
+            result = MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
+        elif cmd == MAV_CMD_REQUEST_MESSAGE and _to_int(p1, -1) == MSG_ID_MISSION_CURRENT:
+            result = MAV_RESULT_ACCEPTED
+            extra = [self.protocol.mission_current_message()]
+        else:
+            return None
+        ack = mavlink.MAVLink_command_ack_message(
+            cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
+        return [ack, *extra]
+
+    def _call_manager(self, hook: Callable[..., "int | None"] | None, *args: int) -> int:
+        if not self.protocol.plan(MissionType.MISSION):
+            return MAV_RESULT_DENIED
+        if hook is None:
+            return MAV_RESULT_UNSUPPORTED
+        try:
+            result = hook(*args)
+        except Exception:
+            log.exception("mission manager hook failed")
+            return MAV_RESULT_FAILED
+        return MAV_RESULT_ACCEPTED if result is None else int(result)
+
+
+def _to_int(value: float, default: int) -> int:
+    try:
+        return int(value)
+    except (ValueError, OverflowError):  # NaN / inf from the wire
+        return default
+
+
+def _is_mission_mode(base: int, main: int, sub: int) -> bool:
+    if base & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return main == PX4_CUSTOM_MAIN_MODE_AUTO and sub == PX4_CUSTOM_SUB_MODE_AUTO_MISSION
+    return bool(base & MAV_MODE_FLAG_AUTO_ENABLED)
+
+
+# ---------------------------------------------------------------------------
+# command line
+
+
+def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the options of ``serve`` to ``parser`` (a sub-command parser)."""
+    parser.add_argument("--vehicle", metavar="URL", default=None,
+                        help=f"MAVLink connection to the vehicle (default {DEFAULT_VEHICLE_URL})")
+    parser.add_argument("--gcs", metavar="URL", default=None,
+                        help=f"MAVLink connection for ground stations (default {DEFAULT_GCS_URL})")
+    parser.add_argument("--config", metavar="YAML", default=None,
+                        help="server settings (see mission_server.mavlink.server.ServerConfig)")
+    parser.add_argument("--state-dir", metavar="DIR", default=None,
+                        help="keep accepted plans, records and flight logs in DIR (default "
+                             "$XDG_STATE_HOME/mtl-mission-server, else ~/.local/state/"
+                             "mtl-mission-server; 'none': keep nothing)")
+    parser.add_argument("--tlog", metavar="FILE", default=None,
+                        help="telemetry log of both links, pymavlink/QGC format (default "
+                             "DIR/logs/<UTC time>.tlog with a state directory; 'none': off)")
+    parser.add_argument("--signing-key", metavar="FILE", default=None,
+                        help="MAVLink 2 signing on the ground-station link with the key in FILE "
+                             "(64 hex digits, or a passphrase as in MAVProxy's `signing setup`)")
+    parser.add_argument("--duration", metavar="S", type=float, default=None,
+                        help="stop after S seconds (default: run until interrupted)")
+    parser.add_argument("--log-level", default="INFO",
+                        choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="logging level")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    """Config file (if any) overridden by --vehicle / --gcs / --state-dir / --tlog; ``serve``
+    keeps its state in :func:`~mission_server.mavlink.state_store.default_state_dir` unless the file
+    or ``--state-dir`` says otherwise."""
+    cfg_path = getattr(args, "config", None)
+    cfg = ServerConfig.from_yaml(cfg_path) if cfg_path else ServerConfig()
+    if getattr(args, "vehicle", None):
+        cfg.vehicle = args.vehicle
+    if getattr(args, "gcs", None):
+        cfg.gcs = args.gcs
+    if getattr(args, "state_dir", None) is not None:
+        cfg.state_dir = args.state_dir
+    elif "state_dir" not in getattr(cfg, "_given", ()):
+        cfg.state_dir = str(default_state_dir())
+    if getattr(args, "tlog", None) is not None:
+        cfg.tlog = args.tlog
+    cfg.check_storage()
+    _check_signing_key(cfg, getattr(args, "signing_key", None))
+    return cfg
+
+
+def _check_signing_key(cfg: ServerConfig, option: str | None) -> None:
+    """``--signing-key`` wins over the file's ``signing_key``; the key file must be usable
+    (ConfigError naming it, so that ``serve`` exits with status 2 before opening anything)."""
+    if option is not None:
+        cfg.signing_key = option
+        cfg.check_signing()
+    if cfg.signing_key is not None:
+        try:
+            load_signing_key(cfg.signing_key)
+        except SigningError as exc:
+            raise ConfigError(str(exc)) from None
+
+
+def run_serve(args: argparse.Namespace,
+              attach: Callable[["MissionServer"], Callable[[], None] | None] | None = None) -> int:
+    """Run the server until SIGINT/SIGTERM (or --duration). Returns the exit status.
+
+    ``attach(server)`` (e.g. the mission manager) is called once the server runs; the callable
+    it returns, if any, is called before the server stops."""
+    level = getattr(logging, str(getattr(args, "log_level", "INFO")), logging.INFO)
+    if not logging.getLogger().handlers:
+        logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    try:
+        config = config_from_args(args)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        server = MissionServer(config)
+        server.start()
+    except (LinkError, StateStoreError, TlogError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        detach = attach(server) if attach is not None else None
+    except BaseException:
+        server.stop()
+        raise
+    done = threading.Event()
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, lambda *_: done.set())
+    duration = getattr(args, "duration", None)
+    deadline = None if duration is None else time.monotonic() + max(0.0, float(duration))
+    try:
+        while not done.is_set():
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            if not server.running:
+                print("error: the server thread stopped", file=sys.stderr)
+                return 1
+            done.wait(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if detach is not None:
+            detach()
+        server.stop()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0

@@ -1,0 +1,1 @@
+"""Missions as ground stations send them: mission, fence and rally items (items), QGC .plan and WPL files (files), the translation of a mission into a scenario with an MTL specification (translation), the local frame (geodesy), and the shipped sample missions (samples, and the files beside it)."""

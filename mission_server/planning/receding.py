@@ -1,0 +1,245 @@
+"""Receding-horizon planning with mission history (do-mpc style ``make_step``).
+
+The mission is one MTL formula over the whole mission horizon, samples 0..N, evaluated at
+t = 0. At tick k the planner knows
+
+* the history: positions flown at samples 0..k-1 (fixed data, not variables),
+* the measured state x(k),
+* the current predictions of the moving obstacles (regions with their velocity),
+* the current plan: a full trajectory to N that was verified when it was made.
+
+It optimises the window k..k+W (W = ``window``) of the PlanningProblem with
+
+* the history as data: what it already satisfied is not asked again (an atom there is a
+  constant), and a dwell begun in the past is continued (G[0,d] A requested at a past sample
+  only constrains the samples of the window and after);
+* deadlines that fall inside the window as constraints, like every other sample;
+* a *reference tail*: the samples after the window are the current plan's, and the window
+  must end in the current plan's state at k+W. So obligations beyond the window keep a way to
+  be met, by the plan that was already verified to meet them.
+
+Guarantee (nominal model, unchanged predictions): the current plan restricted to the window is
+a feasible solution of the window problem, so every window problem is feasible (recursive
+feasibility), and each accepted plan satisfies the whole specification on history + window +
+tail, which the monitor checks before the plan is accepted. What is not guaranteed: with a
+disturbance, x(k) differs from the plan and the window may be unable to rejoin the tail in W
+steps; with new predictions the tail itself may collide. Then the planner replans the whole
+remaining horizon (no tail; longer deadline), and if that also fails it keeps the last
+verified plan, which the tracking controller goes on flying. A solve that misses its deadline
+also keeps the last verified plan: the vehicle is never without one. So does, off the plan, a
+window plan not proven optimal that costs more than :data:`COSTLIER` times the current plan
+over the same window (a solve cut short can return one far from any optimum).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.encoding.encoder import encode
+from encoders.mtl import holds
+from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
+from encoders.regions import Region, labels
+
+
+#: off the current plan, a window plan that is not proven optimal and costs more than this
+#: many times the current plan over the same window is refused (the current plan is kept)
+COSTLIER = 3.0
+
+
+@dataclass
+class RecedingSettings:
+    """Settings of the receding-horizon planner."""
+
+    window: int = 20
+    replan_every: int = 1
+    backend: str = "scip"
+    deadline: float | None = None  # seconds per window solve; default 0.8 dt
+    full_replan_deadline: float = 10.0
+    gap: float = 0.02
+    threads: int = 1
+    encoding: EncoderOptions = field(default_factory=EncoderOptions)
+
+
+@dataclass
+class ReplanRecord:
+    """One replanning tick."""
+
+    step: int
+    time: float
+    status: str  # optimal / feasible / infeasible / unknown / skipped
+    kind: str  # window / full / kept
+    solve_time: float
+    build_time: float
+    objective: float | None
+    accepted: bool
+    message: str = ""
+    plan_still_valid: bool = False  # not accepted, but the current plan is as good from here
+
+    @property
+    def latency(self) -> float:
+        return self.solve_time + self.build_time
+
+    def to_json(self) -> dict:
+        return {
+            "step": self.step,
+            "time": self.time,
+            "status": self.status,
+            "kind": self.kind,
+            "solve_time_s": self.solve_time,
+            "build_time_s": self.build_time,
+            "latency_s": self.latency,
+            "objective": self.objective,
+            "accepted": self.accepted,
+            "plan_still_valid": self.plan_still_valid,
+            "message": self.message,
+        }
+
+
+class RecedingHorizonPlanner:
+    """Replans a window of the mission at every tick; see the module docstring."""
+
+    def __init__(self, scenario, settings: RecedingSettings, states: np.ndarray, inputs: np.ndarray):
+        """``states`` (N+1, n) and ``inputs`` (N, m): a verified full-horizon plan to start from."""
+        self.scenario = scenario
+        self.settings = settings
+        self.model = scenario.vehicle
+        self.N = scenario.horizon
+        self.dt = scenario.dt
+        self.plan_states = np.array(states, dtype=float)
+        self.plan_inputs = np.array(inputs, dtype=float)
+        self.regions: dict[str, Region] = dict(scenario.regions)
+        self.records: list[ReplanRecord] = []
+        self.backend = get_backend(settings.backend)
+        ix, iy = self.model.position_index
+        self._pos = [ix, iy]
+
+    # ------------------------------------------------------------ predictions
+    def update_predictions(self, regions: Mapping[str, Region]) -> None:
+        """New predictions of (moving) regions, used from the next tick on."""
+        self.regions.update(regions)
+
+    def plan_positions(self) -> np.ndarray:
+        return self.plan_states[:, self._pos]
+
+    # ------------------------------------------------------------------- step
+    def make_step(self, k: int, x_meas: np.ndarray, history: np.ndarray) -> ReplanRecord:
+        """Replan at sample k from the measured state; ``history`` = positions 0..k-1."""
+        if k >= self.N:
+            rec = ReplanRecord(k, k * self.dt, "skipped", "kept", 0.0, 0.0, None, False, "horizon reached")
+            self.records.append(rec)
+            return rec
+        deadline = self.settings.deadline if self.settings.deadline is not None else 0.8 * self.dt
+        end = min(k + self.settings.window, self.N)
+        rec = self._solve(k, x_meas, history, end, use_tail=end < self.N, deadline=deadline, kind="window")
+        if not rec.accepted and not rec.plan_still_valid and end < self.N:
+            full = self._solve(
+                k, x_meas, history, self.N, use_tail=False,
+                deadline=self.settings.full_replan_deadline, kind="full",
+            )
+            full.message = f"window: {rec.status} {rec.message}; " + full.message
+            full.build_time += rec.build_time
+            full.solve_time += rec.solve_time
+            rec = full
+        if not rec.accepted:
+            rec.kind = "kept"
+        self.records.append(rec)
+        return rec
+
+    def _solve(self, k, x_meas, history, end, use_tail, deadline, kind) -> ReplanRecord:
+        sc = self.scenario
+        tail = self.plan_positions()[end + 1 :] if use_tail else None
+        problem = PlanningProblem(
+            vehicle=self.model,
+            horizon=self.N,
+            initial_state=np.asarray(x_meas, dtype=float),
+            spec=sc.spec,
+            regions=self.regions,
+            workspace=sc.workspace,
+            cost_weights=sc.cost_weights,
+            loop=sc.loop,
+            start=k,
+            history=np.asarray(history, dtype=float).reshape(k, 2),
+            window_end=end,
+            tail_positions=tail,
+            terminal_state=self.plan_states[end] if use_tail else None,
+            loop_position=self.plan_states[0, self._pos] if sc.loop else None,
+        )
+        t0 = time.perf_counter()
+        try:
+            enc = encode(problem, self.settings.encoding)
+        except EncodingError as exc:
+            return ReplanRecord(k, k * self.dt, "infeasible", kind, 0.0, time.perf_counter() - t0, None, False, str(exc))
+        build = time.perf_counter() - t0
+        if enc.infeasible_reasons:
+            return ReplanRecord(k, k * self.dt, "infeasible", kind, 0.0, build, None, False, enc.infeasible_reasons[0])
+        hint = enc.hint_from(self.plan_states[k : end + 1], self.plan_inputs[k:end])
+        # when the vehicle is on its plan, the plan is a solution of this window: only a
+        # better one is worth taking, and the first one found is taken
+        # the current plan still counts only if it satisfies the spec under the current
+        # predictions (update_predictions may have moved an obstacle onto it)
+        on_plan = np.allclose(x_meas, self.plan_states[k], atol=1e-6) and self._plan_holds(k, history)
+        # the current plan's cost over the window
+        planned = float(np.sum(np.abs(self.plan_inputs[k:end]) @ sc.cost_weights.reshape(-1)))
+        current = planned if on_plan else None
+        settings = SolveSettings(
+            time_limit=max(deadline - build, 0.02),
+            relative_gap=self.settings.gap,
+            threads=self.settings.threads,
+            hint=hint,
+            objective_limit=None if current is None else current * (1 - self.settings.gap),
+            callbacks=False,  # (the objective limit registers them when SCIP needs them for it)
+        )
+        res = self.backend.solve(enc.model, settings)
+        if on_plan and (not res.has_solution or res.objective >= current * (1 - 1e-6)):
+            return ReplanRecord(
+                k, k * self.dt, res.status, kind, res.solve_time, build, current, False,
+                "no better plan than the current one", plan_still_valid=True,
+            )
+        if not res.has_solution:
+            return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, None, False, res.message)
+        if not on_plan and res.status != "optimal" and res.objective > COSTLIER * planned:
+            # off the plan, a solve cut short by its deadline can return a plan far from any
+            # optimum (the demo: 0.16 where the plan's window costs about 0.01, flown fast
+            # through the 0.1 m gap between O3 and the fence); the verified plan is kept and
+            # the tracking controller brings the vehicle back onto it
+            return ReplanRecord(
+                k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False,
+                f"a plan of cost {res.objective:.4g}, not proven optimal, where the current one costs "
+                f"{planned:.4g} over the window; kept the current plan", plan_still_valid=True,
+            )
+        traj = enc.decode(res.x)
+        states = self.plan_states.copy()
+        inputs = self.plan_inputs.copy()
+        states[k : end + 1] = traj.states
+        inputs[k:end] = traj.inputs
+        positions = np.vstack([np.asarray(history).reshape(k, 2), states[k:, self._pos]])
+        if not use_tail and end < self.N:
+            return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False, "no tail")
+        ok = holds(sc.spec, labels(self.regions, positions, self.dt), self.dt)
+        if not ok:
+            return ReplanRecord(
+                k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False,
+                "BUG: the window plan failed its own monitor; kept the last verified plan",
+            )
+        self.plan_states, self.plan_inputs = states, inputs
+        return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, True)
+
+    def _plan_holds(self, k: int, history: np.ndarray) -> bool:
+        positions = np.vstack([np.asarray(history).reshape(k, 2), self.plan_positions()[k:]])
+        return holds(self.scenario.spec, labels(self.regions, positions, self.dt), self.dt)
+
+    # ---------------------------------------------------------------- figures
+    def latency_stats(self) -> dict[str, float]:
+        lat = np.array([r.latency for r in self.records if r.status != "skipped"])
+        if lat.size == 0:
+            return {"p50": 0.0, "p95": 0.0, "max": 0.0}
+        return {
+            "p50": float(np.percentile(lat, 50)),
+            "p95": float(np.percentile(lat, 95)),
+            "max": float(lat.max()),
+        }

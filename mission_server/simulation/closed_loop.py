@@ -1,0 +1,577 @@
+"""Closed-loop simulation: receding-horizon planner + tracking controller + plant, one process.
+
+``run_closed_loop(scenario, settings)``:
+
+1. **Initial plan.** A full-horizon plan of the scenario, encoded with the closed-loop
+   margins (``EncoderOptions(inset=margin, clearance=margin)``, default 0.1 m: "inside" a
+   region is planned 0.1 m deep, "outside" 0.1 m clear), solved within ``time_limit`` and
+   checked by :func:`mission_server.planning.verification.check_plan`. For a piecewise-affine model
+   (the car) the solve is hinted with :func:`mission_server.planning.planner.guided_first_hint`
+   (computed first, at most min(60 s, time_limit / 2) more). It is the first reference of
+   the :class:`~mission_server.planning.receding.RecedingHorizonPlanner` (whose window problems use the
+   same margins) and its objective is the ``reference_cost``.
+2. **Loop** k = 0 .. N-1, with x(k) the plant's state at sample k:
+
+   * every ``replan_every`` samples: ``planner.make_step(k, x(k), positions 0..k-1)``;
+   * u(k) = :class:`~mission_server.simulation.tracking.TrackingController` on the planner's current plan
+     (u_p(k) + K (x_p(k) - x(k)), clipped to the input bounds);
+   * x(k+1) = plant(x(k), u(k)) + w(k). Plant ``linear``: the scenario's discrete model
+     (``model.step``); ``nonlinear``: the full model of :mod:`vehicles.plants` (the
+     Newton-Euler quadrotor integrated by RK4 in substeps of at most 10 ms, the exact
+     unicycle, the exact point mass), with u held over the step.
+   * Disturbance w(k): Gaussian, standard deviation ``disturbance`` metres on each planar
+     position state (x, y), independent per step; with the nonlinear plant also ``disturbance``
+     m/s on each planar velocity state (vx, vy) where the model has them (the car has none).
+     Seeded by ``seed``.
+3. **Moving obstacles that depart from their prediction.** With ``obstacle_drift`` = d
+   (m/s) every moving region of velocity v truly moves with v + d n, n = v / |v| turned
+   90 degrees counter-clockwise (to the left of its motion; d < 0: to the right), from t = 0.
+   The planner is told the true velocity (``planner.update_predictions``) at its first
+   replanning tick at or after step ``drift_reveal_step`` (default 1: as soon as the obstacle
+   has moved); before that it plans with the scenario's prediction.
+4. **Verdict.** The flown positions at the sample times are checked by the MTL monitor
+   against the scenario's spec with the TRUE regions (``satisfied``), with the robustness
+   margin rho(0) (metres; > 0 satisfied, < 0 violated). Also reported: whether every flown
+   position lies in the workspace, the flown cost sum_k w . |u(k)| of the inputs actually
+   applied, and the replan latencies (build + solve of every tick: p50 / p95 / max).
+
+Not checked on the flown trajectory: the segments between samples (the plans avoid the
+obstacles between samples, the disturbed flight is only checked at the samples, as FORMAT.md's
+semantics is).
+
+The command line ``python -m mission_server simulate`` (:func:`add_simulate_arguments`,
+:func:`run_simulate`) prints one line per tick on stderr and a summary on stdout; exit 0 when
+the flown trajectory satisfies the spec, 5 when it does not, 2 bad input, 3 / 4 when the
+initial plan is infeasible / not found within the time limit, 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from encoders.encoding.encoder import encode
+from encoders.mtl import holds, robustness
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
+from encoders.regions import Region, labels, margins
+from mission_server.planning.planner import PlanResult, PlanSettings, guided_first_hint, solve_encoding
+from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
+from mission_server.simulation.tracking import TrackingController
+
+__all__ = [
+    "PLANTS",
+    "SimulateSettings",
+    "SimulateSettingsError",
+    "SimulationResult",
+    "InitialPlanError",
+    "initial_plan",
+    "true_regions",
+    "run_closed_loop",
+    "add_simulate_arguments",
+    "run_simulate",
+    "EXIT_VIOLATED",
+]
+
+PLANTS = ("linear", "nonlinear")
+EXIT_VIOLATED = 5
+
+
+class SimulateSettingsError(ValueError):
+    """A simulation setting is out of range (the message says which and why)."""
+
+
+class InitialPlanError(RuntimeError):
+    """No verified initial full-horizon plan; ``plan`` holds the planner's result."""
+
+    def __init__(self, message: str, plan: PlanResult) -> None:
+        super().__init__(message)
+        self.plan = plan
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_count(v: Any, minimum: int) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= minimum
+
+
+@dataclass
+class SimulateSettings:
+    """Settings of :func:`run_closed_loop` (see the module docstring).
+
+    ``window`` and ``replan_every`` in steps; ``disturbance`` metres (and m/s, nonlinear);
+    ``obstacle_drift`` m/s; ``time_limit`` seconds for the initial full plan; ``deadline``
+    seconds per window replan (None: 0.8 dt); ``full_replan_deadline`` seconds for a replan of
+    the whole remaining horizon (when the window cannot rejoin its reference); ``margin``
+    metres (the encoder's inset and clearance, initial plan and replans).
+    """
+
+    window: int = 20
+    replan_every: int = 1
+    plant: str = "linear"
+    disturbance: float = 0.0
+    obstacle_drift: float = 0.0
+    drift_reveal_step: int = 1
+    seed: int = 0
+    backend: str = "scip"
+    time_limit: float = 60.0
+    deadline: float | None = None
+    full_replan_deadline: float = 10.0
+    margin: float = 0.1
+    gap: float = 0.02
+    threads: int = 1
+
+    def __post_init__(self) -> None:
+        from encoders.solvers.backends import BACKENDS
+
+        self.backend = str(self.backend).lower()
+        problems = []
+        if not _is_count(self.window, 1):
+            problems.append(f"window must be a whole number of steps >= 1, got {self.window!r}")
+        if not _is_count(self.replan_every, 1):
+            problems.append(f"replan_every must be a whole number of steps >= 1, got {self.replan_every!r}")
+        if self.plant not in PLANTS:
+            problems.append(f"plant must be one of {', '.join(PLANTS)}, got {self.plant!r}")
+        if not (_is_number(self.disturbance) and self.disturbance >= 0):
+            problems.append(f"disturbance must be a standard deviation >= 0 (metres), got {self.disturbance!r}")
+        if not _is_number(self.obstacle_drift):
+            problems.append(f"obstacle_drift must be a finite speed (m/s), got {self.obstacle_drift!r}")
+        if not _is_count(self.drift_reveal_step, 0):
+            problems.append(f"drift_reveal_step must be a step >= 0, got {self.drift_reveal_step!r}")
+        if not _is_count(self.seed, 0):
+            problems.append(f"seed must be a whole number >= 0, got {self.seed!r}")
+        if self.backend not in BACKENDS:
+            problems.append(f"unknown backend {self.backend!r}; choose one of {', '.join(BACKENDS)}")
+        if not (_is_number(self.time_limit) and self.time_limit > 0):
+            problems.append(f"time_limit must be a positive number of seconds, got {self.time_limit!r}")
+        if self.deadline is not None and not (_is_number(self.deadline) and self.deadline > 0):
+            problems.append(f"deadline must be a positive number of seconds, got {self.deadline!r}")
+        if not (_is_number(self.full_replan_deadline) and self.full_replan_deadline > 0):
+            problems.append(f"full_replan_deadline must be a positive number of seconds, "
+                            f"got {self.full_replan_deadline!r}")
+        if not (_is_number(self.margin) and self.margin >= 0):
+            problems.append(f"margin must be >= 0 metres, got {self.margin!r}")
+        if not (_is_number(self.gap) and 0 <= self.gap < 1):
+            problems.append(f"gap must be a relative gap in [0, 1), got {self.gap!r}")
+        if not _is_count(self.threads, 1):
+            problems.append(f"threads must be a whole number >= 1, got {self.threads!r}")
+        if problems:
+            raise SimulateSettingsError("; ".join(problems))
+
+    @property
+    def encoder_options(self) -> EncoderOptions:
+        return EncoderOptions(inset=self.margin, clearance=self.margin)
+
+
+def _num(x: float | None) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def _rows(a: np.ndarray | None) -> list:
+    return [] if a is None else np.asarray(a, dtype=float).tolist()
+
+
+@dataclass
+class SimulationResult:
+    """The outcome of :func:`run_closed_loop`; ``to_json()`` is the run file."""
+
+    scenario: str
+    settings: SimulateSettings
+    dt: float
+    times: np.ndarray  # (N+1,)
+    positions: np.ndarray  # (N+1, 2) flown
+    states: np.ndarray  # (N+1, n) flown
+    inputs: np.ndarray  # (N, m) applied
+    replans: list[ReplanRecord]
+    latency: dict[str, float]
+    satisfied: bool
+    robustness: float
+    inside_workspace: bool
+    flown_cost: float
+    reference_cost: float | None
+    reference_positions: np.ndarray  # the initial plan's positions
+    regions: dict[str, Region]  # the true regions the verdict was made with
+    initial_plan_status: str = ""
+    initial_plan_time: float = 0.0
+    prediction_update_step: int | None = None
+    wall_time: float = 0.0
+    controller_unstabilizable_modes: list[int] = field(default_factory=list)
+
+    @property
+    def accepted_replans(self) -> int:
+        return sum(1 for r in self.replans if r.accepted)
+
+    def count(self, kind: str) -> int:
+        """Ticks of ``kind``: ``window`` / ``full`` (accepted plans of that kind), ``still_valid``
+        (on the plan, no cheaper one), ``fallback`` (no new plan: the last one is flown on),
+        ``full_attempts`` (ticks whose window failed, so the whole remainder was replanned)."""
+        if kind == "still_valid":
+            return sum(1 for r in self.replans if r.plan_still_valid)
+        if kind == "fallback":
+            return sum(1 for r in self.replans if not r.accepted and not r.plan_still_valid)
+        if kind == "full_attempts":
+            return sum(1 for r in self.replans if r.message.startswith("window:"))
+        return sum(1 for r in self.replans if r.accepted and r.kind == kind)
+
+    def to_json(self) -> dict[str, Any]:
+        s = dataclasses.asdict(self.settings)
+        return {
+            "scenario": self.scenario,
+            "dt": self.dt,
+            "times": _rows(self.times),
+            "positions": _rows(self.positions),
+            "states": _rows(self.states),
+            "inputs": _rows(self.inputs),
+            "replans": [r.to_json() for r in self.replans],
+            "latency": {k: float(v) for k, v in self.latency.items()},
+            "satisfied": bool(self.satisfied),
+            "robustness": _num(self.robustness),
+            "inside_workspace": bool(self.inside_workspace),
+            "flown_cost": float(self.flown_cost),
+            "reference_cost": _num(self.reference_cost),
+            "reference_positions": _rows(self.reference_positions),
+            "initial_plan": {"status": self.initial_plan_status, "solve_time_s": self.initial_plan_time},
+            "prediction_update_step": self.prediction_update_step,
+            "replan_counts": {
+                "ticks": len(self.replans),
+                "accepted": self.accepted_replans,
+                "window": self.count("window"),
+                "full": self.count("full"),
+                "still_valid": self.count("still_valid"),
+                "fallback": self.count("fallback"),
+                "full_attempts": self.count("full_attempts"),
+            },
+            "true_velocities": {n: r.velocity.tolist() for n, r in self.regions.items() if r.is_moving},
+            "wall_time_s": self.wall_time,
+            "settings": s,
+        }
+
+
+# --------------------------------------------------------------------------- pieces
+
+
+def true_regions(regions: dict[str, Region], drift: float) -> dict[str, Region]:
+    """The regions as they truly move: each moving region's velocity v becomes v + drift n,
+    n = v / |v| turned 90 degrees counter-clockwise (module docstring); static ones unchanged."""
+    out: dict[str, Region] = {}
+    for name, r in regions.items():
+        if r.is_moving and drift != 0.0:
+            v = np.asarray(r.velocity, dtype=float)
+            n = np.array([-v[1], v[0]]) / np.linalg.norm(v)
+            out[name] = Region(name, r.polygon, v + drift * n)
+        else:
+            out[name] = r
+    return out
+
+
+def initial_plan(scenario, settings: SimulateSettings) -> PlanResult:
+    """The full-horizon plan with the closed-loop margins (never raises for a failed plan;
+    raises EncodingError for a problem that cannot be encoded)."""
+    problem = PlanningProblem(
+        vehicle=scenario.vehicle,
+        horizon=scenario.horizon,
+        initial_state=np.asarray(scenario.initial_state, dtype=float),
+        spec=scenario.spec,
+        regions=scenario.regions,
+        workspace=scenario.workspace,
+        cost_weights=scenario.cost_weights,
+        loop=scenario.loop,
+    )
+    problem.validate()
+    # the default encoding proves its optimum through the task bound (planner.DEFAULT_TASK_BOUND)
+    enc = encode(problem, dataclasses.replace(settings.encoder_options, task_bound="prove"))
+    plan_settings = PlanSettings(backend=settings.backend, time_limit=settings.time_limit,
+                                 gap=0.01, threads=max(settings.threads, 1), clearance=settings.margin)
+    hint = None
+    if not scenario.vehicle.is_lti:  # the car: see mission_server.planning.planner.plan_scenario
+        hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
+    return solve_encoding(scenario, plan_settings, enc, hint=hint)
+
+
+class _Plant:
+    """x(k+1) = plant(x(k), u(k)) + w(k) (module docstring)."""
+
+    def __init__(self, model, kind: str, sigma: float, rng: np.random.Generator) -> None:
+        self.model = model
+        self.kind = kind
+        self.sigma = sigma
+        self.rng = rng
+        self.nonlinear = model.plant() if kind == "nonlinear" else None
+        self.pos = list(model.position_index)
+        self.vel = [model.state_names.index(n) for n in ("vx", "vy") if n in model.state_names]
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if self.nonlinear is None:
+            nxt = self.model.step(x, u)
+        else:
+            nxt = np.asarray(self.nonlinear.step(x, u, self.model.dt), dtype=float)
+        if self.sigma > 0:
+            nxt = nxt.copy()
+            nxt[self.pos] += self.rng.normal(0.0, self.sigma, size=2)
+            if self.nonlinear is not None and self.vel:
+                nxt[self.vel] += self.rng.normal(0.0, self.sigma, size=len(self.vel))
+        return nxt
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def run_closed_loop(
+    scenario,
+    settings: SimulateSettings | None = None,
+    *,
+    plan: PlanResult | None = None,
+    progress: Callable[[int, ReplanRecord], None] | None = None,
+) -> SimulationResult:
+    """Fly ``scenario`` in closed loop (module docstring).
+
+    ``plan``: a verified full-horizon plan to start from (default: :func:`initial_plan`, made
+    with the margins). ``progress(k, record)`` is called after every replanning tick.
+    Raises :class:`InitialPlanError` when there is no verified initial plan.
+    """
+    settings = settings or SimulateSettings()
+    t_wall = time.perf_counter()
+    model = scenario.vehicle
+    N, dt = scenario.horizon, scenario.dt
+    if plan is None:
+        plan = initial_plan(scenario, settings)
+    if not plan.has_plan:
+        raise InitialPlanError(f"no initial plan: {plan.status}", plan)
+    if not plan.verified:
+        raise InitialPlanError("the initial plan failed its verification: "
+                               + "; ".join(plan.verification.problems), plan)
+    if plan.states.shape[0] != N + 1:
+        raise InitialPlanError(f"the initial plan has {plan.states.shape[0] - 1} steps, the scenario {N}", plan)
+
+    planner = RecedingHorizonPlanner(
+        scenario,
+        RecedingSettings(window=settings.window, replan_every=settings.replan_every,
+                         backend=settings.backend, deadline=settings.deadline,
+                         full_replan_deadline=settings.full_replan_deadline, gap=settings.gap,
+                         threads=settings.threads, encoding=settings.encoder_options),
+        plan.states, plan.inputs,
+    )
+    controller = TrackingController(model, position_tolerance=max(settings.margin, 0.05))
+    truth = true_regions(scenario.regions, settings.obstacle_drift)
+    changed = {n: r for n, r in truth.items() if r is not scenario.regions[n]}
+    plant = _Plant(model, settings.plant, settings.disturbance, np.random.default_rng(settings.seed))
+
+    ix, iy = model.position_index
+    X = np.zeros((N + 1, model.n_states))
+    U = np.zeros((N, model.n_inputs))
+    X[0] = np.asarray(scenario.initial_state, dtype=float)
+    update_step: int | None = None
+    for k in range(N):
+        if k % settings.replan_every == 0:
+            if changed and update_step is None and k >= settings.drift_reveal_step:
+                planner.update_predictions(changed)
+                update_step = k
+            rec = planner.make_step(k, X[k], X[:k][:, [ix, iy]])
+            if progress is not None:
+                progress(k, rec)
+        U[k] = controller.control(X[k], planner.plan_states[k], planner.plan_inputs[k])
+        X[k + 1] = plant.step(X[k], U[k])
+
+    P = X[:, [ix, iy]]
+    ok = bool(holds(scenario.spec, labels(truth, P, dt), dt))
+    rho = float(robustness(scenario.spec, margins(truth, P, dt), dt)[0])
+    inside = bool(np.all(scenario.workspace.contains(P, 0.0))) if scenario.workspace is not None else True
+    w = np.broadcast_to(np.asarray(scenario.cost_weights, dtype=float), (model.n_inputs,))
+    return SimulationResult(
+        scenario=scenario.name,
+        settings=settings,
+        dt=dt,
+        times=np.arange(N + 1) * dt,
+        positions=P,
+        states=X,
+        inputs=U,
+        replans=list(planner.records),
+        latency=planner.latency_stats(),
+        satisfied=ok,
+        robustness=rho,
+        inside_workspace=inside,
+        flown_cost=float(np.sum(np.abs(U) @ w)),
+        reference_cost=plan.objective,
+        reference_positions=np.asarray(plan.positions, dtype=float),
+        regions=truth,
+        initial_plan_status=plan.status,
+        initial_plan_time=float(plan.solve_time),
+        prediction_update_step=update_step,
+        wall_time=time.perf_counter() - t_wall,
+        controller_unstabilizable_modes=list(controller.unstabilizable),
+    )
+
+
+def plot_result(scenario, result: SimulationResult, path: str):
+    """The flown trajectory on the paper-like figure, with the TRUE obstacles."""
+    from mission_server.planning.plotting import plot_plan
+    from mission_server.planning.verification import always_avoided_windows
+
+    shown = dataclasses.replace(scenario, regions=result.regions)
+    headings = None
+    if scenario.vehicle.name == "car":
+        headings = result.states[:, scenario.vehicle.state_index("theta")]
+    s = result.settings
+    verdict = "satisfied" if result.satisfied else "VIOLATED"
+    title = (f"{scenario.name}: closed loop, window {s.window}, {s.plant} plant, disturbance "
+             f"{s.disturbance:g} m, drift {s.obstacle_drift:g} m/s: {verdict}, "
+             f"rho = {result.robustness:.3g} m, J = {result.flown_cost:.4g}")
+    obstacles = list(always_avoided_windows(scenario.spec, scenario.dt, scenario.horizon)) or None
+    return plot_plan(shown, result.positions, result.times, path, title=title, headings=headings,
+                     obstacles=obstacles)
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``python -m mission_server simulate``."""
+    from mission_server.commands.cli import BACKEND_NAMES, _positive_float, _positive_int
+
+    def non_negative(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (v >= 0 and math.isfinite(v)):
+            raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+        return v
+
+    def finite(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        return v
+
+    def seed(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+        return v
+
+    p.description = ("Fly a scenario in closed loop: receding-horizon planner, LQR tracking "
+                     "controller, plant; check the flown trajectory against the spec.")
+    p.epilog = ("exit codes: 0 the flown trajectory satisfies the spec, 5 it does not, 1 internal "
+                "error, 2 bad input, 3 the initial plan is infeasible, 4 no initial plan within "
+                "the time limit")
+    p.add_argument("scenario", help="scenario file, or the name of a shipped scenario")
+    p.add_argument("--window", type=_positive_int, default=20, metavar="W",
+                   help="replanning window, steps (default 20)")
+    p.add_argument("--replan-every", type=_positive_int, default=1, metavar="K",
+                   help="replan every K steps (default 1)")
+    p.add_argument("--plant", choices=PLANTS, default="linear",
+                   help="linear: the scenario's model; nonlinear: the full model (default linear)")
+    p.add_argument("--disturbance", type=non_negative, default=0.0, metavar="SIGMA",
+                   help="std. dev. (m) of the Gaussian position disturbance per step; nonlinear "
+                        "plant: also SIGMA m/s on the planar velocities (default 0)")
+    p.add_argument("--obstacle-drift", type=finite, default=0.0, metavar="V",
+                   help="m/s added to each moving obstacle's velocity, perpendicular to it "
+                        "(to its left; negative: right); the planner learns it at its next tick")
+    p.add_argument("--seed", type=seed, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--backend", default="scip", choices=BACKEND_NAMES, help="MILP solver (default scip)")
+    p.add_argument("--time-limit", type=_positive_float, default=60.0, metavar="S",
+                   help="time limit of the initial full-horizon plan, seconds (default 60)")
+    p.add_argument("--deadline", type=_positive_float, default=None, metavar="S",
+                   help="deadline of each window replan, seconds (default 0.8 dt)")
+    p.add_argument("--margin", type=non_negative, default=0.1, metavar="M",
+                   help="planned inset into regions and clearance from obstacles, m (default 0.1)")
+    p.add_argument("--out", metavar="run.json", default=None, help="write the run file here")
+    p.add_argument("--plot", metavar="run.png", default=None, help="write the plot here")
+    p.add_argument("--quiet", action="store_true", help="no per-tick progress on stderr")
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    """``python -m mission_server simulate``: see the module docstring for the exit codes."""
+    from mission_server.commands.cli import (EXIT_INFEASIBLE, EXIT_INTERNAL, EXIT_NO_PLAN, InputError,
+                                    _load, _print_summary, _write_json, eprint)
+
+    scenario = _load(args.scenario)
+    try:
+        settings = SimulateSettings(
+            window=args.window, replan_every=args.replan_every, plant=args.plant,
+            disturbance=args.disturbance, obstacle_drift=args.obstacle_drift, seed=args.seed,
+            backend=args.backend, time_limit=args.time_limit, deadline=args.deadline,
+            margin=args.margin,
+        )
+    except SimulateSettingsError as exc:
+        raise InputError(str(exc)) from None
+    N = scenario.horizon
+    if not args.quiet:
+        eprint(f"{scenario.name}: initial full-horizon plan ({settings.backend}, margin "
+               f"{settings.margin:g} m, time limit {settings.time_limit:g} s) ...")
+    plan = initial_plan(scenario, settings)
+    if not args.quiet:
+        eprint(f"initial plan: {plan.status}, objective {plan.objective}, {plan.solve_time:.1f} s")
+    if not plan.has_plan:
+        if plan.status == "infeasible":
+            eprint("no initial plan: the problem is infeasible"
+                   + (": " + "; ".join(plan.infeasible_reasons) if plan.infeasible_reasons else ""))
+            return EXIT_INFEASIBLE
+        eprint(f"no initial plan within the time limit ({settings.time_limit:g} s)")
+        return EXIT_NO_PLAN
+    if not plan.verified:
+        eprint("internal error: the initial plan failed verification: "
+               + "; ".join(plan.verification.problems))
+        return EXIT_INTERNAL
+
+    def tick(k: int, rec: ReplanRecord) -> None:
+        if args.quiet:
+            return
+        mark = "accepted" if rec.accepted else ("plan still valid" if rec.plan_still_valid else "kept last plan")
+        msg = f"  ({rec.message})" if rec.message and not rec.accepted and not rec.plan_still_valid else ""
+        eprint(f"step {k:3d}/{N}  t = {k * scenario.dt:6.2f} s  {rec.kind:6s} {rec.status:10s} {mark:16s} "
+               f"latency {1000 * rec.latency:7.1f} ms{msg}")
+
+    result = run_closed_loop(scenario, settings, plan=plan, progress=tick)
+    lat = result.latency
+    lines = [
+        ("scenario", f"{scenario.name}  ({scenario.source})"),
+        ("closed loop", f"window {settings.window}, replan every {settings.replan_every}, {settings.plant} "
+                        f"plant, disturbance {settings.disturbance:g} m, obstacle drift "
+                        f"{settings.obstacle_drift:g} m/s, seed {settings.seed}"),
+        ("initial plan", f"{plan.status}, objective {plan.objective:.4g}, solve {plan.solve_time:.1f} s "
+                         f"(margin {settings.margin:g} m)"),
+        ("replans", f"{len(result.replans)} ticks: {result.accepted_replans} new plans accepted "
+                    f"({result.count('window')} window, {result.count('full')} full), "
+                    f"{result.count('still_valid')} on the plan with no cheaper one, "
+                    f"{result.count('fallback')} without a new plan (flew on the last one); "
+                    f"{result.count('full_attempts')} full replans tried"),
+        ("latency", f"p50 {1000 * lat['p50']:.1f} ms, p95 {1000 * lat['p95']:.1f} ms, max "
+                    f"{1000 * lat['max']:.1f} ms (control period {1000 * scenario.dt:g} ms)"),
+        ("cost", f"flown {result.flown_cost:.4g}, initial plan {plan.objective:.4g}"),
+        ("verdict", f"{'satisfied' if result.satisfied else 'VIOLATED'} (robustness "
+                    f"{result.robustness:.4g} m; inside the workspace: "
+                    f"{'yes' if result.inside_workspace else 'NO'})"),
+    ]
+    if result.prediction_update_step is not None:
+        lines.insert(4, ("predictions", f"true obstacle velocities given to the planner at step "
+                                        f"{result.prediction_update_step}"))
+    if args.out:
+        lines.append(("run file", str(_write_json(args.out, result.to_json()))))
+    if args.plot:
+        try:
+            lines.append(("plot", str(plot_result(scenario, result, args.plot))))
+        except OSError as exc:
+            raise InputError(f"{args.plot}: cannot write the plot: {exc.strerror or exc}") from None
+    _print_summary(lines)
+    return 0 if result.satisfied else EXIT_VIOLATED
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from mission_server.commands.cli import main
+
+    sys.exit(main(["simulate", *sys.argv[1:]]))
