@@ -16,7 +16,7 @@ import vehicles
 from vehicles import ModelConfigError, VehicleModel, build_model
 from vehicles import car, double_integrator, quadrotor
 from vehicles.base import G, AffineMode, zoh
-from vehicles.plants import (DiscreteModelPlant, DoubleIntegratorPlant, Plant, QuadrotorPlant,
+from vehicles.plants import (plant_for, DiscreteModelPlant, DoubleIntegratorPlant, Plant, QuadrotorPlant,
                              UnicyclePlant, euler_to_matrix, matrix_to_euler, simulate)
 
 # the shared case studies; the package keeps an identical copy for checkouts without ../shared
@@ -135,13 +135,13 @@ def test_quadrotor_hover_is_an_equilibrium():
     hover = np.zeros(10)
     hover[:3] = [3.0, -2.0, 1.5]
     np.testing.assert_array_equal(model.step(hover, np.zeros(3)), hover)
-    np.testing.assert_allclose(model.plant().step(hover, np.zeros(3), 0.5), hover, atol=1e-12)
+    np.testing.assert_allclose(plant_for(model).step(hover, np.zeros(3), 0.5), hover, atol=1e-12)
 
 
 def test_quadrotor_sign_conventions_in_plant():
     """Pitch up accelerates +x, roll right accelerates -y, in the plant as in the model."""
     model = build_model("quadrotor", QUAD_CFG, 0.5)
-    plant = model.plant()
+    plant = plant_for(model)
     x = np.zeros(10)
     x[2] = 1.0
     x[7] = 0.05                                     # theta > 0
@@ -155,7 +155,7 @@ def test_quadrotor_sign_conventions_in_plant():
 def test_quadrotor_plant_agrees_with_model_to_first_order():
     """Deviation from hover scaled by eps: plant - model = O(eps^2)."""
     model = build_model("quadrotor", QUAD_CFG, 0.5)
-    plant = model.plant()
+    plant = plant_for(model)
     rng = np.random.default_rng(2)
     hover = np.zeros(10)
     hover[:3] = [1.0, 2.0, 1.0]
@@ -223,7 +223,7 @@ def test_car_mode_selection_picks_nearest_heading():
 
 def test_car_linearization_exact_at_linearization_point():
     model = build_model("car", CAR_CFG, 0.5)
-    plant = model.plant()
+    plant = plant_for(model)
     for k, th in enumerate(model.extras["headings"]):
         x = np.array([1.0, 2.0, th])
         assert model.mode_of(x) == k
@@ -233,7 +233,7 @@ def test_car_linearization_exact_at_linearization_point():
 
 def test_car_model_close_to_unicycle_for_small_deviation():
     model = build_model("car", CAR_CFG, 0.5)
-    plant = model.plant()
+    plant = plant_for(model)
     th = model.extras["headings"][9]
     errors = []
     for eps in (0.1, 0.05):
@@ -276,7 +276,7 @@ def test_double_integrator_formulas_and_plant():
     expected = [1.0 + dt * 0.5 + dt**2 / 2 * 0.4, 2.0 - dt * 0.3 - dt**2 / 2 * 1.0,
                 0.5 + dt * 0.4, -0.3 - dt * 1.0]
     np.testing.assert_allclose(model.step(x, u), expected, atol=1e-15)
-    np.testing.assert_allclose(model.plant().step(x, u, dt), expected, atol=1e-15)
+    np.testing.assert_allclose(plant_for(model).step(x, u, dt), expected, atol=1e-15)
     np.testing.assert_array_equal(model.state_upper, [np.inf, np.inf, 2.0, 2.0])
     np.testing.assert_array_equal(model.input_lower, [-2.0, -2.0])
     # the exact plant at another step agrees with two model steps
@@ -292,7 +292,7 @@ def test_linear_model_and_plant():
     np.testing.assert_array_equal(model.state_lower, [-np.inf, -np.inf, -2.0, -np.inf])
     np.testing.assert_array_equal(model.state_upper, [np.inf, np.inf, 2.0, 2.0])
     np.testing.assert_array_equal(model.input_lower, [-1.0, -np.inf])
-    plant = model.plant()
+    plant = plant_for(model)
     assert isinstance(plant, DiscreteModelPlant) and isinstance(plant, Plant)
     x, u = np.array([1.0, 2.0, 0.5, -0.3]), np.array([0.4, -1.0])
     np.testing.assert_array_equal(plant.step(x, u, 0.5), model.step(x, u))
@@ -448,7 +448,7 @@ def test_shared_scenario_vehicles_build(path):
     for name, value in cfg.get("initial_state", {}).items():
         x0[model.state_index(name)] = value
     assert np.all(model.state_lower <= x0) and np.all(x0 <= model.state_upper)
-    plant = model.plant()
+    plant = plant_for(model)
     assert plant.state_names == model.state_names and plant.input_names == model.input_names
     u = np.clip(np.zeros(model.n_inputs), model.input_lower, model.input_upper)
     assert np.all(np.isfinite(plant.step(x0, u, model.dt)))

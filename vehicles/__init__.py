@@ -1,7 +1,7 @@
 """Vehicle models for the MILP planner and nonlinear plants for closed-loop simulation.
 
 ``build_model(name, cfg, dt)`` turns a scenario's ``vehicle`` mapping into a
-:class:`VehicleModel` (discrete-time, piecewise affine, with box bounds); ``model.plant()``
+:class:`VehicleModel` (discrete-time, piecewise affine, with box bounds); ``vehicles.plants.plant_for(model)``
 gives the matching nonlinear plant. Models, state and input names (in order):
 
 - ``quadrotor``: states x y z vx vy vz phi theta p q; inputs thrust (= F - m g),

@@ -24,13 +24,10 @@ import math
 import numbers
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import TYPE_CHECKING, Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 import scipy.linalg
-
-if TYPE_CHECKING:  # pragma: no cover
-    from vehicles.plants import Plant
 
 #: Gravitational acceleration used by every model (m/s^2), as in the seed paper.
 G = 9.81
@@ -268,12 +265,6 @@ class VehicleModel:
         for t, u in enumerate(U):
             X[t + 1] = self.modes[self.mode_of(X[t])].step(X[t], u)
         return X
-
-    def plant(self) -> "Plant":
-        """The nonlinear simulation plant of this vehicle (see :mod:`vehicles.plants`)."""
-        from vehicles.plants import plant_for
-
-        return plant_for(self)
 
     @staticmethod
     def _vector(v: Sequence[float], size: int, name: str) -> np.ndarray:

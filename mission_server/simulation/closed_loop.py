@@ -63,6 +63,7 @@ from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels, margins
 from mission_server.planning.planner import PlanResult, PlanSettings, guided_first_hint, solve_encoding
 from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
+from vehicles.plants import plant_for
 from mission_server.simulation.tracking import TrackingController
 
 __all__ = [
@@ -304,7 +305,7 @@ class _Plant:
         self.kind = kind
         self.sigma = sigma
         self.rng = rng
-        self.nonlinear = model.plant() if kind == "nonlinear" else None
+        self.nonlinear = plant_for(model) if kind == "nonlinear" else None
         self.pos = list(model.position_index)
         self.vel = [model.state_names.index(n) for n in ("vx", "vy") if n in model.state_names]
 
