@@ -9,12 +9,13 @@ import pytest
 import scipy.sparse as sp
 
 from encoders.solvers.backends import SolveSettings, get_backend
-from encoders.bounds.search import _displacement_lp, _Lp, reach_table
+from encoders.bounds.block_lp import Lp
+from encoders.bounds.relaxation import _displacement_lp, reach_table
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions
 from encoders.bounds.decomposition import solve_with_task_bound
 from mission_server.simulation.bench import _first_of_prove
-from mission_server.planning.planner import PlanSettings, _problem, _result
+from mission_server.planning.planner import PlanSettings, _result
 from mission_server.planning.scenario import load_scenario
 from tests.test_bounds import DI_VEHICLE, _scenario
 
@@ -24,7 +25,7 @@ def _reach_by_full_lp(vehicle, steps: int) -> np.ndarray:
     X, A, lo, hi, lb, ub = _displacement_lp(vehicle, steps)
     n_cols = A.shape[1]
     ix, iy = vehicle.position_index
-    lp = _Lp(np.zeros(n_cols), sp.csr_matrix(A), lo, hi, lb, ub)
+    lp = Lp(np.zeros(n_cols), sp.csr_matrix(A), lo, hi, lb, ub)
     r = np.zeros((2, steps + 1))
     for axis, a in enumerate((ix, iy)):
         for k in range(1, steps + 1):
@@ -87,7 +88,7 @@ def test_bench_first_plan_of_a_proving_run_is_checked_and_timed():
     plan: verified by the same check, no later than the proven optimum."""
     sc = load_scenario("mission_server/scenarios/ws1-double_integrator-phi1.yaml")
     settings = PlanSettings(time_limit=60)
-    enc = encode(_problem(sc, sc.horizon), EncoderOptions(task_bound="prove"))
+    enc = encode(sc.problem(), EncoderOptions(task_bound="prove"))
     res, tb = solve_with_task_bound(enc, get_backend("scip"), SolveSettings(time_limit=60, relative_gap=0.01))
     assert tb is not None and res.status == "optimal"
     full = _result(sc, settings, enc, res, sc.horizon)
@@ -111,16 +112,17 @@ def test_column_bound_mode_gives_the_row_mode_bound(tmp_path, monkeypatch, spec)
     """Axis-aligned dwell boxes become bounds of the position columns: the same LPs, so the
     same bound and relaxed optimum as the dwell rows (forced by declaring no face
     axis-aligned); with the diamond D the row mode is used by itself."""
+    import encoders.bounds.relaxation as relaxation
     import encoders.bounds.search as bounds
 
     sc = _scenario(tmp_path, "axis", ROTATED, spec, 14)
-    problem = _problem(sc, sc.horizon)
-    relax = bounds.task_relaxation(problem)
-    axis = bounds._Relaxed(relax).axis
+    problem = sc.problem()
+    relax = relaxation.task_relaxation(problem)
+    axis = relaxation.BoxLp(relax).axis
     assert axis == ("D" not in spec)
     fast = bounds.task_bound(problem, gap=1e-6)
-    monkeypatch.setattr(bounds, "_axis_faces", lambda H: None)
-    assert not bounds._Relaxed(relax).axis
+    monkeypatch.setattr(relaxation, "_axis_faces", lambda H: None)
+    assert not relaxation.BoxLp(relax).axis
     rows = bounds.task_bound(problem, gap=1e-6)
     assert fast.status == rows.status == "optimal"
     assert fast.bound == pytest.approx(rows.bound, rel=1e-6, abs=1e-9)
@@ -136,7 +138,7 @@ WALLED = """  A: {polygon: [[3.5, 0.5], [4.5, 0.5], [4.5, 1.5], [3.5, 1.5]]}
 def _walled(tmp_path):
     """A and B on either side of the thin wall W (16 steps of the test double integrator)."""
     sc = _scenario(tmp_path, "walled", WALLED, "F G[0,1] A & F G[0,1] B & G !W", 16)
-    return _problem(sc, sc.horizon)
+    return sc.problem()
 
 
 def test_obstacle_branching_gives_up_after_its_time_with_the_obstacle_free_trajectory(tmp_path):
@@ -199,7 +201,7 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
                        vehicle=DI_VEHICLE.replace("{x: 0.5, y: 0.5}", "{x: 4.5, y: 0.5}"))
         if any(sc.regions["W"].polygon.intersects(sc.regions[r].polygon) for r in "AB"):
             continue
-        problem = _problem(sc, sc.horizon)
+        problem = sc.problem()
         enc = encode(problem, EncoderOptions())
         exact = get_backend("scip").solve(enc.model, SolveSettings(time_limit=40, relative_gap=1e-6, threads=1))
         seg = bounds.task_bound(problem, gap=0.0, time_limit=20, obstacles=True, obstacle_time=20)
@@ -271,6 +273,7 @@ def test_the_block_lp_memo_changes_nothing_but_the_time(tmp_path, monkeypatch):
     """Block LPs whose bounds were seen before come from the memo: the search gives the same
     bound and relaxed optimum with the memo as without it (MEMO_BYTES 0 keeps nothing), and the
     memo was used."""
+    import encoders.bounds.block_lp as block_lp
     import encoders.bounds.search as bounds
 
     problem = _walled(tmp_path)
@@ -278,7 +281,7 @@ def test_the_block_lp_memo_changes_nothing_but_the_time(tmp_path, monkeypatch):
     search = bounds.TaskBoundSearch(problem, **{k: v for k, v in kw.items() if k != "time_limit"})
     with_memo = search.run(60, obstacle_time=60)
     assert search.rel.lp.memo.hits > 0
-    monkeypatch.setattr(bounds, "MEMO_BYTES", 0)
+    monkeypatch.setattr(block_lp, "MEMO_BYTES", 0)
     bare = bounds.TaskBoundSearch(problem, **{k: v for k, v in kw.items() if k != "time_limit"})
     without = bare.run(60, obstacle_time=60)
     assert bare.rel.lp.memo.hits == 0

@@ -1,4 +1,4 @@
-"""The task-structure bound (encoders.bounds.search) and the decomposition that proves the optimum
+"""The task-structure bound (encoders.bounds: relaxation, search) and the decomposition that proves the optimum
 with it (encoders.bounds.decomposition): every bound is checked against the exact optimum of
 small instances solved by SCIP to a 1e-6 gap."""
 
@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from encoders.solvers.backends import SolveSettings, get_backend
-from encoders.bounds.search import NotApplicable, reach_table, task_bound, task_relaxation
+from encoders.bounds.relaxation import NotApplicable, reach_table, task_relaxation
+from encoders.bounds.search import task_bound
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.regions import labels
-from encoders.bounds.decomposition import solve_with_task_bound
+from encoders.bounds.decomposition import encode_with_task_bound, solve_with_task_bound
 from mission_server.simulation.bench import BenchError, parse_options, variant_label
-from mission_server.planning.planner import _problem
 from mission_server.planning.scenario import load_scenario
 from mission_server.planning.verification import check_plan
 
@@ -51,7 +51,7 @@ TWO_TASKS = """  A: {polygon: [[3.5, 0.5], [4.5, 0.5], [4.5, 1.5], [3.5, 1.5]]}
 
 
 def _exact(problem: PlanningProblem, options: EncoderOptions | None = None, limit: float = 40.0):
-    enc = encode(problem, options or EncoderOptions())
+    enc = encode_with_task_bound(problem, options or EncoderOptions())
     res = get_backend("scip").solve(enc.model, SolveSettings(time_limit=limit, relative_gap=1e-6, threads=1))
     return enc, res
 
@@ -70,12 +70,12 @@ CASES = [
 def test_an_end_in_a_region_is_a_task_at_the_last_sample(tmp_path):
     """F G R (and F[a,b] G[c,inf] R when even the latest start reaches N) holds only with
     the last sample in R: a one-sample task at N; where G may hold vacuously, no task."""
-    from encoders.bounds.search import task_relaxation
+    from encoders.bounds.relaxation import task_relaxation
 
     for spec, expect in (("F G[0,1] A & F G C", (1, 14, 14)), ("F G[0,1] A & F[0,5] G[2,inf] C", (1, 14, 14)),
                          ("F G[0,1] A & F G[2,inf] C", None), ("F G[0,1] A & F[0,7] G[1,inf] C", None)):
         sc = _scenario(tmp_path, "ends", TWO_TASKS, spec, 14)
-        tasks = [t for t in task_relaxation(_problem(sc, sc.horizon)).tasks if t.region == "C"]
+        tasks = [t for t in task_relaxation(sc.problem()).tasks if t.region == "C"]
         got = (tasks[0].length, tasks[0].first, tasks[0].last) if tasks else None
         assert got == expect, spec
 
@@ -83,7 +83,7 @@ def test_an_end_in_a_region_is_a_task_at_the_last_sample(tmp_path):
 @pytest.mark.parametrize("name,spec,horizon", CASES)
 def test_bound_below_the_exact_optimum_and_decomposition_finds_it(tmp_path, name, spec, horizon):
     sc = _scenario(tmp_path, name, TWO_TASKS, spec, horizon)
-    problem = _problem(sc, sc.horizon)
+    problem = sc.problem()
     enc, exact = _exact(problem)
     assert exact.status == "optimal", exact.message
     opt = exact.objective
@@ -109,7 +109,7 @@ def test_bound_below_the_exact_optimum_and_decomposition_finds_it(tmp_path, name
 
 def test_the_cut_keeps_the_optimum(tmp_path):
     sc = _scenario(tmp_path, "cut", TWO_TASKS, "F G[0,1] A & F G[0,1] B & G !(O | W)", 20)
-    problem = _problem(sc, sc.horizon)
+    problem = sc.problem()
     _, plain = _exact(problem)
     enc, cut = _exact(problem, EncoderOptions(task_bound="cut", task_bound_time=20))
     assert enc.task_bound is not None and enc.task_bound.status == "optimal"
@@ -125,7 +125,7 @@ def test_the_cut_keeps_the_optimum(tmp_path):
 
 def test_obstacle_branching_never_lowers_the_bound(tmp_path):
     sc = _scenario(tmp_path, "obs", TWO_TASKS, "F G[0,1] A & F G[0,1] B & G !(O | W)", 20)
-    problem = _problem(sc, sc.horizon)
+    problem = sc.problem()
     free = task_bound(problem, gap=0.0, time_limit=30)
     obs = task_bound(problem, gap=0.0, time_limit=30, obstacles=True, obstacle_time=30)
     assert obs.bound >= free.bound - 1e-6 * max(1.0, free.bound)
@@ -150,7 +150,7 @@ def test_random_instances_bound_is_valid(tmp_path):
         if sc.regions["O"].polygon.intersects(sc.regions["A"].polygon) or \
                 sc.regions["O"].polygon.intersects(sc.regions["B"].polygon):
             continue
-        problem = _problem(sc, sc.horizon)
+        problem = sc.problem()
         _, exact = _exact(problem)
         tb = task_bound(problem, gap=0.0, time_limit=20)
         if exact.status == "infeasible":
@@ -164,7 +164,7 @@ def test_random_instances_bound_is_valid(tmp_path):
 def test_infeasible_relaxation_means_an_infeasible_problem(tmp_path):
     # C is out of reach in 3 steps from (0.5, 0.5) at 2 m/s
     sc = _scenario(tmp_path, "far", TWO_TASKS, "F G[0,1] C & G !O", 3)
-    problem = _problem(sc, sc.horizon)
+    problem = sc.problem()
     tb = task_bound(problem, time_limit=10)
     assert tb.status == "infeasible" and math.isinf(tb.bound)
     enc, exact = _exact(problem)
@@ -195,25 +195,25 @@ cost:
 """
     sc = _scenario(tmp_path, "car", TWO_TASKS, "F G[0,1] A", 8, vehicle=car)
     with pytest.raises(NotApplicable, match="piecewise affine"):
-        task_relaxation(_problem(sc, sc.horizon))
+        task_relaxation(sc.problem())
     di = _scenario(tmp_path, "notask", TWO_TASKS, "G !O", 8)
     with pytest.raises(NotApplicable, match="no top-level dwell task"):
-        task_relaxation(_problem(di, di.horizon))
-    p = _problem(di, di.horizon)
+        task_relaxation(di.problem())
+    p = di.problem()
     p.start, p.history = 2, np.zeros((2, 2))
     with pytest.raises(NotApplicable, match="full-horizon"):
         task_relaxation(p)
     # with the option on, encoding a problem it does not cover keeps the MILP and says why
-    enc = encode(_problem(sc, sc.horizon), EncoderOptions(task_bound="cut", task_bound_time=5))
+    enc = encode_with_task_bound(sc.problem(), EncoderOptions(task_bound="cut", task_bound_time=5))
     assert enc.task_bound is None and "not applicable" in enc.notes[0]
 
 
 def test_until_becomes_an_order_of_the_dwell_starts(tmp_path):
     sc = _scenario(tmp_path, "order", TWO_TASKS, "F G[0,1] A & F G[0,1] B & (!B U A)", 14)
-    relax = task_relaxation(_problem(sc, sc.horizon))
+    relax = task_relaxation(sc.problem())
     assert [t.region for t in relax.tasks] == ["A", "B", "A"] and relax.tasks[2].virtual
     assert relax.orders == [(2, 1, 1)]  # B's dwell starts after the touch of A
-    tb = task_bound(_problem(sc, sc.horizon), gap=0.0, time_limit=20)
+    tb = task_bound(sc.problem(), gap=0.0, time_limit=20)
     a_touch, b_start = tb.starts[2], tb.starts[1]
     assert b_start >= a_touch + 1
     # the relaxed trajectory keeps the order: B is not entered before the touch of A
@@ -249,12 +249,12 @@ def test_a_warm_lp_over_its_time_is_solved_again_from_scratch(monkeypatch):
     whole run time: the limit is offset by it, and lifted for the retry)."""
     import scipy.sparse as sp
 
-    import encoders.bounds.search as bounds
+    import encoders.bounds.block_lp as block_lp
 
     n = 300  # big enough that HiGHS checks its clock before the optimum
     A = sp.random(n, n, density=0.05, random_state=1, format="csr") + sp.eye(n, format="csr")
     args = (np.random.default_rng(1).random(n), A, np.ones(n), np.full(n, np.inf), np.zeros(n), np.full(n, 10.0))
-    status, ref, _ = bounds._Lp(*args).solve()
+    status, ref, _ = block_lp.Lp(*args).solve()
     assert status == "optimal"
 
     class Counting:
@@ -270,8 +270,8 @@ def test_a_warm_lp_over_its_time_is_solved_again_from_scratch(monkeypatch):
         def __getattr__(self, name):
             return getattr(self.h, name)
 
-    monkeypatch.setattr(bounds, "WARM_LP_TIME", 1e-9)
-    lp = bounds._Lp(*args)
+    monkeypatch.setattr(block_lp, "WARM_LP_TIME", 1e-9)
+    lp = block_lp.Lp(*args)
     lp.h = Counting(lp.h)
     status, val, x = lp.solve()
     assert status == "optimal" and x is not None and val == pytest.approx(ref, rel=1e-9)

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from encoders.solvers.backends import SolveSettings, get_backend
-from encoders.bounds.search import TaskBoundSearch, task_relaxation
+from encoders.bounds.relaxation import task_relaxation
+from encoders.bounds.search import TaskBoundSearch
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions
 from encoders.encoding.safety import always_avoided
 from encoders.mtl.nnf import to_nnf
 from encoders.bounds.symmetry import find_mirror
-from mission_server.planning.planner import _problem
 from tests.test_bounds import DI_VEHICLE, _scenario
 
 CENTRED = DI_VEHICLE.replace("{x: 0.5, y: 0.5}", "{x: 2.5, y: 0.5}")
@@ -34,7 +34,7 @@ def _mirrored(tmp_path, name: str, ax: float, ay: float, oh: float, spec: str, v
     regs = (_box("A", ax, ay, ax + 1.0, ay + 1.0) + _box("B", 4.0 - ax, ay, 5.0 - ax, ay + 1.0)
             + _box("O", 1.8, 1.6, 3.2, 1.6 + oh) + _box("M", 4.2, 0.0, 4.8, 0.6, moving))
     sc = _scenario(tmp_path, name, regs, spec, 16, vehicle=vehicle)
-    return _problem(sc, sc.horizon)
+    return sc.problem()
 
 
 def _mirror(problem):

@@ -2,8 +2,8 @@
 
 The optimum of these missions is decided by the order and the timing of the dwell tasks far
 more than by the obstacles: on the shared scenarios the obstacle-free relaxation of
-:mod:`encoders.bounds.search` has (within the solver gap) the optimum of the full problem, because an
-equally cheap trajectory goes around the obstacles. :func:`solve_with_task_bound` uses that:
+:mod:`encoders.bounds.relaxation` has (within the solver gap) the optimum of the full problem, because
+an equally cheap trajectory goes around the obstacles. :func:`solve_with_task_bound` uses that:
 
 1. **Bound.** ``LB`` = :func:`encoders.bounds.search.task_bound` (branch and bound on the dwell starts
    of the obstacle-free relaxation; valid for the exact MILP). Infeasible relaxation: the
@@ -16,8 +16,8 @@ equally cheap trajectory goes around the obstacles. :func:`solve_with_task_bound
    that trajectory as a partial hint. When the search stopped with a trajectory that still
    cuts through an obstacle (ws2: its obstacle branching takes long), the sides are those of
    the relaxation's optimum at the same starts, past every obstacle
-   (:func:`encoders.bounds.search.trajectory_at_starts`; ws2-quadrotor-phi3: 10 boxes and a 0.2 s
-   MILP, where the starts alone took SCIP 2.6 s to the same plan). If that fails or is not
+   (:func:`encoders.bounds.search.trajectory_at_starts`: a short search, after which the MILP is
+   almost an LP, where the starts alone leave the sides to the solver). If that fails or is not
    within the gap, the dwell starts alone (the obstacle choices are left to the solver),
    unless the bound at those starts shows that they cannot do better. The solver stops at the first
    plan within the gap of the bound (``objective_limit``). Its plan is a plan of the full MILP
@@ -29,6 +29,12 @@ equally cheap trajectory goes around the obstacles. :func:`solve_with_task_bound
 The result is a :class:`~encoders.solvers.backends.SolveResult` of the caller's encoding (the plan
 vector has its variable layout), with ``bound`` = the best valid bound found and a message that
 says which step decided it.
+
+The bound also serves on its own as a cut (:func:`add_cost_cut`): for a lower bound LB on the
+optimum, the row ``c . x + c0 >= LB`` removes no optimal plan and lifts the MILP's root bound
+from ~0 to LB. :func:`encode_with_task_bound` is the encoding with the option
+``EncoderOptions.task_bound == "cut"`` applied: the encoding layer only writes the MILP, the
+bound's search is decided here.
 """
 
 from __future__ import annotations
@@ -36,21 +42,22 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
-from concurrent.futures import ThreadPoolExecutor
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from encoders.solvers.backends import Backend, Progress, SolveResult, SolveSettings, relative_gap
-from encoders.bounds.search import NotApplicable, TaskBound, TaskBoundSearch, encoding_options, trajectory_at_starts
-from encoders.bounds.search import add_cost_cut as _cut
+from encoders.bounds.relaxation import NotApplicable
+from encoders.bounds.search import TaskBound, TaskBoundSearch, encoding_options, task_bound, trajectory_at_starts
 from encoders.encoding.context import SOLVER_MARGIN
 from encoders.encoding.encoder import Encoding, encode
-# FEASIBILITY_TOL: the largest violation of the caller's MILP tolerated for a restricted plan
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.heuristics.side_search import FEASIBILITY_TOL, restrict_to_sides
+from encoders.milp.model import MilpModel
+from encoders.solvers.backends import Backend, Progress, SolveResult, SolveSettings, relative_gap
 
 __all__ = ["BOUND_GAP_SHARE", "solve_with_task_bound", "restrict_to_starts", "restrict_to_sides", "add_cost_cut",
-           "bound_target"]
+           "bound_target", "encode_with_task_bound"]
 
 #: the bound's search stops at this share of the requested gap, leaving the plan room (it
 #: costs a little more than the relaxation's best when the obstacles bind)
@@ -58,11 +65,50 @@ BOUND_GAP_SHARE = 0.75
 #: seconds for the relaxation's trajectory at the starts of a search that stopped early
 #: (:func:`encoders.bounds.search.trajectory_at_starts`), whose obstacle sides restrict the MILP
 STARTS_TIME = 2.0
+# FEASIBILITY_TOL (from side_search): the largest violation of the caller's MILP tolerated for a restricted plan
 
 
-def add_cost_cut(encoding: Encoding, bound: float) -> None:
-    """Add the row ``cost >= bound`` to ``encoding``'s MILP (see :func:`encoders.bounds.search.add_cost_cut`)."""
-    _cut(encoding.model, bound)
+def add_cost_cut(model: MilpModel, bound: float) -> None:
+    """Add the row ``c . x + c0 >= bound`` (cost >= bound) to ``model`` (valid when ``bound`` is a
+    lower bound on its optimum; +inf makes the model infeasible, -inf or a constant cost adds
+    nothing)."""
+    c = model.objective
+    nz = np.flatnonzero(c)
+    if math.isinf(bound) and bound > 0:
+        col = np.zeros((1, 1), dtype=np.int64)
+        model.add_rows(col, np.zeros((1, 1)), lo=1.0, name="task_bound_infeasible")
+        return
+    if nz.size == 0 or not math.isfinite(bound):
+        return
+    model.add_rows(nz[None, :], c[nz][None, :], lo=bound - model.objective_offset, name="task_bound_cut")
+
+
+def encode_with_task_bound(problem: PlanningProblem, options: EncoderOptions | None = None) -> Encoding:
+    """:func:`~encoders.encoding.encoder.encode`, and with ``options.task_bound == "cut"`` the task
+    bound of ``problem`` (searched for at most ``options.task_bound_time`` s) added as the row
+    cost >= bound: ``Encoding.task_bound`` is the :class:`~encoders.bounds.search.TaskBound`,
+    ``Encoding.notes`` say what was done, ``build_time`` includes the search. A relaxation without
+    a solution adds an infeasible reason; a problem the bound does not cover keeps its MILP
+    with a note saying why."""
+    t0 = time.perf_counter()
+    enc = encode(problem, options)
+    if enc.options.task_bound != "cut":
+        return enc
+    try:
+        # only the bound is used here: the obstacle branching may take the whole time (there is
+        # no restricted MILP waiting for an early trajectory, as in the decomposition)
+        tb = task_bound(problem, time_limit=enc.options.task_bound_time, obstacle_time=enc.options.task_bound_time,
+                        **encoding_options(enc.options))
+    except NotApplicable as exc:
+        enc.notes.append(f"task bound not applicable: {exc}")
+    else:
+        if tb.status == "infeasible":
+            enc.infeasible_reasons.append("the obstacle-free relaxation of the tasks has no solution")
+        add_cost_cut(enc.model, tb.bound)
+        enc.task_bound = tb
+        enc.notes.append(f"task bound cut: cost >= {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
+    enc.build_time = time.perf_counter() - t0
+    return enc
 
 
 def restrict_to_starts(encoding: Encoding, tb: TaskBound) -> None:
@@ -71,7 +117,7 @@ def restrict_to_starts(encoding: Encoding, tb: TaskBound) -> None:
     ctx_margin = max(encoding.options.inset, SOLVER_MARGIN)
     p = encoding.problem
     ix, iy = p.vehicle.position_index
-    for task, s in zip(tb.tasks, tb.starts or []):
+    for task, s in zip(tb.tasks, tb.starts or [], strict=False):
         times = np.arange(s, s + task.length)
         times = times[times > p.start]  # the initial sample is data
         if times.size == 0:
@@ -228,7 +274,7 @@ def solve_with_task_bound(
         first: float | None = time.perf_counter() - t0 if best_x is not None else None
         report(tb.bound, best_obj if best_x is not None else None)
         # step 2b: go on with the search (already going when it has workers), then restrict to the
-        # new best trajectory (ws2-quadrotor-phi3 is proven this way)
+        # new best trajectory (where the obstacles split the workspace into corridors, as in ws2)
         if go_on and not _within(best_x, best_obj, tb.bound, gap):
             tb = ahead.result() if ahead is not None else search.run(min(more, left()), obstacle_time=math.inf)
             notes.append(f"task bound continued: {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
@@ -255,9 +301,10 @@ def solve_with_task_bound(
                                message="; ".join(notes + ["time limit"]), time_to_first=first,
                                first_x=best_x), tb
         full = encode(encoding.problem, plain)
-        add_cost_cut(full, bound)
+        add_cost_cut(full.model, bound)
         fs = dataclasses.replace(settings, time_limit=max(left(), 0.01),
-                                 hint=best_x if best_x is not None else (settings.hint if settings.hint is not None else _hint(full, tb)))
+                                 hint=best_x if best_x is not None else
+                                 (settings.hint if settings.hint is not None else _hint(full, tb)))
         t_full = time.perf_counter() - t0
         if settings.progress is not None:  # on the clock of the whole, with the bound and plan so far
             def full_progress(p: Progress) -> None:

@@ -4,7 +4,7 @@ Let g be the reflection of the plane about the vertical line x = c (or the horiz
 y = c), and S the matching reflection of the vehicle: the states and inputs of the position
 coordinate's chain (the states and inputs linked to it through A and B) change sign, the
 coordinate itself is mapped to 2c - x. S is a symmetry of the relaxation of
-:mod:`encoders.bounds.search` when
+:mod:`encoders.bounds.relaxation` when
 
 * the dynamics commute with it: the chain does not reach the other coordinate, its affine term
   is 0 and the coordinate is a pure integrator (column A[:, x] = e_x), so S of a trajectory is
@@ -127,7 +127,7 @@ def _vehicle_line(problem: PlanningProblem, axis: int) -> float | None:
 
 
 def find_mirror(relax, avoided: dict[str, tuple[int, int]] | None = None) -> Mirror | None:
-    """A mirror symmetry of the task relaxation ``relax`` (:class:`encoders.bounds.search.TaskRelaxation`)
+    """A mirror symmetry of the task relaxation ``relax`` (:class:`encoders.bounds.relaxation.TaskRelaxation`)
     with the always avoided regions ``avoided`` (name -> window, as
     :func:`encoders.encoding.safety.always_avoided`; None or empty: no obstacles), or None."""
     problem = relax.problem

@@ -2,16 +2,16 @@
 
 The search is best-first over boxes of dwell starts, and nearly all of its time goes to one
 step: branching an open box and solving the LPs of its children (:meth:`Expander.expand
-<encoders.bounds.search.Expander.expand>`; HiGHS, about 0.5 ms per LP on ws2-quadrotor-phi3). With
+<encoders.bounds.expansion.Expander.expand>`: small LPs, re-solved by HiGHS). With
 ``workers`` = K > 1 the search starts K - 1 Python processes of their own (``python -m
 encoders.bounds.workers``) and keeps each of them :data:`DEPTH` boxes ahead, so that a worker
 never waits for the search to take in its last expansion; the search's own process expands
 the next boxes meanwhile (K processes on K cores, none of them only dispatching), and takes
 the workers' expansions in between its own. Processes rather than threads: the LPs are short
-and the Python around them holds the interpreter lock, so two threads on one tree gave only
-5-7 %. A child box's LP starts from its parent's basis, which only the process that solved
-the parent has: each process is given, among the boxes near the smallest, those it solved
-(:func:`encoders.bounds.search.pick_own`).
+and the Python around them holds the interpreter lock, so threads on one tree gain little.
+A child box's LP starts from its parent's basis, which only the process that solved the
+parent has: each process is given, among the boxes near the smallest, those it solved
+(:func:`encoders.bounds.expansion.pick_own`).
 
 Every box whose bound is below the optimum has to be expanded whatever the order, so the work
 divides between the processes; the price is a few boxes expanded while a better leaf was
@@ -20,11 +20,11 @@ changes from run to run.
 
 The protocol, frames of an 8-byte big-endian length and a pickle:
 
-* search -> worker, on the worker's stdin: the :class:`~encoders.bounds.search.Expander` (first
+* search -> worker, on the worker's stdin: the :class:`~encoders.bounds.expansion.Expander` (first
   frame; its LP is rebuilt cold), then ``(node, best)`` per box; end of file stops the worker;
 * worker -> search, on the pipe that was the worker's stdout (the worker points its own
   stdout at /dev/null, so that nothing a library prints can corrupt the stream): ``"ready"``
-  once its LP is built, then one :class:`~encoders.bounds.search.Expansion` per box, in order, or
+  once its LP is built, then one :class:`~encoders.bounds.expansion.Expansion` per box, in order, or
   ``("error", traceback)`` when an expansion raised (the search then goes on by itself, where
   the same error is raised where it can be read).
 
@@ -47,8 +47,7 @@ import traceback
 import weakref
 from typing import BinaryIO
 
-# encoders.bounds.search imports this module only inside a function, once it is itself loaded
-from encoders.bounds.search import pick_own
+from encoders.bounds.expansion import pick_own
 
 __all__ = ["ExpansionPool", "main"]
 
@@ -201,7 +200,7 @@ class ExpansionPool:
 
     def pick(self, heap: list, owner: dict) -> int:
         """Which heap entry the next worker (:meth:`_next`) should expand
-        (:func:`encoders.bounds.search.pick_own`: one it solved, if near the smallest)."""
+        (:func:`encoders.bounds.expansion.pick_own`: one it solved, if near the smallest)."""
         return pick_own(heap, owner, self._next())
 
     def submit(self, node, best: float | None) -> None:

@@ -4,9 +4,10 @@
 :mod:`encoders.encoding.context`), the inter-sample safety rows (:mod:`encoders.encoding.safety`) and the
 temporal part, either the default polarity encoding (:mod:`encoders.encoding.polarity`) or the seed
 paper's reference encoding (:mod:`encoders.encoding.paper`). ``Encoding.decode(x)`` inverts: it reads
-the states and inputs of the planned samples back out of a solution vector. With
-``options.task_bound == "cut"`` the task-structure bound of :mod:`encoders.bounds.search` is computed
-and added as the row cost >= bound (``Encoding.task_bound``, ``Encoding.notes``).
+the states and inputs of the planned samples back out of a solution vector. The option
+``options.task_bound`` is not acted on here: the bounds layer computes the task-structure bound
+and adds it as a cut (:func:`encoders.bounds.decomposition.encode_with_task_bound`, which fills
+``Encoding.task_bound`` and ``Encoding.notes``), or proves the optimum with it.
 """
 
 from __future__ import annotations
@@ -17,12 +18,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from encoders.encoding.context import ModelContext
-from encoders.milp.model import MilpModel
-from encoders.mtl.nnf import to_nnf
-from encoders.mtl.syntax import atoms
 from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.encoding.safety import add_intersample_constraints, always_avoided
 from encoders.encoding.static_truth import StaticTruth, literal_truth
+from encoders.milp.model import MilpModel
+from encoders.mtl.nnf import to_nnf
+from encoders.mtl.syntax import atoms
 
 
 @dataclass
@@ -55,7 +56,7 @@ class Encoding:
     build_time: float
     infeasible_reasons: list[str] = field(default_factory=list)
     avoided: dict[str, tuple[int, int]] = field(default_factory=dict)
-    task_bound: object | None = None  # encoders.bounds.search.TaskBound when options.task_bound == "cut"
+    task_bound: object | None = None  # encoders.bounds.search.TaskBound, set by the bounds layer
     notes: list[str] = field(default_factory=list)
 
     def decode(self, x: np.ndarray) -> Trajectory:
@@ -102,9 +103,6 @@ def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> E
                 "from the initial state (checked on the reachable boxes)"
             )
         PolarityEncoder(ctx, static, skip_literals=covered).encode(spec)
-    tb, notes = None, []
-    if options.task_bound == "cut":
-        tb, notes = _task_bound_cut(problem, options, ctx)
     return Encoding(
         problem=problem,
         options=options,
@@ -114,26 +112,7 @@ def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> E
         build_time=time.perf_counter() - t0,
         infeasible_reasons=ctx.infeasible_reasons,
         avoided=avoided,
-        task_bound=tb,
-        notes=notes,
     )
-
-
-def _task_bound_cut(problem: PlanningProblem, options: EncoderOptions, ctx: ModelContext):
-    """options.task_bound == "cut": the row cost >= task bound (:mod:`encoders.bounds.search`)."""
-    from encoders.bounds.search import NotApplicable, add_cost_cut, encoding_options, task_bound
-
-    try:
-        # only the bound is used here: the obstacle branching may take the whole time (there is
-        # no restricted MILP waiting for an early trajectory, as in the decomposition)
-        tb = task_bound(problem, time_limit=options.task_bound_time, obstacle_time=options.task_bound_time,
-                        **encoding_options(options))
-    except NotApplicable as exc:
-        return None, [f"task bound not applicable: {exc}"]
-    if tb.status == "infeasible":
-        ctx.infeasible_reasons.append("the obstacle-free relaxation of the tasks has no solution")
-    add_cost_cut(ctx.model, tb.bound)
-    return tb, [f"task bound cut: cost >= {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)"]
 
 
 def static_truth(ctx: ModelContext, spec) -> StaticTruth:
