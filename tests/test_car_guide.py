@@ -1,5 +1,5 @@
 """Tests of encoders/heuristics/car_guide.py (surrogate + tracking LP first plan for the car) and of the
-windowed sequential plan in encoders/heuristics/first_plan.py."""
+windowed sequential plan in encoders/heuristics/staged.py."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from encoders.heuristics.car_guide import (
     surrogate_problem,
 )
 from encoders.encoding.encoder import encode
-from encoders.heuristics.first_plan import _task_within, formula_reach, windowed_sequential_plan
+from encoders.heuristics.staged import _task_within, formula_reach, windowed_sequential_plan
 from encoders.mtl import holds, parse, to_nnf
 from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
@@ -62,6 +62,18 @@ def test_formula_reach_and_task_within():
     t = _task_within(f, 10, dt)  # decided by sample 10 = 5 s: start the dwell by 3 s
     assert (t.interval.lo, t.interval.hi) == (0.0, 3.0)
     assert _task_within(f, 3, dt) is None  # 1.5 s cannot hold a 2 s dwell
+
+
+def test_formula_reach_of_next_is_one_step():
+    """X p at t is decided by the sample t + 1: its reach is dt beyond p's, so a task with X is
+    a bounded task (cut to its window by _task_within), not an unbounded end condition."""
+    dt = 0.5
+    assert formula_reach(parse("X A"), dt) == 0.5
+    assert formula_reach(parse("X X G[0,1] A"), dt) == 2.0
+    task = to_nnf(parse("F[0,4] X G[0,1] A"))
+    assert formula_reach(task.arg, dt) == 1.5
+    t = _task_within(task, 6, dt)  # decided by sample 6 = 3 s: X G[0,1] A must start by 1.5 s
+    assert (t.interval.lo, t.interval.hi) == (0.0, 1.5)
 
 
 def test_heading_sequence_turns_one_mode_per_step_towards_the_motion():
@@ -198,7 +210,7 @@ def test_car_first_plan_shared_scenarios(name):
 
 def test_completion_counts_a_dwell_only_from_the_inset():
     """A stage is cut where its task holds with the encoder's inset, not at the plain label."""
-    from encoders.heuristics.first_plan import _completion
+    from encoders.heuristics.staged import _completion
     from vehicles import build_model
 
     di = build_model("double_integrator", {"bounds": {"velocity": 2.0, "acceleration": 2.0}}, 0.5)

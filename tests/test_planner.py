@@ -1,8 +1,10 @@
 """Tests of mission_server/planning/planner.py and mission_server/planning/verification.py.
 
 The tiny scenario (double integrator, N = 10, "F G[0,1] A & G !O") is small enough to be
-solved to optimality by every backend in well under a second; its optimum is the golden
-value below (L1 input cost, clearance 1e-3).
+solved to optimality by every backend in well under a second. Its optimum (L1 input cost,
+clearance 1e-3) and its smallest horizon with a plan are not pasted from a run: the fixtures
+below prove them with the paper's encoding, another MILP of the same problem than the default
+encoding the tests plan with.
 """
 
 from __future__ import annotations
@@ -43,8 +45,6 @@ regions:
   O: {polygon: [[1.5, 1.5], [3.0, 1.5], [3.0, 3.0], [1.5, 3.0]]}
 spec: "F G[0,1] A & G !O"
 """
-TINY_OPTIMUM = 7.0540  # sum |ax| + |ay| of the optimal plan
-TINY_MIN_HORIZON = 9  # smallest N with a plan
 
 FORMAT_KEYS = {"scenario", "status", "verified", "objective", "gap", "backend", "solve_time_s", "dt",
                "times", "positions", "states", "inputs", "model"}
@@ -57,6 +57,26 @@ def tiny(**changes) -> Scenario:
 
 
 @pytest.fixture(scope="module")
+def tiny_optimum() -> float:
+    """sum |ax| + |ay| of the optimal tiny plan, proven (gap 0) by HiGHS on the paper's encoding."""
+    r = plan_scenario(tiny(), PlanSettings(backend="highs", encoding="paper", gap=0.0, time_limit=60))
+    assert r.status == "optimal" and r.verified and r.gap is not None and r.gap <= 1e-9, (r.status, r.gap)
+    return float(r.objective)
+
+
+@pytest.fixture(scope="module")
+def tiny_min_horizon() -> int:
+    """The smallest horizon of the tiny scenario with a plan: counted up from 1 on the paper's
+    encoding with HiGHS, every smaller horizon proven infeasible."""
+    for n in range(1, 30):
+        r = plan_scenario(tiny(horizon=n), PlanSettings(backend="highs", encoding="paper", time_limit=60))
+        if r.status != "infeasible":
+            assert r.has_plan and r.verified, (n, r.status, r.message)
+            return n
+    raise AssertionError("no horizon below 30 has a plan")
+
+
+@pytest.fixture(scope="module")
 def tiny_plan():
     sc = tiny()
     return sc, plan_scenario(sc, PlanSettings(backend="highs", time_limit=30))
@@ -66,13 +86,14 @@ def tiny_plan():
 
 
 @pytest.mark.parametrize("backend", ["scip", "highs", "cpsat"])
-def test_tiny_scenario_golden_on_every_backend(backend):
+def test_tiny_scenario_golden_on_every_backend(backend, tiny_optimum):
     sc = tiny()
     # CP-SAT finds the optimum of its quantum grid at once but is slow to close the gap
     r = plan_scenario(sc, PlanSettings(backend=backend, time_limit=30 if backend != "cpsat" else 5))
     assert r.status in (("optimal",) if backend != "cpsat" else ("optimal", "feasible")), (r.status, r.message)
     assert r.verified and r.verification.ok, r.verification.problems
-    assert r.objective == pytest.approx(TINY_OPTIMUM, rel=0.01)
+    assert r.objective >= tiny_optimum * (1 - 1e-6)  # no verified plan beats the proven optimum
+    assert r.objective <= tiny_optimum * (1 + 0.01)  # and the backends stop within 1 % of it
     if r.status == "optimal":
         assert r.gap is not None and r.gap <= 0.01 + 1e-9
     assert r.positions.shape == (11, 2) and r.states.shape == (11, 4) and r.inputs.shape == (10, 2)
@@ -139,16 +160,16 @@ def test_horizon_lower_bound_is_sound_and_useful():
     assert horizon_lower_bound(tiny(spec="X X F[1,2] A")) == 4  # 2 steps of X, F from 1 s = 2 steps
 
 
-def test_search_horizon_finds_the_smallest_horizon():
+def test_search_horizon_finds_the_smallest_horizon(tiny_min_horizon):
     probes = []
     s = search_horizon(tiny(), PlanSettings(backend="scip", time_limit=30), report=probes.append)
-    assert s.horizon == TINY_MIN_HORIZON and s.proven
+    assert s.horizon == tiny_min_horizon and s.proven
     assert probes == s.probes and s.lower_bound == 2
     outcome = {p.horizon: p.outcome for p in s.probes}
-    assert outcome[TINY_MIN_HORIZON] == "feasible" and outcome[TINY_MIN_HORIZON - 1] == "infeasible"
+    assert outcome[tiny_min_horizon] == "feasible" and outcome[tiny_min_horizon - 1] == "infeasible"
     # doubling from the lower bound, then bisection: far fewer probes than counting up from 2
     assert len(s.probes) <= 8
-    assert s.plan is not None and s.plan.verified and s.plan.horizon == TINY_MIN_HORIZON
+    assert s.plan is not None and s.plan.verified and s.plan.horizon == tiny_min_horizon
 
 
 # --------------------------------------------------------------------------- verification

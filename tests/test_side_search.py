@@ -13,7 +13,7 @@ from encoders.encoding.encoder import encode
 from encoders.mtl import parse
 from encoders.encoding.problem import EncoderOptions
 from encoders.heuristics.side_search import improve_by_sides, solve_near
-from mission_server.planning.planner import PlanSettings, _problem, solve_encoding
+from mission_server.planning.planner import PlanSettings, solve_encoding
 from mission_server.planning.verification import check_plan
 from tests.test_bounds import TWO_TASKS, _scenario
 
@@ -25,7 +25,7 @@ LATE = "F[3,4] G[0,1] A & F[6,7] G[0,1] B & G !(O | W)"
 def _late_plan(tmp_path):
     """(scenario, problem of SPEC, states and inputs of the optimal plan of LATE)."""
     sc = _scenario(tmp_path, "sides", TWO_TASKS, SPEC, 16)
-    problem = _problem(sc, sc.horizon)
+    problem = sc.problem()
     late = dataclasses.replace(problem, spec=parse(LATE))
     enc = encode(late, EncoderOptions())
     res = get_backend("scip").solve(enc.model, SolveSettings(time_limit=30, relative_gap=1e-6, threads=1))

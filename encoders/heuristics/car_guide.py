@@ -7,7 +7,7 @@ binaries the same problem is easy, so :func:`car_first_plan` splits it:
 1. **Surrogate.** The same planning problem with a double integrator (per-axis velocity bound
    v, acceleration bound a, starting at rest), planned with extra margins: inset and clearance
    of the encoder options plus ``margin`` (0.2 m), by
-   :func:`encoders.heuristics.first_plan.windowed_sequential_plan` (falling back to the full surrogate
+   :func:`encoders.heuristics.staged.windowed_sequential_plan` (falling back to the full surrogate
    MILP, first solution). Several (v, a) are tried in turn.
 2. **Robust literals.** A literal of the NNF spec is *robustly true* for the surrogate at
    sample t when R is entered at least ``options.inset + corridor_margin`` deep in one of its
@@ -34,7 +34,7 @@ binaries the same problem is easy, so :func:`car_first_plan` splits it:
    dynamics hold to round-off), then the monitor (spec), the workspace, the inter-sample
    clearance (shapely) and the bounds are checked. The first plan that passes is returned.
 
-Hand the result to :func:`encoders.heuristics.first_plan.complete_hint` (or use :func:`guided_hint`)
+Hand the result to :func:`encoders.heuristics.hints.complete_hint` (or use :func:`guided_hint`)
 to get a complete solution vector of the full MILP for the solver.
 
 **Improvement.** From a complete solution the solver alone improves slowly (its bound stays
@@ -60,8 +60,8 @@ import shapely
 from encoders.solvers.backends import Backend, HighsBackend, SolveSettings
 from encoders.encoding.context import SOLVER_MARGIN, ModelContext
 from encoders.encoding.encoder import Encoding, encode
-from encoders.heuristics.first_plan import (complete_hint, margin_labels, relabel_literals, spec_literals,
-                                 windowed_sequential_plan)
+from encoders.heuristics.hints import complete_hint
+from encoders.heuristics.staged import margin_labels, relabel_literals, spec_literals, windowed_sequential_plan
 from encoders.milp.model import INF, MilpModel
 from encoders.mtl import holds
 from encoders.mtl.nnf import to_nnf
@@ -173,7 +173,7 @@ def robust_literals(
     spec: Formula, regions, positions: np.ndarray, dt: float, inset: float, clearance: float
 ) -> dict[str, np.ndarray]:
     """Labels ``in_<literal>`` of the literals of ``spec`` (NNF) that hold with margins on
-    ``positions``: :func:`encoders.heuristics.first_plan.margin_labels`."""
+    ``positions``: :func:`encoders.heuristics.staged.margin_labels`."""
     return margin_labels(spec, regions, positions, dt, inset, clearance)
 
 
@@ -632,7 +632,7 @@ def plan_car(
     """First plans from every surrogate, then :func:`improve_car_plan` from each of them.
 
     Phase 1 (at most ``first_phase`` s): :func:`car_plans`, each completed by
-    :func:`encoders.heuristics.first_plan.complete_hint`. Phase 2: the starts, best first, each improved
+    :func:`encoders.heuristics.hints.complete_hint`. Phase 2: the starts, best first, each improved
     with an equal share of the time left (the search from a start ends early when its
     neighbourhoods are exhausted, and its time passes on). Phase 3, when time is left: the
     solver on the full MILP from the best solution (relative gap ``final_gap``). Returns the

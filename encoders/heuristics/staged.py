@@ -1,6 +1,33 @@
-"""The staged first plan: :func:`staged_plan` does the tasks of a specification one at a
-time, nearest first, each a small MILP, then stops at rest in the end region
-(:func:`_rest_at_end`); with the planning problem it solves (:func:`_problem`)."""
+"""Task-by-task first plans: the tasks of a specification one at a time, each a small MILP.
+
+The full MILP asks the solver to decide the order and the timing of every task at once, and
+its LP relaxation says almost nothing about either (the root bound is near 0): open solvers can
+spend minutes without a first solution (the car) or find a poor one. A plan that does the
+tasks in sequence is much easier: each *stage* is the same encoding with one task left open.
+
+The specification's top-level conjuncts (negation normal form) are split into *tasks*
+(``F[a,b] phi`` with phi of bounded reach e, :func:`formula_reach`), and the rest (safety
+``G`` parts, orderings ``U``...). A stage starts at the sample s reached so far with the state
+there (earlier samples are history, fixed data) and plans a window s .. s + W for
+
+    rest & (tasks done so far) & F[a, b'] phi_j,     b' = min(b, (s + W) dt - e),
+
+so that the next task phi_j is over inside the window (the samples after the window are the
+encoder's optimistic tail). The stage's trajectory is kept up to the first sample at which the
+task holds on the prefix (:func:`_completion`), and the next stage starts there. A last stage
+plans the rest with every task done. Two window policies share these pieces:
+
+- :func:`staged_plan` (the mission manager's first plan): the nearest task first, its window
+  estimated from the straight-line distance and grown by half until the stage is feasible,
+  margins growing stage by stage, a last stage that may end at rest (:func:`rest_at_end`);
+  it chooses the horizon N itself.
+- :func:`windowed_sequential_plan` (the car guide's surrogate plan): the smallest window of
+  every open task (doubling, then bisection), the task done earliest first, depth-first
+  backtracking over the others, within the problem's own horizon.
+
+The labels with margins (:func:`margin_labels`) let a stage be cut only where its task holds
+with the encoder's inset, as the full encoding would ask.
+"""
 
 from __future__ import annotations
 
@@ -8,59 +35,232 @@ import dataclasses
 import logging
 import math
 import time
-from typing import Any, Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
+import shapely
 
-from encoders.mtl import holds, parse
-from encoders.regions import labels
+from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
+from encoders.encoding.static_truth import literal_key, map_literals
+from encoders.mtl import atoms, holds, parse
+from encoders.mtl.nnf import to_nnf
+from encoders.mtl.syntax import (
+    Always,
+    And,
+    Atom,
+    Const,
+    Eventually,
+    Formula,
+    HorizonEnds,
+    Implies,
+    Interval,
+    Next,
+    Not,
+    Or,
+    Release,
+    Until,
+    children,
+)
+from encoders.regions import Region, labels
+from encoders.solvers.backends import Backend, SolveSettings, get_backend
+from vehicles.base import VehicleModel
 
 log = logging.getLogger(__name__)
 
-__all__ = ["staged_plan"]
+__all__ = [
+    "staged_plan",
+    "windowed_sequential_plan",
+    "rest_at_end",
+    "top_speed",
+    "split_tasks",
+    "formula_reach",
+    "spec_literals",
+    "relabel_literals",
+    "margin_labels",
+]
 
 
-def _problem(scenario: Any, **kw: Any) -> Any:
-    from encoders.encoding.problem import PlanningProblem
-
-    p = PlanningProblem(vehicle=scenario.vehicle, horizon=kw.pop("horizon", scenario.horizon),
-                        initial_state=np.asarray(kw.pop("initial_state", scenario.initial_state), dtype=float),
-                        spec=kw.pop("spec", scenario.spec), regions=scenario.regions, workspace=scenario.workspace,
-                        cost_weights=scenario.cost_weights, loop=scenario.loop, **kw)
-    p.validate()
-    return p
-
-
-def _extent(f: Any) -> float:
-    """Seconds into the future the truth of ``f`` depends on (inf for unbounded operators)."""
-    from encoders.mtl.syntax import Always, Eventually, Next, Release, Until, children
-
-    own = 0.0
-    if isinstance(f, (Eventually, Always, Until, Release)):
-        own = f.interval.hi
-    elif isinstance(f, Next):
-        own = math.nan  # dt-dependent; not used by mission specs
-    sub = max((_extent(c) for c in children(f)), default=0.0)
-    return own + sub if not math.isnan(own) else math.inf
+# ----------------------------------------------------------------------------- the specification's parts
+def split_tasks(spec: Formula) -> tuple[list[Formula], list[Formula]]:
+    """(tasks, others): top-level conjuncts of the NNF spec that are ``F`` formulas, the rest."""
+    nnf = to_nnf(spec)
+    conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
+    tasks = [c for c in conjuncts if isinstance(c, Eventually)]
+    others = [c for c in conjuncts if not isinstance(c, Eventually)]
+    return tasks, others
 
 
-def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float = 3.0,
+def _conj(parts: list[Formula]) -> Formula:
+    """The conjunction of ``parts`` (true for none)."""
+    if not parts:
+        return Const(True)
+    return parts[0] if len(parts) == 1 else And(tuple(parts))
+
+
+def formula_reach(f: Formula, dt: float) -> float:
+    """Seconds after the evaluation time that the truth of ``f`` can depend on (inf if unbounded).
+
+    reach(atom) = reach(const) = 0, reach(!p) = reach(p), reach(p & q) = reach(p | q) =
+    reach(p -> q) = max, reach(F[a,b] p) = reach(G[a,b] p) = b + reach(p),
+    reach(X p) = dt + reach(p) (X p at t is decided by the sample t + 1, dt later),
+    reach(p U[a,b] q) = reach(p R[a,b] q) = b + max(reach(p), reach(q)).
+    """
+    if isinstance(f, (Atom, Const, HorizonEnds)):
+        return 0.0
+    if isinstance(f, Not):
+        return formula_reach(f.arg, dt)
+    if isinstance(f, (And, Or)):
+        return max(formula_reach(a, dt) for a in f.args)
+    if isinstance(f, Implies):
+        return max(formula_reach(f.left, dt), formula_reach(f.right, dt))
+    if isinstance(f, (Eventually, Always)):
+        return f.interval.hi + formula_reach(f.arg, dt)
+    if isinstance(f, Next):
+        return dt + formula_reach(f.arg, dt)
+    if isinstance(f, (Until, Release)):
+        return f.interval.hi + max(formula_reach(f.left, dt), formula_reach(f.right, dt))
+    return float("inf")
+
+
+def _decided_by(task: Eventually, last: float) -> Eventually | None:
+    """``task`` = F[a,b] p with its window cut to F[a, min(b, last)] (p must start by ``last``
+    seconds), or None when that window is empty."""
+    if last < task.interval.lo:
+        return None
+    return Eventually(task.arg, Interval(task.interval.lo, min(task.interval.hi, last)))
+
+
+def _task_within(task: Eventually, last: int, dt: float) -> Eventually | None:
+    """``task`` = F[a,b] p restricted so that p is decided by sample ``last``: F[a,b'] p with
+    b' = min(b, last dt - reach(p)); None when that window is empty or unbounded."""
+    r = formula_reach(task.arg, dt)
+    if not np.isfinite(r):
+        return None
+    return _decided_by(task, (last - int(round(r / dt))) * dt)
+
+
+def _distance(regions: Mapping[str, Region], task: Formula, pos: np.ndarray, t: float) -> float:
+    """Distance (m) from ``pos`` to the nearest region ``task`` names, at time ``t`` (0 for none)."""
+    p = shapely.Point(pos)
+    return min((regions[n].polygon_at(t).distance(p) for n in atoms(task) if n in regions), default=0.0)
+
+
+# ----------------------------------------------------------------------------- labels with margins
+def spec_literals(spec: Formula) -> set[tuple[bool, str]]:
+    """(positive, region name) of every literal (A or !A) of an NNF formula."""
+    out: set[tuple[bool, str]] = set()
+
+    def visit(f: Formula) -> None:
+        if isinstance(f, Atom):
+            out.add((True, f.name))
+        elif isinstance(f, Not) and isinstance(f.arg, Atom):
+            out.add((False, f.arg.name))
+        else:
+            for c in children(f):
+                visit(c)
+
+    visit(spec)
+    return out
+
+
+def relabel_literals(spec: Formula) -> Formula:
+    """The NNF ``spec`` with every literal L replaced by the atom ``in_<L>`` (``in_A``,
+    ``in_not_A``), to be evaluated on :func:`margin_labels`."""
+    return map_literals(spec, lambda lit: Atom("in_" + literal_key(lit)))
+
+
+def margin_labels(spec: Formula, regions: Mapping[str, Region], positions: np.ndarray, dt: float, inset: float,
+                  clearance: float) -> dict[str, np.ndarray]:
+    """Labels of the literals of the NNF ``spec`` that hold with margins on ``positions``.
+
+    ``in_R`` is True at t when positions[t] is at least ``inset`` inside one convex piece of
+    R(t) (every face of the piece), ``in_not_R`` when it is at least ``clearance`` beyond some
+    face of every piece of R(t). An NNF formula is monotone in its literals, so if
+    :func:`relabel_literals` (spec) holds on these labels, the spec holds on every trajectory
+    on which each of these true literals holds (in particular on ``positions`` itself).
+    """
+    times = np.arange(positions.shape[0]) * dt
+    out: dict[str, np.ndarray] = {}
+    for positive, name in spec_literals(spec):
+        region = regions[name]
+        deep = np.full(times.size, -np.inf)
+        beyond = np.full(times.size, np.inf)
+        for piece in region.pieces:
+            k = piece.k[None, :] + (times[:, None] * region.velocity[None, :]) @ piece.H.T
+            m = positions @ piece.H.T - k  # > 0 beyond face
+            deep = np.maximum(deep, (-m).min(axis=1))
+            beyond = np.minimum(beyond, m.max(axis=1))
+        if positive:
+            out["in_" + name] = deep >= inset
+        else:
+            out["in_not_" + name] = beyond >= clearance
+    return out
+
+
+def _completion(problem: PlanningProblem, task: Formula, history_states: np.ndarray, stage_states: np.ndarray,
+                s: int, options: EncoderOptions | None = None) -> int | None:
+    """First sample c >= s at which ``task`` holds on the trajectory (history, then the stage)
+    truncated at c; None when it does not hold on the whole of it.
+
+    "Holds" with the encoder's margins of ``options`` (see :func:`margin_labels`): with an
+    inset, a dwell counts only from the samples planned that deep inside, so the stage is not
+    cut before the dwell the MILP planned (the full encoding, with the same inset, would
+    reject a plan cut earlier). Without options, the plain monitor."""
+    ix, iy = problem.vehicle.position_index
+    full = np.vstack([history_states, stage_states])[:, [ix, iy]]
+    inset = options.inset if options is not None else 0.0
+    clearance = options.clearance if options is not None else 0.0
+    nnf = to_nnf(task)
+    relabelled = relabel_literals(nnf)
+    for c in range(s, full.shape[0]):
+        if inset == 0.0 and clearance == 0.0:
+            ok = holds(task, labels(problem.regions, full[: c + 1], problem.dt), problem.dt)
+        else:
+            lab = margin_labels(nnf, problem.regions, full[: c + 1], problem.dt, inset - 1e-7,
+                                max(clearance - 1e-7, 1e-7))
+            ok = holds(relabelled, lab, problem.dt)
+        if ok:
+            return c
+    return None
+
+
+# ----------------------------------------------------------------------------- one stage
+def _stage_problem(problem: PlanningProblem, states: np.ndarray, s: int, spec: Formula,
+                   **fields: Any) -> PlanningProblem:
+    """``problem`` planned from sample ``s`` of ``states`` (earlier samples history) for
+    ``spec``; ``fields`` set more of the problem (horizon, window end, tail, ...)."""
+    ix, iy = problem.vehicle.position_index
+    values: dict[str, Any] = dict(initial_state=states[s], spec=spec, start=s,
+                                  history=states[:s, [ix, iy]] if s > 0 else None, window_end=None,
+                                  loop_position=None, tail_positions=None, terminal_state=None)
+    values.update(fields)
+    return dataclasses.replace(problem, **values)
+
+
+def _solve_stage(enc: Any, backend: Backend, settings: SolveSettings) -> tuple[np.ndarray, np.ndarray] | None:
+    """(states, inputs) of the stage MILP ``enc`` solved with ``settings``, or None."""
+    res = backend.solve(enc.model, settings)
+    if not res.has_solution:
+        return None
+    tr = enc.decode(res.x)
+    return tr.states, tr.inputs
+
+
+# ----------------------------------------------------------------------------- the manager's staged plan
+def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str, *, stage_time: float = 3.0,
                 deadline: float | None = None, speed_fraction: float = 0.5,
                 rest: Callable[[np.ndarray], np.ndarray | None] | None = None,
                 max_horizon: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """A plan that does the tasks one at a time: states (N+1, n) and inputs (N, m), N chosen here.
 
-    The specification's top-level conjuncts (negation normal form) are split into *tasks*
-    (``F[a,b] phi`` with phi of bounded extent e, e.g. ``F G[0,d] T``), *end conditions*
-    (``F`` of an unbounded phi, e.g. ``F G RALLY``) and the rest (``G !(O1 | ...)``,
-    orderings). Stage j starts at sample s with the state reached so far (earlier samples are
-    history, fixed data) and plans a window s..s+W for
-
-        rest & (tasks done so far) & F[a, min(b, (s+W) dt - e)] phi_j,
-
-    i.e. the nearest task not yet done (by the distance to its region at time s dt) must be
-    done inside the window; W starts at the straight-line estimate (distance / (speed_fraction
-    * top speed) + e, in steps, + 2) and grows by half until the stage is feasible. The stage's
+    ``problem`` is a full-horizon problem (start 0); its horizon only sets the default longest
+    plan. The tasks (module docstring) are those ``F[a,b] phi`` with phi of finite reach e
+    (e.g. ``F G[0,d] T``); ``F`` of an unbounded phi (e.g. ``F G RALLY``) are *end conditions*.
+    Stage j plans a window s..s+W for the nearest task not yet done (by the distance to its
+    region at time s dt); W starts at the straight-line estimate (distance / (speed_fraction *
+    top speed) + e, in steps, + 2) and grows by half until the stage is feasible. The stage's
     trajectory is kept up to the first sample c at which the task holds on the prefix, and the
     next stage starts at c + 1 (sample c stays history, so the next stage does not re-impose
     the margins on a sample the solver put on their edge). Stage j's margins (inset and
@@ -69,40 +269,28 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     stage plans ``rest & tasks & end conditions``, its window grown until feasible, and ends
     in the state ``rest(position)`` when that gives one (e.g. at rest in the end region); N is
     its end. None when a stage stays infeasible (its end beyond ``max_horizon``, default 4 x
-    the scenario's horizon + 8) or the ``deadline`` (time.monotonic()) passes. The plan
+    the problem's horizon + 8) or the ``deadline`` (time.monotonic()) passes. The plan
     satisfies the specification with the options' margins (each stage's monitor-checked
     prefix does) -- the caller verifies it.
     """
-    import shapely
-
-    from encoders.solvers.backends import SolveSettings, get_backend
-    from encoders.encoding.encoder import encode
-    from encoders.mtl.nnf import to_nnf
-    from encoders.mtl.syntax import And, Const, Eventually, Interval, atoms
-
     be = get_backend(backend)
-    nnf = to_nnf(scenario.spec)
+    model, dt, regions = problem.vehicle, problem.dt, problem.regions
+    nnf = to_nnf(problem.spec)
     conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
-    tasks = [c for c in conjuncts if isinstance(c, Eventually) and math.isfinite(_extent(c.arg))]
-    ends = [c for c in conjuncts if isinstance(c, Eventually) and not math.isfinite(_extent(c.arg))]
+    tasks = [c for c in conjuncts if isinstance(c, Eventually) and math.isfinite(formula_reach(c.arg, dt))]
+    ends = [c for c in conjuncts if isinstance(c, Eventually) and not math.isfinite(formula_reach(c.arg, dt))]
     rest_parts = [c for c in conjuncts if not isinstance(c, Eventually)]
-    model, dt = scenario.vehicle, scenario.dt
     ix, iy = model.position_index
     n_stages = len(tasks) + 1
-    limit = int(max_horizon) if max_horizon is not None else 4 * scenario.horizon + 8
+    limit = int(max_horizon) if max_horizon is not None else 4 * problem.horizon + 8
     X = np.zeros((limit + 2, model.n_states))
     U = np.zeros((limit + 1, model.n_inputs))
     lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
-    X[0] = np.clip(np.asarray(scenario.initial_state, dtype=float), lo, hi)
-    speed = speed_fraction * _top_speed_of(model)
+    X[0] = np.clip(np.asarray(problem.initial_state, dtype=float), lo, hi)
+    speed = speed_fraction * top_speed(model)
 
-    def conj(parts: list) -> Any:
-        return Const(True) if not parts else parts[0] if len(parts) == 1 else And(tuple(parts))
-
-    def distance(f: Any, s: int) -> float:
-        names = [n for n in atoms(f) if n in scenario.regions]
-        p = shapely.Point(X[s, [ix, iy]])
-        return min((scenario.regions[n].polygon_at(s * dt).distance(p) for n in names), default=0.0)
+    def distance(f: Formula, s: int) -> float:
+        return _distance(regions, f, X[s, [ix, iy]], s * dt)
 
     def solve(parts: list, s: int, end: int, j: int, terminal: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -111,8 +299,7 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
         x0 = np.clip(X[s], lo, hi)
         extra = {} if terminal is None else {"tail_positions": np.zeros((0, 2)), "terminal_state": terminal}
         try:
-            enc = encode(_problem(scenario, horizon=end, initial_state=x0, spec=conj(parts), start=s,
-                                  history=X[:s, [ix, iy]] if s else None, **extra), opts)
+            enc = encode(_stage_problem(problem, X, s, _conj(parts), horizon=end, initial_state=x0, **extra), opts)
         except Exception:  # noqa: BLE001 - a stage that cannot be encoded is a failed stage
             log.debug("stage encoding failed", exc_info=True)
             return None
@@ -121,11 +308,7 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
         tl = stage_time if deadline is None else min(stage_time, deadline - time.monotonic())
         if tl <= 0.05:
             return None
-        r = be.solve(enc.model, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1, callbacks=False))
-        if r.x is None:
-            return None
-        tr = enc.decode(r.x)
-        return tr.states, tr.inputs
+        return _solve_stage(enc, be, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1, callbacks=False))
 
     s, done, todo = 0, [], list(tasks)
     j = 0
@@ -133,25 +316,22 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
         todo.sort(key=lambda f: distance(f, s))
         progressed = False
         for task in todo:
-            e = _extent(task.arg)
+            e = formula_reach(task.arg, dt)
             w = int(math.ceil((distance(task, s) / speed + e) / dt)) + 2
             stage = None
             while stage is None and w <= limit - s:
                 if deadline is not None and time.monotonic() >= deadline:
                     return None
                 end = s + w
-                last = end * dt - e
-                if last >= task.interval.lo:
-                    bounded = Eventually(task.arg, Interval(task.interval.lo, min(task.interval.hi, last)))
+                bounded = _decided_by(task, end * dt - e)
+                if bounded is not None:
                     stage = solve(rest_parts + done + [bounded], s, end, j)
                 if stage is None:
                     w = int(w * 1.5) + 1
             if stage is None:
                 continue
             st, inp = stage
-            full = np.vstack([X[:s, [ix, iy]], st[:, [ix, iy]]])
-            c = next((c for c in range(s, s + len(st))
-                      if holds(task, labels(scenario.regions, full[: c + 1], dt), dt)), None)
+            c = _completion(problem, task, X[:s], st, s)
             if c is None:
                 continue
             c1 = min(c + 1, s + len(st) - 1)
@@ -166,9 +346,9 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
         if not progressed:
             return None
     # the last stage: every task done (history), the end conditions
-    target = [n for f in ends for n in atoms(f) if n in scenario.regions]
+    target = [n for f in ends for n in atoms(f) if n in regions]
     p = shapely.Point(X[s, [ix, iy]])
-    dist = min((scenario.regions[n].polygon.distance(p) for n in target), default=0.0)
+    dist = min((regions[n].polygon.distance(p) for n in target), default=0.0)
     w = int(math.ceil(dist / speed / dt)) + 3
     terminal = rest(X[s, [ix, iy]]) if rest is not None else None
     while w <= limit - s:
@@ -183,7 +363,7 @@ def staged_plan(scenario: Any, options: Any, backend: str, *, stage_time: float 
     return None
 
 
-def _top_speed_of(model: Any) -> float:
+def top_speed(model: VehicleModel) -> float:
     """Largest speed along one axis the model allows (m/s); 1 when unbounded."""
     names = list(model.state_names)
     speeds = [min(abs(model.state_lower[names.index(v)]), abs(model.state_upper[names.index(v)]))
@@ -194,31 +374,28 @@ def _top_speed_of(model: Any) -> float:
     return v if math.isfinite(v) and v > 0 else 1.0
 
 
-def _rest_at_end(scenario: Any, end_region: str | None, altitude: float
-                 ) -> Callable[[np.ndarray], np.ndarray | None]:
+def rest_at_end(vehicle: VehicleModel, regions: Mapping[str, Region], end_region: str | None, altitude: float
+                ) -> Callable[[np.ndarray], np.ndarray | None]:
     """``rest(position)``: the state at rest (velocities, tilts, rates 0) at the centroid of the
     static end region nearest ``position``, at ``altitude`` (z); None for a model without
-    velocity states (the car stops by itself) or without an end region."""
-    from encoders.mtl import atoms
-    from shapely.geometry import Point
-
-    model = scenario.vehicle
-    names = list(model.state_names)
-    regions = []
+    velocity states (the car stops by itself) or without an end region. ``end_region``: a
+    formula over the names of ``regions`` (e.g. ``HOME | R1``)."""
+    names = list(vehicle.state_names)
+    ends: list[Region] = []
     if end_region and "vx" in names and "vy" in names:
         try:
-            regions = [scenario.regions[n] for n in sorted(atoms(parse(end_region)))
-                       if n in scenario.regions and not scenario.regions[n].is_moving]
+            ends = [regions[n] for n in sorted(atoms(parse(end_region)))
+                    if n in regions and not regions[n].is_moving]
         except Exception:  # noqa: BLE001 - no stop then
-            regions = []
-    ix, iy = model.position_index
-    lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
+            ends = []
+    ix, iy = vehicle.position_index
+    lo, hi = np.asarray(vehicle.state_lower, float), np.asarray(vehicle.state_upper, float)
 
     def rest(position: np.ndarray) -> np.ndarray | None:
-        if not regions:
+        if not ends:
             return None
-        p = Point(float(position[0]), float(position[1]))
-        r = min(regions, key=lambda r: r.polygon.distance(p))
+        p = shapely.Point(float(position[0]), float(position[1]))
+        r = min(ends, key=lambda r: r.polygon.distance(p))
         c = r.polygon.centroid
         x = np.zeros(len(names))
         x[ix], x[iy] = c.x, c.y
@@ -227,3 +404,124 @@ def _rest_at_end(scenario: Any, end_region: str | None, altitude: float
         return np.clip(x, lo, hi)
 
     return rest
+
+
+# ----------------------------------------------------------------------------- the windowed sequential plan
+def _window_stage(problem, parts, s, window, states, backend, options, time_limit):
+    """Plan samples s .. s + window (optimistic beyond); (states, inputs) or None."""
+    ix, iy = problem.vehicle.position_index
+    sub = _stage_problem(problem, states, s, _conj(parts), window_end=min(s + window, problem.horizon),
+                         loop_position=states[0, [ix, iy]] if problem.loop else None)
+    enc = encode(sub, options)
+    if enc.infeasible_reasons or time_limit <= 0:
+        return None
+    return _solve_stage(enc, backend, SolveSettings(time_limit=time_limit, stop_at_first=True, threads=1))
+
+
+def windowed_sequential_plan(
+    problem: PlanningProblem,
+    backend: Backend,
+    options: EncoderOptions,
+    time_budget: float = 60.0,
+    stage_time: float = 3.0,
+    log: Callable[[str], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The tasks in sequence, every stage MILP covering only the samples it needs.
+
+    Stage j plans from the sample s reached so far over a window s .. s + H only (samples
+    after it are the encoder's optimistic tail), with the task restricted to be decided
+    inside the window (:func:`_task_within`), so the stage MILP has the variables of H steps,
+    not of the whole rest of the horizon. H is the smallest window with a plan (doubling
+    4, 8, 16, ... then bisection; a stage that times out counts as "no plan"). Every open
+    task gets its smallest window, capped by the best one found so far, and the task that is
+    done earliest goes first (the others are tried in that order when the rest of the plan
+    fails: depth-first backtracking). The last stage plans s .. N with the specification
+    minus the tasks. Returns states (N+1, n) and inputs (N, m) for samples 0..N, or None.
+    Only full-horizon problems (start 0, no window end) are planned.
+    """
+    if problem.start != 0 or problem.end != problem.horizon:
+        return None
+    deadline = time.perf_counter() + time_budget
+    left = lambda: deadline - time.perf_counter()  # noqa: E731
+    say = log or (lambda msg: None)
+    tasks, others = split_tasks(problem.spec)
+    N, dt = problem.horizon, problem.dt
+    model = problem.vehicle
+    states0 = np.zeros((N + 1, model.n_states))
+    inputs0 = np.zeros((N, model.n_inputs))
+    states0[0] = problem.initial_state
+
+    def probe(task, parts, s, H, states):
+        bt = _task_within(task, s + H, dt)
+        if bt is None:
+            return None
+        return _window_stage(problem, parts + [bt], s, H, states, backend, options, min(stage_time, left()))
+
+    def refine(task, parts, s, states, lo, best):
+        """Bisection on (lo, best window]: the smallest window with a plan."""
+        hi = best[0]
+        while hi - lo > 1 and left() > 0:
+            mid = (lo + hi) // 2
+            sol = probe(task, parts, s, mid, states)
+            if sol is not None:
+                hi, best = mid, (mid, sol)
+            else:
+                lo = mid
+        return best
+
+    def windows(tasks_, parts, s, states):
+        """Doubling in lockstep over the tasks: at the first H where some task has a plan,
+        the smallest window of each such task (bisection); the others are left out."""
+        found = {}
+        H, lo = 4, 0
+        while not found and left() > 0:
+            Hc = min(H, N - s)
+            for task in tasks_:
+                sol = probe(task, parts, s, Hc, states)
+                if sol is not None:
+                    found[task] = (Hc, sol)
+            if Hc >= N - s:
+                break
+            lo, H = Hc, 2 * H
+        return {task: refine(task, parts, s, states, lo, best) for task, best in found.items()}
+
+    def plan_from(states, inputs, s, done, todo):
+        if left() <= 0:
+            return None
+        if not todo:
+            sol = _window_stage(problem, others + done, s, N - s, states, backend, options,
+                                min(max(stage_time, 10.0), left()))
+            if sol is None:
+                say(f"last stage from t={s * dt:g} s failed")
+                return None
+            states, inputs = states.copy(), inputs.copy()
+            states[s:], inputs[s:] = sol
+            return states, inputs
+        pos = states[s, list(model.position_index)]
+        rest = sorted(todo, key=lambda f: _distance(problem.regions, f, pos, s * dt))
+        while rest and left() > 0:
+            candidates = []
+            for task, (_, (st, inp)) in windows(rest, others + done, s, states).items():
+                trial = states.copy()
+                trial[s : s + st.shape[0]] = st
+                c = _completion(problem, task, trial[:s], trial[s : s + st.shape[0]], s, options)
+                if c is not None:
+                    candidates.append((c, task, st, inp))
+            if not candidates:
+                return None
+            candidates.sort(key=lambda z: z[0])
+            for c, task, st, inp in candidates:
+                say(f"task {task}: t={s * dt:g} s .. {c * dt:g} s")
+                S, Ui = states.copy(), inputs.copy()
+                S[s : c + 1] = st[: c - s + 1]
+                Ui[s:c] = inp[: c - s]
+                out = plan_from(S, Ui, c, done + [task], [t for t in todo if t is not task])
+                if out is not None:
+                    return out
+                say(f"backtrack: {task} at t={s * dt:g} s")
+            # every early task led to a dead end: try the tasks that needed longer windows
+            tried = {id(z[1]) for z in candidates}
+            rest = [t for t in rest if id(t) not in tried]
+        return None
+
+    return plan_from(states0, inputs0, 0, [], list(tasks))

@@ -51,6 +51,7 @@ __all__ = [
     "atoms",
     "intervals",
     "whole_steps",
+    "format_number",
 ]
 
 #: Words that are operators or literals, never region names.
@@ -95,13 +96,13 @@ def whole_steps(seconds: float, dt: float, what: str = "bound") -> int:
     k = round(ratio)
     if abs(ratio - k) > STEP_TOLERANCE * max(1.0, abs(ratio)):
         raise MTLError(
-            f"{what} {_num(seconds)} s is not a whole number of steps of dt = {_num(dt)} s "
-            f"({ratio:.6g} steps); use a multiple of {_num(dt)}"
+            f"{what} {format_number(seconds)} s is not a whole number of steps of dt = {format_number(dt)} s "
+            f"({ratio:.6g} steps); use a multiple of {format_number(dt)}"
         )
     return int(k)
 
 
-def _num(x: float) -> str:
+def format_number(x: float) -> str:
     """Shortest text of a number that float() reads back exactly."""
     if math.isinf(x):
         return "inf"
@@ -127,9 +128,9 @@ class Interval:
         if not math.isfinite(lo):
             raise MTLError(f"interval lower bound must be finite, got {lo}")
         if lo < 0:
-            raise MTLError(f"interval lower bound must be >= 0, got {_num(lo)}")
+            raise MTLError(f"interval lower bound must be >= 0, got {format_number(lo)}")
         if lo > hi:
-            raise MTLError(f"interval lower bound {_num(lo)} exceeds upper bound {_num(hi)}")
+            raise MTLError(f"interval lower bound {format_number(lo)} exceeds upper bound {format_number(hi)}")
         object.__setattr__(self, "lo", lo)
         object.__setattr__(self, "hi", hi)
 
@@ -156,7 +157,7 @@ class Interval:
         return a, b
 
     def __str__(self) -> str:
-        return f"[{_num(self.lo)},{_num(self.hi)}]"
+        return f"[{format_number(self.lo)},{format_number(self.hi)}]"
 
 
 #: ``[0, inf]``, the interval of F, G, U, R written without one.
@@ -443,7 +444,7 @@ def _render(f: Formula) -> str:
         return f.name
     if isinstance(f, HorizonEnds):
         extra = f" + {f.steps} step{'s' if f.steps != 1 else ''}" if f.steps else ""
-        return f"<horizon ends within {_num(f.within)} s{extra}>"
+        return f"<horizon ends within {format_number(f.within)} s{extra}>"
     if isinstance(f, Not):
         return "!" + _wrap(f.arg, _P_UNARY)
     if isinstance(f, Next):

@@ -28,13 +28,15 @@ import dataclasses
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from encoders.solvers.backends import BACKENDS, Progress, SolveResult, SolveSettings, get_backend, relative_gap
-from encoders.encoding.encoder import Encoding, encode
+from encoders.bounds.decomposition import encode_with_task_bound
+from encoders.encoding.encoder import Encoding
+from encoders.encoding.problem import ENCODINGS, TASK_BOUND_MODES, EncoderOptions
 from encoders.mtl.syntax import (
     Always,
     And,
@@ -46,7 +48,9 @@ from encoders.mtl.syntax import (
     Or,
     Until,
 )
-from encoders.encoding.problem import ENCODINGS, TASK_BOUND_MODES, EncoderOptions, PlanningProblem
+from encoders.solvers.backends import BACKENDS, Progress, SolveResult, SolveSettings, get_backend, relative_gap
+from mission_server.planning.json_numbers import json_number, json_rows
+from mission_server.planning.strategies import guide_budget, guided_first_hint, needs_guide, solve
 from mission_server.planning.verification import VerificationReport, always_avoided_windows, check_plan
 
 __all__ = [
@@ -159,24 +163,24 @@ class PlanResult:
             "scenario": self.scenario,
             "status": self.status,
             "verified": bool(self.verified),
-            "objective": _num(self.objective),
-            "gap": _num(self.gap),
+            "objective": json_number(self.objective),
+            "gap": json_number(self.gap),
             "backend": self.backend,
             "solve_time_s": round(float(self.solve_time), 6),
             "dt": self.dt,
         }
         if self.has_plan:
-            out["times"] = _rows(self.times)
-            out["positions"] = _rows(self.positions)
-            out["states"] = _rows(self.states)
-            out["inputs"] = _rows(self.inputs)
+            out["times"] = json_rows(self.times)
+            out["positions"] = json_rows(self.positions)
+            out["states"] = json_rows(self.states)
+            out["inputs"] = json_rows(self.inputs)
         out["model"] = dict(self.model)
         out.update({
             "encoding": self.encoding,
             "horizon": self.horizon,
-            "bound": _num(self.bound),
+            "bound": json_number(self.bound),
             "build_time_s": round(float(self.build_time), 6),
-            "time_to_first_s": _num(self.time_to_first),
+            "time_to_first_s": json_number(self.time_to_first),
             "time_limit_s": self.time_limit,
             "state_names": list(self.state_names),
             "input_names": list(self.input_names),
@@ -191,28 +195,7 @@ class PlanResult:
         return out
 
 
-def _num(x: float | None) -> float | None:
-    return float(x) if x is not None and math.isfinite(x) else None
-
-
-def _rows(a: np.ndarray | None) -> list:
-    return [] if a is None else np.asarray(a, dtype=float).tolist()
-
-
 # --------------------------------------------------------------------------- planning
-
-
-def _problem(scenario, horizon: int) -> PlanningProblem:
-    return PlanningProblem(
-        vehicle=scenario.vehicle,
-        horizon=horizon,
-        initial_state=np.asarray(scenario.initial_state, dtype=float),
-        spec=scenario.spec,
-        regions=scenario.regions,
-        workspace=scenario.workspace,
-        cost_weights=scenario.cost_weights,
-        loop=scenario.loop,
-    )
 
 
 def encode_scenario(scenario, settings: PlanSettings, horizon: int | None = None) -> Encoding:
@@ -220,10 +203,10 @@ def encode_scenario(scenario, settings: PlanSettings, horizon: int | None = None
 
     Raises EncodingError when the problem cannot be encoded."""
     n = horizon or settings.horizon or scenario.horizon
-    problem = _problem(scenario, n)
+    problem = scenario.problem(n)
     problem.validate()
-    return encode(problem, EncoderOptions(encoding=settings.encoding, clearance=settings.clearance,
-                                          task_bound=settings.task_bound))
+    return encode_with_task_bound(problem, EncoderOptions(encoding=settings.encoding, clearance=settings.clearance,
+                                                          task_bound=settings.task_bound))
 
 
 class _Throttle:
@@ -272,26 +255,13 @@ def plan_scenario(
     enc = encode_scenario(scenario, settings)
     if on_built is not None:
         on_built(enc)
-    if hint is None and not scenario.vehicle.is_lti:
-        # piecewise-affine models (the car): open solvers find no first solution of the full
-        # MILP within minutes; a guided first plan (encoders.heuristics.car_guide) gives a complete hint
+    if hint is None and needs_guide(enc):  # the car (mission_server.planning.strategies)
         t0 = time.perf_counter()
-        hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
+        hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
         left = max(settings.time_limit - (time.perf_counter() - t0), 1.0)
         settings = dataclasses.replace(settings, time_limit=left)
     return solve_encoding(scenario, settings, enc, progress, hint=hint, stop_at_first=stop_at_first,
                           progress_every=progress_every)
-
-
-def guided_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | None:
-    """A complete solution of ``enc``'s MILP from :func:`encoders.heuristics.car_guide.guided_hint`, or None."""
-    from encoders.heuristics.car_guide import guided_hint
-
-    try:
-        found = guided_hint(enc, get_backend(backend), budget)
-    except ValueError:
-        return None
-    return None if found is None else found[0]
 
 
 def solve_encoding(
@@ -307,9 +277,10 @@ def solve_encoding(
     bound: float | None = None,
 ) -> PlanResult:
     """Solve an encoding of ``scenario`` (from :func:`encode_scenario`), decode and verify;
-    the arguments are those of :func:`plan_scenario`. ``near``: the states (N+1, n) of a plan
-    to start from (:func:`encoders.heuristics.side_search.solve_near`: its obstacle sides first, then the
-    full MILP), with ``bound`` a valid lower bound on the cost when known."""
+    the arguments are those of :func:`plan_scenario`. The solve strategy is chosen by
+    :func:`mission_server.planning.strategies.choose_strategy`. ``near``: the states (N+1, n) of a
+    plan to start from (its obstacle sides first, then the full MILP), with ``bound`` a valid
+    lower bound on the cost when known."""
     backend = get_backend(settings.backend)
     solve_settings = SolveSettings(
         time_limit=settings.time_limit,
@@ -319,16 +290,7 @@ def solve_encoding(
         progress=_Throttle(progress, progress_every) if progress is not None else None,
         stop_at_first=stop_at_first,
     )
-    if near is not None and not stop_at_first:
-        from encoders.heuristics.side_search import solve_near
-
-        res = solve_near(enc, backend, solve_settings, near, hint, bound=bound)
-    elif enc.options.task_bound == "prove" and hint is None and not stop_at_first:
-        from encoders.bounds.decomposition import solve_with_task_bound
-
-        res, _ = solve_with_task_bound(enc, backend, solve_settings)
-    else:
-        res = backend.solve(enc.model, solve_settings)
+    res, _ = solve(enc, backend, solve_settings, near=near, bound=bound)
     return _result(scenario, settings, enc, res, enc.problem.horizon)
 
 

@@ -34,17 +34,16 @@ over the same window (a solve cut short can return one far from any optimum).
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 import numpy as np
 
-from encoders.solvers.backends import SolveSettings, get_backend
 from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions, EncodingError
 from encoders.mtl import holds
-from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.regions import Region, labels
-
+from encoders.solvers.backends import SolveSettings, get_backend
 
 #: off the current plan, a window plan that is not proven optimal and costs more than this
 #: many times the current plan over the same window is refused (the current plan is kept)
@@ -153,15 +152,10 @@ class RecedingHorizonPlanner:
     def _solve(self, k, x_meas, history, end, use_tail, deadline, kind) -> ReplanRecord:
         sc = self.scenario
         tail = self.plan_positions()[end + 1 :] if use_tail else None
-        problem = PlanningProblem(
-            vehicle=self.model,
-            horizon=self.N,
-            initial_state=np.asarray(x_meas, dtype=float),
-            spec=sc.spec,
+        problem = sc.problem(
+            self.N,
+            initial_state=x_meas,
             regions=self.regions,
-            workspace=sc.workspace,
-            cost_weights=sc.cost_weights,
-            loop=sc.loop,
             start=k,
             history=np.asarray(history, dtype=float).reshape(k, 2),
             window_end=end,

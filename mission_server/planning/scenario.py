@@ -40,6 +40,13 @@ scenario that the planner then cannot handle. Limits (module constants):
 
 :func:`read_yaml` is the same careful reader for other YAML files (server configuration),
 with the same ScenarioError(path, key, message).
+
+Why one module of about 860 lines: it is one contract, the scenario file. The reader (YAML
+limits, key -> line map), the validator (one method per top-level key) and the
+:class:`Scenario` they produce share one error type whose dotted key and line number come from
+both the reader and the validator, and one set of limits the module docstring states; split,
+each part would import the others' private helpers. :meth:`Scenario.problem` is the one place a
+scenario becomes a :class:`~encoders.encoding.problem.PlanningProblem`.
 """
 
 from __future__ import annotations
@@ -59,6 +66,7 @@ import shapely
 import yaml
 from shapely.geometry import LinearRing, Polygon
 
+from encoders.encoding.problem import PlanningProblem
 from encoders.mtl import MTLError, MTLSyntaxError, atoms, parse
 from encoders.mtl.syntax import KEYWORDS, NAME_RE, Formula, Interval
 from encoders.regions import Region, RegionError
@@ -201,6 +209,19 @@ class Scenario:
     def moving_regions(self) -> dict[str, Region]:
         """Regions with a non-zero velocity, in file order."""
         return {k: r for k, r in self.regions.items() if r.is_moving}
+
+    def problem(self, horizon: int | None = None, **fields: Any) -> PlanningProblem:
+        """The planning problem of this scenario over ``horizon`` steps (default: the scenario's),
+        from its initial state; ``fields`` set or override other fields of
+        :class:`~encoders.encoding.problem.PlanningProblem` (``spec``, ``regions``, ``start``,
+        ``history``, ``window_end``, ``tail_positions``, ``terminal_state`` ...). Not validated
+        here: the encoder validates what it encodes."""
+        values: dict[str, Any] = dict(vehicle=self.vehicle, horizon=self.horizon if horizon is None else horizon,
+                                      spec=self.spec, regions=self.regions, workspace=self.workspace,
+                                      cost_weights=self.cost_weights, loop=self.loop)
+        values.update(fields)
+        values["initial_state"] = np.asarray(fields.get("initial_state", self.initial_state), dtype=float)
+        return PlanningProblem(**values)
 
     def with_horizon(self, horizon: int) -> "Scenario":
         """A copy with another horizon N (a positive integer)."""
