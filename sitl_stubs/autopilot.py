@@ -28,6 +28,15 @@ What a client sees (see docs in :mod:`sitl_stubs.vehicle` for the command line):
   a clear MISSION_ACK ACCEPTED.
 - STATUSTEXT for arming, takeoff, landing, refusals and the offboard failsafe
   ("Offboard lost: no setpoint for 1 s, holding").
+
+Why one module of this size: it is one class, the stub's MAVLink face, and its sections (the
+worker loop and streams, the telemetry messages, commands, setpoints, parameters, the
+on-board mission refusals) all work on the same connection, lock and simulation inside the one
+worker thread. The jobs with a life of their own already live beside it: the physics
+(:mod:`sitl_stubs.sim`), the controllers (:mod:`sitl_stubs.control`), the frames
+(:mod:`sitl_stubs.geo`) and the PX4 mode table (:mod:`sitl_stubs.px4_modes`). Cutting the
+class into mixins would spread one object's state over several files without giving any part
+a job of its own.
 """
 
 from __future__ import annotations
@@ -51,7 +60,7 @@ from sitl_stubs.control import Setpoint  # noqa: E402
 from sitl_stubs.geo import (LocalFrame, attitude_enu_to_ned, enu_to_ned, ned_to_enu,  # noqa: E402
                             rates_flu_to_frd, yaw_ned_to_enu)
 from sitl_stubs.models import load_stub_model  # noqa: E402
-from sitl_stubs.px4_modes import (MANUAL_MAIN_MODES, custom_mode, mode_from_px4)  # noqa: E402
+from sitl_stubs.px4_modes import MANUAL_MAIN_MODES, custom_mode, decode_custom_mode, mode_from_px4  # noqa: E402
 from sitl_stubs.sim import FlightMode, Severity, VehicleSim  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before us
@@ -106,10 +115,15 @@ _SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSO
             | mavlink.MAV_SYS_STATUS_AHRS
             | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
 
-_MASK_POS = (1, 2, 4)
-_MASK_VEL = (8, 16, 32)
-_MASK_ACC = (64, 128, 256)
-_MASK_YAW, _MASK_YAW_RATE = 1024, 2048
+#: SET_POSITION_TARGET_* type_mask bits of the position, velocity and acceleration axes
+_MASK_POS = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE,
+             mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_MASK_VEL = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE,
+             mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+_MASK_ACC = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE, mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE,
+             mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+_MASK_YAW = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_MASK_YAW_RATE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 
 
 @dataclass
@@ -636,7 +650,7 @@ class StubVehicle:
     def _on_set_mode(self, msg) -> None:
         if not self._for_me(msg, component=False):
             return
-        main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
+        main, sub = decode_custom_mode(msg.custom_mode)
         with self._lock:
             self._set_mode_px4(msg.base_mode, main, sub)
 
@@ -746,12 +760,13 @@ class StubVehicle:
         if not self._for_me(msg):
             return
         self._send(self._conn.mav.mission_count_encode(
-            msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)))
+            msg.get_srcSystem(), msg.get_srcComponent(), 0,
+            getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)))
 
     def _mission_ack(self, msg, result: int) -> None:
         self._send(self._conn.mav.mission_ack_encode(
             msg.get_srcSystem(), msg.get_srcComponent(), result,
-            getattr(msg, "mission_type", 0)))
+            getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)))
 
     def _on_mission_count(self, msg) -> None:
         if not self._for_me(msg):

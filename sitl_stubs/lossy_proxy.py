@@ -59,6 +59,8 @@ import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Callable, Iterable, Sequence
 
+from pymavlink.dialects.v20 import common as mavlink
+
 __all__ = [
     "DIRECTIONS",
     "Faults",
@@ -492,14 +494,20 @@ class LossyProxy:
 def mavlink_msgid(datagram: bytes) -> int | None:
     """Message id of the first MAVLink frame in ``datagram`` (v2 ``0xFD`` or v1 ``0xFE``
     start byte), None if it is not MAVLink."""
-    if len(datagram) >= 10 and datagram[0] == 0xFD:
+    if len(datagram) >= 10 and datagram[0] == mavlink.PROTOCOL_MARKER_V2:
         return datagram[7] | (datagram[8] << 8) | (datagram[9] << 16)
-    if len(datagram) >= 6 and datagram[0] == 0xFE:
+    if len(datagram) >= 6 and datagram[0] == mavlink.PROTOCOL_MARKER_V1:
         return datagram[5]
     return None
 
 
-MISSION_PROTOCOL_MSGIDS = frozenset({37, 38, 39, 40, 41, 43, 44, 45, 47, 51, 73})
+MISSION_PROTOCOL_MSGIDS = frozenset({
+    mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_PARTIAL_LIST, mavlink.MAVLINK_MSG_ID_MISSION_WRITE_PARTIAL_LIST,
+    mavlink.MAVLINK_MSG_ID_MISSION_ITEM, mavlink.MAVLINK_MSG_ID_MISSION_REQUEST,
+    mavlink.MAVLINK_MSG_ID_MISSION_SET_CURRENT,
+    mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, mavlink.MAVLINK_MSG_ID_MISSION_COUNT,
+    mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL, mavlink.MAVLINK_MSG_ID_MISSION_ACK,
+    mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT, mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT})
 """MISSION_REQUEST_PARTIAL_LIST .. MISSION_ITEM_INT: the messages of the mission protocol
 (MISSION_CURRENT 42 and MISSION_ITEM_REACHED 46, which are telemetry, excluded)."""
 

@@ -34,6 +34,7 @@ import math
 from typing import Optional
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_stubs.control import Setpoint, make_controller
 from sitl_stubs.geo import wrap_pi
@@ -52,24 +53,24 @@ class FlightMode(str, enum.Enum):
 class Severity(enum.IntEnum):
     """MAV_SEVERITY values."""
 
-    EMERGENCY = 0
-    ALERT = 1
-    CRITICAL = 2
-    ERROR = 3
-    WARNING = 4
-    NOTICE = 5
-    INFO = 6
-    DEBUG = 7
+    EMERGENCY = mavlink.MAV_SEVERITY_EMERGENCY
+    ALERT = mavlink.MAV_SEVERITY_ALERT
+    CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
+    ERROR = mavlink.MAV_SEVERITY_ERROR
+    WARNING = mavlink.MAV_SEVERITY_WARNING
+    NOTICE = mavlink.MAV_SEVERITY_NOTICE
+    INFO = mavlink.MAV_SEVERITY_INFO
+    DEBUG = mavlink.MAV_SEVERITY_DEBUG
 
 
 class LandedState(enum.IntEnum):
     """MAV_LANDED_STATE values."""
 
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
+    UNDEFINED = mavlink.MAV_LANDED_STATE_UNDEFINED
+    ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+    IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
+    TAKEOFF = mavlink.MAV_LANDED_STATE_TAKEOFF
+    LANDING = mavlink.MAV_LANDED_STATE_LANDING
 
 
 Result = tuple[bool, str]

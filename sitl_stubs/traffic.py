@@ -113,7 +113,7 @@ class ScriptedIntruder:
     end: float | None = None
     icao: int = DEFAULT_ICAO
     callsign: str = "TRF001"
-    emitter_type: int = 1
+    emitter_type: int = mavlink.ADSB_EMITTER_TYPE_LIGHT
     altitude_type: int = mavlink.ADSB_ALTITUDE_TYPE_GEOMETRIC
     squawk: int = 1200
     tslc: int = 0

@@ -28,9 +28,10 @@ from typing import Any
 import yaml
 from hypothesis import strategies as st
 
+from tests.conftest import shared_dir
+
 ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path("/work/shared/scenarios")
-SCENARIO_DIR = SHARED if any(SHARED.glob("*.yaml")) else ROOT / "mission_server" / "scenarios"
+SCENARIO_DIR = shared_dir("scenarios")
 SCENARIO_FILES = sorted(SCENARIO_DIR.glob("*.yaml"))
 MISSIONS = ROOT / "mission_server" / "missions"
 PLAN_FILE = MISSIONS / "ws1.plan"
@@ -607,7 +608,7 @@ def check_scenario_error(err: Exception, path: Path) -> None:
 
 def check_mission_error(err: Exception, path: Path) -> None:
     """A refused mission file (in-process, load_mission_file)."""
-    from mission_server.missions.files import MissionFileError
+    from mission_server.missions.mission_file import MissionFileError
 
     assert isinstance(err, MissionFileError), f"{type(err).__name__}: {err}"
     text = str(err)

@@ -27,10 +27,12 @@ from encoders.mtl import MTLError, MTLSyntaxError, atoms, parse, to_nnf
 from encoders.mtl.parser import MAX_DEPTH
 from encoders.mtl.syntax import KEYWORDS, NAME_RE
 from encoders.encoding.problem import EncodingError
-from mission_server.commands.cli import InputError, check_config_file
+from mission_server.commands.common import InputError
+from mission_server.commands.config_check import check_config_file
 from mission_server.missions.files import load_mission_file
 from mission_server.missions.items import ItemError, MissionType, validate_plan
-from mission_server.missions.translation import MissionSpecError, mission_to_scenario, parse_mission_config
+from mission_server.missions.spec_settings import MissionSpecError, parse_mission_config
+from mission_server.missions.translation import mission_to_scenario
 from mission_server.planning.planner import PlanSettings, encode_scenario, plan_scenario
 from mission_server.planning.scenario import ScenarioError, load_scenario, read_yaml
 from tests import malformed_rig as rig
@@ -359,7 +361,7 @@ def test_config_mutants(tmp_path, run):
         assert took < BOUND_S
         if err is None:
             stats["accepted"] += 1
-            from mission_server.flight.manager import ManagerSettings
+            from mission_server.flight.settings import ManagerSettings
             from mission_server.mavlink.server import ServerConfig
 
             data, _ = read_yaml(path)

@@ -10,21 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission_server.commands import plan_mission
+from mission_server.commands import cli, plan_mission
 from mission_server.missions.geodesy import LocalFrame
-from mission_server.missions.files import (
+from mission_server.missions.files import load_mission_file
+from mission_server.missions.items import MissionItem, MissionType, validate_plan
+from mission_server.missions.mission_file import (
     MissionFileError,
     WaypointRow,
     from_mavlink_items,
     items_equal,
-    load_mission_file,
-    load_wpl,
-    save_plan_file,
-    save_wpl,
     to_mavlink_items,
 )
-from mission_server.missions.items import MissionItem, MissionType, validate_plan
-from mission_server.missions.translation import MovingObstacle
+from mission_server.missions.plan_file import save_plan_file
+from mission_server.missions.spec_settings import MovingObstacle
+from mission_server.missions.wpl_file import load_wpl, save_wpl
 
 MISSIONS = Path(__file__).resolve().parents[1] / "mission_server" / "missions"
 PLAN = MISSIONS / "ws1.plan"
@@ -220,11 +219,8 @@ def test_bad_wpl_files(tmp_path):
 
 
 def _run(argv: list[str]) -> int:
-    """Through ``python -m mission_server`` when cli.py lists plan-mission, else the module."""
-    from mission_server.commands import cli
-    if any(c.name == "plan-mission" for c in getattr(cli, "LAZY_COMMANDS", ())):
-        return cli.main(["plan-mission", *argv])
-    return plan_mission.main(argv)
+    """``python -m mission_server plan-mission ARGV`` in this process; its exit code."""
+    return cli.main(["plan-mission", *argv])
 
 
 def _tiny_mission(tmp_path) -> Path:
@@ -264,7 +260,7 @@ def test_plan_mission_wpl_with_home_option_and_scenario_out(tmp_path):
     save_wpl(tmp_path / "tiny.waypoints", plan.mission)  # no home line
     save_wpl(tmp_path / "tiny.fence.waypoints", plan.fence)
     argv = [str(tmp_path / "tiny.waypoints"), "--fence", str(tmp_path / "tiny.fence.waypoints"),
-            "--vehicle", "double_integrator", "--time-limit", "30", "--quiet", "--first-plan"]
+            "--vehicle", "double_integrator", "--time-limit", "30", "--quiet", "--bare", "--first-plan"]
     assert _run(argv) == 2  # no home anywhere
     code = _run(argv + ["--home", ",".join(map(str, HOME)), "--scenario-out", str(tmp_path / "s.yaml"),
                         "--out", str(tmp_path / "p.json")])
@@ -293,7 +289,7 @@ def test_plan_mission_bad_input_and_infeasible(tmp_path, capsys):
 @pytest.mark.slow
 def test_plan_mission_ws1_sample_double_integrator(tmp_path):
     out = tmp_path / "ws1.json"
-    code = _run([str(PLAN), "--vehicle", "double_integrator", "--first-plan",
+    code = _run([str(PLAN), "--vehicle", "double_integrator", "--bare", "--first-plan",
                  "--time-limit", "240", "--out", str(out), "--plot", str(tmp_path / "ws1.png"), "--quiet"])
     assert code == 0
     plan = json.loads(out.read_text())
@@ -308,7 +304,7 @@ def test_plan_mission_doubles_an_infeasible_estimated_horizon(tmp_path, capsys, 
     monkeypatch.setattr(mission_spec, "estimate_horizon", lambda *a, **k: 4)
     out = tmp_path / "plan.json"
     code = _run([str(_tiny_mission(tmp_path)), "--vehicle", "double_integrator", "--time-limit", "30",
-                 "--first-plan", "--out", str(out), "--quiet"])
+                 "--bare", "--first-plan", "--out", str(out), "--quiet"])
     printed = capsys.readouterr().out
     assert code == 0, printed
     assert "retrying with N = 8" in printed and "retrying with N = 16" in printed
@@ -319,7 +315,8 @@ def test_plan_mission_doubles_an_infeasible_estimated_horizon(tmp_path, capsys, 
 def test_wpl_with_config_obstacles_gives_the_plan_scenario(tmp_path):
     import yaml
 
-    from mission_server.missions.translation import mission_to_scenario, parse_mission_config
+    from mission_server.missions.spec_settings import parse_mission_config
+    from mission_server.missions.translation import mission_to_scenario
 
     a = load_mission_file(PLAN)
     config = {"mission_spec": {"moving_obstacles": [o.to_mapping() for o in a.moving_obstacles]}}
@@ -339,10 +336,94 @@ def test_plan_mission_config_file(tmp_path):
         f"  moving_obstacles:\n    - polygon: {[[float(a), float(b)] for a, b in zip(la, lo)]}\n      velocity: [0.1, 0.0]\n")
     out = tmp_path / "plan.json"
     code = _run([str(_tiny_mission(tmp_path)), "--config", str(tmp_path / "server.yaml"), "--time-limit", "30",
-                 "--first-plan", "--out", str(out), "--quiet"])
+                 "--bare", "--first-plan", "--out", str(out), "--quiet"])
     assert code == 0
     plan = json.loads(out.read_text())
     assert plan["spec"] == "F G[0,1] T1 & G !(O1 | M1) & F G HOME" and plan["verified"] is True
     assert plan["state_names"] == ["x", "y", "vx", "vy"]
     (tmp_path / "bad.yaml").write_text("mission_spec: {radius: 2}\n")
     assert _run([str(_tiny_mission(tmp_path)), "--config", str(tmp_path / "bad.yaml"), "--quiet"]) == 2
+
+
+def _blocked_mission(tmp_path) -> Path:
+    """One loiter task 4 m east of home behind an obstacle square across the straight line;
+    inclusion fence 1 m around home on three sides."""
+    def square(x0: float, y0: float, x1: float, y1: float) -> list[tuple[float, float]]:
+        return [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+
+    la, lo = at(4.0, 0.0)
+    mission = [MissionItem(0, 6, 19, param1=1.0, param3=0.5, param4=math.nan, x=la, y=lo, z=1.0)]
+    fence = [MissionItem(i, 5, 5001, param1=4.0, x=at(*p)[0], y=at(*p)[1], mission_type=1)
+             for i, p in enumerate(square(-1.0, -2.0, 5.5, 2.0))]
+    fence += [MissionItem(4 + i, 5, 5002, param1=4.0, x=at(*p)[0], y=at(*p)[1], mission_type=1)
+              for i, p in enumerate(square(1.5, -0.7, 2.5, 0.7))]
+    return save_plan_file(tmp_path / "blocked.plan", mission, fence, (), HOME)
+
+
+def _clearances(plan: dict) -> tuple[float, float, float]:
+    """(smallest distance of a planned sample to the obstacle square, to the inclusion fence,
+    largest speed along an axis) of a plan file of :func:`_blocked_mission`."""
+    from shapely.geometry import Point, box
+
+    obstacle, fence = box(1.5, -0.7, 2.5, 0.7), box(-1.0, -2.0, 5.5, 2.0)
+    points = [Point(*p) for p in plan["positions"]]
+    assert all(fence.contains(p) and not obstacle.contains(p) for p in points)
+    states = np.asarray(plan["states"])
+    return (min(obstacle.exterior.distance(p) for p in points), min(fence.exterior.distance(p) for p in points),
+            float(np.abs(states[:, 2:]).max()))
+
+
+def test_plan_mission_plans_what_serve_would_fly(tmp_path, capsys):
+    """The default plan is the mission manager's: the config's mission_manager margins (0.4 m
+    clear of the obstacle and the fence at every sample, speeds derated to half the 2 m/s
+    bound), the staged first plan, the stop at rest at home; and it passes the independent
+    check against the scenario translated from the file (the true regions and bounds)."""
+    from mission_server.planning.scenario import load_scenario
+    from mission_server.planning.verification import check_plan
+
+    (tmp_path / "serve.yaml").write_text("mission_manager:\n  margin: 0.4\n  derate: 0.5\n  improve_time: 2\n")
+    out, scenario_out = tmp_path / "plan.json", tmp_path / "mission.yaml"
+    code = _run([str(_blocked_mission(tmp_path)), "--vehicle", "double_integrator", "--config",
+                 str(tmp_path / "serve.yaml"), "--out", str(out), "--scenario-out", str(scenario_out), "--quiet"])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    plan = json.loads(out.read_text())
+    assert (plan["planner"], plan["margin"], plan["derate"]) == ("serve", 0.4, 0.5)
+    assert plan["verified"] is True and plan["backend"].startswith("staged/")
+    assert "as serve: staged first plan" in printed and "flight margins 0.4 m" in printed
+    to_obstacle, to_fence, speed = _clearances(plan)
+    assert to_obstacle >= 0.4 - 1e-6 and to_fence >= 0.4 - 1e-6
+    assert speed <= 0.5 * 2.0 + 1e-6
+    states, inputs = np.asarray(plan["states"]), np.asarray(plan["inputs"])
+    assert np.abs(states[-1]).max() < 1e-6  # at rest at home
+    truth = load_scenario(scenario_out).with_horizon(plan["horizon"])
+    report = check_plan(truth, states, inputs)
+    assert report.ok, report.problems
+
+
+def test_plan_mission_bare_plans_the_translated_scenario(tmp_path, capsys):
+    """``--bare``: the translated scenario as it is, the MILP alone; its optimum passes the
+    obstacle closer than any flight margin and flies faster than serve's derated bound."""
+    out = tmp_path / "plan.json"
+    code = _run([str(_blocked_mission(tmp_path)), "--vehicle", "double_integrator", "--bare", "--backend", "highs",
+                 "--time-limit", "60", "--out", str(out), "--quiet"])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    plan = json.loads(out.read_text())
+    assert plan["planner"] == "bare" and "margin" not in plan
+    assert plan["verified"] is True and plan["backend"] == "highs" and plan["horizon_source"] == "estimate"
+    assert "as serve" not in printed
+    to_obstacle, _, speed = _clearances(plan)
+    assert to_obstacle < 0.05 and speed > 1.0
+
+
+def test_plan_mission_options_of_the_bare_plan_need_bare(tmp_path, capsys):
+    path = _tiny_mission(tmp_path)
+    for option in ("--find-horizon", "--first-plan", "--encoding=paper"):
+        assert _run([str(path), option, "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert option.split("=")[0] in err and "--bare" in err, err
+    (tmp_path / "bad.yaml").write_text("mission_manager:\n  margin: -1\n")
+    assert _run([str(path), "--config", str(tmp_path / "bad.yaml"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "mission_manager.margin" in err and "line 2" in err, err

@@ -24,16 +24,15 @@ from mission_server.missions.geodesy import (
 )
 from mission_server.missions.files import load_mission_file
 from mission_server.missions.items import MissionItem
-from mission_server.missions.translation import (
-    MissionScenario,
+from mission_server.missions.horizon import estimate_horizon
+from mission_server.missions.plan_geometry import regular_polygon
+from mission_server.missions.spec_settings import (
     MissionSpecError,
     MissionSpecSettings,
     MovingObstacle,
-    estimate_horizon,
-    mission_to_scenario,
     parse_mission_config,
-    regular_polygon,
 )
+from mission_server.missions.translation import MissionScenario, mission_to_scenario
 from mission_server.planning.scenario import Scenario, load_scenario, resolve_scenario
 
 HOME = (47.397742, 8.545594, 488.0)

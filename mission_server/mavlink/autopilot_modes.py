@@ -1,35 +1,55 @@
-"""The MAVLink and PX4 numbers the mission manager uses (commands, results, flags, custom
-modes, message ids, STATUSTEXT severities), named once."""
+"""PX4's custom flight modes: the autopilot numbers MAVLink itself has no enum for.
+
+A PX4 vehicle puts its flight mode in the 32-bit ``custom_mode`` of HEARTBEAT, and takes one
+in MAV_CMD_DO_SET_MODE (param1 = base mode with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 =
+main mode, param3 = sub mode). The numbers are those of PX4's
+``src/modules/commander/px4_custom_mode.h``: ``enum PX4_CUSTOM_MAIN_MODE`` (the main modes,
+from 1) and ``enum PX4_CUSTOM_SUB_MODE_AUTO`` (the sub modes of AUTO, from 1; 0 = none). Its
+``union px4_custom_mode`` lays the 32 bits out as (reserved 16 bits, main_mode byte, sub_mode
+byte), so ``custom_mode = main << 16 | sub << 24``.
+
+Every other MAVLink number (commands, results, flags, frames, severities, message ids) comes
+from pymavlink's enums (``mission_server.mavlink.links.mavlink``).
+"""
 
 from __future__ import annotations
 
+__all__ = [
+    "PX4_MAIN_MANUAL",
+    "PX4_MAIN_ALTCTL",
+    "PX4_MAIN_POSCTL",
+    "PX4_MAIN_AUTO",
+    "PX4_MAIN_ACRO",
+    "PX4_MAIN_OFFBOARD",
+    "PX4_MAIN_STABILIZED",
+    "PX4_SUB_AUTO_READY",
+    "PX4_SUB_AUTO_TAKEOFF",
+    "PX4_SUB_AUTO_LOITER",
+    "PX4_SUB_AUTO_MISSION",
+    "PX4_SUB_AUTO_RTL",
+    "PX4_SUB_AUTO_LAND",
+    "px4_modes_of",
+]
 
-# MAVLink numbers used here
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_FAILED = 4
-MAV_RESULT_IN_PROGRESS = 5
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD = 4, 6
-PX4_SUB_AUTO_LOITER = 3
-MAV_AUTOPILOT_INVALID = 8
-MAV_TYPE_GCS = 6
-MSG_ID_ATTITUDE = 30
-MSG_ID_LOCAL_POSITION_NED = 32
-MSG_ID_GPS_GLOBAL_ORIGIN = 49
-MSG_ID_HOME_POSITION = 242
-MAV_CMD_REQUEST_MESSAGE = 512
-SEVERITY_CRITICAL, SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 3, 4, 5, 6
+# enum PX4_CUSTOM_MAIN_MODE
+PX4_MAIN_MANUAL = 1      # PX4_CUSTOM_MAIN_MODE_MANUAL
+PX4_MAIN_ALTCTL = 2      # PX4_CUSTOM_MAIN_MODE_ALTCTL: altitude control
+PX4_MAIN_POSCTL = 3      # PX4_CUSTOM_MAIN_MODE_POSCTL: position control
+PX4_MAIN_AUTO = 4        # PX4_CUSTOM_MAIN_MODE_AUTO: the autopilot flies (see the sub modes)
+PX4_MAIN_ACRO = 5        # PX4_CUSTOM_MAIN_MODE_ACRO
+PX4_MAIN_OFFBOARD = 6    # PX4_CUSTOM_MAIN_MODE_OFFBOARD: setpoints from a companion computer
+PX4_MAIN_STABILIZED = 7  # PX4_CUSTOM_MAIN_MODE_STABILIZED
 
-CMD_NAV_TAKEOFF = 22
-#: commands of a ground station that change what the vehicle flies (loiter, RTL, land,
-#: DO_SET_MODE, reposition, pause/continue, arm/disarm)
-_MODE_COMMANDS = frozenset({17, 20, 21, 176, 192, 193, 400})
-_RELATIVE_FRAMES = (3, 6)
+# enum PX4_CUSTOM_SUB_MODE_AUTO (with PX4_MAIN_AUTO)
+PX4_SUB_AUTO_READY = 1    # PX4_CUSTOM_SUB_MODE_AUTO_READY
+PX4_SUB_AUTO_TAKEOFF = 2  # PX4_CUSTOM_SUB_MODE_AUTO_TAKEOFF
+PX4_SUB_AUTO_LOITER = 3   # PX4_CUSTOM_SUB_MODE_AUTO_LOITER: hold position ("Hold" in QGroundControl)
+PX4_SUB_AUTO_MISSION = 4  # PX4_CUSTOM_SUB_MODE_AUTO_MISSION: fly the uploaded mission
+PX4_SUB_AUTO_RTL = 5      # PX4_CUSTOM_SUB_MODE_AUTO_RTL: return to launch
+PX4_SUB_AUTO_LAND = 6     # PX4_CUSTOM_SUB_MODE_AUTO_LAND
+
+
+def px4_modes_of(custom_mode: int) -> tuple[int, int]:
+    """(main, sub) of a PX4 HEARTBEAT.custom_mode (bytes 2 and 3)."""
+    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
+

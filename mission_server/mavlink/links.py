@@ -16,21 +16,15 @@
 from __future__ import annotations
 
 import logging
-import os
 import select
 import struct
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 
-os.environ.setdefault("MAVLINK20", "1")
-
-from pymavlink import mavutil  # noqa: E402  (MAVLINK20 must be set before the import)
-
-if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil was imported earlier without it
-    os.environ["MAVLINK20"] = "1"
-    mavutil.set_dialect(mavutil.current_dialect)
+from pymavlink import mavutil
 
 mavlink = mavutil.mavlink
-"""The pymavlink dialect module in use (MAVLink 2)."""
+"""The pymavlink dialect module in use: MAVLink 2, which ``mission_server/__init__.py`` chose
+before pymavlink was imported."""
 
 log = logging.getLogger(__name__)
 

@@ -73,7 +73,6 @@ from mission_server.mavlink.links import (
     mission_current,
 )
 from mission_server.missions.items import (
-    MAV_TYPE_ALL,
     ItemError,
     MissionItem,
     MissionResult,
@@ -96,12 +95,6 @@ __all__ = [
     "retries_for_loss",
     "DEFAULT_TIMEOUT_S",
     "SESSION_TTL_S",
-    "MISSION_STATE_UNKNOWN",
-    "MISSION_STATE_NO_MISSION",
-    "MISSION_STATE_NOT_STARTED",
-    "MISSION_STATE_ACTIVE",
-    "MISSION_STATE_PAUSED",
-    "MISSION_STATE_COMPLETE",
 ]
 
 RETRY_INTERVAL_S = 0.25
@@ -127,19 +120,6 @@ retrying (9 s)."""
 MAX_SESSIONS = 64
 """Bound on remembered download snapshots and final ACKs (one per client and type)."""
 DEFAULT_MAX_ITEMS = 1000
-
-MISSION_STATE_UNKNOWN = 0
-MISSION_STATE_NO_MISSION = 1
-MISSION_STATE_NOT_STARTED = 2
-MISSION_STATE_ACTIVE = 3
-MISSION_STATE_PAUSED = 4
-MISSION_STATE_COMPLETE = 5
-
-MAV_COMP_ID_ALL = 0
-MAV_COMP_ID_MISSIONPLANNER = 190
-SEVERITY_ERROR = 3
-SEVERITY_WARNING = 4
-SEVERITY_INFO = 6
 
 _VALID_TYPES = frozenset(int(t) for t in MissionType)
 
@@ -254,7 +234,7 @@ class MissionProtocol:
         self._plans: dict[MissionType, tuple[MissionItem, ...]] = {t: () for t in MissionType}
         self._ids: dict[MissionType, int] = {t: 0 for t in MissionType}
         self.current_seq = 0
-        self.mission_state = MISSION_STATE_NO_MISSION
+        self.mission_state = mavlink.MISSION_STATE_NO_MISSION
         self.mission_mode = 0
         self._upload: _Upload | None = None
         self._downloads: OrderedDict[tuple[Partner, int], _Download] = OrderedDict()
@@ -324,7 +304,7 @@ class MissionProtocol:
         except Exception:
             return False
         return ts in (self.system_id, 0) and tc in (
-            self.component_id, MAV_COMP_ID_ALL, MAV_COMP_ID_MISSIONPLANNER)
+            self.component_id, mavlink.MAV_COMP_ID_ALL, mavlink.MAV_COMP_ID_MISSIONPLANNER)
 
     # ------------------------------------------------------------------ input
     def handle(self, msg: Any, now: float) -> list[Any]:
@@ -360,7 +340,7 @@ class MissionProtocol:
                     out.append(mission_ack(*up.partner, MissionResult.OPERATION_CANCELLED,
                                            up.mission_type))
                     out.append(_statustext(
-                        SEVERITY_WARNING, f"Upload timeout waiting for item {up.expected}"))
+                        mavlink.MAV_SEVERITY_WARNING, f"Upload timeout waiting for item {up.expected}"))
                 else:
                     up.retries += 1
                     up.last_request = now
@@ -409,18 +389,19 @@ class MissionProtocol:
         """
         n = len(self._plans[MissionType.MISSION])
         if not 0 <= seq < n:
-            return [_statustext(SEVERITY_ERROR, f"Set current: item {seq} not in mission ({n} items)")]
+            return [_statustext(mavlink.MAV_SEVERITY_ERROR, f"Set current: item {seq} not in mission ({n} items)")]
         if self.on_set_current is not None:
             try:
                 self.on_set_current(seq)
             except PlanRejected as exc:
-                return [_statustext(SEVERITY_ERROR, f"Set current {seq} refused: {exc.reason or exc.result.name}")]
+                return [_statustext(mavlink.MAV_SEVERITY_ERROR,
+                                    f"Set current {seq} refused: {exc.reason or exc.result.name}")]
             except Exception:
                 log.exception("on_set_current hook failed")
-                return [_statustext(SEVERITY_ERROR, f"Set current {seq} failed")]
+                return [_statustext(mavlink.MAV_SEVERITY_ERROR, f"Set current {seq} failed")]
         self.current_seq = seq
-        if self.mission_state == MISSION_STATE_COMPLETE:
-            self.mission_state = MISSION_STATE_NOT_STARTED
+        if self.mission_state == mavlink.MISSION_STATE_COMPLETE:
+            self.mission_state = mavlink.MISSION_STATE_NOT_STARTED
         return [self.mission_current_message()]
 
     def mission_current_message(self) -> Any:
@@ -429,7 +410,7 @@ class MissionProtocol:
         return mission_current(
             seq=min(self.current_seq, 65535),
             total=n if n else 65535,
-            mission_state=self.mission_state if n else MISSION_STATE_NO_MISSION,
+            mission_state=self.mission_state if n else mavlink.MISSION_STATE_NO_MISSION,
             mission_mode=self.mission_mode,
             mission_id=self._ids[MissionType.MISSION],
             fence_id=self._ids[MissionType.FENCE],
@@ -457,7 +438,7 @@ class MissionProtocol:
         self._downloads.pop((src, t), None)
         if count > self.max_items:
             return [mission_ack(*src, MissionResult.NO_SPACE, t),
-                    _statustext(SEVERITY_WARNING, f"Too many items: {count} > {self.max_items}")]
+                    _statustext(mavlink.MAV_SEVERITY_WARNING, f"Too many items: {count} > {self.max_items}")]
         if count == 0:
             result, opaque = self._commit(MissionType(t), ())
             return [mission_ack(*src, result, t, opaque)]
@@ -501,7 +482,7 @@ class MissionProtocol:
         self._remember_final(src, _FinalAck(t, seq, result, opaque, now))
         out = [mission_ack(*src, result, t, opaque)]
         if result != MissionResult.ACCEPTED:
-            out.append(_statustext(SEVERITY_WARNING, f"Upload refused ({result.name})"))
+            out.append(_statustext(mavlink.MAV_SEVERITY_WARNING, f"Upload refused ({result.name})"))
         return out
 
     def _on_request(self, src: Partner, msg: Any, now: float) -> list[Any]:
@@ -548,7 +529,7 @@ class MissionProtocol:
 
     def _on_clear(self, src: Partner, msg: Any, now: float) -> list[Any]:
         t = int(msg.mission_type)
-        if t == MAV_TYPE_ALL:
+        if t == mavlink.MAV_MISSION_TYPE_ALL:
             types = list(MissionType)
         elif t in _VALID_TYPES:
             types = [MissionType(t)]
@@ -628,7 +609,7 @@ class MissionProtocol:
         log.info("upload from %s refused at item %d: %s (%s)", up.partner, bad, reason, result.name)
         self._remember_final(up.partner, _FinalAck(up.mission_type, seq, result, 0, now))
         return [mission_ack(*up.partner, result, up.mission_type),
-                _statustext(SEVERITY_WARNING, f"Item {bad} refused: {result.name}")]
+                _statustext(mavlink.MAV_SEVERITY_WARNING, f"Item {bad} refused: {result.name}")]
 
     def _remember_final(self, partner: Partner, ack: _FinalAck) -> None:
         self._final_acks[partner] = ack
@@ -664,7 +645,7 @@ class MissionProtocol:
         self._ids[mt] = plan_crc32(items)
         if mt == MissionType.MISSION:
             self.current_seq = next((i.seq for i in items if i.current), 0)
-            self.mission_state = MISSION_STATE_NOT_STARTED if items else MISSION_STATE_NO_MISSION
+            self.mission_state = mavlink.MISSION_STATE_NOT_STARTED if items else mavlink.MISSION_STATE_NO_MISSION
         log.info("%s plan replaced: %d items, id %08x", mt.name.lower(), len(items), self._ids[mt])
 
     def _download_items(self, mt: MissionType) -> tuple[MissionItem, ...]:

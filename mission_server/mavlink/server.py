@@ -56,10 +56,7 @@ mission manager keeps its progress and JSON records. The telemetry log (``tlog``
 
 from __future__ import annotations
 
-import argparse
 import logging
-import signal
-import sys
 import threading
 import time
 from dataclasses import dataclass, fields
@@ -74,11 +71,12 @@ from mission_server.mavlink.links import (
     mavlink,
     wait_readable,
 )
+from mission_server.mavlink.autopilot_modes import PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION
 from mission_server.missions.items import MissionItem, MissionResult, MissionType, plan_crc32, validate_plan
 from mission_server.mavlink.protocol import MissionProtocol, PlanChangedHook, PlanRejected, SetCurrentHook
-from mission_server.mavlink.state_store import StateStore, StateStoreError, default_state_dir, utc_stamp
+from mission_server.mavlink.state_store import StateStore, StateStoreError, utc_stamp
 from mission_server.mavlink.tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter
-from mission_server.mavlink.signing import SigningError, SigningPolicy, load_signing_key
+from mission_server.mavlink.signing import SigningPolicy
 
 log = logging.getLogger(__name__)
 
@@ -86,40 +84,14 @@ __all__ = [
     "ConfigError",
     "ServerConfig",
     "MissionServer",
-    "add_serve_arguments",
-    "run_serve",
 ]
 
 DEFAULT_VEHICLE_URL = "udpout:127.0.0.1:14560"
 DEFAULT_GCS_URL = "udpin:127.0.0.1:14550"
 
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_DO_SET_MISSION_CURRENT = 224
-MAV_CMD_MISSION_START = 300
-MAV_CMD_REQUEST_MESSAGE = 512
-MSG_ID_MISSION_CURRENT = 42
-
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_FAILED = 4
-
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_AUTO_ENABLED = 4
-PX4_CUSTOM_MAIN_MODE_AUTO = 4
-PX4_CUSTOM_SUB_MODE_AUTO_MISSION = 4
-
-MAV_TYPE_GCS = 6
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
-
-MISSION_CAPABILITIES = (
-    4        # MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    | 8192   # MAV_PROTOCOL_CAPABILITY_MAVLINK2
-    | 16384  # MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-    | 32768  # MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
-)
+#: AUTOPILOT_VERSION.capabilities bits the server adds: it answers the mission protocol itself
+MISSION_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                        | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 
 _OWN_VEHICLE_SIDE = MISSION_PROTOCOL_TYPES | {"MISSION_CURRENT", "MISSION_ITEM_REACHED"}
 
@@ -387,7 +359,7 @@ class MissionServer:
         why = str(exc.__cause__.strerror) if isinstance(exc.__cause__, OSError) \
             and exc.__cause__.strerror else exc.reason
         self._to_gcs([mavlink.MAVLink_statustext_message(
-            3, f"{name} not saved: {why}"[:50].encode("ascii", "replace"))])
+            mavlink.MAV_SEVERITY_ERROR, f"{name} not saved: {why}"[:50].encode("ascii", "replace"))])
 
     def _restore_plans(self) -> None:
         """Install the plans of the state directory (StateStoreError when one is unreadable)."""
@@ -497,7 +469,8 @@ class MissionServer:
         return path
 
     def _tlog_failed(self, text: str) -> None:
-        self.send_to_gcs(mavlink.MAVLink_statustext_message(4, text[:50].encode("ascii", "replace")))
+        self.send_to_gcs(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING,
+                                                            text[:50].encode("ascii", "replace")))
 
     def __enter__(self) -> "MissionServer":
         return self.start()
@@ -588,7 +561,8 @@ class MissionServer:
                 self._next_status = now + 1.0 / float(self.config.status_rate_hz)
                 self._to_gcs([self.protocol.mission_current_message()])
                 self._vehicle.send(mavlink.MAVLink_heartbeat_message(
-                    MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3))
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE,
+                    3))  # mavlink_version: 3 for MAVLink 2
 
     @staticmethod
     def _guard(fn: Callable[..., None], *args: Any) -> None:
@@ -624,7 +598,7 @@ class MissionServer:
 
     def _learn_vehicle(self, msg: Any) -> None:
         if (msg.get_srcComponent() != self.protocol.component_id
-                or int(msg.autopilot) == MAV_AUTOPILOT_INVALID or int(msg.type) == MAV_TYPE_GCS):
+                or int(msg.autopilot) == mavlink.MAV_AUTOPILOT_INVALID or int(msg.type) == mavlink.MAV_TYPE_GCS):
             return
         sysid = int(msg.get_srcSystem())
         if sysid != self.protocol.system_id:
@@ -696,7 +670,8 @@ class MissionServer:
         """The policy's refusal warning (log + STATUSTEXT WARNING), when one is due."""
         text = self.signing.take_warning(now) if self.signing is not None else None
         if text is not None:
-            self._to_gcs([mavlink.MAVLink_statustext_message(4, text.encode("ascii", "replace"))])
+            self._to_gcs([mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING,
+                                                             text.encode("ascii", "replace"))])
 
     def _command_for_us(self, msg: Any) -> bool:
         return (int(msg.target_system) in (self.protocol.system_id, 0)
@@ -707,22 +682,22 @@ class MissionServer:
         cmd = int(msg.command)
         p1, p2, p3 = float(msg.param1), float(msg.param2), float(msg.param3)
         extra: list[Any] = []
-        if cmd == MAV_CMD_MISSION_START:
+        if cmd == mavlink.MAV_CMD_MISSION_START:
             result = self._call_manager(self.on_mission_start, _to_int(p1, 0), _to_int(p2, -1))
-        elif cmd == MAV_CMD_DO_SET_MODE:
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             base, main, sub = _to_int(p1, 0), _to_int(p2, 0), _to_int(p3, 0)
             if not _is_mission_mode(base, main, sub):
                 return None
             result = self._call_manager(self.on_mission_mode, base, main, sub)
-        elif cmd == MAV_CMD_DO_SET_MISSION_CURRENT:
+        elif cmd == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
             seq = _to_int(p1, -1)
             if seq < 0:
                 seq = self.protocol.current_seq
             extra = self.protocol.request_set_current(seq)
             ok = bool(extra) and extra[0].get_type() == "MISSION_CURRENT"
-            result = MAV_RESULT_ACCEPTED if ok else MAV_RESULT_DENIED
-        elif cmd == MAV_CMD_REQUEST_MESSAGE and _to_int(p1, -1) == MSG_ID_MISSION_CURRENT:
-            result = MAV_RESULT_ACCEPTED
+            result = mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE and _to_int(p1, -1) == mavlink.MAVLINK_MSG_ID_MISSION_CURRENT:
+            result = mavlink.MAV_RESULT_ACCEPTED
             extra = [self.protocol.mission_current_message()]
         else:
             return None
@@ -732,15 +707,15 @@ class MissionServer:
 
     def _call_manager(self, hook: Callable[..., "int | None"] | None, *args: int) -> int:
         if not self.protocol.plan(MissionType.MISSION):
-            return MAV_RESULT_DENIED
+            return mavlink.MAV_RESULT_DENIED
         if hook is None:
-            return MAV_RESULT_UNSUPPORTED
+            return mavlink.MAV_RESULT_UNSUPPORTED
         try:
             result = hook(*args)
         except Exception:
             log.exception("mission manager hook failed")
-            return MAV_RESULT_FAILED
-        return MAV_RESULT_ACCEPTED if result is None else int(result)
+            return mavlink.MAV_RESULT_FAILED
+        return mavlink.MAV_RESULT_ACCEPTED if result is None else int(result)
 
 
 def _to_int(value: float, default: int) -> int:
@@ -751,120 +726,6 @@ def _to_int(value: float, default: int) -> int:
 
 
 def _is_mission_mode(base: int, main: int, sub: int) -> bool:
-    if base & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-        return main == PX4_CUSTOM_MAIN_MODE_AUTO and sub == PX4_CUSTOM_SUB_MODE_AUTO_MISSION
-    return bool(base & MAV_MODE_FLAG_AUTO_ENABLED)
-
-
-# ---------------------------------------------------------------------------
-# command line
-
-
-def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the options of ``serve`` to ``parser`` (a sub-command parser)."""
-    parser.add_argument("--vehicle", metavar="URL", default=None,
-                        help=f"MAVLink connection to the vehicle (default {DEFAULT_VEHICLE_URL})")
-    parser.add_argument("--gcs", metavar="URL", default=None,
-                        help=f"MAVLink connection for ground stations (default {DEFAULT_GCS_URL})")
-    parser.add_argument("--config", metavar="YAML", default=None,
-                        help="server settings (see mission_server.mavlink.server.ServerConfig)")
-    parser.add_argument("--state-dir", metavar="DIR", default=None,
-                        help="keep accepted plans, records and flight logs in DIR (default "
-                             "$XDG_STATE_HOME/mtl-mission-server, else ~/.local/state/"
-                             "mtl-mission-server; 'none': keep nothing)")
-    parser.add_argument("--tlog", metavar="FILE", default=None,
-                        help="telemetry log of both links, pymavlink/QGC format (default "
-                             "DIR/logs/<UTC time>.tlog with a state directory; 'none': off)")
-    parser.add_argument("--signing-key", metavar="FILE", default=None,
-                        help="MAVLink 2 signing on the ground-station link with the key in FILE "
-                             "(64 hex digits, or a passphrase as in MAVProxy's `signing setup`)")
-    parser.add_argument("--duration", metavar="S", type=float, default=None,
-                        help="stop after S seconds (default: run until interrupted)")
-    parser.add_argument("--log-level", default="INFO",
-                        choices=["DEBUG", "INFO", "WARNING", "ERROR"], help="logging level")
-    return parser
-
-
-def config_from_args(args: argparse.Namespace) -> ServerConfig:
-    """Config file (if any) overridden by --vehicle / --gcs / --state-dir / --tlog; ``serve``
-    keeps its state in :func:`~mission_server.mavlink.state_store.default_state_dir` unless the file
-    or ``--state-dir`` says otherwise."""
-    cfg_path = getattr(args, "config", None)
-    cfg = ServerConfig.from_yaml(cfg_path) if cfg_path else ServerConfig()
-    if getattr(args, "vehicle", None):
-        cfg.vehicle = args.vehicle
-    if getattr(args, "gcs", None):
-        cfg.gcs = args.gcs
-    if getattr(args, "state_dir", None) is not None:
-        cfg.state_dir = args.state_dir
-    elif "state_dir" not in getattr(cfg, "_given", ()):
-        cfg.state_dir = str(default_state_dir())
-    if getattr(args, "tlog", None) is not None:
-        cfg.tlog = args.tlog
-    cfg.check_storage()
-    _check_signing_key(cfg, getattr(args, "signing_key", None))
-    return cfg
-
-
-def _check_signing_key(cfg: ServerConfig, option: str | None) -> None:
-    """``--signing-key`` wins over the file's ``signing_key``; the key file must be usable
-    (ConfigError naming it, so that ``serve`` exits with status 2 before opening anything)."""
-    if option is not None:
-        cfg.signing_key = option
-        cfg.check_signing()
-    if cfg.signing_key is not None:
-        try:
-            load_signing_key(cfg.signing_key)
-        except SigningError as exc:
-            raise ConfigError(str(exc)) from None
-
-
-def run_serve(args: argparse.Namespace,
-              attach: Callable[["MissionServer"], Callable[[], None] | None] | None = None) -> int:
-    """Run the server until SIGINT/SIGTERM (or --duration). Returns the exit status.
-
-    ``attach(server)`` (e.g. the mission manager) is called once the server runs; the callable
-    it returns, if any, is called before the server stops."""
-    level = getattr(logging, str(getattr(args, "log_level", "INFO")), logging.INFO)
-    if not logging.getLogger().handlers:
-        logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    try:
-        config = config_from_args(args)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        server = MissionServer(config)
-        server.start()
-    except (LinkError, StateStoreError, TlogError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        detach = attach(server) if attach is not None else None
-    except BaseException:
-        server.stop()
-        raise
-    done = threading.Event()
-    previous: dict[int, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: done.set())
-    duration = getattr(args, "duration", None)
-    deadline = None if duration is None else time.monotonic() + max(0.0, float(duration))
-    try:
-        while not done.is_set():
-            if deadline is not None and time.monotonic() >= deadline:
-                break
-            if not server.running:
-                print("error: the server thread stopped", file=sys.stderr)
-                return 1
-            done.wait(0.2)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        if detach is not None:
-            detach()
-        server.stop()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0
+    if base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        return main == PX4_MAIN_AUTO and sub == PX4_SUB_AUTO_MISSION
+    return bool(base & mavlink.MAV_MODE_FLAG_AUTO_ENABLED)

@@ -96,14 +96,6 @@ TIMESTAMP_UNITS_PER_SECOND = 100_000
 NEW_STREAM_WINDOW = 6_000_000
 """A new stream's first timestamp may lag the local one by at most this (one minute)."""
 
-MAVLINK_IFLAG_SIGNED = 0x01
-SIGNATURE_LEN = 13
-V2_MAGIC = 0xFD
-V1_MAGIC = 0xFE
-V2_HEADER_LEN = 10
-V1_HEADER_LEN = 6
-MSG_ID_SETUP_SIGNING = 256
-
 DEFAULT_UNSIGNED = frozenset({"HEARTBEAT", "RADIO_STATUS", "RADIO"})
 """Telemetry-type messages accepted from the ground station even unsigned: a heartbeat
 (so that a ground station without the key still shows up) and the radio link reports
@@ -233,7 +225,7 @@ def _flag_crc_delta(payload_len: int) -> int:
     except the signed flag in the incompat byte (index 1)."""
     n = 9 + payload_len + 1
     d = bytearray(n)
-    d[1] = MAVLINK_IFLAG_SIGNED
+    d[1] = mavlink.MAVLINK_IFLAG_SIGNED
     return mavlink.x25crc(bytes(d)).crc ^ mavlink.x25crc(bytes(n)).crc
 
 
@@ -241,18 +233,19 @@ def _toggle_signed_flag(core: bytearray) -> None:
     """Flip the signed flag of a MAVLink 2 frame without signature (``core`` = header,
     payload and CRC) and fix its CRC (see the module docstring)."""
     plen = core[1]
-    core[2] ^= MAVLINK_IFLAG_SIGNED
-    crc = struct.unpack_from("<H", core, V2_HEADER_LEN + plen)[0] ^ _flag_crc_delta(plen)
-    struct.pack_into("<H", core, V2_HEADER_LEN + plen, crc)
+    core[2] ^= mavlink.MAVLINK_IFLAG_SIGNED
+    crc = struct.unpack_from("<H", core, mavlink.HEADER_LEN_V2 + plen)[0] ^ _flag_crc_delta(plen)
+    struct.pack_into("<H", core, mavlink.HEADER_LEN_V2 + plen, crc)
 
 
 def strip_signature(frame: bytes) -> bytes:
     """A signed MAVLink 2 frame with its signature removed and the signed flag cleared
     (CRC fixed): what the spec asks a telemetry log to keep. Other frames unchanged."""
     buf = bytes(frame)
-    if len(buf) < V2_HEADER_LEN + 2 or buf[0] != V2_MAGIC or not buf[2] & MAVLINK_IFLAG_SIGNED:
+    if (len(buf) < mavlink.HEADER_LEN_V2 + 2 or buf[0] != mavlink.PROTOCOL_MARKER_V2
+            or not buf[2] & mavlink.MAVLINK_IFLAG_SIGNED):
         return buf
-    end = V2_HEADER_LEN + buf[1] + 2
+    end = mavlink.HEADER_LEN_V2 + buf[1] + 2
     if len(buf) < end:
         return buf
     core = bytearray(buf[:end])
@@ -268,10 +261,10 @@ class _Frame:
 
 
 def _frame_header(buf: bytes | bytearray) -> _Frame:
-    if len(buf) >= V2_HEADER_LEN and buf[0] == V2_MAGIC:
-        return _Frame(bool(buf[2] & MAVLINK_IFLAG_SIGNED), (buf[5], buf[6]),
+    if len(buf) >= mavlink.HEADER_LEN_V2 and buf[0] == mavlink.PROTOCOL_MARKER_V2:
+        return _Frame(bool(buf[2] & mavlink.MAVLINK_IFLAG_SIGNED), (buf[5], buf[6]),
                       buf[7] | (buf[8] << 8) | (buf[9] << 16))
-    if len(buf) >= V1_HEADER_LEN:
+    if len(buf) >= mavlink.HEADER_LEN_V1:
         return _Frame(False, (buf[3], buf[4]), buf[5])
     return _Frame(False, (0, 0), -1)
 
@@ -527,26 +520,26 @@ class LinkSigning:
         frame = _frame_header(msgbuf)
         self._frame = frame
         self._check_reason = REASON_BAD_SIGNATURE if frame.signed else REASON_UNSIGNED
-        if frame.msg_id == MSG_ID_SETUP_SIGNING:
+        if frame.msg_id == mavlink.MAVLINK_MSG_ID_SETUP_SIGNING:
             self.policy.record_refusal("SETUP_SIGNING", REASON_NEVER, frame.source)
             raise mavlink.MAVError("SETUP_SIGNING is never accepted on a signing link")
         msg = self._decode(msgbuf)  # pymavlink: signature, timestamp, allow_unsigned_callback
         if frame.msg_id not in mavlink.mavlink_map:
             # pymavlink returns unknown messages before looking at their signature
-            ok = frame.signed and len(msgbuf) > SIGNATURE_LEN \
+            ok = frame.signed and len(msgbuf) > mavlink.MAVLINK_SIGNATURE_BLOCK_LEN \
                 and self._check_signature(msgbuf, frame.source[0], frame.source[1])
             if not ok:
                 self.policy.record_refusal(msg.get_type(), self._check_reason, frame.source)
                 raise mavlink.MAVError("Invalid signature")
             msg._signed = True
-            msg._link_id = msgbuf[-SIGNATURE_LEN]
+            msg._link_id = msgbuf[-mavlink.MAVLINK_SIGNATURE_BLOCK_LEN]
         if msg.get_signed():
             self.policy._record_signed(msg.get_type())
         return msg
 
     def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
         sig = self._mav.signing
-        link_id = msgbuf[-SIGNATURE_LEN]
+        link_id = msgbuf[-mavlink.MAVLINK_SIGNATURE_BLOCK_LEN]
         stamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
         stream = (link_id, src_system, src_component)
         known = stream in sig.stream_timestamps
@@ -583,23 +576,24 @@ class LinkSigning:
         a MAVLink 2 frame; an already signed frame gets a new signature."""
         buf = bytes(frame)
         core: bytearray
-        if len(buf) >= V2_HEADER_LEN + 2 and buf[0] == V2_MAGIC:
-            end = V2_HEADER_LEN + buf[1] + 2
+        if len(buf) >= mavlink.HEADER_LEN_V2 + 2 and buf[0] == mavlink.PROTOCOL_MARKER_V2:
+            end = mavlink.HEADER_LEN_V2 + buf[1] + 2
             if len(buf) < end:
                 self.unsignable += 1
                 return None
             core = bytearray(buf[:end])
-            if not core[2] & MAVLINK_IFLAG_SIGNED:
+            if not core[2] & mavlink.MAVLINK_IFLAG_SIGNED:
                 _toggle_signed_flag(core)
-        elif len(buf) >= V1_HEADER_LEN + 2 and buf[0] == V1_MAGIC:
+        elif len(buf) >= mavlink.HEADER_LEN_V1 + 2 and buf[0] == mavlink.PROTOCOL_MARKER_V1:
             plen, seq, sysid, compid, msg_id = buf[1], buf[2], buf[3], buf[4], buf[5]
             cls = mavlink.mavlink_map.get(msg_id)
-            if cls is None or len(buf) < V1_HEADER_LEN + plen + 2:
+            if cls is None or len(buf) < mavlink.HEADER_LEN_V1 + plen + 2:
                 self.unsignable += 1
                 return None
-            core = bytearray(struct.pack("<BBBBBBBHB", V2_MAGIC, plen, MAVLINK_IFLAG_SIGNED, 0,
+            core = bytearray(struct.pack("<BBBBBBBHB", mavlink.PROTOCOL_MARKER_V2, plen,
+                                         mavlink.MAVLINK_IFLAG_SIGNED, 0,
                                          seq, sysid, compid, msg_id, 0))
-            core += buf[V1_HEADER_LEN:V1_HEADER_LEN + plen]
+            core += buf[mavlink.HEADER_LEN_V1:mavlink.HEADER_LEN_V1 + plen]
             crc = mavlink.x25crc(bytes(core[1:]))
             crc.accumulate(bytes([cls.crc_extra]))
             core += struct.pack("<H", crc.crc)

@@ -48,6 +48,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from mission_server.mavlink.links import mavlink
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -65,9 +67,7 @@ LINK_GCS = 1
 DIRECTION_CODES = {(LINK_VEHICLE, "in"): 0, (LINK_VEHICLE, "out"): 1,
                    (LINK_GCS, "in"): 2, (LINK_GCS, "out"): 3}
 """(link, direction) -> the value of the timestamp's two low bits."""
-SECRET_MESSAGE_IDS = frozenset({256})  # SETUP_SIGNING
-_STX_V2 = 0xFD
-_STX_V1 = 0xFE
+SECRET_MESSAGE_IDS = frozenset({mavlink.MAVLINK_MSG_ID_SETUP_SIGNING})
 _HEADER = struct.Struct(">Q")
 
 
@@ -82,9 +82,9 @@ class TlogError(RuntimeError):
 
 def packet_message_id(raw: bytes) -> int | None:
     """The message id in a raw MAVLink 1 or 2 packet, None when it is not one."""
-    if len(raw) >= 12 and raw[0] == _STX_V2:
+    if len(raw) >= 12 and raw[0] == mavlink.PROTOCOL_MARKER_V2:
         return raw[7] | (raw[8] << 8) | (raw[9] << 16)
-    if len(raw) >= 8 and raw[0] == _STX_V1:
+    if len(raw) >= 8 and raw[0] == mavlink.PROTOCOL_MARKER_V1:
         return raw[5]
     return None
 

@@ -73,6 +73,8 @@ from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+from pymavlink.dialects.v20 import common as mavlink
+
 __all__ = [
     "MissionType",
     "MissionResult",
@@ -81,7 +83,6 @@ __all__ = [
     "CommandSpec",
     "COMMANDS",
     "SUPPORTED_COMMANDS",
-    "MAV_TYPE_ALL",
     "validate_item",
     "validate_plan",
     "plan_crc32",
@@ -91,34 +92,30 @@ __all__ = [
 class MissionType(IntEnum):
     """MAV_MISSION_TYPE: the three independent plans."""
 
-    MISSION = 0
-    FENCE = 1
-    RALLY = 2
-
-
-MAV_TYPE_ALL = 255
-"""MAV_MISSION_TYPE_ALL: only meaningful for MISSION_CLEAR_ALL."""
+    MISSION = mavlink.MAV_MISSION_TYPE_MISSION
+    FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+    RALLY = mavlink.MAV_MISSION_TYPE_RALLY
 
 
 class MissionResult(IntEnum):
     """MAV_MISSION_RESULT, carried in MISSION_ACK.type."""
 
-    ACCEPTED = 0
-    ERROR = 1
-    UNSUPPORTED_FRAME = 2
-    UNSUPPORTED = 3
-    NO_SPACE = 4
-    INVALID = 5
-    INVALID_PARAM1 = 6
-    INVALID_PARAM2 = 7
-    INVALID_PARAM3 = 8
-    INVALID_PARAM4 = 9
-    INVALID_PARAM5_X = 10
-    INVALID_PARAM6_Y = 11
-    INVALID_PARAM7 = 12
-    INVALID_SEQUENCE = 13
-    DENIED = 14
-    OPERATION_CANCELLED = 15
+    ACCEPTED = mavlink.MAV_MISSION_ACCEPTED
+    ERROR = mavlink.MAV_MISSION_ERROR
+    UNSUPPORTED_FRAME = mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    UNSUPPORTED = mavlink.MAV_MISSION_UNSUPPORTED
+    NO_SPACE = mavlink.MAV_MISSION_NO_SPACE
+    INVALID = mavlink.MAV_MISSION_INVALID
+    INVALID_PARAM1 = mavlink.MAV_MISSION_INVALID_PARAM1
+    INVALID_PARAM2 = mavlink.MAV_MISSION_INVALID_PARAM2
+    INVALID_PARAM3 = mavlink.MAV_MISSION_INVALID_PARAM3
+    INVALID_PARAM4 = mavlink.MAV_MISSION_INVALID_PARAM4
+    INVALID_PARAM5_X = mavlink.MAV_MISSION_INVALID_PARAM5_X
+    INVALID_PARAM6_Y = mavlink.MAV_MISSION_INVALID_PARAM6_Y
+    INVALID_PARAM7 = mavlink.MAV_MISSION_INVALID_PARAM7
+    INVALID_SEQUENCE = mavlink.MAV_MISSION_INVALID_SEQUENCE
+    DENIED = mavlink.MAV_MISSION_DENIED
+    OPERATION_CANCELLED = mavlink.MAV_MISSION_OPERATION_CANCELLED
 
 
 _PARAM_RESULT = {
@@ -131,31 +128,13 @@ _PARAM_RESULT = {
     7: MissionResult.INVALID_PARAM7,
 }
 
-# MAV_FRAME values
-FRAME_GLOBAL = 0
-FRAME_MISSION = 2
-FRAME_GLOBAL_RELATIVE_ALT = 3
-FRAME_GLOBAL_INT = 5
-FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-GLOBAL_FRAMES = frozenset(
-    {FRAME_GLOBAL_INT, FRAME_GLOBAL_RELATIVE_ALT_INT, FRAME_GLOBAL, FRAME_GLOBAL_RELATIVE_ALT}
-)
-NON_POSITION_FRAMES = GLOBAL_FRAMES | {FRAME_MISSION}
-_ALL_LEGACY_GLOBAL = GLOBAL_FRAMES | {10, 11}  # frames whose float x/y are degrees
-
-# MAV_CMD values used here
-CMD_NAV_WAYPOINT = 16
-CMD_NAV_LOITER_TIME = 19
-CMD_NAV_RETURN_TO_LAUNCH = 20
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_CONDITION_DELAY = 112
-CMD_DO_CHANGE_SPEED = 178
-CMD_FENCE_POLYGON_INCLUSION = 5001
-CMD_FENCE_POLYGON_EXCLUSION = 5002
-CMD_FENCE_CIRCLE_INCLUSION = 5003
-CMD_FENCE_CIRCLE_EXCLUSION = 5004
-CMD_RALLY_POINT = 5100
+#: frames with lat/lon in x/y: the *_INT global frames and their float twins (degE7 inside
+#: MISSION_ITEM_INT, as PX4 reads them)
+GLOBAL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                           mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT})
+NON_POSITION_FRAMES = GLOBAL_FRAMES | {mavlink.MAV_FRAME_MISSION}
+#: frames whose float x/y are degrees (the global frames and the terrain frames)
+_ALL_LEGACY_GLOBAL = GLOBAL_FRAMES | {mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT}
 
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1
 
@@ -300,48 +279,48 @@ class CommandSpec:
 
 
 COMMANDS: dict[int, CommandSpec] = {
-    CMD_NAV_WAYPOINT: CommandSpec(
+    mavlink.MAV_CMD_NAV_WAYPOINT: CommandSpec(
         "NAV_WAYPOINT", MissionType.MISSION, True, frozenset({4}),
         {1: (_nonneg, "hold time must be >= 0 s"), 2: (_nonneg, "acceptance radius must be >= 0 m")},
     ),
-    CMD_NAV_LOITER_TIME: CommandSpec(
+    mavlink.MAV_CMD_NAV_LOITER_TIME: CommandSpec(
         "NAV_LOITER_TIME", MissionType.MISSION, True, frozenset({4}),
         {1: (_nonneg, "loiter time must be >= 0 s"), 2: (_zero_or_one, "heading required must be 0 or 1")},
     ),
-    CMD_NAV_RETURN_TO_LAUNCH: CommandSpec("NAV_RETURN_TO_LAUNCH", MissionType.MISSION, False),
-    CMD_NAV_LAND: CommandSpec(
+    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: CommandSpec("NAV_RETURN_TO_LAUNCH", MissionType.MISSION, False),
+    mavlink.MAV_CMD_NAV_LAND: CommandSpec(
         "NAV_LAND", MissionType.MISSION, True, frozenset({4}),
         {2: (_int_range(0, 2), "precision land mode must be 0, 1 or 2")},
     ),
-    CMD_NAV_TAKEOFF: CommandSpec("NAV_TAKEOFF", MissionType.MISSION, True, frozenset({4})),
-    CMD_CONDITION_DELAY: CommandSpec(
+    mavlink.MAV_CMD_NAV_TAKEOFF: CommandSpec("NAV_TAKEOFF", MissionType.MISSION, True, frozenset({4})),
+    mavlink.MAV_CMD_CONDITION_DELAY: CommandSpec(
         "CONDITION_DELAY", MissionType.MISSION, False, frozenset(),
         {1: (_nonneg, "delay must be >= 0 s")},
     ),
-    CMD_DO_CHANGE_SPEED: CommandSpec(
+    mavlink.MAV_CMD_DO_CHANGE_SPEED: CommandSpec(
         "DO_CHANGE_SPEED", MissionType.MISSION, False, frozenset(),
         {1: (_int_range(0, 3), "speed type must be an integer 0..3"),
          2: (lambda v: v >= -2.0, "speed must be >= 0 m/s (-1 no change, -2 default)")},
     ),
-    CMD_FENCE_POLYGON_INCLUSION: CommandSpec(
+    mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION: CommandSpec(
         "NAV_FENCE_POLYGON_VERTEX_INCLUSION", MissionType.FENCE, True, frozenset(),
         {1: (_int_range(3), "polygon vertex count must be an integer >= 3"),
          2: (_int_range(0), "inclusion group must be an integer >= 0")},
     ),
-    CMD_FENCE_POLYGON_EXCLUSION: CommandSpec(
+    mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION: CommandSpec(
         "NAV_FENCE_POLYGON_VERTEX_EXCLUSION", MissionType.FENCE, True, frozenset(),
         {1: (_int_range(3), "polygon vertex count must be an integer >= 3")},
     ),
-    CMD_FENCE_CIRCLE_INCLUSION: CommandSpec(
+    mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION: CommandSpec(
         "NAV_FENCE_CIRCLE_INCLUSION", MissionType.FENCE, True, frozenset(),
         {1: (_positive, "circle radius must be > 0 m"),
          2: (_int_range(0), "inclusion group must be an integer >= 0")},
     ),
-    CMD_FENCE_CIRCLE_EXCLUSION: CommandSpec(
+    mavlink.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION: CommandSpec(
         "NAV_FENCE_CIRCLE_EXCLUSION", MissionType.FENCE, True, frozenset(),
         {1: (_positive, "circle radius must be > 0 m")},
     ),
-    CMD_RALLY_POINT: CommandSpec("NAV_RALLY_POINT", MissionType.RALLY, True),
+    mavlink.MAV_CMD_NAV_RALLY_POINT: CommandSpec("NAV_RALLY_POINT", MissionType.RALLY, True),
 }
 
 SUPPORTED_COMMANDS: dict[MissionType, frozenset[int]] = {
@@ -459,7 +438,8 @@ def validate_plan(items: Sequence[MissionItem], mission_type: int) -> None:
 
 
 def _check_polygons(items: Sequence[MissionItem]) -> None:
-    polygon_cmds = (CMD_FENCE_POLYGON_INCLUSION, CMD_FENCE_POLYGON_EXCLUSION)
+    polygon_cmds = (mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION,
+                    mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION)
     i = 0
     while i < len(items):
         first = items[i]
@@ -477,7 +457,7 @@ def _check_polygons(items: Sequence[MissionItem]) -> None:
                 )
             v = items[i + k]
             same = v.command == first.command and v.param1 == first.param1
-            if same and first.command == CMD_FENCE_POLYGON_INCLUSION:
+            if same and first.command == mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION:
                 same = v.param2 == first.param2
             if not same:
                 raise ItemError(

@@ -34,9 +34,10 @@ def main() -> None:
 
     sys.path.insert(0, str(HERE.parents[1]))
     from mission_server.missions.geodesy import LocalFrame
-    from mission_server.missions.files import save_plan_file, save_wpl
+    from mission_server.missions.plan_file import save_plan_file
+    from mission_server.missions.wpl_file import save_wpl
     from mission_server.missions.items import MissionItem
-    from mission_server.missions.translation import MovingObstacle
+    from mission_server.missions.spec_settings import MovingObstacle
 
     frame = LocalFrame(*HOME)
 
