@@ -44,19 +44,39 @@ import math
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
+from encoders.solvers.native_stderr import filtered_native_stderr
+from mission_server.commands.common import (
+    EXIT_BAD_INPUT,
+    EXIT_INFEASIBLE,
+    EXIT_INTERNAL,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_VIOLATED,
+    positive_float,
+)
+from mission_server.flight import manager as flight_manager
+from mission_server.flight.settings import ManagerSettings, ManagerSettingsError
+from mission_server.mavlink.server import MissionServer, ServerConfig
+from mission_server.missions.mission_file import MissionFileError
+from mission_server.missions.plan_file import load_plan_file
+from mission_server.planning.plotting import plot_plan
+
 __all__ = ["add_demo_arguments", "run_demo", "DemoError", "demo_config", "free_udp_port"]
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_REFUSED, EXIT_VIOLATED = 0, 1, 2, 3, 5
+EXIT_FAILED = EXIT_INTERNAL  # the demo could not run to the end
+EXIT_REFUSED = EXIT_INFEASIBLE  # the server refused the mission
 VEHICLES = ("quadrotor", "double_integrator", "car")
 
 
@@ -81,30 +101,21 @@ def demo_config(vehicle: str = "quadrotor", time_limit: float = 20.0, ordered: b
     }
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
-
-
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of ``demo``."""
     p.description = ("Run the stub vehicle and the mission server, upload the workspace 1 mission from a "
                      "MAVSDK ground station, fly it, print the progress and a summary, plot the flight.")
-    p.add_argument("--speedup", type=_positive, default=4.0, metavar="X",
+    p.add_argument("--speedup", type=positive_float, default=4.0, metavar="X",
                    help="simulated seconds per wall second of the stub vehicle (default 4)")
     p.add_argument("--out", default="demo-out", metavar="DIR",
                    help="folder for demo.png and demo_flight.json (default ./demo-out)")
     p.add_argument("--vehicle", choices=VEHICLES, default="quadrotor", help="vehicle model (default quadrotor)")
-    p.add_argument("--time-limit", type=_positive, default=20.0, metavar="S",
+    p.add_argument("--time-limit", type=positive_float, default=20.0, metavar="S",
                    help="seconds for the initial plan (default 20)")
     p.add_argument("--ordered", action="store_true", help="tasks in upload order (A, B, C)")
     p.add_argument("--mission", default=None, metavar="PLAN",
                    help="a QGroundControl .plan file instead of the workspace 1 mission")
-    p.add_argument("--timeout", type=_positive, default=240.0, metavar="S",
+    p.add_argument("--timeout", type=positive_float, default=240.0, metavar="S",
                    help="give up after S wall seconds (default 240)")
 
 
@@ -180,8 +191,6 @@ def _raw_items(items, first_current: bool) -> list[Any]:
 def _same(got: list[Any], sent: list[Any]) -> bool:
     """MAVSDK items equal field by field (floats at float32, NaN == NaN; ``current`` is
     transfer state and not compared)."""
-    import struct
-
     if len(got) != len(sent):
         return False
     for g, w in zip(got, sent):
@@ -235,8 +244,6 @@ def run_demo(args: argparse.Namespace) -> int:
         stop.set()
         raise KeyboardInterrupt
 
-    from mission_server.commands.cli import filtered_native_stderr
-
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
@@ -245,7 +252,7 @@ def run_demo(args: argparse.Namespace) -> int:
             return _run(args, stop)
     except KeyboardInterrupt:
         print("interrupted: everything stopped", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except DemoError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_FAILED
@@ -255,18 +262,14 @@ def run_demo(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, stop: threading.Event) -> int:
-    try:
-        import mavsdk  # noqa: F401  (the ground station)
+    try:  # the ground station: an optional dependency, checked when the demo runs
+        import mavsdk  # noqa: F401
     except ImportError:
         print("error: the demo's ground station is the `mavsdk` package: pip install mavsdk", file=sys.stderr)
         return EXIT_BAD_INPUT
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.mission_raw import MissionRaw
     from mavsdk.plugins.telemetry import Telemetry
-
-    from mission_server.missions.files import MissionFileError, load_plan_file
-    from mission_server.flight.manager import ManagerSettings, ManagerSettingsError, MissionManager
-    from mission_server.mavlink.server import MissionServer, ServerConfig
 
     say = _Console()
     wall0 = time.monotonic()
@@ -308,7 +311,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         say(stub.wait_ready(20.0))
         server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vport}", gcs=f"udpin:127.0.0.1:{gport}"))
         server.start()
-        manager = MissionManager(server, settings).attach().start()
+        manager = flight_manager.MissionManager(server, settings).attach().start()
         if not server.vehicle_seen.wait(15.0):
             raise DemoError("the mission server heard no heartbeat from the stub vehicle")
         say(f"mission server: vehicle udpout:127.0.0.1:{vport}, ground stations udpin:127.0.0.1:{gport}")
@@ -384,8 +387,6 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
 
 def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: float, plan_wall: float,
              fly_wall: float, progress: dict[str, int], args: argparse.Namespace) -> int:
-    from mission_server.planning.plotting import plot_plan
-
     pm, f = manager.planned, manager.flight
     truth = pm.scenario
     lines: list[tuple[str, str]] = []

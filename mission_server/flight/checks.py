@@ -1,5 +1,5 @@
-"""Small pure checks of the flight loop: a plan that holds still (``_holding``), a dwell
-done (``_dwell_done``), a number as MTL text (``_num``)."""
+"""Small pure checks of the flight loop: a plan that holds still (:func:`plan_holding`), a dwell
+done (:func:`dwell_done`)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,10 @@ from typing import Any
 
 import numpy as np
 
-
-def _num(x: float) -> str:
-    return str(int(x)) if float(x).is_integer() else f"{x:.12g}"
+__all__ = ["dwell_done", "plan_holding"]
 
 
-def _holding(model: Any, states: np.ndarray, speed: float = 0.1) -> bool:
+def plan_holding(model: Any, states: np.ndarray, speed: float = 0.1) -> bool:
     """The plan from here on stays put: every planar speed (velocity states, else the step
     displacement / dt) below ``speed`` m/s."""
     X = np.asarray(states, dtype=float)
@@ -25,7 +23,7 @@ def _holding(model: Any, states: np.ndarray, speed: float = 0.1) -> bool:
     return bool(np.all(v < speed))
 
 
-def _dwell_done(inside: np.ndarray, steps: int) -> int | None:
+def dwell_done(inside: np.ndarray, steps: int) -> int | None:
     """First sample c with inside[c - steps .. c] all true (the dwell of F G[0,d] done at c)."""
     run = 0
     for c, v in enumerate(np.asarray(inside, dtype=bool)):

@@ -1,7 +1,7 @@
 """Pieces of the resurvey loop that need no MAVLink: cycle records, clearances, rest-of-cycle
 specifications, traffic in a scenario, progress for a resume.
 
-The mission manager (:mod:`mission_server.flight.manager`) flies the cycles; this module
+The mission manager (:mod:`mission_server.flight.resurvey_loop`) flies the cycles; this module
 holds what it computes about them, as plain functions that tests can call directly.
 
 Clearance
@@ -56,7 +56,7 @@ import shapely
 from shapely import affinity
 
 from encoders.mtl import parse
-from encoders.mtl.syntax import And, Atom, Eventually, Formula, Until
+from encoders.mtl.syntax import And, Atom, Eventually, Formula, Until, format_number
 from encoders.regions import Region
 
 __all__ = [
@@ -341,7 +341,7 @@ def rest_spec(spec: Formula, done: Mapping[str, float] | Iterable[str], dwell: M
     drop = set()
     for name in done_set:
         d = float(dwell.get(name, 0.0))
-        drop.add(parse(f"F G[0,{_num(d)}] {name}" if d > 0 else f"F {name}"))
+        drop.add(parse(f"F G[0,{format_number(d)}] {name}" if d > 0 else f"F {name}"))
     kept = []
     for c in _conjuncts(spec):
         if c in drop:
@@ -370,7 +370,7 @@ def with_avoided(scenario: Any, regions: Mapping[str, Region], from_time: float 
     if clash:
         raise ValueError(f"region name(s) {', '.join(clash)} already used by the scenario")
     body = names[0] if len(names) == 1 else "(" + " | ".join(names) + ")"
-    itv = "" if from_time <= 0 else f"[{_num(from_time)},inf]"
+    itv = "" if from_time <= 0 else f"[{format_number(from_time)},inf]"
     avoid = parse(f"G{itv} !{body}")
     combined = And(tuple(_conjuncts(base) + [avoid]))
     allr = dict(scenario.regions)
@@ -393,10 +393,6 @@ def shift_moving(scenario: Any, seconds: float) -> Any:
         else:
             regions[name] = r
     return dataclasses.replace(scenario, regions=regions) if changed else scenario
-
-
-def _num(x: float) -> str:
-    return str(int(x)) if float(x).is_integer() else f"{x:.12g}"
 
 
 # ----------------------------------------------------------------------------- holding

@@ -1,4 +1,4 @@
-"""The flight margins of a plan (module docstring of :mod:`mission_server.flight.manager`):
+"""The flight margins of a plan (docs/flight.md, Flight margins):
 the vehicle's velocity-type bounds derated (:func:`_derate`) and the workspace shrunk by the
 margin (:func:`_with_margin`)."""
 

@@ -18,16 +18,19 @@ from encoders.regions import Region
 from mission_server.flight.cycles import rest_spec, shift_moving, with_avoided
 from mission_server.flight.margins import _derate, _with_margin
 from mission_server.flight.records import PlannedMission
-from mission_server.mavlink.autopilot_modes import (
-    _RELATIVE_FRAMES,
-    CMD_NAV_TAKEOFF,
+from pymavlink.dialects.v20.common import (
+    MAV_CMD_NAV_LOITER_TIME,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
     MAV_RESULT_FAILED,
 )
 from mission_server.flight.settings import ManagerSettings, _finite
 from mission_server.missions.items import MissionItem
-from encoders.heuristics.staged import _problem, _rest_at_end, staged_plan
+from encoders.heuristics.staged import rest_at_end, staged_plan
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +60,8 @@ def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options:
     the manager flies), or None when it does not apply (piecewise-affine car, no dwell task)
     or there is no time for it. ``options``: the :class:`~encoders.encoding.problem.EncoderOptions` of
     the plan's encoding (obstacle branching and inter-sample segments as it has them)."""
-    from encoders.bounds.search import NotApplicable, encoding_options, task_bound
+    from encoders.bounds.relaxation import NotApplicable
+    from encoders.bounds.search import encoding_options, task_bound
     from encoders.encoding.problem import EncoderOptions
     from encoders.bounds.decomposition import BOUND_GAP_SHARE
 
@@ -65,7 +69,7 @@ def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options:
     if budget < 0.2:
         return None
     try:
-        tb = task_bound(_problem(planning, horizon=horizon), gap=BOUND_GAP_SHARE * gap, time_limit=budget,
+        tb = task_bound(planning.problem(horizon), gap=BOUND_GAP_SHARE * gap, time_limit=budget,
                         obstacle_time=budget / 2, **encoding_options(options))
     except NotApplicable as exc:
         log.debug("no task bound: %s", exc)
@@ -96,15 +100,16 @@ class MissionPlanner:
 
     def plan(self, items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float], key: tuple,
              start: np.ndarray, *, t0: float | None = None, done: tuple[str, ...] = ()) -> PlannedMission:
-        """Plan ``items`` (mission, fence, rally) from ``start`` (module docstring of
-        :mod:`mission_server.flight.manager`, Life cycle 1 and Flight margins): the
+        """Plan ``items`` (mission, fence, rally) from ``start`` (docs/flight.md,
+        Life cycle 1 and Flight margins): the
         :class:`PlannedMission` says ``ok`` with a verified plan, or why there is none.
         ``t0``: the vehicle time the plan starts at (moving obstacles and traffic are placed
         for it); ``done``: tasks already done (a resumed cycle: only the rest is planned)."""
         plan_t0 = t0  # (t0 is reused below for the wall clock)
         from encoders.encoding.encoder import encode
         from encoders.encoding.problem import EncoderOptions, EncodingError
-        from mission_server.missions.translation import MissionSpecError, mission_to_scenario
+        from mission_server.missions.spec_settings import MissionSpecError
+        from mission_server.missions.translation import mission_to_scenario
         from mission_server.planning.planner import PlanSettings, solve_encoding
 
         s = self.settings
@@ -161,7 +166,7 @@ class MissionPlanner:
         options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
         t0 = time.monotonic()
         try:
-            enc = encode(_problem(planning), options)
+            enc = encode(planning.problem(), options)
         except EncodingError as e:
             return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth, planning,
                                   items=items)
@@ -171,9 +176,9 @@ class MissionPlanner:
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
                                   "mission infeasible: " + "; ".join(reasons), start, truth, planning, items=items)
         result = None
-        rest = _rest_at_end(planning, truth.end_region, alt)
+        rest = rest_at_end(planning.vehicle, planning.regions, truth.end_region, alt)
         if s.first_plan == "staged":  # it chooses the horizon (at most the user's)
-            staged = staged_plan(planning, options, s.backend, stage_time=s.stage_time,
+            staged = staged_plan(planning.problem(), options, s.backend, stage_time=s.stage_time,
                                  deadline=t0 + max(s.time_limit - min(s.improve_time, STAGED_RESERVE),
                                                    0.5 * s.time_limit), rest=rest,
                                  max_horizon=planning.horizon if fixed_horizon else None)
@@ -193,7 +198,7 @@ class MissionPlanner:
                                     clearance=max(s.margin, 1e-3))
             term = rest(np.asarray(start, dtype=float))
             if term is not None:
-                enc = encode(_problem(planning, tail_positions=np.zeros((0, 2)), terminal_state=term), options)
+                enc = encode(planning.problem(tail_positions=np.zeros((0, 2)), terminal_state=term), options)
             result = solve_encoding(check, settings, enc)
         if not result.has_plan:
             if result.status == "infeasible":
@@ -224,7 +229,7 @@ class MissionPlanner:
         better plan found with it as hint before ``deadline`` (ending in the staged plan's
         final state, at rest, when ``keep_end``)."""
         from encoders.solvers.backends import relative_gap
-        from encoders.bounds.search import add_cost_cut
+        from encoders.bounds.decomposition import add_cost_cut
         from encoders.encoding.encoder import encode
         from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
         from mission_server.planning.verification import always_avoided_windows, check_plan
@@ -238,7 +243,7 @@ class MissionPlanner:
         extra = {}
         if keep_end:  # keep the staged plan's stop at the end
             extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
-        enc = encode(_problem(planning, **extra), options)
+        enc = encode(planning.problem(**extra), options)
         ix, iy = model.position_index
         windows = always_avoided_windows(check.spec, check.dt, n)
         report = check_plan(check, X, U, avoided=windows)
@@ -290,8 +295,10 @@ class MissionPlanner:
         elif spec_settings.altitude is not None:
             alt = spec_settings.altitude
         else:
-            cands = [it.z for it in mission if it.command == CMD_NAV_TAKEOFF and it.frame in _RELATIVE_FRAMES]
-            cands += [it.z for it in mission if it.command in (16, 19) and it.frame in _RELATIVE_FRAMES]
+            relative = (MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+            cands = [it.z for it in mission if it.command == MAV_CMD_NAV_TAKEOFF and it.frame in relative]
+            cands += [it.z for it in mission if it.command in (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_TIME)
+                      and it.frame in relative]
             alt = next((float(z) for z in cands if _finite(z) and z > 0), None)
             if alt is None:
                 return None

@@ -1,13 +1,15 @@
-"""Run a function in a thread of lower scheduling priority and wait for it (``_run_niced``)."""
+"""Run a function in a thread of lower scheduling priority and wait for it (:func:`run_niced`)."""
 
 from __future__ import annotations
 
 import os
 import threading
-from typing import Callable
+from collections.abc import Callable
+
+__all__ = ["run_niced"]
 
 
-def _run_niced(fn: Callable[[], None], nice: int, timeout: float | None = None) -> bool:
+def run_niced(fn: Callable[[], None], nice: int, timeout: float | None = None) -> bool:
     """Run ``fn`` in a thread whose scheduling priority is ``nice`` steps lower (Linux threads
     are tasks: os.setpriority on the native thread id; threads it starts inherit it), wait
     for it (at most ``timeout`` wall seconds), and re-raise its exception here. False when it

@@ -1,5 +1,5 @@
 """The mission manager's records: :class:`PlannedMission` (the outcome of planning),
-:class:`FlightRecord` (what happened in a flight) and ``_Leg`` (what the flight loop flies
+:class:`FlightRecord` (what happened in a flight) and ``Leg`` (what the flight loop flies
 in a cycle: its scenarios and the current plan)."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 
 from mission_server.missions.items import MissionItem
 
-__all__ = ["PlannedMission", "FlightRecord"]
+__all__ = ["PlannedMission", "FlightRecord", "Leg"]
 
 
 @dataclass
@@ -109,7 +109,7 @@ class FlightRecord:
 
 
 @dataclass
-class _Leg:
+class Leg:
     """What the flight loop flies in a cycle: the cycle's scenarios (time 0 = the cycle's
     start; ``truth`` without margins or traffic, ``base_plan`` / ``base_check`` with the
     margins, without traffic, ``planning`` with the traffic the planner avoids), the current

@@ -1,7 +1,7 @@
 """Receding-horizon replans in threads of their own, for the flight loop of
-:class:`~mission_server.flight.manager.MissionManager`: :class:`ReplanRunner` starts a
-replan, notes it late or stuck, and takes its plan when it returns in time; ``_ReplanJob``
-(one replan running) and ``_Throttle`` (at most one report per period, counting the events
+:class:`~mission_server.flight.cycle_flight.CycleFlight`: :class:`ReplanRunner` starts a
+replan, notes it late or stuck, and takes its plan when it returns in time; ``ReplanJob``
+(one replan running) and ``Throttle`` (at most one report per period, counting the events
 in between)."""
 
 from __future__ import annotations
@@ -10,23 +10,24 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from mission_server.flight.records import FlightRecord, PlannedMission, _Leg
-from mission_server.mavlink.autopilot_modes import SEVERITY_ERROR, SEVERITY_NOTICE, SEVERITY_WARNING
-from mission_server.flight.settings import ManagerSettings
+from mission_server.flight.records import FlightRecord, Leg, PlannedMission
 from mission_server.flight.setpoints import PlanReference
+from mission_server.flight.settings import ManagerSettings
 from mission_server.flight.telemetry import planner_state
+from mission_server.mavlink.links import mavlink
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ReplanRunner"]
+__all__ = ["ReplanRunner", "ReplanJob", "Throttle"]
 
 
-class _Throttle:
+class Throttle:
     """At most one report per ``period`` wall seconds, counting the events in between."""
 
     def __init__(self, period: float) -> None:
@@ -43,7 +44,7 @@ class _Throttle:
 
 
 @dataclass
-class _ReplanJob:
+class ReplanJob:
     """A receding-horizon replan running in its own thread (``record`` or ``error`` when it
     returned; ``finished`` the vehicle time it did)."""
 
@@ -62,8 +63,8 @@ class _ReplanJob:
 
 
 class ReplanRunner:
-    """Runs the receding-horizon replans of a flight (module docstring of
-    :mod:`mission_server.flight.manager`, Failures: the solver): ``settings``, the vehicle's
+    """Runs the receding-horizon replans of a flight (docs/flight.md,
+    Failures: the solver): ``settings``, the vehicle's
     ``telemetry``, ``status(severity, text)`` for STATUSTEXT and ``set_reference(ref)`` to
     fly a new plan."""
 
@@ -74,15 +75,15 @@ class ReplanRunner:
         self._status = status
         self._set_reference = set_reference
 
-    def start(self, planner: Any, leg: "_Leg", rec: FlightRecord, model: Any, aerial: bool, k: int,
-                      due: float, budget: float, t_start: float) -> _ReplanJob:
+    def start(self, planner: Any, leg: Leg, rec: FlightRecord, model: Any, aerial: bool, k: int,
+                      due: float, budget: float, t_start: float) -> ReplanJob:
         """Start the replan for sample k + 1 (due at vehicle time ``due``, ``budget`` wall
         seconds from now) in a thread of its own: the flight loop never waits for a solver."""
         s, tel = self.settings, self.telemetry
         planner.settings.deadline = 0.7 * budget
         planner.settings.full_replan_deadline = 0.15 * budget
         k1 = k + 1
-        job = _ReplanJob(planner=planner, k1=k1, due=due, budget=budget,
+        job = ReplanJob(planner=planner, k1=k1, due=due, budget=budget,
                          saved=(planner.plan_states.copy(), planner.plan_inputs.copy()), w0=time.monotonic())
         st = tel.state_at(t_start + k * leg.base_plan.dt)
         att = tel.attitude if s.measured_attitude or not aerial else None
@@ -104,7 +105,7 @@ class ReplanRunner:
         job.thread.start()
         return job
 
-    def overdue(self, job: _ReplanJob, rec: FlightRecord, late: "_Throttle") -> None:
+    def overdue(self, job: ReplanJob, rec: FlightRecord, late: Throttle) -> None:
         """A replan still running: late once its sample has come, stuck (reported once) after
         five times its budget and at least 2 s; the plan in flight stays the last verified one."""
         tel = self.telemetry
@@ -112,31 +113,34 @@ class ReplanRunner:
             job.late = True
             rec.late += 1
             if late.note():
-                self._status(SEVERITY_NOTICE, f"replan late: not ready after {job.budget:.2f} s "
-                                              f"(x{late.take()}); flying the last verified plan")
+                self._status(mavlink.MAV_SEVERITY_NOTICE,
+                             f"replan late: not ready after {job.budget:.2f} s "
+                             f"(x{late.take()}); flying the last verified plan")
         running = time.monotonic() - job.w0
         if not job.stuck and running > max(2.0, 5.0 * job.budget):
             job.stuck = True
-            self._status(SEVERITY_WARNING, f"replanner stuck: running for {running:.1f} s, its deadline was "
-                                           f"{job.budget:.2f} s; flying the last verified plan, no replans until "
-                                           "it returns")
+            self._status(mavlink.MAV_SEVERITY_WARNING,
+                         f"replanner stuck: running for {running:.1f} s, its deadline was "
+                         f"{job.budget:.2f} s; flying the last verified plan, no replans until "
+                         "it returns")
 
-    def done(self, job: _ReplanJob, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, model: Any,
-                     late: "_Throttle", errors: "_Throttle") -> None:
+    def done(self, job: ReplanJob, leg: Leg, rec: FlightRecord, pm: PlannedMission, model: Any,
+                     late: Throttle, errors: Throttle) -> None:
         """A replan returned: fly it when it is accepted, in time and for the planner still in
         use; else put the planner's plan back (the one flown)."""
         planner = job.planner
         current = planner is leg.planner
         r, elapsed = job.record, time.monotonic() - job.w0
         if job.stuck:
-            self._status(SEVERITY_NOTICE, f"replanner back after {elapsed:.1f} s; replanning again")
+            self._status(mavlink.MAV_SEVERITY_NOTICE, f"replanner back after {elapsed:.1f} s; replanning again")
         if job.error is not None:
             planner.plan_states, planner.plan_inputs = job.saved
             exc = job.error
             log.error("replan failed", exc_info=(type(exc), exc, exc.__traceback__))
             if errors.note():
-                self._status(SEVERITY_ERROR, f"manager error (replan): {type(exc).__name__}: {exc} "
-                                             f"(x{errors.take()}); flying the last verified plan")
+                self._status(mavlink.MAV_SEVERITY_ERROR,
+                             f"manager error (replan): {type(exc).__name__}: {exc} "
+                             f"(x{errors.take()}); flying the last verified plan")
             return
         if r is None:
             return
@@ -153,5 +157,6 @@ class ReplanRunner:
             job.late = True
             rec.late += 1
             if late.note():
-                self._status(SEVERITY_NOTICE, f"replan late: {elapsed:.2f} s > {job.budget:.2f} s "
-                                              f"(x{late.take()}); flying the last verified plan")
+                self._status(mavlink.MAV_SEVERITY_NOTICE,
+                             f"replan late: {elapsed:.2f} s > {job.budget:.2f} s "
+                             f"(x{late.take()}); flying the last verified plan")

@@ -31,7 +31,7 @@ The stream
 MAVLink's MAV_FRAME_LOCAL_NED is x north, y east, z down: (n, e, d) = (y, x, -z), the same
 map for velocities and accelerations. :func:`setpoint_message` builds
 SET_POSITION_TARGET_LOCAL_NED with ``type_mask`` :data:`TYPE_MASK_POSITION_VELOCITY` (3520:
-acceleration, force, yaw and yaw rate ignored), :data:`TYPE_MASK_POSITION` (3576) or
+acceleration, yaw and yaw rate ignored), :data:`TYPE_MASK_POSITION` (3576) or
 :data:`TYPE_MASK_POSITION_VELOCITY_ACCELERATION` (3072: the acceleration as feed-forward).
 Why the feed-forward matters: a position controller v_cmd = v_ref + kp (p_ref - p),
 a_cmd = kv (v_cmd - v) (PX4's and the stub's structure) tracking a reference that accelerates
@@ -69,14 +69,19 @@ __all__ = [
     "SetpointStreamer",
 ]
 
-#: ignore acceleration (64 | 128 | 256), force (512), yaw (1024) and yaw rate (2048)
-TYPE_MASK_POSITION_VELOCITY = 3520
-#: also ignore the velocity (8 | 16 | 32)
-TYPE_MASK_POSITION = 3576
-#: position, velocity and acceleration; force, yaw and yaw rate ignored
-TYPE_MASK_POSITION_VELOCITY_ACCELERATION = 3072
+_YAW_IGNORED = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+_ACCELERATION_IGNORED = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                         | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+_VELOCITY_IGNORED = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                     | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+#: position and velocity: acceleration (64 | 128 | 256), yaw (1024) and yaw rate (2048) ignored (3520)
+TYPE_MASK_POSITION_VELOCITY = _ACCELERATION_IGNORED | _YAW_IGNORED
+#: position only: the velocity (8 | 16 | 32) ignored too (3576)
+TYPE_MASK_POSITION = TYPE_MASK_POSITION_VELOCITY | _VELOCITY_IGNORED
+#: position, velocity and acceleration (not as a force); yaw and yaw rate ignored (3072)
+TYPE_MASK_POSITION_VELOCITY_ACCELERATION = _YAW_IGNORED
 TYPE_MASKS = (TYPE_MASK_POSITION_VELOCITY, TYPE_MASK_POSITION, TYPE_MASK_POSITION_VELOCITY_ACCELERATION)
-MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_LOCAL_NED = mavlink.MAV_FRAME_LOCAL_NED
 
 
 def _enu_to_ned(v: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
 """The mission manager's settings: :class:`ManagerSettings` (what each one means: its
-docstring and the module docstring of :mod:`mission_server.flight.manager`), their
+docstring and docs/flight.md), their
 validation and :meth:`ManagerSettings.from_config` from a configuration mapping."""
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ class ManagerSettingsError(ValueError):
 
 @dataclass
 class ManagerSettings:
-    """How the manager plans and flies (see the module docstring).
+    """How the manager plans and flies (see docs/flight.md).
 
-    ``spec``: :class:`~mission_server.missions.translation.MissionSpecSettings` (None: defaults);
-    ``moving_obstacles``: :class:`~mission_server.missions.translation.MovingObstacle` list;
+    ``spec``: :class:`~mission_server.missions.spec_settings.MissionSpecSettings` (None: defaults);
+    ``moving_obstacles``: :class:`~mission_server.missions.spec_settings.MovingObstacle` list;
     ``home``: (lat, lon, alt) used when the vehicle tells none. ``backend``, ``time_limit``
     (s, everything included), ``gap``, ``threads``: the initial full-horizon plan;
     ``first_plan``: ``staged`` (:func:`staged_plan`, then it is improved for at most
@@ -53,7 +53,7 @@ class ManagerSettings:
     ignored) or None (the defaults). ``traffic_replan_time``: wall seconds a plan around
     traffic may take in flight; ``traffic_hold_timeout``: vehicle seconds of holding for
     traffic before the mission is aborted. ``resume_wait``: wall seconds a restarted manager
-    waits for the vehicle before it gives up resuming. Failures (module docstring):
+    waits for the vehicle before it gives up resuming. Failures (docs/flight.md):
     ``vehicle_link_timeout`` wall seconds without a HEARTBEAT from the vehicle mean its link
     is lost (MAVSDK's 3 s); ``vehicle_link_wait`` wall seconds a flight waits for it to come
     back before the mission is aborted (the vehicle's own failsafe has it);
@@ -113,7 +113,7 @@ class ManagerSettings:
 
     def __post_init__(self) -> None:
         from encoders.solvers.backends import BACKENDS
-        from mission_server.missions.translation import MissionSpecSettings, MovingObstacle
+        from mission_server.missions.spec_settings import MissionSpecSettings, MovingObstacle
 
         if self.spec is None:
             self.spec = MissionSpecSettings()
@@ -179,10 +179,10 @@ class ManagerSettings:
     def from_config(cls, data: Mapping[str, Any] | None, where: str = "config", **overrides: Any) -> "ManagerSettings":
         """Settings from a configuration mapping: the ``mission_manager`` section (keys = the
         field names, except ``spec``, ``moving_obstacles`` and ``traffic``), the ``mission_spec``
-        section (:func:`~mission_server.missions.translation.parse_mission_config`) and the ``traffic``
+        section (:func:`~mission_server.missions.spec_settings.parse_mission_config`) and the ``traffic``
         section (:meth:`~mission_server.flight.traffic.TrafficSettings.from_mapping`, or ``false``).
         ``overrides`` (e.g. from the command line) win; ``ordered=True`` sets ``spec.ordered``."""
-        from mission_server.missions.translation import MissionSpecError, parse_mission_config
+        from mission_server.missions.spec_settings import MissionSpecError, parse_mission_config
 
         data = data or {}
         if not isinstance(data, Mapping):

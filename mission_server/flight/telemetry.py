@@ -8,23 +8,22 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-from mission_server.mavlink.autopilot_modes import (
-    MAV_AUTOPILOT_INVALID,
-    MAV_MODE_FLAG_SAFETY_ARMED,
-    MAV_TYPE_GCS,
-    PX4_MAIN_OFFBOARD,
-)
+from mission_server.mavlink.autopilot_modes import PX4_MAIN_OFFBOARD
+from mission_server.mavlink.links import mavlink
 
-__all__ = ["VehicleTelemetry", "planner_state"]
+__all__ = ["VehicleTelemetry", "PositionSample", "planner_state"]
 
 
 @dataclass(frozen=True)
-class _Sample:
+class PositionSample:
+    """One LOCAL_POSITION_NED, in ENU."""
+
     t: float      # vehicle seconds (time_boot_ms)
     wall: float   # monotonic wall time of receipt
     pos: np.ndarray  # ENU
@@ -34,7 +33,7 @@ class _Sample:
 class VehicleTelemetry:
     """What the vehicle tells, kept from the messages the server relays (thread-safe).
 
-    Vehicle time and its speedup (module docstring), LOCAL_POSITION_NED in ENU with its
+    Vehicle time and its speedup (docs/flight.md), LOCAL_POSITION_NED in ENU with its
     times, the last ATTITUDE, armed state and PX4 custom mode from the HEARTBEAT, the home
     (HOME_POSITION) and origin (GPS_GLOBAL_ORIGIN), and COMMAND_ACKs addressed to the
     manager's ids.
@@ -44,7 +43,7 @@ class VehicleTelemetry:
         self.own_ids = own_ids
         self.fixed_speedup = speedup
         self._lock = threading.Condition()
-        self._samples: deque[_Sample] = deque(maxlen=keep)
+        self._samples: deque[PositionSample] = deque(maxlen=keep)
         self._clock: deque[tuple[float, float]] = deque(maxlen=400)  # (wall, vehicle t)
         self.attitude: tuple[float, float, float, float, float, float] | None = None  # NED roll pitch yaw, rates
         self.armed = False
@@ -77,7 +76,7 @@ class VehicleTelemetry:
                     self._samples.clear()
                     self._clock.clear()
                 if not self._samples or t > self._samples[-1].t:
-                    self._samples.append(_Sample(t, now, pos, vel))
+                    self._samples.append(PositionSample(t, now, pos, vel))
                 self._tick(now, t)
                 if self.recording is not None:
                     self.recording.append((t, float(msg.x), float(msg.y), float(msg.z)))
@@ -86,9 +85,9 @@ class VehicleTelemetry:
                                  float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
                 self._tick(now, float(msg.time_boot_ms) / 1000.0)
             elif kind == "HEARTBEAT":
-                if int(msg.autopilot) != MAV_AUTOPILOT_INVALID and int(msg.type) != MAV_TYPE_GCS \
+                if int(msg.autopilot) != mavlink.MAV_AUTOPILOT_INVALID and int(msg.type) != mavlink.MAV_TYPE_GCS \
                         and msg.get_srcComponent() == 1:
-                    self.armed = bool(int(msg.base_mode) & MAV_MODE_FLAG_SAFETY_ARMED)
+                    self.armed = bool(int(msg.base_mode) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                     cm = int(msg.custom_mode)
                     self.custom_main, self.custom_sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
                     self.heartbeat_wall = now
@@ -149,6 +148,12 @@ class VehicleTelemetry:
                 return None
             s = self._samples[-1]
             return s.pos.copy(), s.vel.copy()
+
+    def latest(self) -> PositionSample | None:
+        """The latest LOCAL_POSITION_NED (None before the first); safe in a :meth:`wait_for`
+        predicate (the lock is re-entrant)."""
+        with self._lock:
+            return self._samples[-1] if self._samples else None
 
     def latest_time(self) -> float:
         with self._lock:

@@ -1,7 +1,7 @@
-"""Traffic in flight, for the flight loop of :class:`~mission_server.flight.manager.
-MissionManager` (its module docstring, Traffic): :class:`TrafficResponse` checks the plan
+"""Traffic in flight, for the flight loop of :class:`~mission_server.flight.cycle_flight.
+CycleFlight` (docs/flight.md, Traffic): :class:`TrafficResponse` checks the plan
 in flight against a new traffic picture and plans around a conflict (a rest-of-cycle plan
-in a thread, ``_RestJob``) or stops and holds; ``_TrafficMeter`` measures the clearance of
+in a thread, ``RestJob``) or stops and holds; ``TrafficMeter`` measures the clearance of
 the flown telemetry to the traffic; ``_rows`` the first rows of a plan, padded."""
 
 from __future__ import annotations
@@ -10,11 +10,14 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
+from encoders.encoding.problem import EncoderOptions
+from encoders.heuristics.staged import rest_at_end, staged_plan
 from encoders.regions import Region
 from mission_server.flight.cycles import (
     braking_states,
@@ -24,21 +27,21 @@ from mission_server.flight.cycles import (
     traffic_clearance,
     with_avoided,
 )
-from mission_server.flight.records import FlightRecord, PlannedMission, _Leg
-from mission_server.mavlink.autopilot_modes import SEVERITY_INFO, SEVERITY_NOTICE, SEVERITY_WARNING
-from mission_server.flight.settings import ManagerSettings
 from mission_server.flight.mission_planner import _traffic_regions
+from mission_server.flight.records import FlightRecord, Leg, PlannedMission
 from mission_server.flight.setpoints import PlanReference
-from encoders.heuristics.staged import _rest_at_end, staged_plan
+from mission_server.flight.settings import ManagerSettings
 from mission_server.flight.telemetry import planner_state
+from mission_server.mavlink.links import mavlink
+from mission_server.planning.verification import check_plan
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TrafficResponse"]
+__all__ = ["TrafficResponse", "RestJob", "TrafficMeter"]
 
 
 @dataclass
-class _RestJob:
+class RestJob:
     """A rest-of-cycle plan being made in a thread (``result`` (states, inputs) or ``error``)."""
 
     kind: str          # "dodge" (flying the plan until ks) or "hold" (holding until ks)
@@ -52,7 +55,7 @@ class _RestJob:
     error: str = ""
 
 
-class _TrafficMeter:
+class TrafficMeter:
     """Clearance of the flown LOCAL_POSITION_NED to the traffic, measured as telemetry comes
     in (each new stretch with the picture of that moment, joined to the last point)."""
 
@@ -60,7 +63,7 @@ class _TrafficMeter:
         self.i = 0
         self.last: tuple[float, float, float, float] | None = None
 
-    def update(self, recording: list | None, pic: Any, settings: Any, rec: "FlightRecord") -> None:
+    def update(self, recording: list | None, pic: Any, settings: Any, rec: FlightRecord) -> None:
         if recording is None or settings is None:
             return
         new = recording[self.i:]
@@ -104,7 +107,7 @@ class TrafficResponse:
         """Samples a rest-of-cycle plan gets (``traffic_replan_time`` wall seconds, + 1)."""
         return int(math.ceil(self.settings.traffic_replan_time * max(self.telemetry.speedup, 1e-3) / dt)) + 1
 
-    def measured_state(self, leg: "_Leg", k: int, t_start: float) -> np.ndarray:
+    def measured_state(self, leg: Leg, k: int, t_start: float) -> np.ndarray:
         model, dt = leg.base_plan.vehicle, leg.base_plan.dt
         st = self.telemetry.state_at(t_start + k * dt)
         ref = leg.states[min(k, leg.N)]
@@ -114,9 +117,9 @@ class TrafficResponse:
         att = self.telemetry.attitude if self.settings.measured_attitude or not aerial else None
         return planner_state(model, ref, st[0], st[1], att)
 
-    def obstacles_changed(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any,
+    def obstacles_changed(self, leg: Leg, rec: FlightRecord, pm: PlannedMission, pic: Any,
                            moving: Mapping[str, Region], version: int, k: int, now: float, t_start: float,
-                           planner_for: Callable[[Any], Any]) -> tuple["_RestJob | None", dict | None]:
+                           planner_for: Callable[[Any], Any]) -> tuple[RestJob | None, dict | None]:
         """The traffic picture changed (or the cycle starts): the planner gets the new regions;
         a plan that now conflicts is replanned around them in time, else the vehicle stops."""
         s = self.settings
@@ -134,7 +137,7 @@ class TrafficResponse:
             leg.planner = planner_for(leg.planning)
             new = set(traffic) - before
             if new:
-                self._status(SEVERITY_INFO, f"traffic: {', '.join(sorted(new))} seen; the plan keeps clear")
+                self._status(mavlink.MAV_SEVERITY_INFO, f"traffic: {', '.join(sorted(new))} seen; the plan keeps clear")
             return None, None
         kc, who = conflict
         lead = (kc - k) * dt
@@ -143,8 +146,9 @@ class TrafficResponse:
             ks = k1 + min(2 * m, kc - k1 - 3)  # up to twice the nominal time, if the conflict is that far
             x_s = np.clip(leg.states[ks] + (self.measured_state(leg, k, t_start) - leg.states[k]),
                           model.state_lower, model.state_upper)
-            self._status(SEVERITY_NOTICE, f"traffic: {who} conflicts with the plan in {lead:.1f} s; "
-                                          "planning around it")
+            self._status(mavlink.MAV_SEVERITY_NOTICE,
+                         f"traffic: {who} conflicts with the plan in {lead:.1f} s; "
+                         "planning around it")
             return self.rest_job(leg, rec, pm, pic, "dodge", ks, x_s, t_start, now), None
         # no time to plan around it before the conflict: stop, unless stopping is no better
         x = self.measured_state(leg, k, t_start)
@@ -155,13 +159,14 @@ class TrafficResponse:
         if worse is not None and worse[0] <= kc:
             ks = max(k1 + 1, kc - 2)
             x_s = np.clip(leg.states[min(ks, leg.N)] + (x - leg.states[k]), model.state_lower, model.state_upper)
-            self._status(SEVERITY_WARNING, f"traffic: {who} conflicts with the plan in {lead:.1f} s and stopping "
-                                           "does not avoid it; replanning")
+            self._status(mavlink.MAV_SEVERITY_WARNING,
+                         f"traffic: {who} conflicts with the plan in {lead:.1f} s and stopping "
+                         "does not avoid it; replanning")
             return self.rest_job(leg, rec, pm, pic, "dodge", ks, x_s, t_start, now), None
         return None, self.begin_hold(leg, rec, pm, k, t_start,
                                       f"{who} conflicts with the plan in {lead:.1f} s, no time to plan around it")
 
-    def begin_hold(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, k: int, t_start: float,
+    def begin_hold(self, leg: Leg, rec: FlightRecord, pm: PlannedMission, k: int, t_start: float,
                     reason: str) -> dict[str, Any]:
         """Stop where the vehicle is (braking reference, then hold) and say why."""
         model, dt = leg.base_plan.vehicle, leg.base_plan.dt
@@ -171,24 +176,21 @@ class TrafficResponse:
         leg.planner = None
         self._set_reference(PlanReference.from_plan(model, leg.states, pm.altitude))
         rec.holds += 1
-        self._status(SEVERITY_WARNING, f"traffic: {reason}; holding position")
+        self._status(mavlink.MAV_SEVERITY_WARNING, f"traffic: {reason}; holding position")
         return {"since": k, "t": self.telemetry.now() or t_start, "retry": k, "end": k + len(B) - 1}
 
-    def hold_job(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any, hold: dict[str, Any],
-                  k: int, now: float, t_start: float) -> "_RestJob":
+    def hold_job(self, leg: Leg, rec: FlightRecord, pm: PlannedMission, pic: Any, hold: dict[str, Any],
+                  k: int, now: float, t_start: float) -> RestJob:
         """Plan the rest of the cycle from the hold position (at rest)."""
         ks = max(hold["end"], k + self.m_need(leg.base_plan.dt))
         hold["retry"] = ks + 1
         x_s = leg.states[min(hold["end"], leg.N)].copy()
         return self.rest_job(leg, rec, pm, pic, "hold", ks, x_s, t_start, now)
 
-    def rest_job(self, leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any, kind: str, ks: int,
-                  x_s: np.ndarray, t_start: float, now: float) -> "_RestJob":
+    def rest_job(self, leg: Leg, rec: FlightRecord, pm: PlannedMission, pic: Any, kind: str, ks: int,
+                  x_s: np.ndarray, t_start: float, now: float) -> RestJob:
         """Start planning, in a thread, the rest of the cycle (the tasks not yet done, the
         end) from state ``x_s`` at sample ``ks``, around the obstacles where they will be."""
-        from encoders.encoding.problem import EncoderOptions
-        from mission_server.planning.verification import check_plan
-
         s, tel = self.settings, self.telemetry
         dt = leg.base_plan.dt
         t0 = t_start + ks * dt
@@ -198,16 +200,16 @@ class TrafficResponse:
         plan_sc = with_avoided(shift_moving(leg.base_plan, ks * dt), traffic, 0.0, spec=spec).with_initial_state(x_s)
         check_sc = with_avoided(shift_moving(leg.base_check, ks * dt), traffic, 0.0, spec=spec) \
             .with_initial_state(x_s)
-        job = _RestJob(kind=kind, ks=ks, version=pic.version() if pic is not None else leg.version,
+        job = RestJob(kind=kind, ks=ks, version=pic.version() if pic is not None else leg.version,
                        names=tuple(sorted(traffic)), budget=budget)
         options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
-        rest = _rest_at_end(plan_sc, leg.truth.end_region, pm.altitude)
+        rest = rest_at_end(plan_sc.vehicle, plan_sc.regions, leg.truth.end_region, pm.altitude)
         deadline = time.monotonic() + budget
 
         def work() -> None:
             w0 = time.monotonic()
             try:
-                r = staged_plan(plan_sc, options, s.backend, stage_time=max(0.2, min(s.stage_time, budget)),
+                r = staged_plan(plan_sc.problem(), options, s.backend, stage_time=max(0.2, min(s.stage_time, budget)),
                                 deadline=deadline, rest=rest)
                 if r is None:
                     job.error = f"no plan within {budget:.1f} s"
@@ -230,7 +232,7 @@ class TrafficResponse:
         job.thread.start()
         return job
 
-    def rest_job_done(self, job: "_RestJob", leg: "_Leg", rec: FlightRecord, pm: PlannedMission, pic: Any,
+    def rest_job_done(self, job: RestJob, leg: Leg, rec: FlightRecord, pm: PlannedMission, pic: Any,
                        moving: Mapping[str, Region], hold: dict[str, Any] | None, k: int, now: float,
                        t_start: float, planner_for: Callable[[Any], Any]) -> dict[str, Any] | None:
         """Splice a rest-of-cycle plan in at its sample, or stop / try again (returns the hold)."""
@@ -260,8 +262,9 @@ class TrafficResponse:
                 self._set_reference(PlanReference.from_plan(model, states, pm.altitude))
                 rec.traffic_replans += 1
                 held = "" if hold is None else f" (holding since {hold['since'] * dt:g} s)"
-                self._status(SEVERITY_NOTICE, f"traffic: new plan around {', '.join(job.names) or 'the obstacles'} "
-                                              f"from {ks * dt:g} s{held}")
+                self._status(mavlink.MAV_SEVERITY_NOTICE,
+                             f"traffic: new plan around {', '.join(job.names) or 'the obstacles'} "
+                             f"from {ks * dt:g} s{held}")
                 return None
             reason = f"the traffic moved while planning ({c[1]})"
         log.info("rest-of-cycle plan (%s, sample %d) not used: %s", job.kind, ks, reason)

@@ -59,10 +59,14 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
+import yaml
+
+from mission_server.mavlink.autopilot_modes import PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION
 from mission_server.mavlink.links import (
     MISSION_PROTOCOL_TYPES,
     LinkError,
@@ -71,12 +75,11 @@ from mission_server.mavlink.links import (
     mavlink,
     wait_readable,
 )
-from mission_server.mavlink.autopilot_modes import PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION
-from mission_server.missions.items import MissionItem, MissionResult, MissionType, plan_crc32, validate_plan
 from mission_server.mavlink.protocol import MissionProtocol, PlanChangedHook, PlanRejected, SetCurrentHook
+from mission_server.mavlink.signing import SigningPolicy
 from mission_server.mavlink.state_store import StateStore, StateStoreError, utc_stamp
 from mission_server.mavlink.tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter
-from mission_server.mavlink.signing import SigningPolicy
+from mission_server.missions.items import MissionItem, MissionResult, MissionType, plan_crc32, validate_plan
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +204,7 @@ class ServerConfig:
                 raise ConfigError(f"{name} must be a path or 'none', got {v!r}")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], source: str = "config") -> "ServerConfig":
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "config") -> ServerConfig:
         section = data.get("server", data) if isinstance(data, Mapping) else data
         if section is None:
             section = {}
@@ -218,9 +221,7 @@ class ServerConfig:
         return cfg
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "ServerConfig":
-        import yaml
-
+    def from_yaml(cls, path: str | Path) -> ServerConfig:
         p = Path(path)
         try:
             text = p.read_text(encoding="utf-8")
@@ -384,7 +385,7 @@ class MissionServer:
         self.protocol.on_set_current = hook
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "MissionServer":
+    def start(self) -> MissionServer:
         """Open both links and start the server thread. Raises LinkError (and SigningError
         when ``config.signing_key`` cannot be read)."""
         if self._thread is not None:
@@ -472,7 +473,7 @@ class MissionServer:
         self.send_to_gcs(mavlink.MAVLink_statustext_message(mavlink.MAV_SEVERITY_WARNING,
                                                             text[:50].encode("ascii", "replace")))
 
-    def __enter__(self) -> "MissionServer":
+    def __enter__(self) -> MissionServer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -705,7 +706,7 @@ class MissionServer:
             cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         return [ack, *extra]
 
-    def _call_manager(self, hook: Callable[..., "int | None"] | None, *args: int) -> int:
+    def _call_manager(self, hook: Callable[..., int | None] | None, *args: int) -> int:
         if not self.protocol.plan(MissionType.MISSION):
             return mavlink.MAV_RESULT_DENIED
         if hook is None:

@@ -1,1 +1,3 @@
-"""Closed-loop simulation without MAVLink: planner + tracking controller + plant (closed_loop, tracking), and the benchmark (bench)."""
+"""Closed-loop simulation without MAVLink: planner + tracking controller + plant (closed_loop,
+tracking), and the benchmark (bench).
+"""

@@ -15,8 +15,8 @@ For every scenario, backend and encoding (one *cell*), in a fresh subprocess (mu
    best plan, which is verified too. Skipped when step 2 proved infeasibility, or found no
    plan within the limit.
 
-Prints a markdown table on stdout with the seed paper's times beside ours (YALMIP + CPLEX on
-a 3.4 GHz machine; its own geometry) and, when both encodings run, the ratio of the paper
+The markdown table (:func:`format_table`, printed by :mod:`mission_server.commands.bench`) has
+the seed paper's times beside ours (YALMIP + CPLEX on a 3.4 GHz machine; its own geometry) and, when both encodings run, the ratio of the paper
 encoding's time to the default's (a time limit counts as at least the limit: ">= x").
 ``--json FILE`` gets every figure, rewritten after each cell.
 
@@ -37,9 +37,9 @@ import math
 import multiprocessing as mp
 import os
 import platform
-import sys
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -166,9 +166,9 @@ def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: flo
              options: str = "") -> dict:
     """One cell, in the current process (the subprocess's job)."""
     from encoders.solvers.backends import BackendError, solve_lp_relaxation
-    from encoders.encoding.encoder import encode
+    from encoders.bounds.decomposition import encode_with_task_bound
     from encoders.encoding.problem import EncoderOptions
-    from mission_server.planning.planner import PlanSettings, _problem
+    from mission_server.planning.planner import PlanSettings
     from mission_server.planning.scenario import load_scenario
 
     sc = load_scenario(path)
@@ -177,7 +177,7 @@ def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: flo
     chosen = parse_options(options)
     chosen.setdefault("task_bound", settings.task_bound)  # the encoding's default (planner.DEFAULT_TASK_BOUND)
     opts = EncoderOptions(encoding=encoding, clearance=settings.clearance, **chosen)
-    enc = encode(_problem(sc, sc.horizon), opts)
+    enc = encode_with_task_bound(sc.problem(), opts)
     out: dict[str, Any] = {"horizon": enc.problem.horizon, "build_time_s": enc.build_time}
     out.update(enc.model.summary())
     if enc.task_bound is not None:
@@ -197,18 +197,22 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
     """Steps 2 and 3 of the module docstring, filling ``out``."""
     import time
 
-    from mission_server.planning.planner import guided_first_hint, solve_encoding
+    from mission_server.planning.planner import solve_encoding
+    from mission_server.planning.strategies import (TASK_BOUND, choose_strategy, guide_budget, guided_first_hint,
+                                                    needs_guide)
 
     prove = enc.options.task_bound == "prove"
     hint, guide_s = None, 0.0
-    if not sc.vehicle.is_lti and enc.options.encoding == "default":
+    if needs_guide(enc) and enc.options.encoding == "default":
         # as `plan` does for piecewise-affine models (the car): the guided first plan as a
-        # complete hint; its time is counted in both solves' times
+        # complete hint; its time is counted in both solves' times (the paper's encoding stays
+        # the unaided reference)
         t0 = time.perf_counter()
-        hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
+        hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
         guide_s = time.perf_counter() - t0
         out["guide_s"] = guide_s
-    if prove and hint is None:
+    proving = choose_strategy(enc, hint=hint, stop_at_first=False) == TASK_BOUND
+    if proving:
         # the decomposition's own first plan (the restricted MILP's, after the bound) is the
         # first plan a user of `plan` gets: it is timed and checked from the same run
         full, res = _prove(sc, settings, enc, out)
@@ -230,7 +234,7 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
         out["status"] = first.status
         out["solve_time_s"] = first.solve_time
         return
-    if not (prove and hint is None):
+    if not proving:
         full = solve_encoding(sc, settings, enc, hint=hint)
         full.solve_time += guide_s
     out.update(status=full.status, solve_time_s=full.solve_time, time_to_first_s=full.time_to_first,
@@ -247,12 +251,12 @@ def _prove(sc, settings, enc, out: dict):
     """Step 3 with ``task_bound=prove``: the decomposition of encoders.bounds.decomposition.
     Returns the decoded, checked plan and the solver result."""
     from encoders.solvers.backends import SolveSettings, get_backend
-    from encoders.bounds.decomposition import solve_with_task_bound
     from mission_server.planning.planner import _result
+    from mission_server.planning.strategies import TASK_BOUND, run_strategy
 
-    res, tb = solve_with_task_bound(enc, get_backend(settings.backend),
-                                    SolveSettings(time_limit=settings.time_limit,
-                                                  relative_gap=settings.gap, threads=settings.threads))
+    res, tb = run_strategy(TASK_BOUND, enc, get_backend(settings.backend),
+                           SolveSettings(time_limit=settings.time_limit, relative_gap=settings.gap,
+                                         threads=settings.threads))
     if tb is not None:
         out["task_bound"] = tb.bound
         out["task_bound_s"] = tb.time
@@ -427,53 +431,44 @@ def _scenario_paths(names: list[str] | None) -> list[tuple[str, str]]:
     return out
 
 
-def run_benchmark(settings: BenchSettings, json_path: str | None = None) -> int:
-    """Run every cell, print the table; 0 when every cell ran and every plan verified, else 1.
+#: one cell to measure: (path, scenario name, backend, encoding, option variant)
+Job = tuple[str, str, str, str, str]
 
-    Raises ScenarioError for a bad scenario (before any solve)."""
-    if settings.receding:
-        return run_receding_benchmark(settings, json_path)
+
+def bench_jobs(settings: BenchSettings, paths: list[tuple[str, str]]) -> list[Job]:
+    """(path, scenario name, backend, encoding, option variant) of every cell, in the order they run."""
+    return [(p, n, b, e, o) for p, n in paths for b in settings.backends for e in settings.encodings
+            for o in (settings.options or [""])]
+
+
+def run_benchmark(settings: BenchSettings, json_path: str | None = None, *,
+                  on_start: Callable[[list[tuple[str, str]], list[Job]], None] | None = None,
+                  on_cell: Callable[[int, int, Cell], None] | None = None) -> list[Cell]:
+    """Measure every cell (:func:`bench_jobs`, each by :func:`run_cell`), rewriting
+    ``json_path`` after each; returns the cells in their order.
+
+    ``on_start(paths, jobs)`` is called once the scenarios are loaded and the JSON file is
+    written, ``on_cell(i, n, cell)`` after cell i of n. Raises ScenarioError for a bad
+    scenario and BenchError for a JSON file that cannot be written, before any solve."""
     paths = _scenario_paths(settings.scenarios)
     if json_path:
         try:
             _write(json_path, settings, [], 0.0)
         except OSError as exc:
             raise BenchError(f"{json_path}: cannot write: {exc.strerror or exc}") from None
-    jobs = [(p, n, b, e, o) for p, n in paths for b in settings.backends for e in settings.encodings
-            for o in (settings.options or [""])]
-    if not settings.quiet:
-        variants = ", ".join(repr(o) for o in (settings.options or [""]))
-        print(f"bench: {len(jobs)} runs ({len(paths)} scenarios x {', '.join(settings.backends)} x "
-              f"{', '.join(settings.encodings)} x options {variants}), time limit "
-              f"{settings.time_limit:g} s per solve, "
-              f"gap {settings.gap:g}", file=sys.stderr, flush=True)
+    jobs = bench_jobs(settings, paths)
+    if on_start is not None:
+        on_start(paths, jobs)
     cells: list[Cell] = []
     t_start = time.perf_counter()
     for i, (path, name, backend, encoding, options) in enumerate(jobs, 1):
         cell = run_cell(path, name, backend, encoding, settings, options)
-        encoding = cell.encoding
         cells.append(cell)
-        if not settings.quiet:
-            if cell.error:
-                what = f"ERROR {cell.error}"
-            elif cell.status == "infeasible":
-                what = f"infeasible, proven in {cell.solve_time_s:.2f} s"
-            else:
-                what = (f"{cell.status}, first verified plan {_t(cell.first_verified_plan_s, settings.time_limit, False)} s, "
-                        f"optimum {_t(cell.optimum_s, settings.time_limit, False)} s, objective "
-                        f"{'-' if cell.objective is None else f'{cell.objective:.4g}'}")
-            print(f"[{i}/{len(jobs)}] {name} {backend} {encoding}: {what} (wall {cell.wall_s:.1f} s)",
-                  file=sys.stderr, flush=True)
+        if on_cell is not None:
+            on_cell(i, len(jobs), cell)
         if json_path:
             _write(json_path, settings, cells, time.perf_counter() - t_start)
-    print(format_table(cells, settings))
-    print(f"\ntimes in seconds, solve only (build s apart); time limit {settings.time_limit:g} s per "
-          f"solve, gap tolerance {settings.gap:g}; first verified plan: a solve stopping at the first "
-          f"incumbent (with the task bound: the first plan of the proving run), then checked; optimum: a fresh solve to the gap; paper s: the seed paper's "
-          f"reported times (its machine and geometry); total {time.perf_counter() - t_start:.0f} s")
-    sys.stdout.flush()
-    bad = [c for c in cells if c.error or c.verified is False or c.first_verified is False]
-    return 1 if bad else 0
+    return cells
 
 
 def _write(path: str, settings: BenchSettings, cells: list[Cell], total: float) -> None:
@@ -631,17 +626,22 @@ def format_receding_table(results: list[dict]) -> str:
     return "\n".join(rows)
 
 
-def run_receding_benchmark(settings: BenchSettings, json_path: str | None = None) -> int:
-    """The receding-horizon section (``bench --receding``); 0 when every run satisfied its spec."""
+def run_receding_benchmark(settings: BenchSettings, json_path: str | None = None, *,
+                           on_start: Callable[[list[tuple[str, str]]], None] | None = None,
+                           on_result: Callable[[int, int, dict], None] | None = None) -> list[dict]:
+    """The receding-horizon section (``bench --receding``): every scenario (default: the
+    shipped ones of :data:`RECEDING_MODELS`) flown by :func:`_run_receding_scenario`,
+    rewriting ``json_path`` after each; returns the results in their order.
+
+    ``on_start(paths)`` is called once the scenarios are loaded, ``on_result(i, n, result)`` after scenario i of n. Raises ScenarioError / BenchError as
+    :func:`run_benchmark` does."""
     from mission_server.planning.scenario import load_scenario
 
     paths = _scenario_paths(settings.scenarios)
     if settings.scenarios is None:
         paths = [(p, n) for p, n in paths if load_scenario(p).vehicle.name in RECEDING_MODELS]
-    if not settings.quiet:
-        print(f"bench --receding: {len(paths)} scenarios x windows {list(settings.receding_windows)} x "
-              f"{', '.join(f'{p} plant sigma {s:g} m' for p, s in RECEDING_CONFIGS)}; initial plan "
-              f"time limit {settings.time_limit:g} s", file=sys.stderr, flush=True)
+    if on_start is not None:
+        on_start(paths)
     results: list[dict] = []
     t_start = time.perf_counter()
 
@@ -662,21 +662,7 @@ def run_receding_benchmark(settings: BenchSettings, json_path: str | None = None
     for i, (path, name) in enumerate(paths, 1):
         res = _run_receding_scenario(path, name, settings)
         results.append(res)
-        if not settings.quiet:
-            if res.get("error"):
-                what = f"ERROR {res['error']}"
-            else:
-                runs = res.get("runs", [])
-                what = (f"initial plan {res.get('plan_status')} ({res.get('plan_solve_s', 0):.1f} s), "
-                        f"{sum(1 for r in runs if r.get('satisfied'))}/{len(runs)} runs satisfied")
-            print(f"[{i}/{len(paths)}] {name}: {what} (wall {res['wall_s']:.1f} s)", file=sys.stderr, flush=True)
+        if on_result is not None:
+            on_result(i, len(paths), res)
         dump()
-    print(format_receding_table(results))
-    print(f"\nclosed loop (mission_server.simulation.closed_loop): margin 0.1 m, deadline 0.8 dt per window replan, "
-          f"full replan 10 s; latency = model build + solve per tick; full-horizon plan: one solve "
-          f"with the margins, time limit {settings.time_limit:g} s (its status in brackets); "
-          f"total {time.perf_counter() - t_start:.0f} s")
-    sys.stdout.flush()
-    ok = all(not r.get("error") and r.get("runs") and all(x.get("satisfied") for x in r["runs"])
-             for r in results)
-    return 0 if ok else 1
+    return results

@@ -6,7 +6,7 @@
    margins (``EncoderOptions(inset=margin, clearance=margin)``, default 0.1 m: "inside" a
    region is planned 0.1 m deep, "outside" 0.1 m clear), solved within ``time_limit`` and
    checked by :func:`mission_server.planning.verification.check_plan`. For a piecewise-affine model
-   (the car) the solve is hinted with :func:`mission_server.planning.planner.guided_first_hint`
+   (the car) the solve is hinted with :func:`mission_server.planning.strategies.guided_first_hint`
    (computed first, at most min(60 s, time_limit / 2) more). It is the first reference of
    the :class:`~mission_server.planning.receding.RecedingHorizonPlanner` (whose window problems use the
    same margins) and its objective is the ``reference_cost``.
@@ -39,18 +39,14 @@ Not checked on the flown trajectory: the segments between samples (the plans avo
 obstacles between samples, the disturbed flight is only checked at the samples, as FORMAT.md's
 semantics is).
 
-The command line ``python -m mission_server simulate`` (:func:`add_simulate_arguments`,
-:func:`run_simulate`) prints one line per tick on stderr and a summary on stdout; exit 0 when
-the flown trajectory satisfies the spec, 5 when it does not, 2 bad input, 3 / 4 when the
-initial plan is infeasible / not found within the time limit, 1 internal error.
+The command ``python -m mission_server simulate`` (:mod:`mission_server.commands.simulate`)
+flies it from the command line.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -59,10 +55,12 @@ import numpy as np
 
 from encoders.encoding.encoder import encode
 from encoders.mtl import holds, robustness
-from encoders.encoding.problem import EncoderOptions, PlanningProblem
+from encoders.encoding.problem import EncoderOptions
 from encoders.regions import Region, labels, margins
-from mission_server.planning.planner import PlanResult, PlanSettings, guided_first_hint, solve_encoding
+from mission_server.planning.json_numbers import json_number, json_rows
+from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
 from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
+from mission_server.planning.strategies import guide_budget, guided_first_hint, needs_guide
 from vehicles.plants import plant_for
 from mission_server.simulation.tracking import TrackingController
 
@@ -75,13 +73,9 @@ __all__ = [
     "initial_plan",
     "true_regions",
     "run_closed_loop",
-    "add_simulate_arguments",
-    "run_simulate",
-    "EXIT_VIOLATED",
 ]
 
 PLANTS = ("linear", "nonlinear")
-EXIT_VIOLATED = 5
 
 
 class SimulateSettingsError(ValueError):
@@ -172,14 +166,6 @@ class SimulateSettings:
         return EncoderOptions(inset=self.margin, clearance=self.margin)
 
 
-def _num(x: float | None) -> float | None:
-    return float(x) if x is not None and math.isfinite(x) else None
-
-
-def _rows(a: np.ndarray | None) -> list:
-    return [] if a is None else np.asarray(a, dtype=float).tolist()
-
-
 @dataclass
 class SimulationResult:
     """The outcome of :func:`run_closed_loop`; ``to_json()`` is the run file."""
@@ -227,18 +213,18 @@ class SimulationResult:
         return {
             "scenario": self.scenario,
             "dt": self.dt,
-            "times": _rows(self.times),
-            "positions": _rows(self.positions),
-            "states": _rows(self.states),
-            "inputs": _rows(self.inputs),
+            "times": json_rows(self.times),
+            "positions": json_rows(self.positions),
+            "states": json_rows(self.states),
+            "inputs": json_rows(self.inputs),
             "replans": [r.to_json() for r in self.replans],
             "latency": {k: float(v) for k, v in self.latency.items()},
             "satisfied": bool(self.satisfied),
-            "robustness": _num(self.robustness),
+            "robustness": json_number(self.robustness),
             "inside_workspace": bool(self.inside_workspace),
             "flown_cost": float(self.flown_cost),
-            "reference_cost": _num(self.reference_cost),
-            "reference_positions": _rows(self.reference_positions),
+            "reference_cost": json_number(self.reference_cost),
+            "reference_positions": json_rows(self.reference_positions),
             "initial_plan": {"status": self.initial_plan_status, "solve_time_s": self.initial_plan_time},
             "prediction_update_step": self.prediction_update_step,
             "replan_counts": {
@@ -276,24 +262,15 @@ def true_regions(regions: dict[str, Region], drift: float) -> dict[str, Region]:
 def initial_plan(scenario, settings: SimulateSettings) -> PlanResult:
     """The full-horizon plan with the closed-loop margins (never raises for a failed plan;
     raises EncodingError for a problem that cannot be encoded)."""
-    problem = PlanningProblem(
-        vehicle=scenario.vehicle,
-        horizon=scenario.horizon,
-        initial_state=np.asarray(scenario.initial_state, dtype=float),
-        spec=scenario.spec,
-        regions=scenario.regions,
-        workspace=scenario.workspace,
-        cost_weights=scenario.cost_weights,
-        loop=scenario.loop,
-    )
+    problem = scenario.problem()
     problem.validate()
     # the default encoding proves its optimum through the task bound (planner.DEFAULT_TASK_BOUND)
     enc = encode(problem, dataclasses.replace(settings.encoder_options, task_bound="prove"))
     plan_settings = PlanSettings(backend=settings.backend, time_limit=settings.time_limit,
                                  gap=0.01, threads=max(settings.threads, 1), clearance=settings.margin)
     hint = None
-    if not scenario.vehicle.is_lti:  # the car: see mission_server.planning.planner.plan_scenario
-        hint = guided_first_hint(enc, settings.backend, min(60.0, settings.time_limit / 2))
+    if needs_guide(enc):  # the car: see mission_server.planning.strategies
+        hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
     return solve_encoding(scenario, plan_settings, enc, hint=hint)
 
 
@@ -428,151 +405,3 @@ def plot_result(scenario, result: SimulationResult, path: str):
     obstacles = list(always_avoided_windows(scenario.spec, scenario.dt, scenario.horizon)) or None
     return plot_plan(shown, result.positions, result.times, path, title=title, headings=headings,
                      obstacles=obstacles)
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of ``python -m mission_server simulate``."""
-    from mission_server.commands.cli import BACKEND_NAMES, _positive_float, _positive_int
-
-    def non_negative(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not (v >= 0 and math.isfinite(v)):
-            raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-        return v
-
-    def finite(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-        return v
-
-    def seed(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-        return v
-
-    p.description = ("Fly a scenario in closed loop: receding-horizon planner, LQR tracking "
-                     "controller, plant; check the flown trajectory against the spec.")
-    p.epilog = ("exit codes: 0 the flown trajectory satisfies the spec, 5 it does not, 1 internal "
-                "error, 2 bad input, 3 the initial plan is infeasible, 4 no initial plan within "
-                "the time limit")
-    p.add_argument("scenario", help="scenario file, or the name of a shipped scenario")
-    p.add_argument("--window", type=_positive_int, default=20, metavar="W",
-                   help="replanning window, steps (default 20)")
-    p.add_argument("--replan-every", type=_positive_int, default=1, metavar="K",
-                   help="replan every K steps (default 1)")
-    p.add_argument("--plant", choices=PLANTS, default="linear",
-                   help="linear: the scenario's model; nonlinear: the full model (default linear)")
-    p.add_argument("--disturbance", type=non_negative, default=0.0, metavar="SIGMA",
-                   help="std. dev. (m) of the Gaussian position disturbance per step; nonlinear "
-                        "plant: also SIGMA m/s on the planar velocities (default 0)")
-    p.add_argument("--obstacle-drift", type=finite, default=0.0, metavar="V",
-                   help="m/s added to each moving obstacle's velocity, perpendicular to it "
-                        "(to its left; negative: right); the planner learns it at its next tick")
-    p.add_argument("--seed", type=seed, default=0, metavar="S", help="random seed (default 0)")
-    p.add_argument("--backend", default="scip", choices=BACKEND_NAMES, help="MILP solver (default scip)")
-    p.add_argument("--time-limit", type=_positive_float, default=60.0, metavar="S",
-                   help="time limit of the initial full-horizon plan, seconds (default 60)")
-    p.add_argument("--deadline", type=_positive_float, default=None, metavar="S",
-                   help="deadline of each window replan, seconds (default 0.8 dt)")
-    p.add_argument("--margin", type=non_negative, default=0.1, metavar="M",
-                   help="planned inset into regions and clearance from obstacles, m (default 0.1)")
-    p.add_argument("--out", metavar="run.json", default=None, help="write the run file here")
-    p.add_argument("--plot", metavar="run.png", default=None, help="write the plot here")
-    p.add_argument("--quiet", action="store_true", help="no per-tick progress on stderr")
-
-
-def run_simulate(args: argparse.Namespace) -> int:
-    """``python -m mission_server simulate``: see the module docstring for the exit codes."""
-    from mission_server.commands.cli import (EXIT_INFEASIBLE, EXIT_INTERNAL, EXIT_NO_PLAN, InputError,
-                                    _load, _print_summary, _write_json, eprint)
-
-    scenario = _load(args.scenario)
-    try:
-        settings = SimulateSettings(
-            window=args.window, replan_every=args.replan_every, plant=args.plant,
-            disturbance=args.disturbance, obstacle_drift=args.obstacle_drift, seed=args.seed,
-            backend=args.backend, time_limit=args.time_limit, deadline=args.deadline,
-            margin=args.margin,
-        )
-    except SimulateSettingsError as exc:
-        raise InputError(str(exc)) from None
-    N = scenario.horizon
-    if not args.quiet:
-        eprint(f"{scenario.name}: initial full-horizon plan ({settings.backend}, margin "
-               f"{settings.margin:g} m, time limit {settings.time_limit:g} s) ...")
-    plan = initial_plan(scenario, settings)
-    if not args.quiet:
-        eprint(f"initial plan: {plan.status}, objective {plan.objective}, {plan.solve_time:.1f} s")
-    if not plan.has_plan:
-        if plan.status == "infeasible":
-            eprint("no initial plan: the problem is infeasible"
-                   + (": " + "; ".join(plan.infeasible_reasons) if plan.infeasible_reasons else ""))
-            return EXIT_INFEASIBLE
-        eprint(f"no initial plan within the time limit ({settings.time_limit:g} s)")
-        return EXIT_NO_PLAN
-    if not plan.verified:
-        eprint("internal error: the initial plan failed verification: "
-               + "; ".join(plan.verification.problems))
-        return EXIT_INTERNAL
-
-    def tick(k: int, rec: ReplanRecord) -> None:
-        if args.quiet:
-            return
-        mark = "accepted" if rec.accepted else ("plan still valid" if rec.plan_still_valid else "kept last plan")
-        msg = f"  ({rec.message})" if rec.message and not rec.accepted and not rec.plan_still_valid else ""
-        eprint(f"step {k:3d}/{N}  t = {k * scenario.dt:6.2f} s  {rec.kind:6s} {rec.status:10s} {mark:16s} "
-               f"latency {1000 * rec.latency:7.1f} ms{msg}")
-
-    result = run_closed_loop(scenario, settings, plan=plan, progress=tick)
-    lat = result.latency
-    lines = [
-        ("scenario", f"{scenario.name}  ({scenario.source})"),
-        ("closed loop", f"window {settings.window}, replan every {settings.replan_every}, {settings.plant} "
-                        f"plant, disturbance {settings.disturbance:g} m, obstacle drift "
-                        f"{settings.obstacle_drift:g} m/s, seed {settings.seed}"),
-        ("initial plan", f"{plan.status}, objective {plan.objective:.4g}, solve {plan.solve_time:.1f} s "
-                         f"(margin {settings.margin:g} m)"),
-        ("replans", f"{len(result.replans)} ticks: {result.accepted_replans} new plans accepted "
-                    f"({result.count('window')} window, {result.count('full')} full), "
-                    f"{result.count('still_valid')} on the plan with no cheaper one, "
-                    f"{result.count('fallback')} without a new plan (flew on the last one); "
-                    f"{result.count('full_attempts')} full replans tried"),
-        ("latency", f"p50 {1000 * lat['p50']:.1f} ms, p95 {1000 * lat['p95']:.1f} ms, max "
-                    f"{1000 * lat['max']:.1f} ms (control period {1000 * scenario.dt:g} ms)"),
-        ("cost", f"flown {result.flown_cost:.4g}, initial plan {plan.objective:.4g}"),
-        ("verdict", f"{'satisfied' if result.satisfied else 'VIOLATED'} (robustness "
-                    f"{result.robustness:.4g} m; inside the workspace: "
-                    f"{'yes' if result.inside_workspace else 'NO'})"),
-    ]
-    if result.prediction_update_step is not None:
-        lines.insert(4, ("predictions", f"true obstacle velocities given to the planner at step "
-                                        f"{result.prediction_update_step}"))
-    if args.out:
-        lines.append(("run file", str(_write_json(args.out, result.to_json()))))
-    if args.plot:
-        try:
-            lines.append(("plot", str(plot_result(scenario, result, args.plot))))
-        except OSError as exc:
-            raise InputError(f"{args.plot}: cannot write the plot: {exc.strerror or exc}") from None
-    _print_summary(lines)
-    return 0 if result.satisfied else EXIT_VIOLATED
-
-
-if __name__ == "__main__":  # pragma: no cover
-    from mission_server.commands.cli import main
-
-    sys.exit(main(["simulate", *sys.argv[1:]]))
