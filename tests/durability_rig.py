@@ -78,14 +78,16 @@ def wait_new(gcs: Gcs, start: int, pred: Callable[[Any], bool], timeout: float) 
     """The first message at index >= ``start`` of ``gcs.msgs`` that satisfies ``pred``."""
     deadline = time.monotonic() + timeout
     seen = start
-    while time.monotonic() < deadline:
+    while True:
         msgs = gcs.msgs
-        for m in msgs[seen:]:
-            if pred(m):
-                return m
-        seen = max(seen, len(msgs))
+        end = len(msgs)  # read first: a message appended during this pass is checked by the next
+        for i in range(seen, end):
+            if pred(msgs[i]):
+                return msgs[i]
+        seen = max(seen, end)
+        if time.monotonic() >= deadline:
+            return None
         time.sleep(0.01)
-    return None
 
 
 def _for_us(gcs: Gcs, m: Any) -> bool:

@@ -22,25 +22,29 @@ from typing import Any, Sequence
 os.environ.setdefault("MAVLINK20", "1")
 
 from mission_server.missions.items import MissionItem  # noqa: E402
-from mission_server.flight.manager import ManagerSettings, MissionManager  # noqa: E402
+from mission_server.flight.manager import MissionManager  # noqa: E402
+from mission_server.flight.settings import ManagerSettings  # noqa: E402
 from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from sitl_stubs import StubVehicle  # noqa: E402
 from sitl_stubs.lossy_proxy import LossyProxy  # noqa: E402
-from tests.loopback import HOME, free_udp_port  # noqa: E402
+from tests.loopback import HOME, on_free_ports  # noqa: E402
 from tests.resurvey_rig import TimedGcs  # noqa: E402
 
 
 class RecordingStub(StubVehicle):
     """The stub vehicle, keeping in ``setpoint_walls`` the monotonic wall time of every
-    SET_POSITION_TARGET_LOCAL_NED it received (and in ``setpoint_modes`` its mode then)."""
+    SET_POSITION_TARGET_LOCAL_NED it received, in ``setpoint_times`` its simulated time then
+    (vehicle seconds) and in ``setpoint_modes`` its mode then."""
 
     def __init__(self, *args: Any, **kw: Any) -> None:
         super().__init__(*args, **kw)
         self.setpoint_walls: list[float] = []
+        self.setpoint_times: list[float] = []
         self.setpoint_modes: list[str] = []
 
     def _on_set_position_target_local_ned(self, msg: Any) -> None:
         self.setpoint_walls.append(time.monotonic())
+        self.setpoint_times.append(self.sim.t)
         self.setpoint_modes.append(self.sim.mode.value)
         super()._on_set_position_target_local_ned(msg)
 
@@ -55,27 +59,40 @@ class FailureRig:
     """The recording stub (a thread) behind a lossy proxy, the server and its manager, a
     ground station (:class:`~tests.resurvey_rig.TimedGcs`). ``sent`` holds (monotonic time,
     message type) of everything the server sent to the vehicle on the manager's behalf
-    (setpoints, commands); the server's own 1 Hz HEARTBEAT is not in it."""
+    (setpoints, commands); the server's own 1 Hz HEARTBEAT is not in it. ``status_rate_hz``:
+    the server's MISSION_CURRENT / HEARTBEAT stream (1 Hz as ``serve`` has it)."""
 
-    def __init__(self, settings: ManagerSettings, speedup: float = 2.0, *, proxy: bool = True) -> None:
-        vp, gp = free_udp_port(), free_udp_port()
-        self.gcs_port = gp
-        self.stub = RecordingStub("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
-        self.proxy = None
-        target = vp
-        if proxy:
-            self.proxy = LossyProxy(0, ("127.0.0.1", vp), drop=0.0, duplicate=0.0, reorder=0.0, seed=1).start()
-            target = self.proxy.port
-        self.server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{target}", gcs=f"udpin:127.0.0.1:{gp}"))
+    def __init__(self, settings: ManagerSettings, speedup: float = 2.0, *, proxy: bool = True,
+                 status_rate_hz: float = 1.0) -> None:
         self.sent: list[tuple[float, str]] = []
-        send = self.server.send_to_vehicle
 
-        def recording_send(msg: Any) -> None:
-            self.sent.append((time.monotonic(), msg.get_type()))
-            send(msg)
+        def start(vp: int, gp: int) -> tuple[RecordingStub, LossyProxy | None, MissionServer, int]:
+            stub = RecordingStub("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
+            lossy = None
+            try:
+                target = vp
+                if proxy:
+                    lossy = LossyProxy(0, ("127.0.0.1", vp), drop=0.0, duplicate=0.0, reorder=0.0, seed=1).start()
+                    target = lossy.port
+                server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{target}",
+                                                    gcs=f"udpin:127.0.0.1:{gp}", status_rate_hz=status_rate_hz))
+                send = server.send_to_vehicle
 
-        self.server.send_to_vehicle = recording_send  # type: ignore[method-assign]
-        self.server.start()
+                def recording_send(msg: Any) -> None:
+                    self.sent.append((time.monotonic(), msg.get_type()))
+                    send(msg)
+
+                server.send_to_vehicle = recording_send  # type: ignore[method-assign]
+                server.start()
+            except BaseException:
+                if lossy is not None:
+                    lossy.stop()
+                stub.stop()
+                raise
+            return stub, lossy, server, gp
+
+        self.stub, self.proxy, self.server, self.gcs_port = on_free_ports(start, 2)
+        gp = self.gcs_port
         self.manager = MissionManager(self.server, settings).attach().start()
         self.gcs: TimedGcs | None = None
         try:
@@ -83,9 +100,9 @@ class FailureRig:
             self.gcs = TimedGcs(gp)
             assert self.gcs.wait(lambda m: m.get_type() == "HEARTBEAT", 15) is not None
             deadline = time.monotonic() + 10
-            while self.manager._home() is None and time.monotonic() < deadline:
+            while self.manager.home() is None and time.monotonic() < deadline:
                 time.sleep(0.02)
-            assert self.manager._home() is not None, "the manager never learnt the home position"
+            assert self.manager.home() is not None, "the manager never learnt the home position"
         except BaseException:
             self.close()
             raise

@@ -6,10 +6,12 @@ Every wait is bounded; ``Rig.close()`` stops every thread and socket it started.
 
 from __future__ import annotations
 
+import errno
 import os
 import socket
 import threading
 import time
+from typing import Callable, TypeVar
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -17,16 +19,56 @@ from pymavlink import mavutil  # noqa: E402
 
 from mission_server.missions.geodesy import LocalFrame  # noqa: E402
 from mission_server.missions.items import MissionItem  # noqa: E402
-from mission_server.flight.manager import ManagerSettings, MissionManager  # noqa: E402
+from mission_server.flight.manager import MissionManager  # noqa: E402
+from mission_server.flight.settings import ManagerSettings  # noqa: E402
 from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 
 HOME = (47.397742, 8.545594, 488.0)
 NAN = float("nan")
 
+_HANDED_OUT: set[int] = set()
+T = TypeVar("T")
+
+
 def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A UDP port of 127.0.0.1 that the kernel gave to a socket bound to port 0 a moment ago
+    (the socket is closed again), never one this process handed out before: two calls in a row
+    give two ports. Another process may still take it before it is bound again: start the
+    sockets through :func:`on_free_ports`, which tries again with new ports when that happens."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _HANDED_OUT:
+            _HANDED_OUT.add(port)
+            return port
+    raise RuntimeError("no fresh UDP port on 127.0.0.1 after 100 tries")
+
+
+def address_in_use(exc: BaseException) -> bool:
+    """True if ``exc`` (or an exception it was raised from) says a port is already bound."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if isinstance(seen, OSError) and seen.errno == errno.EADDRINUSE:
+            return True
+        if "Address already in use" in str(seen):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def on_free_ports(start: Callable[..., T], count: int = 1, tries: int = 5) -> T:
+    """``start(port_1, ..., port_count)`` with fresh ports from :func:`free_udp_port`; when a
+    bind fails because another process took one of the ports since, ``start`` (which must
+    close what it opened before raising) is called again with new ports, up to ``tries`` times."""
+    for attempt in range(tries):
+        ports = [free_udp_port() for _ in range(count)]
+        try:
+            return start(*ports)
+        except Exception as exc:
+            if attempt == tries - 1 or not address_in_use(exc):
+                raise
+    raise AssertionError("unreachable")
 
 
 FRAME = LocalFrame(*HOME)
@@ -71,16 +113,22 @@ class Gcs:
         """Keep one received message (subclasses record more about it)."""
         self.msgs.append(m)
 
-    def wait(self, pred, timeout: float):
+    def wait(self, pred, timeout: float, start: int = 0):
+        """The first message at index >= ``start`` that satisfies ``pred``, waiting up to
+        ``timeout`` s for it (None when none came). Each pass reads the list's length first and
+        checks only up to it, then goes on from there: a message appended while a pass runs
+        is checked by the next one."""
         deadline = time.monotonic() + timeout
-        seen = 0
-        while time.monotonic() < deadline:
-            for m in self.msgs[seen:]:
-                if pred(m):
-                    return m
-            seen = len(self.msgs)
+        seen = start
+        while True:
+            end = len(self.msgs)
+            for i in range(seen, end):
+                if pred(self.msgs[i]):
+                    return self.msgs[i]
+            seen = end
+            if time.monotonic() >= deadline:
+                return None
             time.sleep(0.02)
-        return None
 
     def texts(self) -> list[str]:
         return [m.text for m in self.msgs if m.get_type() == "STATUSTEXT"]
@@ -99,10 +147,17 @@ class Rig:
     def __init__(self, settings: ManagerSettings, speedup: float = 4.0) -> None:
         from sitl_stubs import StubVehicle
 
-        vp, gp = free_udp_port(), free_udp_port()
-        self.stub = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
-        self.server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
-        self.server.start()
+        def start(vp: int, gp: int) -> tuple[StubVehicle, MissionServer, int]:
+            stub = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
+            try:
+                server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
+                server.start()
+            except BaseException:
+                stub.stop()
+                raise
+            return stub, server, gp
+
+        self.stub, self.server, gp = on_free_ports(start, 2)
         self.manager = MissionManager(self.server, settings).attach().start()
         self.armed_ever = False
         self._stop = threading.Event()
@@ -112,9 +167,9 @@ class Rig:
         self.gcs = Gcs(gp)
         assert self.gcs.wait(lambda m: m.get_type() == "HEARTBEAT", 10) is not None
         deadline = time.monotonic() + 5  # the manager asks the vehicle for its home
-        while self.manager._home() is None and time.monotonic() < deadline:
+        while self.manager.home() is None and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert self.manager._home() is not None
+        assert self.manager.home() is not None
 
     def _watch_arm(self) -> None:
         while not self._stop.is_set():

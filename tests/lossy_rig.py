@@ -34,7 +34,7 @@ from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
 from mission_server.missions.items import MissionItem, MissionResult, plan_crc32  # noqa: E402
 from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from sitl_stubs.lossy_proxy import Faults, LossyProxy  # noqa: E402
-from tests.loopback import HOME, deg, free_udp_port  # noqa: E402
+from tests.loopback import HOME, deg, on_free_ports  # noqa: E402
 
 NAN = float("nan")
 MISSION, FENCE, RALLY = 0, 1, 2
@@ -198,21 +198,26 @@ class LossyRig:
                  ) -> None:
         from sitl_stubs import StubVehicle
 
-        vp, gp = free_udp_port(), free_udp_port()
-        self.gcs_port = gp
-        self.vehicle = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, 1.0,
-                                   physics_rate=20.0).start()
+        def start(vp: int, gp: int) -> tuple[StubVehicle, MissionServer, PlanWatch, int]:
+            vehicle = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, 1.0, physics_rate=20.0).start()
+            try:
+                server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
+                server.protocol.max_retries = max_retries
+                server.protocol.retry_interval_s = retry_interval_s
+                watch = PlanWatch(server)
+                server.on_plan_changed = watch.hook
+                server.start()
+            except BaseException:
+                vehicle.stop()
+                raise
+            return vehicle, server, watch, gp
+
         self.server: MissionServer | None = None
         self.proxy: LossyProxy | None = None
         self.watch: PlanWatch | None = None
+        self.vehicle, self.server, self.watch, gp = on_free_ports(start, 2)
+        self.gcs_port = gp
         try:
-            self.server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}",
-                                                     gcs=f"udpin:127.0.0.1:{gp}"))
-            self.server.protocol.max_retries = max_retries
-            self.server.protocol.retry_interval_s = retry_interval_s
-            self.watch = PlanWatch(self.server)
-            self.server.on_plan_changed = self.watch.hook
-            self.server.start()
             if not self.server.vehicle_seen.wait(15):
                 raise AssertionError("no heartbeat from the stub vehicle through the server")
             self.watch.start()

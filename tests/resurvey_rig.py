@@ -16,6 +16,8 @@ from typing import Any, Callable, Sequence
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from pymavlink import mavutil  # noqa: E402
+
 from mission_server.missions.items import MissionItem  # noqa: E402
 from tests.loopback import HOME, Gcs, deg  # noqa: E402
 
@@ -95,6 +97,27 @@ def wait_text(gcs: Gcs, pred: Callable[[str], bool], timeout: float, start: int 
         if time.monotonic() >= deadline:
             return -1, None
         time.sleep(0.05)
+
+
+def probe_heartbeat(port: int, pred: Callable[[Any], bool], timeout: float) -> Any:
+    """Ask the vehicle on ``udpin:127.0.0.1:port`` directly, as a ground station of its own
+    would (for when no server runs): send HEARTBEAT every 0.25 s and return the first HEARTBEAT
+    of system 1 that satisfies ``pred`` (None after ``timeout`` s). The connection is closed
+    before returning, so the vehicle answers whoever talks to it next."""
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=249, source_component=190)
+    try:
+        deadline = time.monotonic() + timeout
+        last = 0.0
+        while time.monotonic() < deadline:
+            if time.monotonic() - last >= 0.25:
+                conn.mav.heartbeat_send(6, 8, 0, 0, 4)  # MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID
+                last = time.monotonic()
+            m = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.1)
+            if m is not None and m.get_srcSystem() == 1 and pred(m):
+                return m
+        return None
+    finally:
+        conn.close()
 
 
 def vehicle_heartbeats(msgs: Sequence[Any]) -> list[tuple[int, Any]]:

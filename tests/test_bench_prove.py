@@ -181,6 +181,7 @@ def test_the_trajectory_at_given_starts_passes_the_obstacles(tmp_path):
         bounds.trajectory_at_starts(problem, full.starts[:1])
 
 
+@pytest.mark.slow
 def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
     """Thin walls the vehicle could jump between two samples (0.2 m thick, 1 m per step at
     full speed) and a moving obstacle: the bound with obstacle branching on segments stays

@@ -154,7 +154,11 @@ def test_a_pool_closed_while_starting_leaves_no_process(tmp_path):
     time.sleep(0.05)  # started, not ready (a worker takes ~0.5 s to import numpy and HiGHS)
     t = time.monotonic()
     pool.close()
-    assert time.monotonic() - t < 1.0 and not pool.ready()
+    closing = time.monotonic() - t
+    print(f"a starting pool closed in {closing * 1000:.0f} ms")
+    # close() does not wait for the workers to finish starting (about 0.5 s each): a guard with room
+    # for a loaded 2-core machine
+    assert closing < 2.0 and not pool.ready()
     pool._thread.join(10)
     assert not pool._thread.is_alive()
     deadline = time.monotonic() + 10

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_planner import FORMAT_KEYS, TINY_MIN_HORIZON, TINY_YAML
+from tests.test_planner import FORMAT_KEYS, TINY_YAML, proven_min_horizon
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -108,14 +108,15 @@ def test_no_plan_within_the_time_limit_exits_4(tmp_path):
 
 
 def test_find_horizon(tiny_file, tmp_path):
+    smallest = proven_min_horizon()  # proven on the paper's encoding (tests/test_planner.py)
     out = tmp_path / "plan.json"
     r = run("plan", str(tiny_file), "--find-horizon", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert f"N = {TINY_MIN_HORIZON} " in r.stdout and "the smallest" in r.stdout
+    assert f"N = {smallest} " in r.stdout and "the smallest" in r.stdout
     assert "probe" in r.stderr
     assert "SCIPcatchEvent" not in r.stderr  # OR-Tools' harmless gSCIP message is filtered out
     plan = json.loads(out.read_text())
-    assert plan["horizon"] == TINY_MIN_HORIZON and len(plan["positions"]) == TINY_MIN_HORIZON + 1
+    assert plan["horizon"] == smallest and len(plan["positions"]) == smallest + 1
     assert plan["verified"] is True
 
 
@@ -123,8 +124,8 @@ def test_help_lists_the_commands():
     r = run("--help")
     assert r.returncode == 0
     assert "plan" in r.stdout and "bench" in r.stdout
-    if (ROOT / "mission_server" / "server.py").exists():
-        assert "serve" in r.stdout
+    for command in ("serve", "demo", "simulate", "plan-mission"):
+        assert command in r.stdout, command
 
 
 def test_bench_on_the_tiny_scenario(tiny_file, tmp_path):

@@ -33,7 +33,7 @@ from pymavlink import mavutil  # noqa: E402
 mavsdk = pytest.importorskip("mavsdk")  # the demo's ground station
 
 from mission_server.missions.geodesy import LocalFrame  # noqa: E402
-from mission_server.missions.files import load_plan_file  # noqa: E402
+from mission_server.missions.plan_file import load_plan_file  # noqa: E402
 from mission_server.flight.manager import MissionManager  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -23,14 +23,8 @@ import pytest
 from mission_server.mavlink.links import extension_fields, mavlink
 from mission_server.missions.items import MissionResult, MissionType, plan_crc32
 from mission_server.mavlink.protocol import PlanRejected
-from mission_server.mavlink.server import (
-    ConfigError,
-    MissionServer,
-    ServerConfig,
-    add_serve_arguments,
-    config_from_args,
-    run_serve,
-)
+from mission_server.commands.serve import add_server_arguments, config_from_args, run_server
+from mission_server.mavlink.server import ConfigError, MissionServer, ServerConfig
 from mission_server.mavlink.state_store import StateStore, StateStoreError, default_state_dir, to_jsonable
 from tests.durability_rig import (
     ROOT,
@@ -262,7 +256,7 @@ def test_config_keys_and_serve_defaults(tmp_path, monkeypatch):
     assert default_state_dir() == tmp_path / "xdg" / "mtl-mission-server"
     assert default_state_dir({"XDG_STATE_HOME": "relative"}) == \
         Path.home() / ".local" / "state" / "mtl-mission-server"
-    parser = add_serve_arguments(argparse.ArgumentParser())
+    parser = add_server_arguments(argparse.ArgumentParser())
     assert config_from_args(parser.parse_args([])).state_dir == str(tmp_path / "xdg" / "mtl-mission-server")
     assert config_from_args(parser.parse_args(["--state-dir", "none"])).state_dir is None
     cfg = config_from_args(parser.parse_args(["--state-dir", str(tmp_path / "d"), "--tlog", "none"]))
@@ -281,10 +275,10 @@ def test_config_keys_and_serve_defaults(tmp_path, monkeypatch):
 def test_serve_refuses_a_corrupt_state_directory(tmp_path, capsys):
     (tmp_path / "plans").mkdir()
     (tmp_path / "plans" / "fence.json").write_text("garbage")
-    parser = add_serve_arguments(argparse.ArgumentParser())
+    parser = add_server_arguments(argparse.ArgumentParser())
     args = parser.parse_args(["--state-dir", str(tmp_path), "--gcs", f"udpin:127.0.0.1:{free_udp_port()}",
                               "--vehicle", f"udpout:127.0.0.1:{free_udp_port()}", "--duration", "0"])
-    assert run_serve(args) == 2
+    assert run_server(args) == 2
     err = capsys.readouterr().err
     assert "fence.json" in err and "not valid JSON" in err
 

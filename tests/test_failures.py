@@ -30,13 +30,23 @@ import numpy as np
 import pytest
 
 from mission_server.flight.cycles import traffic_clearance
-from mission_server.flight.manager import ManagerSettings, ManagerSettingsError, MissionManager, _finite, run_serve
+from mission_server.commands.serve import run_serve
+from mission_server.flight.manager import MissionManager
+from mission_server.flight.settings import ManagerSettings, ManagerSettingsError, _finite
 from mission_server.planning.receding import RecedingHorizonPlanner
 from tests.failures_rig import FailureRig, Watch, max_gap
-from tests.loopback import Gcs, one_task_mission
-from tests.resurvey_rig import px4_main_mode, statustexts, task_mission, texts, vehicle_heartbeats, wait_text
+from tests.loopback import one_task_mission
+from tests.resurvey_rig import (
+    TimedGcs,
+    px4_main_mode,
+    statustexts,
+    task_mission,
+    texts,
+    vehicle_heartbeats,
+    wait_text,
+)
 
-MAX_GAP = 0.5  # wall seconds between two setpoints at the vehicle (PX4 needs > 2 Hz)
+MAX_GAP = 0.5  # vehicle (simulated) seconds between two setpoints at the vehicle (PX4 needs > 2 Hz)
 
 
 # ----------------------------------------------------------------------------- unit parts
@@ -111,9 +121,16 @@ def _fly(rig: FailureRig, mission, start_timeout: float = 60.0) -> None:
     rig.gcs.command(300, 0, 0)
 
 
-def _stream_gap(rig: FailureRig) -> float:
-    """Longest wall interval between two setpoints at the vehicle, from the first to the last."""
-    return max_gap(list(rig.stub.setpoint_walls))
+def _stream_gap(rig: FailureRig, start: float = -math.inf, end: float = math.inf) -> float:
+    """Longest interval of vehicle (simulated) time between two setpoints at the vehicle whose
+    wall times lie in [start, end] (all by default): the stub's clock is the one its failsafe and
+    a real autopilot's rate check count in, and it slows down with the machine when the machine
+    is loaded. The longest wall interval is printed beside it."""
+    walls, times = list(rig.stub.setpoint_walls), list(rig.stub.setpoint_times)
+    kept = [t for w, t in zip(walls, times, strict=False) if start <= w <= end]  # (one may be a sample ahead)
+    print(f"longest setpoint interval at the vehicle: {max_gap(kept) * 1000:.0f} ms vehicle time, "
+          f"{max_gap(walls, start, end) * 1000:.0f} ms wall")
+    return max_gap(kept)
 
 
 def _assert_no_abort(rig: FailureRig) -> None:
@@ -168,9 +185,9 @@ def test_replans_that_crash_or_hang_leave_the_stream_on_the_last_verified_plan(m
 
 
 def _faulty_first_plans(monkeypatch, manager: MissionManager, faults: dict[int, str], hang: float):
-    """``_plan_mission`` of ``manager`` fails on the calls listed (1 = the first plan before
+    """The mission planner of ``manager`` fails on the calls listed (1 = the first plan before
     the start): ``crash`` raises, ``hang`` sleeps ``hang`` s first (then plans)."""
-    real = manager._plan_mission
+    real = manager.plans.planner.plan
     calls = {"n": 0}
 
     def faulty(*a, **kw):
@@ -182,7 +199,7 @@ def _faulty_first_plans(monkeypatch, manager: MissionManager, faults: dict[int, 
             time.sleep(hang)
         return real(*a, **kw)
 
-    monkeypatch.setattr(manager, "_plan_mission", faulty)
+    monkeypatch.setattr(manager.plans.planner, "plan", faulty)
     return calls
 
 
@@ -332,8 +349,7 @@ def test_vehicle_link_lost_mid_cycle_stops_commanding_then_the_rest_is_replanned
         assert cycles[0].link_losses == 1 and cycles[0].tasks_before_outage == [first]
         assert set(cycles[0].tasks_done) == {"T1", "T2"} and cycles[1].link_losses == 0
         # the stream before the cut and after the return: no gap while flying in OFFBOARD
-        walls = list(rig.stub.setpoint_walls)
-        gap = max(max_gap(walls, end=t_cut), max_gap(walls, t_offboard, rig.gcs.walls[c1]))
+        gap = max(_stream_gap(rig, end=t_cut), _stream_gap(rig, t_offboard, rig.gcs.walls[c1]))
         print(f"link cut {rig.gcs.walls[k] - t_cut:.1f} s: detected {detect:.2f} s after the cut, "
               f"{silence:.2f} s after the last HEARTBEAT (timeout {settings.vehicle_link_timeout:g} s); "
               f"restore -> 'link back' {rig.gcs.walls[k] - t_back:.2f} s, "
@@ -443,6 +459,24 @@ def test_ground_station_lost_the_loop_goes_on_and_a_returning_one_gets_mission_c
                                end_action="hold")
     rig = FailureRig(settings, speedup=3.0, proxy=False)
     gcs2 = None
+    # what the manager set as the current item (monotonic time, seq), and the MISSION_CURRENT it
+    # sent itself (the 1 Hz stream and the announcements of a new current item go another way)
+    progress: list[tuple[float, int]] = []
+    at_once: list[tuple[float, object]] = []
+    set_progress, send_to_gcs = rig.server.set_progress, rig.server.send_to_gcs
+
+    def recording_progress(seq=None, *args, **kw):
+        set_progress(seq, *args, **kw)
+        if seq is not None:
+            progress.append((time.monotonic(), int(seq)))
+
+    def recording_send(msg) -> None:
+        if msg.get_type() == "MISSION_CURRENT":
+            at_once.append((time.monotonic(), msg))
+        send_to_gcs(msg)
+
+    rig.server.set_progress = recording_progress
+    rig.server.send_to_gcs = recording_send
     try:
         _fly(rig, one_task_mission(2.5, 1.0))
         assert wait_text(rig.gcs, lambda t: t.startswith("cycle 1/2 start"), 60)[0] >= 0, texts(rig.gcs)
@@ -456,13 +490,26 @@ def test_ground_station_lost_the_loop_goes_on_and_a_returning_one_gets_mission_c
                    for e in events), events
         assert rig.manager.state == "flying" and any(e.startswith("cycle 2/2 start") for e in events), events
         t_new = time.monotonic()
-        gcs2 = Gcs(rig.gcs_port)  # another one (a new port), while cycle 2 flies
+        gcs2 = TimedGcs(rig.gcs_port)  # another one (a new port), while cycle 2 flies
         m = gcs2.wait(lambda m: m.get_type() == "MISSION_CURRENT", 5)
         assert m is not None
-        t_mc = time.monotonic() - t_new
-        proto = rig.server.protocol
-        assert m.mission_state == 3 and m.seq in (proto.current_seq, 1, 2), (m, proto.current_seq)
         back = gcs2.wait(lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("ground station back"), 5)
+        assert back is not None, gcs2.texts()
+        # "at once": the manager sent one MISSION_CURRENT of its own when it heard the station ...
+        sent = [(t, mc) for t, mc in at_once if t >= t_new]
+        assert len(sent) == 1, sent
+        t_sent, mc = sent[0]
+        t_mc = t_sent - t_new
+        # ... on the item it had made current last (exactly), flying (MISSION_STATE_ACTIVE) ...
+        current = [seq for t, seq in progress if t <= t_sent]
+        assert current and mc.seq == current[-1] and mc.mission_state == 3, (mc, progress[-5:])
+        # ... and it reached the station, before the 1 Hz stream could bring it a second one
+        walls, msgs = list(gcs2.walls), list(gcs2.msgs)
+        got = [i for i, x in enumerate(msgs) if x.get_type() == "MISSION_CURRENT" and walls[i] >= t_sent
+               and x.seq == mc.seq and x.mission_state == 3]
+        assert got, [(walls[i] - t_new, x) for i, x in enumerate(msgs) if x.get_type() == "MISSION_CURRENT"]
+        streamed_first = [i for i, x in enumerate(msgs) if x.get_type() == "MISSION_CURRENT" and walls[i] < t_sent]
+        assert len(streamed_first) <= 1, [walls[i] - t_new for i in streamed_first]
         assert back is not None and "cycle 2/2 flying" in "".join(
             t for _, t in statustexts(gcs2.msgs) if t.startswith("ground station back")), gcs2.texts()
         assert rig.manager.wait_state(["complete", "aborted"], 90), rig.manager.events
@@ -470,9 +517,10 @@ def test_ground_station_lost_the_loop_goes_on_and_a_returning_one_gets_mission_c
         assert rig.manager.state == "complete" and [c.cycle for c in cycles] == [1, 2], rig.manager.events
         assert all(c.satisfied and c.robustness > 0 for c in cycles), [c.to_json() for c in cycles]
         assert gcs2.wait(lambda m: m.get_type() == "MISSION_CURRENT" and m.mission_state == 5, 10) is not None
-        print(f"ground station away for cycle 1; the returning one got MISSION_CURRENT after {t_mc:.2f} s; "
-              f"cycles satisfied with robustness {', '.join(f'{c.robustness:.2f}' for c in cycles)} m")
-        assert t_mc < 1.5
+        print(f"ground station away for cycle 1; the returning one was sent MISSION_CURRENT (item {mc.seq}) "
+              f"{t_mc:.2f} s after it started, {len(streamed_first)} streamed before; cycles satisfied with "
+              f"robustness {', '.join(f'{c.robustness:.2f}' for c in cycles)} m")
+        assert t_mc < 1.5  # a guard: the manager's link watch runs at 10 Hz
     finally:
         if gcs2 is not None:
             gcs2.close()

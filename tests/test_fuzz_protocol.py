@@ -855,11 +855,91 @@ def report(name: str, stats: Counter) -> None:
             print(f"  {key}: {stats[key]}")
 
 
+def scripted_tour(machine: type) -> Counter:
+    """What a fixed script reaches on ``machine`` (no randomness): every mutation of the
+    catalogues at item 1 of a three-item upload of its type (the middle one: its verdict is the
+    item's own, not the whole plan's at the end), a valid plan of each type and its
+    last item again (the final ACK repeated), a plan-level refusal, another client's COUNT
+    during an upload (ERROR) and that frame again (a network duplicate), the upload left to
+    the timer (re-requests, then OPERATION_CANCELLED), too many items (NO_SPACE), an unknown
+    mission type (INVALID), a request beyond the plan (INVALID_SEQUENCE) and a vetoed upload
+    (DENIED). Each message goes through the same model comparison and invariants as the
+    fuzzing, so every REQUIRED outcome is checked whatever the fuzzing's seed reaches."""
+    STATS.clear()
+    m = machine()
+
+    def check() -> None:
+        m.plans_whole_and_as_the_model_says()
+        m.no_internal_exception()
+
+    def send(src: tuple[int, int], msg: Any, content: Any = None) -> None:
+        m.send(src, msg, content)
+        check()
+
+    def count(n: int, t: int) -> Any:
+        return mavlink.MAVLink_mission_count_message(1, 1, n, t)
+
+    def upload(src: tuple[int, int], intent: Intent, verdicts: dict[int, R | None] | None = None) -> None:
+        send(src, count(len(intent.items), intent.mission_type), intent)
+        for it in intent.items:
+            if m.model.upload is None:
+                break
+            send(src, item_msg(it), (verdicts or {}).get(it.seq))
+
+    try:
+        firsts = {MISSION: mission_item(0, 0), FENCE: circle(0, 5003), RALLY: rally_item(0)}
+        lasts = {MISSION: mission_item(2, 2), FENCE: circle(2, 5004), RALLY: rally_item(2)}
+        sizes = {MISSION: len(WAYPOINT_MUTATIONS) + len(SPEED_MUTATIONS), FENCE: len(FENCE_MUTATIONS),
+                 RALLY: len(RALLY_MUTATIONS)}
+        for t, n in sizes.items():
+            for choice in range(n):
+                it, result, name = mutated(t, 1, choice)
+                STATS[f"mutation: {name}"] += 1
+                upload(A, Intent(t, [firsts[t], it, lasts[t]]), {1: result})
+        for intent in (Intent(MISSION, [mission_item(s, s) for s in range(4)]),
+                       Intent(FENCE, [vertex(s, 5001, 3, s) for s in range(3)] + [circle(3, 5004)]),
+                       Intent(RALLY, [rally_item(s) for s in range(2)])):
+            upload(B, intent)
+            send(B, item_msg(intent.items[-1]))  # the final ACK was lost: the last item again
+        upload(A, Intent(FENCE, [vertex(s, 5001, 4, s) for s in range(3)], R.INVALID_PARAM1))
+        send(A, count(3, MISSION), Intent(MISSION, [mission_item(s, s) for s in range(3)]))
+        send(B, count(2, MISSION))  # busy with A's upload: ERROR
+        src, buf, content = m.frames[-1]
+        m.deliver(src, buf, content)  # the link delivers B's frame twice
+        check()
+        for _ in range(m.MAX_RETRIES + 1):  # A never answers: re-requests, then the timer cancels
+            m.advance(m.INTERVAL * 1.01)
+            check()
+        send(A, count(MAX_ITEMS + 1, MISSION))
+        send(A, count(1, 7))
+        send(A, mavlink.MAVLink_mission_request_int_message(1, 1, 99, MISSION))
+        m.model.hook_mode = "veto"
+        upload(A, Intent(MISSION, [mission_item(0, 0), mission_item(1, 1)]))
+        m.model.hook_mode = "accept"
+    finally:
+        m.teardown()
+    return Counter(STATS)
+
+
+@pytest.mark.parametrize("machine", [ProtocolMachine, LossyLinkMachine], ids=["spec", "lossy"])
+def test_scripted_tour_reaches_every_required_outcome(machine):
+    stats = scripted_tour(machine)
+    missing = [k for k in REQUIRED if not stats[k]]
+    assert not missing, f"the scripted tour never reached: {missing}"
+    kinds = len(WAYPOINT_MUTATIONS) + len(SPEED_MUTATIONS) + len(FENCE_MUTATIONS) + len(RALLY_MUTATIONS)
+    assert sum(v for k, v in stats.items() if k.startswith("mutation: ")) == kinds
+
+
+@pytest.mark.slow
 def test_fuzz_protocol_spec_timers():
+    tour = scripted_tour(ProtocolMachine)
     stats = run_fuzz(ProtocolMachine, FAST)
     report("spec timers (5 retries, 250 ms)", stats)
-    missing = [k for k in REQUIRED if not stats[k]]
-    assert not missing, f"the fuzzing never reached: {missing}"
+    # the tour guarantees every required outcome (checked against the model); the fuzzing
+    # adds what its seed reaches, in random orders and interleavings
+    missing = [k for k in REQUIRED if not (stats[k] or tour[k])]
+    assert not missing, f"neither the scripted tour nor the fuzzing reached: {missing}"
+    print(f"  reached by the scripted tour only: {[k for k in REQUIRED if not stats[k]]}")
     assert stats["messages"] > 3000
 
 

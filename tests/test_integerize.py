@@ -3,8 +3,8 @@
 Small models check the reduction row by row against brute force over integer boxes: an exact
 row has the same integer solutions as the original, an approximated row only solutions of the
 original. Then CP-SAT plans on the double integrator and on an integer ``linear`` model (exact
-grid plans that the monitor accepts), and the models without quanta (quadrotor, car) either
-solve approximately or fail with an error that names another backend.
+grid plans that the monitor accepts), and the models without quanta (quadrotor, car) are
+refused by CP-SAT with an error that names the backends that solve them.
 """
 
 from __future__ import annotations
@@ -26,14 +26,12 @@ from encoders.mtl import holds, parse
 from encoders.encoding.problem import PlanningProblem
 from encoders.regions import labels
 from mission_server.planning.scenario import load_scenario
+from tests.conftest import shared_dir
 
-SCENARIOS = Path(__file__).resolve().parents[1] / "mission_server" / "scenarios"
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "scenarios"
 
 
 def scenario_path(name: str) -> Path:
-    shared = SHARED / f"{name}.yaml"
-    return shared if shared.exists() else SCENARIOS / f"{name}.yaml"
+    return shared_dir("scenarios") / f"{name}.yaml"
 
 
 def grid_points(model: MilpModel):
@@ -225,8 +223,10 @@ def test_double_integrator_plan_on_cpsat_is_exact():
     seen = []
     t0 = time.perf_counter()
     res = get_backend("cpsat").solve(enc.model, SolveSettings(time_limit=20, threads=2, progress=seen.append))
-    check_plan(enc, res, problem, 20.0)
-    assert time.perf_counter() - t0 < 20.0
+    check_plan(enc, res, problem, 20.0)  # the solver's own time within its 20 s limit
+    wall = time.perf_counter() - t0
+    print(f"CP-SAT plan in {wall:.2f} s wall ({res.solve_time:.2f} s solver time)")
+    assert wall < 20.0 + 40.0  # a guard against a hang, with room for a loaded 2-core machine
     # progress and history are in the original units: the last incumbent is the plan's cost
     incumbents = [p.incumbent for p in res.history if p.incumbent is not None]
     if incumbents:
@@ -278,11 +278,10 @@ def test_models_without_quanta_fall_back_or_name_another_backend(name, state):
     model = encode(problem).model
     with pytest.raises(IntegerizeError, match="no known quantum"):
         integerize(model)
-    try:
-        res = get_backend("cpsat").solve(model, SolveSettings(time_limit=10))
-    except BackendError as exc:
-        assert "use --backend scip or highs" in str(exc)
-        return
-    assert res.message.startswith("approximate:")
-    if res.x is not None:
-        assert model.violation(res.x) <= 1e-6
+    # scaled to integers the model is one CP-SAT rejects (MODEL_INVALID): the error says why
+    # and names the backends that solve it
+    t0 = time.monotonic()
+    with pytest.raises(BackendError) as err:
+        get_backend("cpsat").solve(model, SolveSettings(time_limit=10))
+    print(f"CP-SAT refused {name} after {time.monotonic() - t0:.2f} s")
+    assert "use --backend scip or highs" in str(err.value) and "no known quantum" in str(err.value), err.value

@@ -301,6 +301,7 @@ def _assert_no_half_plans(rig: LossyRig) -> None:
     assert rig.watch.violations == [], rig.watch.violations[:3]
 
 
+@pytest.mark.slow
 def test_pymavlink_uploads_and_downloads_at_20_percent_loss(rig):
     gcs = RetryingGcs(rig.port, sysid=250, timeout=0.06)
     figures = []
@@ -404,6 +405,7 @@ def _mavsdk_attempts(rig, gcs, kind, mt, plan, old, attempts, timeout=120.0, mav
     pytest.fail(f"MAVSDK {kind} of type {mt} failed {attempts} times: {failures}")
 
 
+@pytest.mark.slow
 def test_mavsdk_uploads_and_downloads_at_20_percent_loss(rig):
     from tests.lossy_rig import MavsdkGcs
 

@@ -491,6 +491,7 @@ def _cli_cases(tmp: Path, run: str) -> list[tuple[str, list[str], Path]]:
     return cases
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("run", RUNS[:1])  # the processes cost ~1 s each: the default sample only
 def test_cli_exits_2_with_one_message(tmp_path, run):
     """``python -m mission_server plan | plan-mission | serve --config`` on refused files, as

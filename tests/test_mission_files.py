@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mission_server.commands import cli, plan_mission
+from mission_server.commands import cli
 from mission_server.missions.geodesy import LocalFrame
 from mission_server.missions.files import load_mission_file
 from mission_server.missions.items import MissionItem, MissionType, validate_plan
@@ -277,7 +277,8 @@ def test_plan_mission_bad_input_and_infeasible(tmp_path, capsys):
     assert _run([str(path), "--spec", "{tasks} & F T7", "--quiet"]) == 2
     assert "T7" in capsys.readouterr().err
     nohold = load_mission_file(path)
-    m = [MissionItem(0, 6, 16, param2=0.5, x=nohold.mission[0].x, y=nohold.mission[0].y, z=1.0)]
+    # a zero-hold waypoint is a pass-through task now: a mission of take-off and RTL has none
+    m = [MissionItem(0, 6, 22, x=nohold.mission[0].x, y=nohold.mission[0].y, z=1.0), MissionItem(1, 2, 20)]
     save_plan_file(tmp_path / "nohold.plan", m, nohold.fence, (), HOME)
     assert _run([str(tmp_path / "nohold.plan"), "--quiet"]) == 2
     assert "no survey task" in capsys.readouterr().err

@@ -21,19 +21,14 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
+from encoders.heuristics.staged import rest_at_end, staged_plan  # noqa: E402
 from mission_server.mavlink.links import mavlink  # noqa: E402
 from mission_server.missions.items import MissionItem  # noqa: E402
-from mission_server.flight.manager import (  # noqa: E402
-    ManagerSettings,
-    ManagerSettingsError,
-    VehicleTelemetry,
-    _derate,
-    _dwell_done,
-    _rest_at_end,
-    planner_state,
-    staged_plan,
-    statustext_messages,
-)
+from mission_server.flight.checks import dwell_done  # noqa: E402
+from mission_server.flight.margins import _derate  # noqa: E402
+from mission_server.flight.settings import ManagerSettings, ManagerSettingsError  # noqa: E402
+from mission_server.flight.telemetry import VehicleTelemetry, planner_state  # noqa: E402
+from mission_server.mavlink.statustext import statustext_messages  # noqa: E402
 from mission_server.flight.setpoints import (  # noqa: E402
     TYPE_MASK_POSITION,
     TYPE_MASK_POSITION_VELOCITY,
@@ -212,15 +207,16 @@ def test_settings_and_small_pieces():
         ManagerSettings(derate=0.0)
     d = _derate({"bounds": {"velocity": 2.0, "angle": 0.3, "z": [0.5, 3.0], "speed": [0.0, 3.0]}}, 0.5)
     assert d["bounds"] == {"velocity": 1.0, "angle": 0.15, "z": [0.5, 3.0], "speed": [0.0, 1.5]}
-    assert _dwell_done(np.array([0, 1, 1, 0, 1, 1, 1, 1], bool), 2) == 6
-    assert _dwell_done(np.array([1, 1], bool), 2) is None
+    assert dwell_done(np.array([0, 1, 1, 0, 1, 1, 1, 1], bool), 2) == 6
+    assert dwell_done(np.array([1, 1], bool), 2) is None
 
 
 def test_staged_plan_does_the_tasks_one_by_one_and_stops_in_the_end_region():
     from encoders.mtl import holds
     from encoders.encoding.problem import EncoderOptions
     from encoders.regions import labels
-    from mission_server.missions.translation import MissionSpecSettings, mission_to_scenario
+    from mission_server.missions.spec_settings import MissionSpecSettings
+    from mission_server.missions.translation import mission_to_scenario
 
     hx, hy = deg(0.0, 0.0)
     mission = [MissionItem(0, 6, 16, param1=2.0, param2=0.75, x=deg(3.0, 0.0)[0], y=deg(3.0, 0.0)[1], z=1.0),
@@ -229,14 +225,14 @@ def test_staged_plan_does_the_tasks_one_by_one_and_stops_in_the_end_region():
              for i, v in enumerate([(1.0, 1.0), (2.0, 1.0), (2.0, 2.0), (1.0, 2.0)])]
     sc = mission_to_scenario(mission, fence, (), HOME, MissionSpecSettings(vehicle="double_integrator", dt=1.0))
     opts = EncoderOptions(inset=0.1, clearance=0.1)
-    rest = _rest_at_end(sc, sc.end_region, 0.0)
-    X, U = staged_plan(sc, opts, "highs", stage_time=3.0, rest=rest)
+    rest = rest_at_end(sc.vehicle, sc.regions, sc.end_region, 0.0)
+    X, U = staged_plan(sc.problem(), opts, "highs", stage_time=3.0, rest=rest)
     P = X[:, list(sc.vehicle.position_index)]
     assert holds(sc.spec, labels(sc.regions, P, sc.dt), sc.dt)
     np.testing.assert_allclose(X[-1], rest(P[-1]), atol=1e-5)  # at rest at HOME's centre
     for k in range(len(U)):  # the model's own dynamics
         np.testing.assert_allclose(sc.vehicle.step(X[k], U[k]), X[k + 1], atol=1e-6)
-    assert staged_plan(sc, opts, "highs", stage_time=3.0, rest=rest, max_horizon=4) is None  # too short
+    assert staged_plan(sc.problem(), opts, "highs", stage_time=3.0, rest=rest, max_horizon=4) is None  # too short
 
 
 # ----------------------------------------------------------------------------- over MAVLink
@@ -284,6 +280,15 @@ def test_one_task_mission_is_flown_to_the_end():
     # a long preplan delay: the start arrives before any plan, gets IN_PROGRESS, then ACCEPTED
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, preplan_delay=60, speedup=None)
     rig = Rig(settings, speedup=4.0)
+    # every setpoint as the vehicle gets it: (vehicle time, mode, frame, x, y, z)
+    setpoints: list[tuple[float, str, int, float, float, float]] = []
+    handle = rig.stub._on_set_position_target_local_ned
+
+    def recording(msg) -> None:
+        setpoints.append((rig.stub.sim.t, rig.stub.sim.mode.value, msg.coordinate_frame, msg.x, msg.y, msg.z))
+        handle(msg)
+
+    rig.stub._on_set_position_target_local_ned = recording
     try:
         rig.upload(one_task_mission(2.5, 1.0))
         rig.gcs.command(300, 0, 0)
@@ -310,6 +315,18 @@ def test_one_task_mission_is_flown_to_the_end():
         assert t_in.size and any(np.all(inside[(T[:, 0] >= s) & (T[:, 0] <= s + 2.0)]) for s in t_in)
         # setpoints: at least 10 Hz of vehicle time, ENU -> NED (the stub flew to the task)
         assert rig.stub.sim.failsafe is False
+        flown = [sp for sp in list(setpoints) if sp[1] == "OFFBOARD"]
+        assert len(flown) > 20, len(setpoints)
+        t_sp = np.array([sp[0] for sp in flown])
+        rate = (len(t_sp) - 1) / (t_sp[-1] - t_sp[0])
+        print(f"{len(t_sp)} setpoints in OFFBOARD over {t_sp[-1] - t_sp[0]:.1f} vehicle s: {rate:.1f} Hz, "
+              f"longest gap {np.diff(t_sp).max():.2f} s")
+        assert rate >= 10.0, rate
+        assert all(sp[2] == mavlink.MAV_FRAME_LOCAL_NED for sp in flown)
+        north, east, down = (np.array([sp[k] for sp in flown]) for k in (3, 4, 5))
+        # the task is 2.5 m east, 1 m north at 1 m altitude: x north, y east, z down (negative up)
+        assert np.min(np.hypot(north - 1.0, east - 2.5)) <= 0.75
+        assert np.all(down < 0) and abs(np.median(down) + 1.0) < 0.2, np.median(down)
         assert rig.manager.wait_state(["complete"], 1)
         deadline = time.monotonic() + 10
         while rig.stub.armed and time.monotonic() < deadline:  # landing, then disarmed
@@ -336,6 +353,6 @@ def test_a_mode_change_by_the_ground_station_aborts_the_mission():
         assert rig.gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("mission aborted"), 3)
         paused = rig.gcs.wait(lambda m: m.get_type() == "MISSION_CURRENT" and m.mission_state == 4, 3)
         assert paused is not None
-        assert rig.stub.mode == "HOLD" and rig.manager._streamer is None
+        assert rig.stub.mode == "HOLD" and rig.manager.reference.streamer is None
     finally:
         rig.close()

@@ -237,10 +237,10 @@ def test_radius_rules_and_default_radius():
 
 def test_waypoints_without_hold_are_ignored_or_pass_through():
     mission = [wp(0, 3, 3), wp(1, 5, 5, hold=0.0), wp(2, 6, 6, cmd=19)]
-    sc = simple(mission=mission)
+    sc = simple(mission=mission, waypoints_as_tasks=False)
     assert dict(sc.task_items) == {"T1": 0, "T2": 2}
     assert any("mission item 1: NAV_WAYPOINT without hold" in n for n in sc.notes)
-    sc2 = simple(mission=mission, waypoints_as_tasks=True)
+    sc2 = simple(mission=mission)  # pass-through points are the default
     assert dict(sc2.task_items) == {"T1": 0, "T2": 1, "T3": 2}
     assert "F T2" in sc2.spec_parts["tasks"].split(" & ")
 
@@ -362,7 +362,7 @@ def test_regular_polygon_inscribed_and_circumscribed():
 
 
 @pytest.mark.parametrize("make, match", [
-    (lambda: simple(mission=[wp(0, 3, 3, hold=0.0)]), r"no survey task"),
+    (lambda: simple(mission=[wp(0, 3, 3, hold=0.0)], waypoints_as_tasks=False), r"no survey task"),
     (lambda: simple(fence=[MissionItem(i, 5, 5001, param1=2.0, x=at(i, i)[0], y=at(i, 0)[1], mission_type=1)
                            for i in range(2)]), r"^fence item 0: .*at least 3 vertices"),
     (lambda: simple(fence=polygon(0, 5001, SQUARE)[:3] + polygon(3, 5002, [(4, 0), (5, 0), (5, 2)])),

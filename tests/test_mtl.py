@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,8 +37,8 @@ from encoders.mtl import (
     satisfaction,
     to_nnf,
 )
+from tests.conftest import shared_dir
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "shared" / "scenarios"
 INF = math.inf
 A, B, C = Atom("A"), Atom("B"), Atom("C")
 
@@ -471,7 +470,7 @@ def _nodes(f):
 
 
 def test_all_shared_specs_parse():
-    files = sorted(SCENARIOS.glob("*.yaml"))
+    files = sorted(shared_dir("scenarios").glob("*.yaml"))
     assert len(files) == 9
     for path in files:
         data = yaml.safe_load(path.read_text())

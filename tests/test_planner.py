@@ -9,6 +9,7 @@ encoding the tests plan with.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -64,16 +65,21 @@ def tiny_optimum() -> float:
     return float(r.objective)
 
 
-@pytest.fixture(scope="module")
-def tiny_min_horizon() -> int:
+@functools.cache
+def proven_min_horizon() -> int:
     """The smallest horizon of the tiny scenario with a plan: counted up from 1 on the paper's
-    encoding with HiGHS, every smaller horizon proven infeasible."""
+    encoding with HiGHS, every smaller horizon proven infeasible (computed once per session)."""
     for n in range(1, 30):
         r = plan_scenario(tiny(horizon=n), PlanSettings(backend="highs", encoding="paper", time_limit=60))
         if r.status != "infeasible":
             assert r.has_plan and r.verified, (n, r.status, r.message)
             return n
     raise AssertionError("no horizon below 30 has a plan")
+
+
+@pytest.fixture(scope="module")
+def tiny_min_horizon() -> int:
+    return proven_min_horizon()
 
 
 @pytest.fixture(scope="module")

@@ -19,17 +19,27 @@ its name and kept.
 from __future__ import annotations
 
 import time
-
 from pathlib import Path
+
+import pytest
 
 from mission_server.flight.cycles import make_progress
 from mission_server.missions.items import MissionResult
-from mission_server.flight.manager import ManagerSettings, MissionManager
+from mission_server.flight.manager import MissionManager
+from mission_server.flight.settings import ManagerSettings
 from mission_server.mavlink.server import MissionServer, ServerConfig
 from mission_server.mavlink.state_store import StateStore
 from tests.durability_rig import ServeProcess, download, same_items, upload
 from tests.loopback import HOME, Gcs, free_udp_port
-from tests.resurvey_rig import StubProcess, px4_main_mode, task_mission, texts, vehicle_heartbeats, wait_text
+from tests.resurvey_rig import (
+    StubProcess,
+    probe_heartbeat,
+    px4_main_mode,
+    task_mission,
+    texts,
+    vehicle_heartbeats,
+    wait_text,
+)
 
 SPEEDUP = 3.0
 
@@ -103,6 +113,7 @@ def _wait_heartbeat(gcs: Gcs, pred, timeout: float, start: int = 0):
     return -1, None
 
 
+@pytest.mark.slow
 def test_sigkill_mid_cycle_then_restart_resumes_the_cycle_and_finishes_the_loop(tmp_path):
     vp, gp = free_udp_port(), free_udp_port()
     state = tmp_path / "state"
@@ -130,7 +141,10 @@ def test_sigkill_mid_cycle_then_restart_resumes_the_cycle_and_finishes_the_loop(
         servers[0].kill()
         assert not any(t.startswith(f"task {second}") for t in texts(gcs))  # cut in the middle of cycle 1
         t_kill = time.monotonic()
-        # no setpoints: the stub holds in the air, armed
+        # no setpoints: the stub's offboard failsafe holds it in the air, armed, out of OFFBOARD;
+        # asked directly (no server runs), before a restarted server can decide on what it finds
+        held = probe_heartbeat(vp, lambda hb: hb.base_mode & 128 and px4_main_mode(hb) != 6, 20)
+        assert held is not None, stub.output()[-3000:]
         n = len(gcs.msgs)
         servers.append(ServeProcess(args, tmp_path / "serve2.log"))
         t_restart = time.monotonic()
@@ -139,13 +153,11 @@ def test_sigkill_mid_cycle_then_restart_resumes_the_cycle_and_finishes_the_loop(
         t_resume = time.monotonic()
         _, hb = _wait_heartbeat(gcs, lambda hb: True, 10, n)
         assert hb is not None and hb.base_mode & 128, hb  # the vehicle kept flying, armed
-        # what the restarted server found: the stub's offboard failsafe hold (out of OFFBOARD).
-        # Seen only when a heartbeat reached the ground station before the resume decision: the
-        # server forwards once it hears the ground station, and a fast resume can switch back
-        # to OFFBOARD before the next 1 Hz heartbeat
+        # what the restarted server found: the failsafe hold seen by the probe above; the vehicle
+        # heartbeats relayed to the ground station before the resume decision (none when the
+        # resume came before the next 1 Hz heartbeat) say the same
         before = [h for i, h in vehicle_heartbeats(list(gcs.msgs)) if n <= i < j]
-        if before:
-            assert before[-1].base_mode & 128 and px4_main_mode(before[-1]) != 6, before[-1]
+        assert all(h.base_mode & 128 and px4_main_mode(h) != 6 for h in before), before
         assert text == f"resuming cycle 1/2 after restart: tasks done {first}", text
         k, _ = _wait_heartbeat(gcs, lambda hb: px4_main_mode(hb) == 6 and hb.base_mode & 128, 60, j)
         assert k >= 0, servers[1].output()[-3000:]

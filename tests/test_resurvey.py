@@ -36,8 +36,10 @@ from mission_server.flight.cycles import (
     with_avoided,
 )
 from mission_server.missions.items import MissionResult, plan_crc32
-from mission_server.flight.manager import ManagerSettings, ManagerSettingsError, add_serve_arguments
-from mission_server.missions.translation import MissionSpecSettings, mission_to_scenario
+from mission_server.commands.serve import add_serve_arguments
+from mission_server.flight.settings import ManagerSettings, ManagerSettingsError
+from mission_server.missions.spec_settings import MissionSpecSettings
+from mission_server.missions.translation import mission_to_scenario
 from mission_server.mavlink.state_store import StateStore
 from tests.durability_rig import upload
 from tests.loopback import HOME, Rig, one_task_mission
@@ -212,6 +214,7 @@ def _crc(items, mission_type=0):
     return plan_crc32(tuple(MissionItem(**{**it.to_dict(), "mission_type": mission_type}) for it in items))
 
 
+@pytest.mark.slow
 def test_three_resurvey_cycles_each_satisfy_the_spec(tmp_path):
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, resurvey=3)
     rig = Rig(settings, speedup=4.0)
@@ -266,6 +269,7 @@ def test_three_resurvey_cycles_each_satisfy_the_spec(tmp_path):
         rig.close()
 
 
+@pytest.mark.slow
 def test_an_upload_during_a_cycle_changes_the_next_and_a_clear_ends_the_loop():
     settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, resurvey=True, end_action="hold")
     rig = Rig(settings, speedup=4.0)

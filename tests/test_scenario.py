@@ -20,10 +20,10 @@ from mission_server.planning.scenario import (
     load_scenario,
     resolve_scenario,
 )
+from tests.conftest import shared_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 EMBEDDED_DIR = ROOT / "mission_server" / "scenarios"
-SHARED_DIR = ROOT.parent / "shared" / "scenarios"
 NAMES = sorted(p.stem for p in EMBEDDED_DIR.glob("*.yaml"))
 EXPECTED_NAMES = [
     "ws1-car-phi1", "ws1-car-phi2", "ws1-double_integrator-phi1", "ws1-quadrotor-phi1", "ws1-quadrotor-phi2",
@@ -32,7 +32,6 @@ EXPECTED_NAMES = [
 QUAD = "ws1-quadrotor-phi1"
 CAR = "ws1-car-phi1"
 
-needs_shared = pytest.mark.skipif(not SHARED_DIR.is_dir(), reason="../shared/scenarios not present")
 
 
 # ----------------------------------------------------------------------------- shipped files
@@ -43,10 +42,9 @@ def test_embedded_names_are_the_nine_case_studies():
     assert embedded_scenario_names() == EXPECTED_NAMES
 
 
-@needs_shared
 @pytest.mark.parametrize("name", EXPECTED_NAMES)
 def test_shared_and_embedded_copies_are_identical(name):
-    assert (SHARED_DIR / f"{name}.yaml").read_bytes() == (EMBEDDED_DIR / f"{name}.yaml").read_bytes()
+    assert (shared_dir("scenarios") / f"{name}.yaml").read_bytes() == (EMBEDDED_DIR / f"{name}.yaml").read_bytes()
 
 
 def _check_loaded(sc: Scenario, name: str) -> None:
@@ -73,10 +71,9 @@ def _check_loaded(sc: Scenario, name: str) -> None:
                                                      raw["vehicle"]["initial_state"]["y"]])
 
 
-@needs_shared
 @pytest.mark.parametrize("name", EXPECTED_NAMES)
 def test_shared_scenarios_load_unchanged(name):
-    path = SHARED_DIR / f"{name}.yaml"
+    path = shared_dir("scenarios") / f"{name}.yaml"
     sc = load_scenario(path)
     assert sc.source == str(path)
     _check_loaded(sc, name)

@@ -30,6 +30,8 @@ from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E40
 from mission_server.missions.items import MissionItem as Item  # noqa: E402
 from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
+from sitl_stubs.px4_modes import MAIN_AUTO, SUB_AUTO_MISSION  # noqa: E402
+from tests.loopback import free_udp_port  # noqa: E402
 
 mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -41,12 +43,6 @@ HOME = (47.397742, 8.545594, 488.0)
 LAT, LON = int(HOME[0] * 1e7), int(HOME[1] * 1e7)
 NAN = float("nan")
 STUB_AVAILABLE = importlib.util.find_spec("sitl_stubs.vehicle") is not None
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bounded(fn, *args, timeout: float = 15.0):
@@ -293,6 +289,7 @@ MAVSDK_FENCE = [
 
 
 def test_mavsdk_upload_download_mission_and_fence(rig, mission_raw):
+    changes_before = len(rig.plan_changes)  # the rig is module-wide: only this test's changes count
     assert bounded(mission_raw.upload_mission, MAVSDK_MISSION) == MissionRawResult.SUCCESS
     assert_same_items(bounded(mission_raw.download_mission), MAVSDK_MISSION)
     assert bounded(mission_raw.upload_geofence, MAVSDK_FENCE) == MissionRawResult.SUCCESS
@@ -302,15 +299,21 @@ def test_mavsdk_upload_download_mission_and_fence(rig, mission_raw):
     assert len(server.plan(0)) == 6 and len(server.plan(1)) == 5
     assert server.opaque_id(0) == plan_crc32(server.plan(0)) != 0
     assert server.opaque_id(1) == plan_crc32(server.plan(1)) != 0
-    assert (0, 6) in rig.plan_changes and (1, 5) in rig.plan_changes
+    changes = rig.plan_changes[changes_before:]
+    assert (0, 6) in changes and (1, 5) in changes, changes
 
 
 def test_mavsdk_set_current_start_and_clear(rig, mission_raw):
     assert bounded(mission_raw.upload_mission, MAVSDK_MISSION) == MissionRawResult.SUCCESS
     assert bounded(mission_raw.set_current_mission_item, 3) == MissionRawResult.SUCCESS
     assert rig.server.protocol.current_seq == 3
+    modes_before = len(rig.mode_requests)  # the rig is module-wide: only this test's requests count
     assert bounded(mission_raw.start_mission) == MissionRawResult.SUCCESS  # mission mode
-    assert rig.mode_requests, "the mission mode request did not reach the hook"
+    requests = rig.mode_requests[modes_before:]
+    assert requests, "the mission mode request did not reach the hook"
+    base, main, sub = requests[-1]  # PX4's AUTO.MISSION as a custom mode
+    assert base & mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and (main, sub) == (MAIN_AUTO, SUB_AUTO_MISSION), \
+        requests
     assert bounded(mission_raw.clear_mission) == MissionRawResult.SUCCESS
     assert bounded(mission_raw.download_mission) == []
     assert rig.server.plan(0) == ()
@@ -522,11 +525,12 @@ def test_server_survives_garbage_and_random_mission_messages(peer_rig, caplog):
 def test_config_file_and_command_line(tmp_path):
     import argparse
 
-    from mission_server.mavlink.server import ConfigError, add_serve_arguments, config_from_args, run_serve
+    from mission_server.commands.serve import add_server_arguments, config_from_args, run_server
+    from mission_server.mavlink.server import ConfigError
 
     good = tmp_path / "server.yaml"
     good.write_text("server:\n  gcs: udpin:127.0.0.1:15550\n  max_items: 50\nplanner:\n  x: 1\n")
-    parser = add_serve_arguments(argparse.ArgumentParser())
+    parser = add_server_arguments(argparse.ArgumentParser())
     cfg = config_from_args(parser.parse_args(["--config", str(good), "--vehicle", "udpout:127.0.0.1:1"]))
     assert (cfg.gcs, cfg.vehicle, cfg.max_items) == ("udpin:127.0.0.1:15550", "udpout:127.0.0.1:1", 50)
     bad = tmp_path / "bad.yaml"
@@ -535,5 +539,5 @@ def test_config_file_and_command_line(tmp_path):
         ServerConfig.from_yaml(bad)
     with pytest.raises(ConfigError, match="vehicle_system_id"):
         ServerConfig(vehicle_system_id=0)
-    assert run_serve(parser.parse_args(["--config", str(bad)])) == 2
-    assert run_serve(parser.parse_args(["--gcs", "udpin:127.0.0.1:notaport"])) == 2
+    assert run_server(parser.parse_args(["--config", str(bad)])) == 2
+    assert run_server(parser.parse_args(["--gcs", "udpin:127.0.0.1:notaport"])) == 2

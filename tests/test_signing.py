@@ -443,7 +443,8 @@ def test_unsigned_commands_never_reach_the_vehicle(setup: Setup) -> None:
     at = len(good.msgs)
     good.send(mavlink.MAVLink_command_long_message(1, 1, MAV_CMD_MISSION_START, 0, 0, 0, 0, 0, 0, 0, 0))
     ack = wait_after(good, at, lambda m: m.get_type() == "COMMAND_ACK" and m.command == MAV_CMD_MISSION_START, 10)
-    assert ack is not None and ack.get_signed()  # answered (DENIED: no mission), signed
+    assert ack is not None and ack.get_signed()  # answered, signed
+    assert ack.result == mavlink.MAV_RESULT_DENIED, ack  # DENIED: the server holds no mission to start
     assert wait_for(lambda: veh.got("COMMAND_LONG"), 10)
     assert wait_for(lambda: veh.got("UNKNOWN_60123"), 10)
     time.sleep(0.5)

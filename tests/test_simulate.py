@@ -14,11 +14,12 @@ import pytest
 import yaml
 
 from encoders.regions import labels
-from mission_server.simulation import closed_loop as simulate
+from mission_server.commands import simulate as simulate_command
 from mission_server.commands.cli import main
+from mission_server.commands.common import EXIT_VIOLATED
+from mission_server.simulation import closed_loop as simulate
 from mission_server.planning.scenario import Scenario, load_scenario, resolve_scenario
 from mission_server.simulation.closed_loop import (
-    EXIT_VIOLATED,
     InitialPlanError,
     SimulateSettings,
     SimulateSettingsError,
@@ -248,7 +249,7 @@ def test_cli_exit_5_when_the_flown_trajectory_violates_the_spec(tmp_path, monkey
     def never_told(scenario, settings, **kw):  # the planner never learns the drift
         return real(scenario, dataclasses.replace(settings, drift_reveal_step=10**6), **kw)
 
-    monkeypatch.setattr(simulate, "run_closed_loop", never_told)
+    monkeypatch.setattr(simulate_command, "run_closed_loop", never_told)
     rc = main(["simulate", path, "--window", "8", "--obstacle-drift", str(DRIFT), "--quiet"])
     captured = capsys.readouterr()
     assert rc == EXIT_VIOLATED, captured.err

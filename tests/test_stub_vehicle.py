@@ -11,7 +11,6 @@ import concurrent.futures
 import math
 import os
 import select
-import socket
 import subprocess
 import sys
 import time
@@ -30,6 +29,7 @@ from sitl_stubs.geo import LocalFrame, attitude_enu_to_ned, enu_to_ned, yaw_enu_
 from sitl_stubs.models import load_stub_model  # noqa: E402
 from sitl_stubs.px4_modes import custom_mode, decode_custom_mode, mode_from_px4  # noqa: E402
 from sitl_stubs.sim import FlightMode, LandedState, VehicleSim  # noqa: E402
+from tests.loopback import free_udp_port  # noqa: E402
 
 mavlink = mavutil.mavlink
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,12 +38,6 @@ SPEEDUP = 5.0
 
 
 # ----------------------------------------------------------------------------- helpers
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def run_sim(sim: VehicleSim, seconds: float, sp: Setpoint | None = None, record=None) -> None:
     """Step ``sim`` for ``seconds`` simulated seconds, re-sending ``sp`` every step."""

@@ -21,7 +21,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from mission_server.mavlink.links import encode, mavlink  # noqa: E402
 from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig, add_serve_arguments, config_from_args  # noqa: E402
+from mission_server.commands.serve import add_server_arguments, config_from_args  # noqa: E402
+from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from mission_server.mavlink.tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter, packet_message_id  # noqa: E402
 from tests.durability_rig import HeartbeatVehicle, SignedGcs, survey_mission, upload, wait_new  # noqa: E402
 from tests.loopback import Gcs, free_udp_port  # noqa: E402
@@ -167,7 +168,12 @@ def test_server_tlog_holds_both_links_signed_frames_and_no_secrets(tmp_path):
         gcs.conn.setup_signing(bytes(32), sign_outgoing=True, link_id=3,
                                allow_unsigned_callback=lambda mav, msg_id: True)
         start = len(gcs.msgs)
-        gcs.conn.mav.send(mavlink.MAVLink_command_long_message(1, 1, 512, 0, 42, 0, 0, 0, 0, 0, 0))
+        gcs.conn.mav.send(mavlink.MAVLink_command_long_message(
+            1, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0, mavlink.MAVLINK_MSG_ID_MISSION_CURRENT, 0, 0, 0, 0, 0, 0))
+        # the signed request was taken: ACCEPTED (MISSION_CURRENT alone proves nothing, it streams at 1 Hz)
+        ack = wait_new(gcs, start, lambda m: m.get_type() == "COMMAND_ACK"
+                       and m.command == mavlink.MAV_CMD_REQUEST_MESSAGE, 10)
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED, ack
         assert wait_new(gcs, start, lambda m: m.get_type() == "MISSION_CURRENT", 10) is not None
         time.sleep(0.6)  # a heartbeat of each side goes both ways
     finally:
@@ -265,7 +271,7 @@ def test_the_relay_goes_on_when_the_log_cannot_be_written(tmp_path):
 
 
 def test_serve_tlog_defaults_to_the_state_directory(tmp_path):
-    parser = add_serve_arguments(argparse.ArgumentParser())
+    parser = add_server_arguments(argparse.ArgumentParser())
     ports = ["--vehicle", f"udpout:127.0.0.1:{free_udp_port()}", "--gcs", f"udpin:127.0.0.1:{free_udp_port()}"]
     server = MissionServer(config_from_args(parser.parse_args(["--state-dir", str(tmp_path / "s"), *ports])))
     server.start()

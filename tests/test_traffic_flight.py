@@ -21,7 +21,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.flight.manager import ManagerSettings  # noqa: E402
+from mission_server.flight.settings import ManagerSettings  # noqa: E402
 from mission_server.flight.traffic import TrafficSettings  # noqa: E402
 from sitl_stubs.geo import LocalFrame as StubFrame  # noqa: E402
 from sitl_stubs.traffic import ScriptedIntruder, TrafficSender, adsb_message  # noqa: E402
@@ -52,6 +52,7 @@ def test_adsb_from_the_vehicle_link_enters_the_picture_and_traffic_false_ignores
             rig.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("speedup, ahead", [(4.0, 10.0), (2.0, 12.0)])
 def test_an_intruder_crossing_the_path_is_kept_clear_of_and_the_cycle_completes(speedup, ahead):
     """``ahead``: seconds from the start of the traffic to the crossing of the plan. At speedup 4

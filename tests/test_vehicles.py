@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import math
 import pickle
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,11 +17,10 @@ from vehicles import car, double_integrator, quadrotor
 from vehicles.base import G, AffineMode, zoh
 from vehicles.plants import (plant_for, DiscreteModelPlant, DoubleIntegratorPlant, Plant, QuadrotorPlant,
                              UnicyclePlant, euler_to_matrix, matrix_to_euler, simulate)
+from tests.conftest import shared_dir
 
-# the shared case studies; the package keeps an identical copy for checkouts without ../shared
-_ROOT = Path(__file__).resolve().parents[1]
-_SHARED = _ROOT.parent / "shared" / "scenarios"
-SCENARIO_DIR = _SHARED if _SHARED.is_dir() else _ROOT / "mission_server" / "scenarios"
+# the shared case studies (tests/conftest.py finds them)
+SCENARIO_DIR = shared_dir("scenarios")
 SCENARIOS = sorted(SCENARIO_DIR.glob("*.yaml"))
 
 QUAD_CFG = {
