@@ -104,7 +104,7 @@ class ConvexPiece:
         return hash((self.H.tobytes(), self.k.tobytes()))
 
     @classmethod
-    def from_vertices(cls, vertices: np.ndarray | Sequence[Sequence[float]]) -> "ConvexPiece":
+    def from_vertices(cls, vertices: np.ndarray | Sequence[Sequence[float]]) -> ConvexPiece:
         """Halfspace form of a convex polygon given by its vertices (either orientation).
 
         Repeated and collinear vertices are removed first. For counter-clockwise vertices v_i,
@@ -137,7 +137,7 @@ class ConvexPiece:
         """The piece as a shapely Polygon."""
         return Polygon(self.vertices)
 
-    def translated(self, offset: np.ndarray | Sequence[float]) -> "ConvexPiece":
+    def translated(self, offset: np.ndarray | Sequence[float]) -> ConvexPiece:
         """The piece moved by ``offset``: { p + offset : H p <= k } = { q : H q <= k + H offset }."""
         return ConvexPiece(self.H, self.k + self.H @ np.asarray(offset, dtype=float))
 
@@ -305,7 +305,7 @@ class Region:
         name: str,
         coords: object,
         velocity: object = None,
-    ) -> "Region":
+    ) -> Region:
         """Build a region from a list of [x, y] vertices (and an optional [vx, vy] velocity).
 
         Checks: a list of at least 3 distinct [x, y] pairs of finite numbers, a simple ring (no
@@ -341,12 +341,14 @@ class Region:
             m = re.search(r"\[\s*([-+0-9.eE]+)\s+([-+0-9.eE]+)\s*\]", reason)
             where = f" at ({_fmt(float(m.group(1)))}, {_fmt(float(m.group(2)))})" if m else ""
             if "self-intersection" in reason.lower() or not ring.is_simple:
-                raise RegionError(f"polygon is self-intersecting{where}; list the vertices in order around the boundary")
+                raise RegionError(f"polygon is self-intersecting{where}; "
+                                  "list the vertices in order around the boundary")
             raise RegionError(f"polygon is invalid: {reason}")
         if velocity is not None:
             v = _as_point(velocity)
             if v is None or not (math.isfinite(v[0]) and math.isfinite(v[1])):
-                raise RegionError(f"velocity must be [vx, vy] with finite numbers (m/s), got {velocity!r}", field="velocity")
+                raise RegionError(f"velocity must be [vx, vy] with finite numbers (m/s), got {velocity!r}",
+                                  field="velocity")
             velocity = v
         return cls(name, poly, velocity)
 

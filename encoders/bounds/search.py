@@ -435,6 +435,6 @@ def _pop(heap: list, i: int):
     if i == len(heap):
         return last
     got, heap[i] = heap[i], last
-    heapq._siftup(heap, i)  # noqa: SLF001 - the standard library's own re-heapify of one entry
-    heapq._siftdown(heap, 0, i)  # noqa: SLF001
+    heapq._siftup(heap, i)  # the standard library's own re-heapify of one entry
+    heapq._siftdown(heap, 0, i)
     return got

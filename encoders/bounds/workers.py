@@ -277,7 +277,7 @@ def main() -> None:
         before = lp.solves
         try:
             got = expander.expand(val, boxes, sides, x, best)
-        except Exception:  # noqa: BLE001 - reported to the search, which redoes the box itself
+        except Exception:  # reported to the search, which redoes the box itself
             _write(out, ("error", traceback.format_exc()))
             return
         got.lps = lp.solves - before

@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from encoders.encoding.context import SOLVER_MARGIN, ModelContext
+from encoders.encoding.problem import EncodingError
 from encoders.mtl.syntax import (
     Always,
     And,
@@ -42,7 +43,6 @@ from encoders.mtl.syntax import (
     Release,
     Until,
 )
-from encoders.encoding.problem import EncodingError
 
 
 class PaperEncoder:
@@ -239,5 +239,6 @@ class PaperEncoder:
             hi=(k - SOLVER_MARGIN + M1).ravel(), name="paper_in",
         )
         # h . p + M2 z >= k + eps
-        self.model.add_rows(cols, np.concatenate([Hr, M2[..., None]], axis=2).reshape(-1, 3), lo=(k + eps).ravel(), name="paper_out")
+        self.model.add_rows(cols, np.concatenate([Hr, M2[..., None]], axis=2).reshape(-1, 3), lo=(k + eps).ravel(),
+                            name="paper_out")
         return self._conj([Z[:, f] for f in range(F)])

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from encoders.encoding.context import SOLVER_MARGIN, ModelContext
+from encoders.encoding.problem import EncodingError
+from encoders.encoding.static_truth import StaticTruth
 from encoders.milp.linarray import LinArray
 from encoders.mtl.syntax import (
     Always,
@@ -49,8 +51,6 @@ from encoders.mtl.syntax import (
     Until,
     children,
 )
-from encoders.encoding.problem import EncodingError
-from encoders.encoding.static_truth import StaticTruth
 
 
 @dataclass
@@ -170,7 +170,8 @@ class PolarityEncoder:
             zc = np.array([zmap[u] for u, _ in z_rows])[:, None]
             sub = enable.take(ent)
             # z - e >= 0  <=>  z - sum coef var >= const
-            self.model.add_rows(np.hstack([zc, sub.cols]), np.hstack([np.ones((len(ent), 1)), -sub.coefs]), lo=sub.const, name="merge_ge")
+            self.model.add_rows(np.hstack([zc, sub.cols]), np.hstack([np.ones((len(ent), 1)), -sub.coefs]),
+                                lo=sub.const, name="merge_ge")
         width = max((len(c) for c, _ in out_terms), default=0)
         cols = np.zeros((uniq.size, width), dtype=np.int64)
         coefs = np.zeros((uniq.size, width))
@@ -373,7 +374,8 @@ class PolarityEncoder:
         k = k0[None, :] + off @ H.T - max(self.ctx.options.inset, SOLVER_MARGIN)  # (T, F)
         ts = np.repeat(times, F)
         a = np.tile(H, (times.size, 1))
-        self.ctx.enabled_halfspaces(ts, a, k.reshape(-1), en.take(np.repeat(np.arange(times.size), F)), f"in_{region.name}")
+        self.ctx.enabled_halfspaces(ts, a, k.reshape(-1), en.take(np.repeat(np.arange(times.size), F)),
+                                    f"in_{region.name}")
 
     def _outside(self, atom: Atom, times, en) -> None:
         region = self.ctx.problem.regions[atom.name]
@@ -385,7 +387,7 @@ class PolarityEncoder:
         if times.size == 0:
             return
         eps = self.ctx.options.clearance
-        for piece_idx, piece in enumerate(region.pieces):
+        for piece in region.pieces:
             off = (times[:, None] * self.dt) * region.velocity[None, :]
             k = piece.k[None, :] + off @ piece.H.T  # (T, F)
             lo, hi = self.ctx.position_box(times)
@@ -399,9 +401,11 @@ class PolarityEncoder:
             one = np.flatnonzero(n_opts == 1)
             if one.size:
                 f = np.argmax(can[one], axis=1)
-                self.ctx.enabled_halfspaces(times[one], -piece.H[f], -(k[one, f] + eps), en.take(one), f"out_{atom.name}")
+                self.ctx.enabled_halfspaces(times[one], -piece.H[f], -(k[one, f] + eps), en.take(one),
+                                            f"out_{atom.name}")
             many = n_opts[opts_i] > 1
             if np.any(many):
                 oi, of = opts_i[many], opts_f[many]
                 d = self.ctx.selector(oi.size, en, oi, f"face_{atom.name}")
-                self.ctx.enabled_halfspaces(times[oi], -piece.H[of], -(k[oi, of] + eps), LinArray.of_vars(d), f"out_{atom.name}")
+                self.ctx.enabled_halfspaces(times[oi], -piece.H[of], -(k[oi, of] + eps), LinArray.of_vars(d),
+                                            f"out_{atom.name}")

@@ -83,7 +83,8 @@ def add_intersample_constraints(
             ones = LinArray.constant(seg.size, 1.0)
             impossible = (n_opts == 0) & ~done
             if np.any(impossible):
-                ctx.forbid(ones.take(impossible), f"the segment after t={seg[impossible][0] * dt:g} s cannot avoid {name}")
+                ctx.forbid(ones.take(impossible),
+                           f"the segment after t={seg[impossible][0] * dt:g} s cannot avoid {name}")
             single = np.flatnonzero(n_opts == 1)
             if single.size:
                 f = np.argmax(can[single], axis=1)

@@ -17,8 +17,8 @@ is how reachability pruning removes binaries.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Callable, Mapping
 
 import numpy as np
 import shapely

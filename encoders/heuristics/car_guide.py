@@ -51,24 +51,25 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterator
 
 import numpy as np
 import shapely
 
-from encoders.solvers.backends import Backend, HighsBackend, SolveSettings
 from encoders.encoding.context import SOLVER_MARGIN, ModelContext
 from encoders.encoding.encoder import Encoding, encode
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
+from encoders.encoding.safety import always_avoided
 from encoders.heuristics.hints import complete_hint
 from encoders.heuristics.staged import margin_labels, relabel_literals, spec_literals, windowed_sequential_plan
 from encoders.milp.model import INF, MilpModel
 from encoders.mtl import holds
 from encoders.mtl.nnf import to_nnf
 from encoders.mtl.syntax import Formula, atoms
-from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
-from encoders.encoding.safety import always_avoided
+from encoders.solvers.backends import Backend, HighsBackend, SolveSettings
+from vehicles import build_model
 
 __all__ = [
     "Surrogate",
@@ -129,8 +130,6 @@ class GuideSettings:
 # ----------------------------------------------------------------------------- surrogate
 def surrogate_problem(problem: PlanningProblem, velocity: float, acceleration: float) -> PlanningProblem:
     """``problem`` with a double integrator (at rest at the car's position) for the vehicle."""
-    from vehicles import build_model
-
     di = build_model("double_integrator", {"bounds": {"velocity": velocity, "acceleration": acceleration}},
                      problem.dt)
     ix, iy = problem.vehicle.position_index
@@ -477,7 +476,8 @@ def car_plans(
             say(f"surrogate {sur}: tracked plan rejected: {'; '.join(problems)}")
             continue
         say(f"surrogate {sur}: car plan after {time.perf_counter() - t0:.1f} s "
-            f"(surrogate {time.perf_counter() - ts:.1f} s), cost {float(np.sum(np.abs(plan[1]) @ problem.weights)):.3f}")
+            f"(surrogate {time.perf_counter() - ts:.1f} s), "
+            f"cost {float(np.sum(np.abs(plan[1]) @ problem.weights)):.3f}")
         found = True
         yield sur, plan[0], plan[1]
 

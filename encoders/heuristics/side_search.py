@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from encoders.solvers.backends import Backend, SolveResult, SolveSettings, relative_gap
 from encoders.encoding.encoder import Encoding, encode
+from encoders.solvers.backends import Backend, SolveResult, SolveSettings, relative_gap
 
 __all__ = ["MIN_GAIN", "SideSearch", "improve_by_sides", "restrict_to_sides", "solve_near"]
 

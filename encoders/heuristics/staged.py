@@ -300,7 +300,7 @@ def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str,
         extra = {} if terminal is None else {"tail_positions": np.zeros((0, 2)), "terminal_state": terminal}
         try:
             enc = encode(_stage_problem(problem, X, s, _conj(parts), horizon=end, initial_state=x0, **extra), opts)
-        except Exception:  # noqa: BLE001 - a stage that cannot be encoded is a failed stage
+        except Exception:  # a stage that cannot be encoded is a failed stage
             log.debug("stage encoding failed", exc_info=True)
             return None
         if enc.infeasible_reasons:
@@ -386,7 +386,7 @@ def rest_at_end(vehicle: VehicleModel, regions: Mapping[str, Region], end_region
         try:
             ends = [regions[n] for n in sorted(atoms(parse(end_region)))
                     if n in regions and not regions[n].is_moving]
-        except Exception:  # noqa: BLE001 - no stop then
+        except Exception:  # no stop then
             ends = []
     ix, iy = vehicle.position_index
     lo, hi = np.asarray(vehicle.state_lower, float), np.asarray(vehicle.state_upper, float)

@@ -20,7 +20,7 @@ class LinArray:
     coefs: np.ndarray  # (T, K) float
 
     @staticmethod
-    def constant(length: int, value: float) -> "LinArray":
+    def constant(length: int, value: float) -> LinArray:
         return LinArray(
             np.full(length, float(value)),
             np.zeros((length, 0), dtype=np.int64),
@@ -28,7 +28,7 @@ class LinArray:
         )
 
     @staticmethod
-    def of_vars(idx: np.ndarray) -> "LinArray":
+    def of_vars(idx: np.ndarray) -> LinArray:
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
         return LinArray(np.zeros(len(idx)), idx[:, None], np.ones((len(idx), 1)))
 
@@ -44,10 +44,10 @@ class LinArray:
         """Per entry: True where the expression has no variable term."""
         return ~np.any(self.coefs != 0.0, axis=1) if self.width else np.ones(len(self), dtype=bool)
 
-    def take(self, which: np.ndarray) -> "LinArray":
+    def take(self, which: np.ndarray) -> LinArray:
         return LinArray(self.const[which], self.cols[which], self.coefs[which])
 
-    def padded(self, width: int) -> "LinArray":
+    def padded(self, width: int) -> LinArray:
         if width == self.width:
             return self
         extra = width - self.width
@@ -59,7 +59,7 @@ class LinArray:
         )
 
     @staticmethod
-    def concat(parts: list["LinArray"]) -> "LinArray":
+    def concat(parts: list[LinArray]) -> LinArray:
         """Stack entries of several arrays (lengths add up)."""
         if not parts:
             return LinArray.constant(0, 0.0)
@@ -72,7 +72,7 @@ class LinArray:
         )
 
     @staticmethod
-    def add(parts: list["LinArray"]) -> "LinArray":
+    def add(parts: list[LinArray]) -> LinArray:
         """Entry-wise sum of arrays of the same length (widths add up)."""
         return LinArray(
             np.sum([p.const for p in parts], axis=0),
@@ -80,6 +80,6 @@ class LinArray:
             np.hstack([p.coefs for p in parts]),
         )
 
-    def scaled(self, factor: np.ndarray | float) -> "LinArray":
+    def scaled(self, factor: np.ndarray | float) -> LinArray:
         f = np.asarray(factor, dtype=float)
         return LinArray(self.const * f, self.cols, self.coefs * (f[:, None] if f.ndim else f))

@@ -27,7 +27,7 @@ robustness < 0 implies it does not, when labels = (margins >= 0).
 from __future__ import annotations
 
 import math
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -81,7 +81,8 @@ def _traces(
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
             raise MTLError(f"horizon must be an int N >= 0, got {horizon!r}")
         if lengths and next(iter(lengths)) != horizon + 1:
-            raise MTLError(f"{what} arrays have {next(iter(lengths))} samples but horizon N = {horizon} needs {horizon + 1}")
+            raise MTLError(f"{what} arrays have {next(iter(lengths))} samples "
+                           f"but horizon N = {horizon} needs {horizon + 1}")
         n = int(horizon) + 1
     elif lengths:
         n = next(iter(lengths))

@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 __all__ = [
     "MTLError",
@@ -173,13 +173,13 @@ class Formula:
         return _render(self)
 
     # Convenience combinators (build trees in code and in tests).
-    def __and__(self, other: "Formula") -> "And":
+    def __and__(self, other: Formula) -> And:
         return And((self, other))
 
-    def __or__(self, other: "Formula") -> "Or":
+    def __or__(self, other: Formula) -> Or:
         return Or((self, other))
 
-    def __invert__(self) -> "Not":
+    def __invert__(self) -> Not:
         return Not(self)
 
 

@@ -315,7 +315,7 @@ def input_errors() -> tuple[type[BaseException], ...]:
     for module, name in INPUT_ERRORS:
         try:
             found.append(getattr(importlib.import_module(module), name))
-        except Exception:  # noqa: BLE001 - see the docstring
+        except Exception:  # see the docstring
             continue
     return tuple(found)
 
@@ -332,7 +332,7 @@ def run_guarded(command: Callable[[], int]) -> int:
     except input_errors() as exc:
         eprint(f"error: {exc}")
         return EXIT_BAD_INPUT
-    except Exception as exc:  # noqa: BLE001 - a bug: say so, with the traceback
+    except Exception as exc:  # a bug: say so, with the traceback
         from encoders.solvers.backends import BackendError
 
         if isinstance(exc, BackendError):

@@ -213,7 +213,7 @@ def _bounded(fn: Callable[..., Any], *args: Any, timeout: float = 20.0) -> Any:
     def run() -> None:
         try:
             box["value"] = fn(*args)
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+        except BaseException as exc:  # re-raised in the caller's thread
             box["error"] = exc
 
     t = threading.Thread(target=run, daemon=True)
@@ -381,7 +381,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
                 continue
             try:
                 closer()
-            except Exception as exc:  # noqa: BLE001 - clean up the rest anyway
+            except Exception as exc:  # clean up the rest anyway
                 print(f"warning: cleanup: {exc}", file=sys.stderr)
 
 

@@ -29,6 +29,7 @@ __all__ = [
     "PX4_SUB_AUTO_RTL",
     "PX4_SUB_AUTO_LAND",
     "px4_modes_of",
+    "px4_custom_mode",
 ]
 
 # enum PX4_CUSTOM_MAIN_MODE
@@ -53,3 +54,8 @@ def px4_modes_of(custom_mode: int) -> tuple[int, int]:
     """(main, sub) of a PX4 HEARTBEAT.custom_mode (bytes 2 and 3)."""
     return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
 
+
+
+def px4_custom_mode(main: int, sub: int) -> int:
+    """HEARTBEAT.custom_mode of PX4's (main, sub) mode (the inverse of :func:`px4_modes_of`)."""
+    return ((int(main) & 0xFF) << 16) | ((int(sub) & 0xFF) << 24)

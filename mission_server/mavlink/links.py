@@ -18,7 +18,8 @@ from __future__ import annotations
 import logging
 import select
 import struct
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any
 
 from pymavlink import mavutil
 
@@ -208,7 +209,7 @@ class MavlinkLink:
     on_packet: Callable[[str, bytes], None] | None = None
 
     def __init__(self, url: str, source_system: int, source_component: int, name: str = "",
-                 udp_timeout: float = 10.0, signing: "SigningPolicy | None" = None) -> None:
+                 udp_timeout: float = 10.0, signing: SigningPolicy | None = None) -> None:
         self.url = url
         self.name = name or url
         self.source = (int(source_system), int(source_component))
@@ -311,7 +312,7 @@ class MavlinkLink:
             except Exception:
                 pass
 
-    def __enter__(self) -> "MavlinkLink":
+    def __enter__(self) -> MavlinkLink:
         return self
 
     def __exit__(self, *exc: object) -> None:

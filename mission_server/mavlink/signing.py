@@ -63,11 +63,14 @@ import struct
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
-from mission_server.mavlink.links import mavlink
+from pymavlink import mavutil
+
+mavlink = mavutil.mavlink  # the MAVLink 2 dialect (mission_server/__init__.py); links imports this module
 
 log = logging.getLogger(__name__)
 
@@ -340,7 +343,7 @@ class SigningPolicy:
         self._last: Refusal | None = None
 
     @classmethod
-    def from_file(cls, path: str | os.PathLike[str], **kwargs: Any) -> "SigningPolicy":
+    def from_file(cls, path: str | os.PathLike[str], **kwargs: Any) -> SigningPolicy:
         """A policy with the key of ``path`` (:func:`load_signing_key`)."""
         return cls(load_signing_key(path), origin=str(path), **kwargs)
 
@@ -451,7 +454,7 @@ class SigningPolicy:
         return f"Signing: refused {total}"[:50]
 
     # -- pymavlink ---------------------------------------------------------
-    def attach(self, conn: Any) -> "LinkSigning":
+    def attach(self, conn: Any) -> LinkSigning:
         """Turn signing on for a pymavlink connection (``mavutil.mavfile``): see
         :class:`LinkSigning`."""
         return LinkSigning(self, conn)

@@ -50,14 +50,16 @@ import dataclasses
 import datetime as _dt
 import enum
 import errno
+import fcntl
 import json
 import logging
 import math
 import os
 import re
 import threading
+from collections.abc import Mapping, Sequence
 from pathlib import Path, PurePath
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -250,8 +252,6 @@ class StateStore:
     def acquire_lock(self) -> None:
         """Hold ``DIR/lock`` (flock, released by the OS when the process dies, even on
         SIGKILL). Raises StateStoreError when another process holds it."""
-        import fcntl
-
         if self._lock_fd is not None:
             return
         path = self.directory / "lock"

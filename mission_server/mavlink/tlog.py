@@ -45,8 +45,8 @@ import os
 import struct
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from mission_server.mavlink.links import mavlink
 
@@ -129,7 +129,7 @@ class TlogWriter:
         """Packets never logged on purpose (SETUP_SIGNING, not MAVLink)."""
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "TlogWriter":
+    def start(self) -> TlogWriter:
         if self._fd is not None:
             return self
         if self.path.exists() and not (self.path.is_file() or self.path.is_char_device()):
@@ -166,7 +166,7 @@ class TlogWriter:
                 pass
             os.close(fd)
 
-    def __enter__(self) -> "TlogWriter":
+    def __enter__(self) -> TlogWriter:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -1,1 +1,4 @@
-"""Planning a scenario: scenario files (scenario), the full-horizon planner and horizon search (planner), the independent check of a plan (verification), the receding-horizon planner (receding), and the figures (plotting)."""
+"""Planning a scenario: scenario files (scenario), the full-horizon planner and horizon search
+(planner), the independent check of a plan (verification), the receding-horizon planner
+(receding), and the figures (plotting).
+"""

@@ -229,7 +229,7 @@ class _Throttle:
             self.last_incumbent = p.incumbent
         try:
             self.callback(p)
-        except Exception:  # noqa: BLE001 - a printing error must not kill the solve
+        except Exception:  # a printing error must not kill the solve
             pass
 
 

@@ -8,8 +8,9 @@ view (x, y, t): static obstacles and survey regions as prisms over [0, T], a mov
 the union of sheared prisms, one per step (its polygon at t and at t + dt joined side by side),
 and the trajectory as a curve (x(t), y(t), t).
 
-matplotlib is imported only when a figure is drawn; the Agg canvas is used directly (no
-pyplot, no global backend switch), so this works headless and inside servers.
+This module imports matplotlib (about 0.45 s), so its users import it only when they draw a
+figure. The Agg canvas is used directly (no pyplot, no global backend switch), so this works
+headless and inside servers.
 """
 
 from __future__ import annotations
@@ -19,6 +20,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+from matplotlib.patches import Polygon as MplPolygon
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
 from encoders.regions import Region
 
@@ -75,7 +82,7 @@ def _inside_box(face: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
 
 
 def plot_plan(
-    scenario: "Scenario",
+    scenario: Scenario,
     positions: np.ndarray | Sequence[Sequence[float]],
     times: np.ndarray | Sequence[float],
     out_path: str | Path,
@@ -108,13 +115,6 @@ def plot_plan(
     unknown = obstacle_names - set(regions)
     if unknown:
         raise ValueError(f"obstacles {sorted(unknown)} are not regions of the scenario ({', '.join(regions)})")
-
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-    from matplotlib.patches import Polygon as MplPolygon
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     t_end = float(T[-1]) if T[-1] > T[0] else float(T[0]) + scenario.dt
     t_start = float(T[0])
@@ -210,7 +210,8 @@ def plot_plan(
     if "moving obstacle" in kinds:
         handles.append(Patch(facecolor=MOVING_COLOR, alpha=0.35, edgecolor=MOVING_COLOR,
                              label="moving obstacle (darker = later)"))
-        handles.append(Patch(fill=False, edgecolor="navy", linestyle="--", label="moving obstacle at the stamped times"))
+        handles.append(Patch(fill=False, edgecolor="navy", linestyle="--",
+                             label="moving obstacle at the stamped times"))
     handles += [
         Line2D([], [], color=PATH_COLOR, marker="o", markersize=3.5, label=f"trajectory (dt = {scenario.dt:g} s)"),
         Line2D([], [], color="gold", marker="*", markeredgecolor="black", markersize=12, linestyle="", label="start"),

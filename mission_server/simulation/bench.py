@@ -16,8 +16,9 @@ For every scenario, backend and encoding (one *cell*), in a fresh subprocess (mu
    plan within the limit.
 
 The markdown table (:func:`format_table`, printed by :mod:`mission_server.commands.bench`) has
-the seed paper's times beside ours (YALMIP + CPLEX on a 3.4 GHz machine; its own geometry) and, when both encodings run, the ratio of the paper
-encoding's time to the default's (a time limit counts as at least the limit: ">= x").
+the seed paper's times beside ours (YALMIP + CPLEX on a 3.4 GHz machine; its own geometry) and, when
+both encodings run, the ratio of the paper encoding's time to the default's (a time limit counts
+as at least the limit: ">= x").
 ``--json FILE`` gets every figure, rewritten after each cell.
 
 **Encoder options** (``BenchSettings.options``): each entry is one variant of the encoder
@@ -32,6 +33,7 @@ while encoding (the build time includes it). Each cell also records the MILP's r
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import multiprocessing as mp
@@ -41,8 +43,24 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
+
+from encoders.bounds.decomposition import encode_with_task_bound
+from encoders.encoding.problem import EncoderOptions, EncodingError
+from encoders.solvers.backends import BackendError, SolveSettings, get_backend, solve_lp_relaxation
+from mission_server.planning.planner import PlanSettings, _result, solve_encoding
+from mission_server.planning.scenario import embedded_scenario_names, load_scenario, resolve_scenario
+from mission_server.planning.strategies import (
+    TASK_BOUND,
+    choose_strategy,
+    guide_budget,
+    guided_first_hint,
+    needs_guide,
+    run_strategy,
+)
+from mission_server.simulation.closed_loop import InitialPlanError, SimulateSettings, initial_plan, run_closed_loop
 
 #: The seed paper's reported solve times (seconds).
 PAPER_TIMES: dict[str, float] = {
@@ -82,10 +100,6 @@ class BenchSettings:
 def parse_options(text: str) -> dict[str, Any]:
     """``"key=value,key=value"`` -> EncoderOptions keyword arguments (values converted to the
     field's type). Raises BenchError naming the key or value that is wrong."""
-    import dataclasses
-
-    from encoders.encoding.problem import EncoderOptions, EncodingError
-
     fields = {f.name: f for f in dataclasses.fields(EncoderOptions)}
     fields.pop("encoding")  # chosen by --encodings
     out: dict[str, Any] = {}
@@ -165,12 +179,6 @@ class Cell:
 def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: float, threads: int,
              options: str = "") -> dict:
     """One cell, in the current process (the subprocess's job)."""
-    from encoders.solvers.backends import BackendError, solve_lp_relaxation
-    from encoders.bounds.decomposition import encode_with_task_bound
-    from encoders.encoding.problem import EncoderOptions
-    from mission_server.planning.planner import PlanSettings
-    from mission_server.planning.scenario import load_scenario
-
     sc = load_scenario(path)
     settings = PlanSettings(backend=backend, encoding=encoding, time_limit=time_limit, gap=gap,
                             threads=threads)
@@ -195,12 +203,6 @@ def _measure(path: str, backend: str, encoding: str, time_limit: float, gap: flo
 
 def _solve_both(sc, settings, enc, out: dict) -> None:
     """Steps 2 and 3 of the module docstring, filling ``out``."""
-    import time
-
-    from mission_server.planning.planner import solve_encoding
-    from mission_server.planning.strategies import (TASK_BOUND, choose_strategy, guide_budget, guided_first_hint,
-                                                    needs_guide)
-
     prove = enc.options.task_bound == "prove"
     hint, guide_s = None, 0.0
     if needs_guide(enc) and enc.options.encoding == "default":
@@ -250,10 +252,6 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
 def _prove(sc, settings, enc, out: dict):
     """Step 3 with ``task_bound=prove``: the decomposition of encoders.bounds.decomposition.
     Returns the decoded, checked plan and the solver result."""
-    from encoders.solvers.backends import SolveSettings, get_backend
-    from mission_server.planning.planner import _result
-    from mission_server.planning.strategies import TASK_BOUND, run_strategy
-
     res, tb = run_strategy(TASK_BOUND, enc, get_backend(settings.backend),
                            SolveSettings(time_limit=settings.time_limit, relative_gap=settings.gap,
                                          threads=settings.threads))
@@ -268,10 +266,6 @@ def _first_of_prove(sc, settings, enc, full, res):
     """The first plan of a ``prove`` run as a checked PlanResult timed at ``res.time_to_first``:
     the final plan when it was the first one, else ``res.first_x`` decoded; None when the run
     did not keep its first plan (it came from the full MILP)."""
-    import dataclasses
-
-    from mission_server.planning.planner import _result
-
     if res.time_to_first is None or res.first_x is None:
         return None
     if res.x is not None and res.first_x is res.x:
@@ -285,7 +279,7 @@ def _first_of_prove(sc, settings, enc, full, res):
 def _worker(conn, *args) -> None:
     try:
         conn.send(("ok", _measure(*args)))
-    except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
+    except BaseException as exc:  # everything goes back to the parent
         conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     finally:
         conn.close()
@@ -411,18 +405,14 @@ def format_table(cells: list[Cell], settings: BenchSettings) -> str:
 
 def _machine() -> dict[str, Any]:
     try:
-        from importlib.metadata import version
-
         ortools = version("ortools")
-    except Exception:  # noqa: BLE001
+    except Exception:
         ortools = "?"
     return {"platform": platform.platform(), "python": platform.python_version(),
             "cpus": os.cpu_count(), "ortools": ortools}
 
 
 def _scenario_paths(names: list[str] | None) -> list[tuple[str, str]]:
-    from mission_server.planning.scenario import embedded_scenario_names, load_scenario, resolve_scenario
-
     out = []
     for n in names or embedded_scenario_names():
         path = str(resolve_scenario(n))
@@ -512,9 +502,6 @@ RECEDING_MODELS = ("quadrotor", "double_integrator")
 
 def _measure_receding(path: str, windows: list[int], configs: list[tuple[str, float]],
                       time_limit: float, backend: str) -> dict:
-    from mission_server.planning.scenario import load_scenario
-    from mission_server.simulation.closed_loop import InitialPlanError, SimulateSettings, initial_plan, run_closed_loop
-
     sc = load_scenario(path)
     base = SimulateSettings(backend=backend, time_limit=time_limit)
     plan = initial_plan(sc, base)
@@ -549,7 +536,7 @@ def _measure_receding(path: str, windows: list[int], configs: list[tuple[str, fl
 def _receding_worker(conn, *args) -> None:
     try:
         conn.send(("ok", _measure_receding(*args)))
-    except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
+    except BaseException as exc:  # everything goes back to the parent
         conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     finally:
         conn.close()
@@ -633,10 +620,8 @@ def run_receding_benchmark(settings: BenchSettings, json_path: str | None = None
     shipped ones of :data:`RECEDING_MODELS`) flown by :func:`_run_receding_scenario`,
     rewriting ``json_path`` after each; returns the results in their order.
 
-    ``on_start(paths)`` is called once the scenarios are loaded, ``on_result(i, n, result)`` after scenario i of n. Raises ScenarioError / BenchError as
-    :func:`run_benchmark` does."""
-    from mission_server.planning.scenario import load_scenario
-
+    ``on_start(paths)`` is called once the scenarios are loaded, ``on_result(i, n, result)`` after
+    scenario i of n. Raises ScenarioError / BenchError as :func:`run_benchmark` does."""
     paths = _scenario_paths(settings.scenarios)
     if settings.scenarios is None:
         paths = [(p, n) for p, n in paths if load_scenario(p).vehicle.name in RECEDING_MODELS]

@@ -48,21 +48,24 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from encoders.encoding.encoder import encode
-from encoders.mtl import holds, robustness
 from encoders.encoding.problem import EncoderOptions
+from encoders.mtl import holds, robustness
 from encoders.regions import Region, labels, margins
+from encoders.solvers.backends import BACKENDS
 from mission_server.planning.json_numbers import json_number, json_rows
 from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
 from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
 from mission_server.planning.strategies import guide_budget, guided_first_hint, needs_guide
-from vehicles.plants import plant_for
+from mission_server.planning.verification import always_avoided_windows
 from mission_server.simulation.tracking import TrackingController
+from vehicles.plants import plant_for
 
 __all__ = [
     "PLANTS",
@@ -125,8 +128,6 @@ class SimulateSettings:
     threads: int = 1
 
     def __post_init__(self) -> None:
-        from encoders.solvers.backends import BACKENDS
-
         self.backend = str(self.backend).lower()
         problems = []
         if not _is_count(self.window, 1):
@@ -390,8 +391,7 @@ def run_closed_loop(
 
 def plot_result(scenario, result: SimulationResult, path: str):
     """The flown trajectory on the paper-like figure, with the TRUE obstacles."""
-    from mission_server.planning.plotting import plot_plan
-    from mission_server.planning.verification import always_avoided_windows
+    from mission_server.planning.plotting import plot_plan  # noqa: PLC0415 - matplotlib, only when a figure is drawn
 
     shown = dataclasses.replace(scenario, regions=result.regions)
     headings = None
