@@ -16,15 +16,16 @@ from __future__ import annotations
 import os
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.missions.items import MissionItem  # noqa: E402
 from mission_server.flight.manager import MissionManager  # noqa: E402
 from mission_server.flight.settings import ManagerSettings  # noqa: E402
 from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
 from sitl_stubs import StubVehicle  # noqa: E402
 from sitl_stubs.lossy_proxy import LossyProxy  # noqa: E402
 from tests.loopback import HOME, on_free_ports  # noqa: E402

@@ -11,17 +11,18 @@ import os
 import socket
 import threading
 import time
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
-from mission_server.missions.geodesy import LocalFrame  # noqa: E402
-from mission_server.missions.items import MissionItem  # noqa: E402
 from mission_server.flight.manager import MissionManager  # noqa: E402
 from mission_server.flight.settings import ManagerSettings  # noqa: E402
 from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.missions.geodesy import LocalFrame  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
 
 HOME = (47.397742, 8.545594, 488.0)
 NAN = float("nan")

@@ -23,16 +23,17 @@ import math
 import os
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil  # noqa: E402
 
 from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
-from mission_server.missions.items import MissionItem, MissionResult, plan_crc32  # noqa: E402
 from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.missions.items import MissionItem, MissionResult, plan_crc32  # noqa: E402
 from sitl_stubs.lossy_proxy import Faults, LossyProxy  # noqa: E402
 from tests.loopback import HOME, deg, on_free_ports  # noqa: E402
 
@@ -145,7 +146,7 @@ class PlanWatch:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="plan-watch", daemon=True)
 
-    def start(self) -> "PlanWatch":
+    def start(self) -> PlanWatch:
         for t in (MISSION, FENCE, RALLY):
             self.allow(t, self.server.plan(t))
         self._thread.start()

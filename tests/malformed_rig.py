@@ -5,7 +5,7 @@ configuration), the properties every refusal must have, and a bounded CLI runner
 A mutant is a ``Mutant(kind, data, what)``: the bytes of the file and a one-line description
 of the mutation (shown by hypothesis when a property fails).
 
-The properties (``check_*``) are those of issue 6 item 2: a refused file raises the
+The properties (``check_*``) are those the input contract promises: a refused file raises the
 documented error type whose first line names the file, then the key path (or line / column),
 then what is wrong; one line (a spec syntax error adds the formula and a caret under the
 column: two more lines); never another exception type.
@@ -160,7 +160,8 @@ def _bowtie(cx: float, cy: float, r: float) -> list:
 
 
 def _star(n: int) -> list:
-    return [[5 + (4 if k % 2 else 2) * math.cos(2 * math.pi * k / n), 5 + (4 if k % 2 else 2) * math.sin(2 * math.pi * k / n)]
+    return [[5 + (4 if k % 2 else 2) * math.cos(2 * math.pi * k / n),
+             5 + (4 if k % 2 else 2) * math.sin(2 * math.pi * k / n)]
             for k in range(n)]
 
 

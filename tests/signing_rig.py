@@ -11,7 +11,8 @@ import os
 import socket
 import threading
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
@@ -91,7 +92,7 @@ class RawSender:
             self.sock.settimeout(max(0.01, min(0.2, deadline - time.monotonic())))
             try:
                 data = self.sock.recv(65535)
-            except (socket.timeout, BlockingIOError):
+            except (TimeoutError, BlockingIOError):
                 continue
             for m in parser.parse_buffer(data) or []:
                 if m.get_type() != "BAD_DATA" and pred(m):

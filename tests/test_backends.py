@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from encoders.milp.model import MilpModel
 from encoders.solvers.backends import (
     BACKENDS,
     STATUSES,
@@ -26,7 +27,6 @@ from encoders.solvers.backends import (
     solve_lp_relaxation,
     to_model_proto,
 )
-from encoders.milp.model import MilpModel
 
 NAMES = ("scip", "highs", "cpsat")
 

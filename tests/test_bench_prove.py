@@ -1,4 +1,5 @@
-"""The task bound's shortcuts (reach table: one LP block, one sign; axis-aligned boxes as column bounds) and the bench's first plan of a proving run."""
+"""The task bound's shortcuts (reach table: one LP block, one sign; axis-aligned boxes as column
+bounds) and the bench's first plan of a proving run."""
 
 from __future__ import annotations
 
@@ -8,15 +9,15 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from encoders.solvers.backends import SolveSettings, get_backend
 from encoders.bounds.block_lp import Lp
+from encoders.bounds.decomposition import solve_with_task_bound
 from encoders.bounds.relaxation import _displacement_lp, reach_table
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions
-from encoders.bounds.decomposition import solve_with_task_bound
-from mission_server.simulation.bench import _first_of_prove
-from mission_server.planning.planner import PlanSettings, _result
+from encoders.solvers.backends import SolveSettings, get_backend
+from mission_server.planning.planner import PlanSettings, plan_result
 from mission_server.planning.scenario import load_scenario
+from mission_server.simulation.bench import _first_of_prove
 from tests.test_bounds import DI_VEHICLE, _scenario
 
 
@@ -91,7 +92,7 @@ def test_bench_first_plan_of_a_proving_run_is_checked_and_timed():
     enc = encode(sc.problem(), EncoderOptions(task_bound="prove"))
     res, tb = solve_with_task_bound(enc, get_backend("scip"), SolveSettings(time_limit=60, relative_gap=0.01))
     assert tb is not None and res.status == "optimal"
-    full = _result(sc, settings, enc, res, sc.horizon)
+    full = plan_result(sc, settings, enc, res, sc.horizon)
     first = _first_of_prove(sc, settings, enc, full, res)
     assert first is not None and first.verified
     assert 0 < first.solve_time <= res.solve_time
@@ -194,8 +195,10 @@ def test_segment_branching_bound_is_below_the_exact_optimum(tmp_path):
     for k in range(8):
         (ax, ay), (bx, by) = rng.uniform(0.3, 3.7, size=(2, 2))
         wy = rng.uniform(1.8, 3.0)
-        regs = (f"  A: {{polygon: [[{ax:.3f}, {ay:.3f}], [{ax + 1:.3f}, {ay:.3f}], [{ax + 1:.3f}, {ay + 1:.3f}], [{ax:.3f}, {ay + 1:.3f}]]}}\n"
-                f"  B: {{polygon: [[{bx:.3f}, {by:.3f}], [{bx + 1:.3f}, {by:.3f}], [{bx + 1:.3f}, {by + 1:.3f}], [{bx:.3f}, {by + 1:.3f}]]}}\n"
+        regs = (f"  A: {{polygon: [[{ax:.3f}, {ay:.3f}], [{ax + 1:.3f}, {ay:.3f}], "
+                f"[{ax + 1:.3f}, {ay + 1:.3f}], [{ax:.3f}, {ay + 1:.3f}]]}}\n"
+                f"  B: {{polygon: [[{bx:.3f}, {by:.3f}], [{bx + 1:.3f}, {by:.3f}], "
+                f"[{bx + 1:.3f}, {by + 1:.3f}], [{bx:.3f}, {by + 1:.3f}]]}}\n"
                 f"  W: {{polygon: [[0.0, {wy:.3f}], [3.8, {wy:.3f}], [3.8, {wy + 0.2:.3f}], [0.0, {wy + 0.2:.3f}]]}}\n"
                 "  M: {polygon: [[5.0, 0.0], [5.6, 0.0], [5.6, 0.6], [5.0, 0.6]], velocity: [-0.5, 0.3]}\n")
         sc = _scenario(tmp_path, f"seg{k}", regs, "F G[0,1] A & F G[0,1] B & G !(W | M)", 20,

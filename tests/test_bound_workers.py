@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import encoders.bounds.search as bounds
-from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.bounds.decomposition import solve_with_task_bound
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions
-from encoders.bounds.decomposition import solve_with_task_bound
+from encoders.solvers.backends import SolveSettings, get_backend
 from tests.test_bench_prove import _walled
 
 KW = dict(gap=0.0, obstacles=True, clearance=1e-3)

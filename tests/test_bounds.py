@@ -9,16 +9,16 @@ import math
 import numpy as np
 import pytest
 
-from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.bounds.decomposition import encode_with_task_bound, solve_with_task_bound
 from encoders.bounds.relaxation import NotApplicable, reach_table, task_relaxation
 from encoders.bounds.search import task_bound
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.regions import labels
-from encoders.bounds.decomposition import encode_with_task_bound, solve_with_task_bound
-from mission_server.simulation.bench import BenchError, parse_options, variant_label
+from encoders.solvers.backends import SolveSettings, get_backend
 from mission_server.planning.scenario import load_scenario
 from mission_server.planning.verification import check_plan
+from mission_server.simulation.bench import BenchError, parse_options, variant_label
 
 TOL = 1e-6
 
@@ -97,7 +97,8 @@ def test_bound_below_the_exact_optimum_and_decomposition_finds_it(tmp_path, name
         for task, s in zip(tb.tasks, tb.starts):
             assert task.piece.contains(pos[s : s + task.length], tol=1e-5).all()
     # the decomposition proves the same optimum, and its plan passes the independent check
-    res, tb = solve_with_task_bound(enc, get_backend("scip"), SolveSettings(time_limit=60, relative_gap=0.01, threads=1))
+    settings = SolveSettings(time_limit=60, relative_gap=0.01, threads=1)
+    res, tb = solve_with_task_bound(enc, get_backend("scip"), settings)
     assert tb is not None
     assert res.status == "optimal", res.message
     assert res.bound <= opt + TOL * max(1.0, abs(opt))
@@ -143,9 +144,11 @@ def test_random_instances_bound_is_valid(tmp_path):
         corners = rng.uniform(0.5, 3.5, size=(2, 2))
         regs = ""
         for name, (x, y) in zip("AB", corners):
-            regs += f"  {name}: {{polygon: [[{x:.3f}, {y:.3f}], [{x + 1:.3f}, {y:.3f}], [{x + 1:.3f}, {y + 1:.3f}], [{x:.3f}, {y + 1:.3f}]]}}\n"
+            regs += (f"  {name}: {{polygon: [[{x:.3f}, {y:.3f}], [{x + 1:.3f}, {y:.3f}], "
+                     f"[{x + 1:.3f}, {y + 1:.3f}], [{x:.3f}, {y + 1:.3f}]]}}\n")
         ox, oy = rng.uniform(1.0, 3.0, size=2)
-        regs += f"  O: {{polygon: [[{ox:.3f}, {oy:.3f}], [{ox + 0.8:.3f}, {oy:.3f}], [{ox + 0.8:.3f}, {oy + 0.8:.3f}], [{ox:.3f}, {oy + 0.8:.3f}]]}}\n"
+        regs += (f"  O: {{polygon: [[{ox:.3f}, {oy:.3f}], [{ox + 0.8:.3f}, {oy:.3f}], "
+                 f"[{ox + 0.8:.3f}, {oy + 0.8:.3f}], [{ox:.3f}, {oy + 0.8:.3f}]]}}\n")
         sc = _scenario(tmp_path, f"rand{k}", regs, "F G[0,1] A & F G[0,2] B & G !O", 16)
         if sc.regions["O"].polygon.intersects(sc.regions["A"].polygon) or \
                 sc.regions["O"].polygon.intersects(sc.regions["B"].polygon):

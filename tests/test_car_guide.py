@@ -10,7 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from encoders.solvers.backends import get_backend
+from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.heuristics.car_guide import (
     GuideSettings,
     car_first_plan,
@@ -22,11 +23,10 @@ from encoders.heuristics.car_guide import (
     robust_literals,
     surrogate_problem,
 )
-from encoders.encoding.encoder import encode
 from encoders.heuristics.staged import _task_within, formula_reach, windowed_sequential_plan
 from encoders.mtl import holds, parse, to_nnf
-from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
+from encoders.solvers.backends import get_backend
 from mission_server.planning.scenario import load_scenario, resolve_scenario
 from mission_server.planning.verification import check_plan
 

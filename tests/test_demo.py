@@ -32,9 +32,9 @@ from pymavlink import mavutil  # noqa: E402
 
 mavsdk = pytest.importorskip("mavsdk")  # the demo's ground station
 
+from mission_server.flight.manager import MissionManager  # noqa: E402
 from mission_server.missions.geodesy import LocalFrame  # noqa: E402
 from mission_server.missions.plan_file import load_plan_file  # noqa: E402
-from mission_server.flight.manager import MissionManager  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAN = ROOT / "mission_server" / "missions" / "ws1.plan"
@@ -116,8 +116,8 @@ def test_demo_command_mavsdk_uploads_starts_and_follows_the_ws1_mission_to_the_e
     ground-station port together with the manager's record (geometry of the flown
     LOCAL_POSITION_NED built here from the uploaded items, the moving obstacle)."""
     from mission_server.commands import demo as demo_module
-    from mission_server.flight import manager as mm_module
     from mission_server.commands.cli import main
+    from mission_server.flight import manager as mm_module
 
     downloads: list[tuple[list, list]] = []  # (MAVSDK download, what it uploaded), per plan type
     real_same = demo_module._same

@@ -1,6 +1,6 @@
 """The MILP encodings decide exactly what the monitor decides, on fixed trajectories.
 
-Method (the issue's "this is how the encoding is shown right"): build the MILP of a small
+Method (how an encoding is shown right): build the MILP of a small
 problem, fix the position states to a given trajectory with ``MilpModel.fix``, solve, and
 compare with the monitor of :mod:`encoders.mtl.monitor`:
 
@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import pytest
@@ -46,14 +46,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import vehicles
-from encoders.solvers.backends import SolveSettings, get_backend
 from encoders.encoding.encoder import Encoding, encode
+from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.mtl import (
+    FALSE,
     Always,
     And,
     Atom,
     Const,
-    FALSE,
     Eventually,
     Formula,
     Implies,
@@ -67,8 +67,8 @@ from encoders.mtl import (
     parse,
     to_nnf,
 )
-from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.regions import Region, labels
+from encoders.solvers.backends import SolveSettings, get_backend
 from vehicles.base import VehicleModel
 
 INF = math.inf
@@ -142,7 +142,7 @@ def _safe(points: np.ndarray, t: int, dt: float, regions: dict[str, Region]) -> 
     return ok
 
 
-@lru_cache(maxsize=None)
+@cache
 def _pools(dt: float, t: int, with_obstacle: bool) -> tuple[np.ndarray, ...]:
     """Safe 0.5-grid points at sample t: all of them, then those inside each region of REGIONS
     (the pools a trajectory sample is drawn from)."""

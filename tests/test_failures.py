@@ -1,4 +1,4 @@
-"""Failures while flying (issue 6, item 3): the solver, the vehicle link, the ground station.
+"""Failures while flying: the solver, the vehicle link, the ground station.
 
 Over MAVLink on 127.0.0.1 (tests/failures_rig.py: the stub vehicle in a thread, recording the
 wall time each setpoint reaches it; a lossy proxy on the vehicle link; the server with its
@@ -29,10 +29,10 @@ import time
 import numpy as np
 import pytest
 
-from mission_server.flight.cycles import traffic_clearance
 from mission_server.commands.serve import run_serve
+from mission_server.flight.cycles import traffic_clearance
 from mission_server.flight.manager import MissionManager
-from mission_server.flight.settings import ManagerSettings, ManagerSettingsError, _finite
+from mission_server.flight.settings import ManagerSettings, ManagerSettingsError, finite_number
 from mission_server.planning.receding import RecedingHorizonPlanner
 from tests.failures_rig import FailureRig, Watch, max_gap
 from tests.loopback import one_task_mission
@@ -71,8 +71,8 @@ def test_failure_settings_are_checked_and_name_the_key():
 
 
 def test_finite_is_guarded_against_huge_ints_and_bools():
-    assert _finite(1) and _finite(2.5) and not _finite(True) and not _finite("1")
-    assert not _finite(10 ** 400) and not _finite(math.inf) and not _finite(math.nan)
+    assert finite_number(1) and finite_number(2.5) and not finite_number(True) and not finite_number("1")
+    assert not finite_number(10 ** 400) and not finite_number(math.inf) and not finite_number(math.nan)
 
 
 class _Aircraft:

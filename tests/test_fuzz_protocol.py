@@ -53,6 +53,13 @@ from hypothesis.stateful import (
 )
 
 from mission_server.mavlink.links import extension_fields, mavlink
+from mission_server.mavlink.protocol import (
+    DUPLICATE_WINDOW_S,
+    RECENT_FRAMES_PER_SENDER,
+    SESSION_TTL_S,
+    MissionProtocol,
+    PlanRejected,
+)
 from mission_server.missions.items import (
     ItemError,
     MissionItem,
@@ -61,13 +68,6 @@ from mission_server.missions.items import (
     plan_crc32,
     validate_item,
     validate_plan,
-)
-from mission_server.mavlink.protocol import (
-    DUPLICATE_WINDOW_S,
-    RECENT_FRAMES_PER_SENDER,
-    SESSION_TTL_S,
-    MissionProtocol,
-    PlanRejected,
 )
 
 NAN, INF = float("nan"), float("inf")
@@ -321,7 +321,7 @@ class MUpload:
     items: list[MissionItem] = field(default_factory=list)
     retries: int = 0
     known: bool = True  # every item so far came from the catalogue (plan result known)
-    intent: "Intent | None" = None
+    intent: Intent | None = None
 
     @property
     def expected(self) -> int:

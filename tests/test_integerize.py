@@ -18,16 +18,15 @@ import numpy as np
 import pytest
 
 import vehicles
-from encoders.solvers.backends import BackendError, SolveSettings, get_backend
 from encoders.encoding.encoder import encode
+from encoders.encoding.problem import PlanningProblem
 from encoders.milp.integerize import MAX_BOUND, IntegerizeError, integerize, smallest_integer_scale
 from encoders.milp.model import INF, MilpModel
 from encoders.mtl import holds, parse
-from encoders.encoding.problem import PlanningProblem
 from encoders.regions import labels
+from encoders.solvers.backends import BackendError, SolveSettings, get_backend
 from mission_server.planning.scenario import load_scenario
 from tests.conftest import shared_dir
-
 
 
 def scenario_path(name: str) -> Path:
@@ -157,7 +156,8 @@ def test_missing_quantum_names_the_variable_block():
     m = MilpModel()
     m.add_binaries(2, name="b")
     m.add_variables(3, 0.0, 1.0, name="speed")
-    with pytest.raises(IntegerizeError, match="variable block 'speed' has no known quantum: CP-SAT cannot solve this model exactly"):
+    message = "variable block 'speed' has no known quantum: CP-SAT cannot solve this model exactly"
+    with pytest.raises(IntegerizeError, match=message):
         integerize(m)
 
 

@@ -17,7 +17,6 @@ Every socket is on 127.0.0.1, every wait is bounded, every thread is stopped at 
 from __future__ import annotations
 
 import os
-
 import socket
 import subprocess
 import sys
@@ -75,7 +74,7 @@ class Echo:
         while not self._stop.is_set():
             try:
                 data, addr = self.sock.recvfrom(2048)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -114,7 +113,7 @@ def exchange(port: int, n: int, pause: float = 0.0) -> list[bytes]:
         while True:
             try:
                 got.append(c.recvfrom(2048)[0])
-            except socket.timeout:
+            except TimeoutError:
                 return got
     finally:
         c.close()
@@ -451,7 +450,7 @@ def test_success_rates_over_seeds_at_spec_timing():
     be half applied, whatever the attempts gave."""
     from tests.lossy_rig import MavsdkGcs
 
-    seeds = (101,)  # more seeds: a measurement, see the note of issue 6 (2 seeds: 4 min)
+    seeds = (101,)  # more seeds make it a measurement (2 seeds: about 4 min)
     tally: dict[str, list[int]] = {k: [] for k in ("pymavlink upload", "pymavlink download",
                                                    "MAVSDK upload", "MAVSDK download")}
     for seed in seeds:

@@ -1,4 +1,4 @@
-"""Hostile input files (issue 6, item 2, the file side): every malformed scenario, MTL spec,
+"""Hostile input files (the file side): every malformed scenario, MTL spec,
 mission file (.plan, QGC WPL) and serve configuration is refused with the documented error
 type (in-process) or exit 2 (the CLI), with one message naming the file, the key path (or
 line / column) and what is wrong; never a traceback, another exit code, a hang, or an
@@ -12,10 +12,9 @@ prints its figures (cases run, refused, accepted); run with ``-s`` to see them.
 
 from __future__ import annotations
 
-import os
-
 import argparse
 import collections
+import os
 import time
 from pathlib import Path
 
@@ -23,10 +22,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from encoders.encoding.problem import EncodingError
 from encoders.mtl import MTLError, MTLSyntaxError, atoms, parse, to_nnf
 from encoders.mtl.parser import MAX_DEPTH
 from encoders.mtl.syntax import KEYWORDS, NAME_RE
-from encoders.encoding.problem import EncodingError
 from mission_server.commands.common import InputError
 from mission_server.commands.config_check import check_config_file
 from mission_server.missions.files import load_mission_file
@@ -507,7 +506,7 @@ def test_cli_exits_2_with_one_message(tmp_path, run):
     with ThreadPoolExecutor(max_workers=2) as pool:
         runs = list(pool.map(lambda case: rig.run_cli(case[1], tmp_path, timeout=120), cases))
     took = []
-    for (label, argv, path), (proc, seconds) in zip(cases, runs):
+    for (_label, _argv, path), (proc, seconds) in zip(cases, runs):
         took.append(seconds)
         rig.check_cli_refusal(proc, path)
     print(f"\n[malformed inputs] CLI ({run}): {len(cases)} refused files, exit 2 each, "

@@ -7,8 +7,8 @@ import time
 import pytest
 
 from encoders.bounds.decomposition import BOUND_GAP_SHARE
-from mission_server.flight.settings import ManagerSettings
 from mission_server.flight.mission_planner import _task_bound
+from mission_server.flight.settings import ManagerSettings
 from mission_server.planning.planner import PlanSettings, plan_scenario
 from mission_server.planning.scenario import load_scenario
 from tests.loopback import Rig, one_task_mission

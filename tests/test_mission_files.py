@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from mission_server.commands import cli
-from mission_server.missions.geodesy import LocalFrame
 from mission_server.missions.files import load_mission_file
+from mission_server.missions.geodesy import LocalFrame
 from mission_server.missions.items import MissionItem, MissionType, validate_plan
 from mission_server.missions.mission_file import (
     MissionFileError,
@@ -334,7 +334,8 @@ def test_plan_mission_config_file(tmp_path):
     (tmp_path / "server.yaml").write_text(
         "server: {vehicle: 'udpout:127.0.0.1:14560'}\n"
         "mission_spec:\n  vehicle: double_integrator\n  default_radius: 0.5\n"
-        f"  moving_obstacles:\n    - polygon: {[[float(a), float(b)] for a, b in zip(la, lo)]}\n      velocity: [0.1, 0.0]\n")
+        f"  moving_obstacles:\n    - polygon: {[[float(a), float(b)] for a, b in zip(la, lo)]}\n"
+        "      velocity: [0.1, 0.0]\n")
     out = tmp_path / "plan.json"
     code = _run([str(_tiny_mission(tmp_path)), "--config", str(tmp_path / "server.yaml"), "--time-limit", "30",
                  "--bare", "--first-plan", "--out", str(out), "--quiet"])

@@ -22,13 +22,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from encoders.heuristics.staged import rest_at_end, staged_plan  # noqa: E402
-from mission_server.mavlink.links import mavlink  # noqa: E402
-from mission_server.missions.items import MissionItem  # noqa: E402
 from mission_server.flight.checks import dwell_done  # noqa: E402
-from mission_server.flight.margins import _derate  # noqa: E402
-from mission_server.flight.settings import ManagerSettings, ManagerSettingsError  # noqa: E402
-from mission_server.flight.telemetry import VehicleTelemetry, planner_state  # noqa: E402
-from mission_server.mavlink.statustext import statustext_messages  # noqa: E402
+from mission_server.flight.margins import derate_bounds  # noqa: E402
 from mission_server.flight.setpoints import (  # noqa: E402
     TYPE_MASK_POSITION,
     TYPE_MASK_POSITION_VELOCITY,
@@ -39,9 +34,13 @@ from mission_server.flight.setpoints import (  # noqa: E402
     plan_motion,
     setpoint_message,
 )
-from vehicles import build_model  # noqa: E402
-
+from mission_server.flight.settings import ManagerSettings, ManagerSettingsError  # noqa: E402
+from mission_server.flight.telemetry import VehicleTelemetry, planner_state  # noqa: E402
+from mission_server.mavlink.links import mavlink  # noqa: E402
+from mission_server.mavlink.statustext import statustext_messages  # noqa: E402
+from mission_server.missions.items import MissionItem  # noqa: E402
 from tests.loopback import HOME, Rig, deg, one_task_mission  # noqa: E402
+from vehicles import build_model  # noqa: E402
 
 
 def received(msg, src=(1, 1)):
@@ -205,15 +204,15 @@ def test_settings_and_small_pieces():
         ManagerSettings(type_mask=7)
     with pytest.raises(ManagerSettingsError, match="derate"):
         ManagerSettings(derate=0.0)
-    d = _derate({"bounds": {"velocity": 2.0, "angle": 0.3, "z": [0.5, 3.0], "speed": [0.0, 3.0]}}, 0.5)
+    d = derate_bounds({"bounds": {"velocity": 2.0, "angle": 0.3, "z": [0.5, 3.0], "speed": [0.0, 3.0]}}, 0.5)
     assert d["bounds"] == {"velocity": 1.0, "angle": 0.15, "z": [0.5, 3.0], "speed": [0.0, 1.5]}
     assert dwell_done(np.array([0, 1, 1, 0, 1, 1, 1, 1], bool), 2) == 6
     assert dwell_done(np.array([1, 1], bool), 2) is None
 
 
 def test_staged_plan_does_the_tasks_one_by_one_and_stops_in_the_end_region():
-    from encoders.mtl import holds
     from encoders.encoding.problem import EncoderOptions
+    from encoders.mtl import holds
     from encoders.regions import labels
     from mission_server.missions.spec_settings import MissionSpecSettings
     from mission_server.missions.translation import mission_to_scenario

@@ -9,6 +9,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mission_server.mavlink.links import extension_fields, mavlink
+from mission_server.mavlink.protocol import (
+    MAX_RETRIES,
+    RETRY_INTERVAL_S,
+    MissionProtocol,
+    PlanRejected,
+)
 from mission_server.missions.items import (
     ItemError,
     MissionItem,
@@ -17,12 +23,6 @@ from mission_server.missions.items import (
     plan_crc32,
     validate_item,
     validate_plan,
-)
-from mission_server.mavlink.protocol import (
-    MAX_RETRIES,
-    RETRY_INTERVAL_S,
-    MissionProtocol,
-    PlanRejected,
 )
 
 NAN = float("nan")

@@ -14,6 +14,7 @@ from shapely.geometry import Point, Polygon
 
 from encoders.mtl import holds, parse
 from encoders.mtl.syntax import Until, atoms
+from mission_server.missions.files import load_mission_file
 from mission_server.missions.geodesy import (
     GeodesyError,
     LocalFrame,
@@ -22,9 +23,8 @@ from mission_server.missions.geodesy import (
     ned_to_enu,
     ned_to_enu_array,
 )
-from mission_server.missions.files import load_mission_file
-from mission_server.missions.items import MissionItem
 from mission_server.missions.horizon import estimate_horizon
+from mission_server.missions.items import MissionItem
 from mission_server.missions.plan_geometry import regular_polygon
 from mission_server.missions.spec_settings import (
     MissionSpecError,
@@ -50,7 +50,8 @@ def at(x: float, y: float) -> tuple[int, int]:
     return int(round(lat * 1e7)), int(round(lon * 1e7))
 
 
-def wp(seq: int, x: float, y: float, hold: float = 2.0, radius: float = 0.75, cmd: int = 16, frame: int = 6) -> MissionItem:
+def wp(seq: int, x: float, y: float, hold: float = 2.0, radius: float = 0.75, cmd: int = 16,
+       frame: int = 6) -> MissionItem:
     la, lo = at(x, y)
     if cmd == 19:
         return MissionItem(seq, frame, 19, param1=hold, param3=radius, x=la, y=lo, z=1.0)
@@ -378,7 +379,8 @@ def test_regular_polygon_inscribed_and_circumscribed():
     (lambda: simple(fence=polygon(0, 5001, SQUARE) + polygon(4, 5001, SQUARE, group=1.0)),
      r"^fence item 4: inclusion fences of several inclusion groups"),
     (lambda: simple(fence=polygon(0, 5002, [(0, 0), (2, 2), (2, 0), (0, 2)])), r"^fence item 0: .*self-intersecting"),
-    (lambda: simple(fence=polygon(0, 5001, SQUARE) + polygon(4, 5002, [(-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)])),
+    (lambda: simple(fence=polygon(0, 5001, SQUARE)
+                    + polygon(4, 5002, [(-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5)])),
      r"start position .* inside obstacle O1"),
     (lambda: simple(rally=[rally(0, 20.0, 0.0)]), r"^rally item 0: rally point RALLY .* outside"),
     (lambda: simple(fence=polygon(0, 5001, SQUARE) + [MissionItem(4, 5, 16, mission_type=1)]),

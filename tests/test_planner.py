@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
+from encoders.mtl import parse
 from mission_server.planning.planner import (
     PlanSettings,
     PlanSettingsError,
@@ -25,7 +26,6 @@ from mission_server.planning.planner import (
 )
 from mission_server.planning.scenario import Scenario, load_scenario, resolve_scenario
 from mission_server.planning.verification import always_avoided_windows, check_plan
-from encoders.mtl import parse
 
 TINY_YAML = """\
 name: tiny-double_integrator

@@ -1,4 +1,4 @@
-"""Resuming a cycle after the server was killed (issue 5, item 3: the manager's part).
+"""Resuming a cycle after the server was killed (the manager's part).
 
 Processes on 127.0.0.1 with free ports, every wait bounded, every process stopped at the end:
 the stub vehicle (``python -m sitl_stubs.vehicle``), the server with its manager
@@ -24,11 +24,11 @@ from pathlib import Path
 import pytest
 
 from mission_server.flight.cycles import make_progress
-from mission_server.missions.items import MissionResult
 from mission_server.flight.manager import MissionManager
 from mission_server.flight.settings import ManagerSettings
 from mission_server.mavlink.server import MissionServer, ServerConfig
 from mission_server.mavlink.state_store import StateStore
+from mission_server.missions.items import MissionResult
 from tests.durability_rig import ServeProcess, download, same_items, upload
 from tests.loopback import HOME, Gcs, free_udp_port
 from tests.resurvey_rig import (

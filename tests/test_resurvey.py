@@ -21,6 +21,7 @@ from shapely.geometry import box
 
 from encoders.mtl import parse
 from encoders.regions import Region
+from mission_server.commands.serve import add_serve_arguments
 from mission_server.flight.cycles import (
     CycleRecord,
     ResurveyError,
@@ -35,12 +36,11 @@ from mission_server.flight.cycles import (
     traffic_clearance,
     with_avoided,
 )
-from mission_server.missions.items import MissionResult, plan_crc32
-from mission_server.commands.serve import add_serve_arguments
 from mission_server.flight.settings import ManagerSettings, ManagerSettingsError
+from mission_server.mavlink.state_store import StateStore
+from mission_server.missions.items import MissionResult, plan_crc32
 from mission_server.missions.spec_settings import MissionSpecSettings
 from mission_server.missions.translation import mission_to_scenario
-from mission_server.mavlink.state_store import StateStore
 from tests.durability_rig import upload
 from tests.loopback import HOME, Rig, one_task_mission
 from tests.resurvey_rig import exclusion_square, px4_main_mode, task_mission, texts, vehicle_heartbeats, wait_text

@@ -4,8 +4,9 @@ scenario (made by editing a copy of a shared file) gives a ScenarioError naming 
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest

@@ -25,11 +25,12 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
-from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E402
-from mission_server.missions.items import MissionItem as Item  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
 from pymavlink import mavutil  # noqa: E402
+
+from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
+from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.missions.items import MissionItem as Item  # noqa: E402
+from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E402
 from sitl_stubs.px4_modes import MAIN_AUTO, SUB_AUTO_MISSION  # noqa: E402
 from tests.loopback import free_udp_port  # noqa: E402
 

@@ -8,11 +8,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from encoders.solvers.backends import SolveSettings, get_backend
 from encoders.encoding.encoder import encode
-from encoders.mtl import parse
 from encoders.encoding.problem import EncoderOptions
 from encoders.heuristics.side_search import improve_by_sides, solve_near
+from encoders.mtl import parse
+from encoders.solvers.backends import SolveSettings, get_backend
 from mission_server.planning.planner import PlanSettings, solve_encoding
 from mission_server.planning.verification import check_plan
 from tests.test_bounds import TWO_TASKS, _scenario

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing on the ground-station link (mission_server.mavlink.signing, issue 6 item 4).
+"""MAVLink 2 signing on the ground-station link (mission_server.mavlink.signing).
 
 Unit tests feed frames straight into a signing link's pymavlink parser; the loopback tests
 run the server in-process on 127.0.0.1 with a pymavlink peer as the vehicle and pymavlink
@@ -26,7 +26,6 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from mission_server.mavlink.links import MavlinkLink  # noqa: E402
-from mission_server.missions.items import MissionItem  # noqa: E402
 from mission_server.mavlink.server import ConfigError, MissionServer, ServerConfig  # noqa: E402
 from mission_server.mavlink.signing import (  # noqa: E402
     DEFAULT_UNSIGNED,
@@ -37,6 +36,7 @@ from mission_server.mavlink.signing import (  # noqa: E402
     signing_timestamp,
     strip_signature,
 )
+from mission_server.missions.items import MissionItem  # noqa: E402
 from tests.loopback import Gcs, free_udp_port, one_task_mission  # noqa: E402
 from tests.signing_rig import RawSender, SignedGcs, VehiclePeer, download, upload, wait_after  # noqa: E402
 
@@ -429,7 +429,8 @@ def test_unsigned_commands_never_reach_the_vehicle(setup: Setup) -> None:
         sender(mavlink.MAVLink_set_mode_message(1, 1, 0))
         sender(mavlink.MAVLink_param_set_message(1, 1, b"COM_RC_IN_MODE", 1.0, 6))
         sender(mavlink.MAVLink_param_request_list_message(1, 1))
-        sender(mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 3576, 5, 5, -10, 0, 0, 0, 0, 0, 0, 0, 0))
+        sender(mavlink.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 3576, 5, 5, -10,
+                                                                     0, 0, 0, 0, 0, 0, 0, 0))
         sender(mavlink.MAVLink_manual_control_message(1, 500, 0, 500, 0, 0))
         sender(mavlink.MAVLink_mission_clear_all_message(1, 1, 0))
     unsigned.conn.write(unknown_frame(packer(source=(250, 190))))
@@ -478,7 +479,7 @@ def test_telemetry_still_reaches_a_ground_station_without_the_key(setup: Setup) 
     assert plain.wait(lambda m: m.get_type() == "MISSION_CURRENT", 10)
     # the vehicle's telemetry keeps flowing while the ground station's commands are refused
     t0 = time.monotonic()
-    for i in range(30):
+    for _ in range(30):
         plain.command(MAV_CMD_REQUEST_MESSAGE, 42)
         time.sleep(0.07)
     at = len(plain.msgs)

@@ -17,8 +17,8 @@ from encoders.regions import labels
 from mission_server.commands import simulate as simulate_command
 from mission_server.commands.cli import main
 from mission_server.commands.common import EXIT_VIOLATED
-from mission_server.simulation import closed_loop as simulate
 from mission_server.planning.scenario import Scenario, load_scenario, resolve_scenario
+from mission_server.simulation import closed_loop as simulate
 from mission_server.simulation.closed_loop import (
     InitialPlanError,
     SimulateSettings,
@@ -274,7 +274,7 @@ def _initial_plan_within(sc: Scenario, settings: SimulateSettings, fallback: flo
     """The closed loop's initial plan made within ``settings.time_limit``, or, when a loaded
     machine found no verified plan by then, within ``fallback`` seconds.
 
-    The ws1 initial plans never reach the 1 % gap (issue 7), so the solver always runs to its
+    The ws1 initial plans never reach the 1 % gap (no bound proves them in that time), so the solver always runs to its
     limit; their first verified plan comes within a few seconds (unloaded: quadrotor ~7 s,
     double integrator ~4 s), and the closed loop checks the flight, not the plan's optimality.
     """

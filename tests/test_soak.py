@@ -1,4 +1,4 @@
-"""Soak (issue 6, item 5): a resurvey loop under repeated uploads, starts and clears, with the
+"""Soak: a resurvey loop under repeated uploads, starts and clears, with the
 server's memory and open files steady and no accepted plan lost.
 
 Processes on 127.0.0.1 with free ports, every wait bounded, every process stopped at the end:
@@ -24,8 +24,8 @@ from pathlib import Path
 
 import pytest
 
-from mission_server.missions.items import MissionItem, MissionResult
 from mission_server.mavlink.state_store import StateStore
+from mission_server.missions.items import MissionItem, MissionResult
 from tests.durability_rig import ServeProcess, download, same_items, upload
 from tests.failures_rig import proc_fds, proc_rss_kib
 from tests.loopback import Gcs, free_udp_port, one_task_mission

@@ -8,14 +8,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from encoders.solvers.backends import SolveSettings, get_backend
 from encoders.bounds.relaxation import task_relaxation
 from encoders.bounds.search import TaskBoundSearch
+from encoders.bounds.symmetry import find_mirror
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions
 from encoders.encoding.safety import always_avoided
 from encoders.mtl.nnf import to_nnf
-from encoders.bounds.symmetry import find_mirror
+from encoders.solvers.backends import SolveSettings, get_backend
 from tests.test_bounds import DI_VEHICLE, _scenario
 
 CENTRED = DI_VEHICLE.replace("{x: 0.5, y: 0.5}", "{x: 2.5, y: 0.5}")

@@ -20,8 +20,8 @@ from pymavlink.dialects.v20 import common as mav  # noqa: E402
 from pyproj import Geod  # noqa: E402
 from shapely.geometry import Point  # noqa: E402
 
-from mission_server.missions.geodesy import LocalFrame  # noqa: E402
 from mission_server.flight.traffic import Intruder, TrafficError, TrafficPicture, TrafficSettings  # noqa: E402
+from mission_server.missions.geodesy import LocalFrame  # noqa: E402
 from sitl_stubs import traffic as stub_traffic  # noqa: E402
 from tests.loopback import HOME, free_udp_port  # noqa: E402
 
@@ -408,7 +408,8 @@ def test_intruder_text_and_yaml_errors_name_what_is_wrong(tmp_path):
     [g] = stub_traffic.load_intruders(good)
     assert (g.icao, g.callsign, g.velocity, g.end, g.altitude_type) == (0xABC123, "DLH1", (4, 5, 0), 9.0, QNH)
     for text, where in [("intruders:\n  - {position: [1, 2, 3], velcity: [4, 5]}\n", "intruders[0].velcity"),
-                        ("intruders:\n  - {position: [1, 2, 3], velocity: [4, 5]}\n  - {position: [1, 2], velocity: [4, 5]}\n",
+                        ("intruders:\n  - {position: [1, 2, 3], velocity: [4, 5]}\n"
+                         "  - {position: [1, 2], velocity: [4, 5]}\n",
                          "intruders[1].position"),
                         ("intruders:\n  - {position: [1, 2, 3], velocity: [4, 5], icao: 0x1000000}\n",
                          "intruders[0].icao"),

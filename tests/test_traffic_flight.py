@@ -1,4 +1,4 @@
-"""Air traffic as moving obstacles in flight (issue 5, item 2).
+"""Air traffic as moving obstacles in flight.
 
 On 127.0.0.1 with free ports and bounded waits: the stub vehicle in a thread, the server with
 its manager, a pymavlink ground station that keeps the wall time of every message, and

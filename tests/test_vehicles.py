@@ -12,12 +12,20 @@ import yaml
 from scipy.integrate import solve_ivp
 
 import vehicles
-from vehicles import ModelConfigError, VehicleModel, build_model
-from vehicles import car, double_integrator, quadrotor
-from vehicles.base import G, AffineMode, zoh
-from vehicles.plants import (plant_for, DiscreteModelPlant, DoubleIntegratorPlant, Plant, QuadrotorPlant,
-                             UnicyclePlant, euler_to_matrix, matrix_to_euler, simulate)
 from tests.conftest import shared_dir
+from vehicles import ModelConfigError, VehicleModel, build_model, car, double_integrator, quadrotor
+from vehicles.base import AffineMode, G, zoh
+from vehicles.plants import (
+    DiscreteModelPlant,
+    DoubleIntegratorPlant,
+    Plant,
+    QuadrotorPlant,
+    UnicyclePlant,
+    euler_to_matrix,
+    matrix_to_euler,
+    plant_for,
+    simulate,
+)
 
 # the shared case studies (tests/conftest.py finds them)
 SCENARIO_DIR = shared_dir("scenarios")
@@ -395,7 +403,7 @@ def test_model_is_immutable_and_helpers_work():
         model.modes[0].A[0, 0] = 2.0
     with pytest.raises(ValueError):
         model.state_lower[0] = 0.0
-    with pytest.raises(Exception):
+    with pytest.raises(AttributeError):  # a frozen dataclass
         model.dt = 1.0
     with pytest.raises(TypeError):
         model.extras["mass"] = 2.0

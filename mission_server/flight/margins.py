@@ -1,21 +1,21 @@
 """The flight margins of a plan (docs/flight.md, Flight margins):
-the vehicle's velocity-type bounds derated (:func:`_derate`) and the workspace shrunk by the
-margin (:func:`_with_margin`)."""
+the vehicle's velocity-type bounds derated (:func:`derate_bounds`) and the workspace shrunk by the
+margin (:func:`with_margin`)."""
 
 from __future__ import annotations
 
 import copy
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from encoders.regions import Region
-
 
 #: bound keys of the vehicle blocks that ``derate`` scales (vehicles/*.py)
 DERATED_BOUNDS = ("velocity", "angle", "acceleration", "speed", "turn_rate")
 
 
-def _derate(block: Mapping[str, Any], factor: float) -> dict:
+def derate_bounds(block: Mapping[str, Any], factor: float) -> dict:
     """The vehicle block with the velocity-type bounds (DERATED_BOUNDS) scaled by ``factor``."""
     out = copy.deepcopy(dict(block))
     bounds = out.get("bounds")
@@ -32,7 +32,7 @@ def _derate(block: Mapping[str, Any], factor: float) -> dict:
     return out
 
 
-def _with_margin(scenario: Any, margin: float) -> tuple[Any, Any]:
+def with_margin(scenario: Any, margin: float) -> tuple[Any, Any]:
     """(planning scenario, checking scenario): the workspace shrunk by ``margin`` for the
     encoder, and by ``margin`` less 1 mm for the plan's verification (the solver's feasibility
     tolerance must not make a plan on the shrunk edge fail its check)."""

@@ -1,7 +1,7 @@
 """Planning a mission for the mission manager: :class:`MissionPlanner` turns the uploaded
 mission, fence and rally plans into a verified :class:`~mission_server.flight.records.
 PlannedMission` (the scenario with the flight margins and the traffic, the staged first
-plan improved by the full MILP, or the full MILP alone); ``_traffic_regions`` gives the
+plan improved by the full MILP, or the full MILP alone); ``traffic_regions`` gives the
 traffic picture's obstacles for a plan."""
 
 from __future__ import annotations
@@ -10,14 +10,10 @@ import copy
 import dataclasses
 import logging
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
-
-from encoders.regions import Region
-from mission_server.flight.cycles import rest_spec, shift_moving, with_avoided
-from mission_server.flight.margins import _derate, _with_margin
-from mission_server.flight.records import PlannedMission
 from pymavlink.dialects.v20.common import (
     MAV_CMD_NAV_LOITER_TIME,
     MAV_CMD_NAV_TAKEOFF,
@@ -28,16 +24,31 @@ from pymavlink.dialects.v20.common import (
     MAV_RESULT_DENIED,
     MAV_RESULT_FAILED,
 )
-from mission_server.flight.settings import ManagerSettings, _finite
-from mission_server.missions.items import MissionItem
+
+from encoders.bounds.decomposition import BOUND_GAP_SHARE, add_cost_cut
+from encoders.bounds.relaxation import NotApplicable
+from encoders.bounds.search import encoding_options, task_bound
+from encoders.encoding.encoder import encode
+from encoders.encoding.problem import EncoderOptions, EncodingError
 from encoders.heuristics.staged import rest_at_end, staged_plan
+from encoders.regions import Region
+from encoders.solvers.backends import relative_gap
+from mission_server.flight.cycles import rest_spec, shift_moving, with_avoided
+from mission_server.flight.margins import derate_bounds, with_margin
+from mission_server.flight.records import PlannedMission
+from mission_server.flight.settings import ManagerSettings, finite_number
+from mission_server.missions.items import MissionItem
+from mission_server.missions.spec_settings import MissionSpecError
+from mission_server.missions.translation import default_vehicle_block, mission_to_scenario
+from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
+from mission_server.planning.verification import always_avoided_windows, check_plan
 
 log = logging.getLogger(__name__)
 
 __all__ = ["MissionPlanner"]
 
 
-def _traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any, duration: float
+def traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any, duration: float
                      ) -> dict[str, Region]:
     """The picture's moving obstacles at plan time 0 = ``t0`` that can reach the scenario's
     workspace within ``duration`` s ({} without a picture)."""
@@ -60,11 +71,6 @@ def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options:
     the manager flies), or None when it does not apply (piecewise-affine car, no dwell task)
     or there is no time for it. ``options``: the :class:`~encoders.encoding.problem.EncoderOptions` of
     the plan's encoding (obstacle branching and inter-sample segments as it has them)."""
-    from encoders.bounds.relaxation import NotApplicable
-    from encoders.bounds.search import encoding_options, task_bound
-    from encoders.encoding.problem import EncoderOptions
-    from encoders.bounds.decomposition import BOUND_GAP_SHARE
-
     options = options if options is not None else EncoderOptions()
     if budget < 0.2:
         return None
@@ -74,7 +80,7 @@ def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options:
     except NotApplicable as exc:
         log.debug("no task bound: %s", exc)
         return None
-    except Exception:  # noqa: BLE001 - a bound is a bonus: the plan stands without it
+    except Exception:  # a bound is a bonus: the plan stands without it
         log.exception("the task bound failed")
         return None
     log.info("task bound %.6g (%s, %d boxes, %.2f s)", tb.bound, tb.status, tb.nodes, tb.time)
@@ -106,12 +112,6 @@ class MissionPlanner:
         ``t0``: the vehicle time the plan starts at (moving obstacles and traffic are placed
         for it); ``done``: tasks already done (a resumed cycle: only the rest is planned)."""
         plan_t0 = t0  # (t0 is reused below for the wall clock)
-        from encoders.encoding.encoder import encode
-        from encoders.encoding.problem import EncoderOptions, EncodingError
-        from mission_server.missions.spec_settings import MissionSpecError
-        from mission_server.missions.translation import mission_to_scenario
-        from mission_server.planning.planner import PlanSettings, solve_encoding
-
         s = self.settings
         mission, fence, rally = items
         if not mission:
@@ -126,7 +126,7 @@ class MissionPlanner:
             truth = mission_to_scenario(
                 mission, fence, rally, home, dataclasses.replace(spec_settings, vehicle_config=block, cost=cost),
                 s.moving_obstacles, initial_state={"x": float(start[0]), "y": float(start[1])})
-            derated = dataclasses.replace(spec_settings, vehicle_config=_derate(block, s.derate), cost=cost)
+            derated = dataclasses.replace(spec_settings, vehicle_config=derate_bounds(block, s.derate), cost=cost)
             planning = mission_to_scenario(mission, fence, rally, home, derated, s.moving_obstacles,
                                            initial_state={"x": float(start[0]), "y": float(start[1])})
         except MissionSpecError as e:
@@ -142,7 +142,7 @@ class MissionPlanner:
         if t0 is not None and epoch is not None:  # moving obstacles where they are at t0
             truth, planning = shift_moving(truth, t0 - epoch), shift_moving(planning, t0 - epoch)
         try:
-            planning, check = _with_margin(planning, s.margin)
+            planning, check = with_margin(planning, s.margin)
         except ValueError as e:
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED, f"mission infeasible: {e}", start, truth,
                                   items=items)
@@ -156,7 +156,7 @@ class MissionPlanner:
             traffic_version = pic.version()
             t_traffic = t0 if t0 is not None else now
             if t_traffic is not None:
-                traffic = _traffic_regions(pic, t_traffic, alt, planning, planning.horizon * planning.dt + 30.0)
+                traffic = traffic_regions(pic, t_traffic, alt, planning, planning.horizon * planning.dt + 30.0)
             planning, check = with_avoided(planning, traffic), with_avoided(check, traffic)
         if not planning.workspace.contains(np.atleast_2d(start), 0.0)[0]:
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
@@ -228,12 +228,6 @@ class MissionPlanner:
         (verified by :func:`~mission_server.planning.verification.check_plan`), or the full MILP's
         better plan found with it as hint before ``deadline`` (ending in the staged plan's
         final state, at rest, when ``keep_end``)."""
-        from encoders.solvers.backends import relative_gap
-        from encoders.bounds.decomposition import add_cost_cut
-        from encoders.encoding.encoder import encode
-        from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
-        from mission_server.planning.verification import always_avoided_windows, check_plan
-
         s = self.settings
         X, U = staged
         n = U.shape[0]
@@ -272,7 +266,7 @@ class MissionPlanner:
                                     clearance=max(s.margin, 1e-3))
             try:  # the staged plan's obstacle sides first (encoders.heuristics.side_search), then the full MILP
                 r = solve_encoding(check, settings, enc, hint=enc.hint_from(X, U), near=X, bound=bound)
-            except Exception:  # noqa: BLE001 - the staged plan stands
+            except Exception:  # the staged plan stands
                 log.exception("improving the staged plan failed")
                 r = None
             if r is not None and r.has_plan and r.verified and (not best.verified or r.objective < cost - 1e-9):
@@ -299,14 +293,12 @@ class MissionPlanner:
             cands = [it.z for it in mission if it.command == MAV_CMD_NAV_TAKEOFF and it.frame in relative]
             cands += [it.z for it in mission if it.command in (MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_LOITER_TIME)
                       and it.frame in relative]
-            alt = next((float(z) for z in cands if _finite(z) and z > 0), None)
+            alt = next((float(z) for z in cands if finite_number(z) and z > 0), None)
             if alt is None:
                 return None
         return float(alt)
 
     def _vehicle_block(self, spec_settings: Any) -> tuple[dict, Any]:
-        from mission_server.missions.translation import default_vehicle_block
-
         if spec_settings.vehicle_config is not None:
             return copy.deepcopy(dict(spec_settings.vehicle_config)), spec_settings.cost
         block, cost, _ = default_vehicle_block(spec_settings.vehicle)

@@ -6,11 +6,20 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
+from encoders.solvers.backends import BACKENDS
 from mission_server.flight.cycles import ResurveyError, parse_resurvey
 from mission_server.flight.setpoints import TYPE_MASK_POSITION_VELOCITY_ACCELERATION, TYPE_MASKS
+from mission_server.flight.traffic import TrafficError, TrafficSettings
+from mission_server.missions.spec_settings import (
+    MissionSpecError,
+    MissionSpecSettings,
+    MovingObstacle,
+    parse_mission_config,
+)
 
 __all__ = ["ManagerSettings", "ManagerSettingsError"]
 
@@ -112,9 +121,6 @@ class ManagerSettings:
         return parse_resurvey(self.resurvey)
 
     def __post_init__(self) -> None:
-        from encoders.solvers.backends import BACKENDS
-        from mission_server.missions.spec_settings import MissionSpecSettings, MovingObstacle
-
         if self.spec is None:
             self.spec = MissionSpecSettings()
         elif isinstance(self.spec, Mapping):
@@ -126,7 +132,7 @@ class ManagerSettings:
         self.moving_obstacles = tuple(obstacles)
         if self.home is not None:
             if not isinstance(self.home, (list, tuple)) or len(self.home) != 3 \
-                    or not all(_finite(v) for v in self.home):
+                    or not all(finite_number(v) for v in self.home):
                 raise ManagerSettingsError(f"home must be [lat, lon, alt] (three numbers), got {_show(self.home)}")
             self.home = tuple(float(v) for v in self.home)  # type: ignore[assignment]
         for name in ("backend", "replan_backend"):
@@ -137,27 +143,27 @@ class ManagerSettings:
         if self.first_plan not in ("staged", "milp"):
             raise ManagerSettingsError(f"first_plan must be 'staged' or 'milp', got {_show(self.first_plan)}")
         for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout", "stage_time"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
+            if not (finite_number(getattr(self, name)) and getattr(self, name) > 0):
                 raise ManagerSettingsError(f"{name} must be a positive number, got {_show(getattr(self, name))}")
         for name in ("margin", "improve_time", "offboard_warmup", "preplan_delay", "start_tolerance", "offboard_grace",
                      "late_report_period"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) >= 0):
+            if not (finite_number(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ManagerSettingsError(f"{name} must be a number >= 0, got {_show(getattr(self, name))}")
-        if not (_finite(self.gap) and 0 <= self.gap < 1):
+        if not (finite_number(self.gap) and 0 <= self.gap < 1):
             raise ManagerSettingsError(f"gap must be a relative gap in [0, 1), got {_show(self.gap)}")
-        if not (_finite(self.derate) and 0 < self.derate <= 1):
+        if not (finite_number(self.derate) and 0 < self.derate <= 1):
             raise ManagerSettingsError(f"derate must be a factor in (0, 1], got {_show(self.derate)}")
         for name, lo in (("threads", 1), ("window", 1), ("replan_nice", 0), ("cycle_plan_tries", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ManagerSettingsError(f"{name} must be an integer >= {lo}, got {_show(v)}")
-        if self.speedup is not None and not (_finite(self.speedup) and self.speedup > 0):
+        if self.speedup is not None and not (finite_number(self.speedup) and self.speedup > 0):
             raise ManagerSettingsError(f"speedup must be a positive number (or null: measured), "
                                        f"got {_show(self.speedup)}")
         if self.type_mask not in TYPE_MASKS:
             raise ManagerSettingsError(f"type_mask must be one of {', '.join(map(str, TYPE_MASKS))}, "
                                        f"got {_show(self.type_mask)}")
-        if self.takeoff_altitude is not None and not (_finite(self.takeoff_altitude) and self.takeoff_altitude > 0):
+        if self.takeoff_altitude is not None and not (finite_number(self.takeoff_altitude) and self.takeoff_altitude > 0):
             raise ManagerSettingsError(f"takeoff_altitude must be a positive number of metres, got "
                                        f"{_show(self.takeoff_altitude)}")
         if self.end_action not in ("land", "hold"):
@@ -170,20 +176,18 @@ class ManagerSettings:
             raise ManagerSettingsError(str(e)) from None
         for name in ("traffic_replan_time", "traffic_hold_timeout", "resume_wait", "vehicle_link_timeout",
                      "vehicle_link_wait", "gcs_link_timeout", "solver_grace", "cycle_retry_wait"):
-            if not (_finite(getattr(self, name)) and getattr(self, name) > 0):
+            if not (finite_number(getattr(self, name)) and getattr(self, name) > 0):
                 raise ManagerSettingsError(f"{name} must be a positive number of seconds, "
                                            f"got {_show(getattr(self, name))}")
         self.traffic = _traffic_settings(self.traffic, "traffic")
 
     @classmethod
-    def from_config(cls, data: Mapping[str, Any] | None, where: str = "config", **overrides: Any) -> "ManagerSettings":
+    def from_config(cls, data: Mapping[str, Any] | None, where: str = "config", **overrides: Any) -> ManagerSettings:
         """Settings from a configuration mapping: the ``mission_manager`` section (keys = the
         field names, except ``spec``, ``moving_obstacles`` and ``traffic``), the ``mission_spec``
         section (:func:`~mission_server.missions.spec_settings.parse_mission_config`) and the ``traffic``
         section (:meth:`~mission_server.flight.traffic.TrafficSettings.from_mapping`, or ``false``).
         ``overrides`` (e.g. from the command line) win; ``ordered=True`` sets ``spec.ordered``."""
-        from mission_server.missions.spec_settings import MissionSpecError, parse_mission_config
-
         data = data or {}
         if not isinstance(data, Mapping):
             raise ManagerSettingsError(f"{where}: expected a mapping at the top level")
@@ -225,7 +229,7 @@ def _show(v: Any, limit: int = 40) -> str:
     return text if len(text) <= limit else text[: limit - 4] + " ..."
 
 
-def _finite(v: Any) -> bool:
+def finite_number(v: Any) -> bool:
     """A real number (not a bool) that is finite as a float: a huge int (10**400) is not."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         return False
@@ -237,14 +241,10 @@ def _finite(v: Any) -> bool:
 
 def _traffic_settings(value: Any, where: str) -> Any:
     """``traffic`` of the settings: False (ignore ADSB_VEHICLE), a TrafficSettings, or None
-    (the defaults, when mission_server.flight.traffic is installed). A mapping is the config's
-    ``traffic:`` section (TrafficSettings.from_mapping; its errors name the key)."""
+    (the defaults). A mapping is the config's ``traffic:`` section (TrafficSettings.from_mapping;
+    its errors name the key)."""
     if value is False or value is None:
         return value
-    try:
-        from mission_server.flight.traffic import TrafficError, TrafficSettings
-    except ImportError as e:  # pragma: no cover - the traffic module ships with the server
-        raise ManagerSettingsError(f"{where}: traffic avoidance is not available ({e})") from None
     if isinstance(value, TrafficSettings):
         return value
     if isinstance(value, Mapping):

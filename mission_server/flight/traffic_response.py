@@ -27,7 +27,7 @@ from mission_server.flight.cycles import (
     traffic_clearance,
     with_avoided,
 )
-from mission_server.flight.mission_planner import _traffic_regions
+from mission_server.flight.mission_planner import traffic_regions
 from mission_server.flight.records import FlightRecord, Leg, PlannedMission
 from mission_server.flight.setpoints import PlanReference
 from mission_server.flight.settings import ManagerSettings
@@ -126,7 +126,7 @@ class TrafficResponse:
         model, dt = leg.base_plan.vehicle, leg.base_plan.dt
         pos_idx = list(model.position_index)
         k1 = k + 1
-        traffic = _traffic_regions(pic, t_start, pm.altitude, leg.base_plan, leg.N * dt)
+        traffic = traffic_regions(pic, t_start, pm.altitude, leg.base_plan, leg.N * dt)
         before = set(leg.traffic)
         leg.version, leg.traffic = version, tuple(sorted(traffic))
         leg.planning = with_avoided(leg.base_plan, traffic, k1 * dt)
@@ -195,7 +195,7 @@ class TrafficResponse:
         dt = leg.base_plan.dt
         t0 = t_start + ks * dt
         budget = max(0.3, 0.8 * (t0 - now) / max(tel.speedup, 1e-3))
-        traffic = _traffic_regions(pic, t0, pm.altitude, leg.base_plan, max(leg.N - ks, 0) * dt + 30.0)
+        traffic = traffic_regions(pic, t0, pm.altitude, leg.base_plan, max(leg.N - ks, 0) * dt + 30.0)
         spec = rest_spec(leg.truth.spec, rec.tasks_done, leg.truth.task_dwell)
         plan_sc = with_avoided(shift_moving(leg.base_plan, ks * dt), traffic, 0.0, spec=spec).with_initial_state(x_s)
         check_sc = with_avoided(shift_moving(leg.base_check, ks * dt), traffic, 0.0, spec=spec) \
@@ -220,7 +220,7 @@ class TrafficResponse:
                     job.error = "the plan failed its check: " + "; ".join(report.problems)
                     return
                 job.result = (X, U)
-            except Exception as exc:  # noqa: BLE001 - a failed job means holding
+            except Exception as exc:  # a failed job means holding
                 log.exception("rest-of-cycle plan failed")
                 job.error = f"{type(exc).__name__}: {exc}"
             finally:
@@ -245,7 +245,7 @@ class TrafficResponse:
             X, U = job.result
             states = np.vstack([_rows(leg.states, ks), X])
             inputs = np.vstack([_rows(leg.inputs, ks, zero=True), U])
-            traffic = _traffic_regions(pic, t_start, pm.altitude, leg.base_plan, (states.shape[0] - 1) * dt)
+            traffic = traffic_regions(pic, t_start, pm.altitude, leg.base_plan, (states.shape[0] - 1) * dt)
             k1 = k + 1
             positions = np.vstack([rec.flown[:k1], states[k1:, pos_idx]])
             c = first_conflict(positions, {**moving, **traffic}, dt, ks, 0.25 * s.margin)

@@ -70,7 +70,7 @@ __all__ = [
 
 #: The task-structure bound each encoding uses unless told otherwise: the default encoding
 #: proves optimality through :func:`encoders.bounds.decomposition.solve_with_task_bound`
-#: (issue 7: ws1 quadrotor cases proven in seconds); the paper's encoding stays the plain
+#: (the ws1 quadrotor cases are proven in seconds); the paper's encoding stays the plain
 #: reference.
 DEFAULT_TASK_BOUND = {"default": "prove", "paper": "off"}
 
@@ -152,6 +152,11 @@ class PlanResult:
     obstacles: list[str] = field(default_factory=list)
     message: str = ""
     x: np.ndarray | None = field(default=None, repr=False)  # the solver's full solution vector
+    #: the MILP searched only a subset of the model's motions (the unicycle's arc lattice): its
+    #: bound and gap, valid for that subset only (FORMAT.md); ``bound`` is then one valid for the model
+    subset_bound: float | None = None
+    subset_gap: float | None = None
+    subset_only: bool = False
 
     @property
     def has_plan(self) -> bool:
@@ -186,6 +191,9 @@ class PlanResult:
             "input_names": list(self.input_names),
             "obstacles": list(self.obstacles),
         })
+        if self.subset_only:
+            out["subset_bound"] = json_number(self.subset_bound)
+            out["subset_gap"] = json_number(self.subset_gap)
         if self.verification is not None:
             out["verification"] = self.verification.to_json()
         if self.infeasible_reasons:
@@ -291,10 +299,10 @@ def solve_encoding(
         stop_at_first=stop_at_first,
     )
     res, _ = solve(enc, backend, solve_settings, near=near, bound=bound)
-    return _result(scenario, settings, enc, res, enc.problem.horizon)
+    return plan_result(scenario, settings, enc, res, enc.problem.horizon)
 
 
-def _result(scenario, settings: PlanSettings, enc: Encoding, res: SolveResult, horizon: int) -> PlanResult:
+def plan_result(scenario, settings: PlanSettings, enc: Encoding, res: SolveResult, horizon: int) -> PlanResult:
     model = scenario.vehicle
     windows = always_avoided_windows(scenario.spec, scenario.dt, horizon)
     out = PlanResult(
@@ -337,6 +345,12 @@ def _result(scenario, settings: PlanSettings, enc: Encoding, res: SolveResult, h
         if cost < out.objective:
             out.objective = cost
             out.gap = relative_gap(cost, out.bound)
+    if enc.bound_is_subset:  # the solver's bound holds for the lattice only: no valid bound known
+        out.subset_only = True
+        out.subset_bound, out.subset_gap = out.bound, out.gap
+        out.bound = out.gap = None
+        if out.status == "optimal":
+            out.status = "feasible"
     return out
 
 

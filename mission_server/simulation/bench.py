@@ -50,7 +50,7 @@ from typing import Any
 from encoders.bounds.decomposition import encode_with_task_bound
 from encoders.encoding.problem import EncoderOptions, EncodingError
 from encoders.solvers.backends import BackendError, SolveSettings, get_backend, solve_lp_relaxation
-from mission_server.planning.planner import PlanSettings, _result, solve_encoding
+from mission_server.planning.planner import PlanSettings, plan_result, solve_encoding
 from mission_server.planning.scenario import embedded_scenario_names, load_scenario, resolve_scenario
 from mission_server.planning.strategies import (
     TASK_BOUND,
@@ -259,7 +259,7 @@ def _prove(sc, settings, enc, out: dict):
         out["task_bound"] = tb.bound
         out["task_bound_s"] = tb.time
     out["message"] = "; ".join(filter(None, [out.get("message", ""), res.message]))
-    return _result(sc, settings, enc, res, enc.problem.horizon), res
+    return plan_result(sc, settings, enc, res, enc.problem.horizon), res
 
 
 def _first_of_prove(sc, settings, enc, full, res):
@@ -273,7 +273,7 @@ def _first_of_prove(sc, settings, enc, full, res):
     first = dataclasses.replace(res, status="feasible", x=res.first_x,
                                 objective=enc.model.objective_value(res.first_x),
                                 solve_time=res.time_to_first, first_x=None)
-    return _result(sc, settings, enc, first, enc.problem.horizon)
+    return plan_result(sc, settings, enc, first, enc.problem.horizon)
 
 
 def _worker(conn, *args) -> None:
