@@ -1,4 +1,4 @@
-"""Regenerate the workspace 1 sample missions in this folder (``python mission_server/missions/samples.py``).
+"""Regenerate the workspace 1 sample missions in this folder (``python -m mission_server.missions.samples``).
 
 Workspace 1 of ``ws1-quadrotor-phi1.yaml`` placed around PX4 SITL's Zurich home
 (47.397742 N, 8.545594 E, 488 m) so that home is the scenario's start (0.5, 0.5): scenario
@@ -13,6 +13,14 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from mission_server.missions.geodesy import LocalFrame
+from mission_server.missions.items import MissionItem
+from mission_server.missions.plan_file import save_plan_file
+from mission_server.missions.spec_settings import MovingObstacle
+from mission_server.missions.wpl_file import save_wpl
 
 HERE = Path(__file__).resolve().parent
 HOME = (47.397742, 8.545594, 488.0)
@@ -30,15 +38,6 @@ M1 = ([(10.0, 1.5), (11.5, 1.5), (11.5, 3.0), (10.0, 3.0)], (-0.5, 0.0))
 
 
 def main() -> None:
-    import sys
-
-    sys.path.insert(0, str(HERE.parents[1]))
-    from mission_server.missions.geodesy import LocalFrame
-    from mission_server.missions.plan_file import save_plan_file
-    from mission_server.missions.wpl_file import save_wpl
-    from mission_server.missions.items import MissionItem
-    from mission_server.missions.spec_settings import MovingObstacle
-
     frame = LocalFrame(*HOME)
 
     def degE7(p):
@@ -46,21 +45,28 @@ def main() -> None:
         return int(round(lat * 1e7)), int(round(lon * 1e7))
 
     hx, hy = degE7(START)
-    mission = [MissionItem(0, 6, 22, param4=math.nan, x=hx, y=hy, z=ALT)]
+    rel_alt = mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+    mission = [MissionItem(0, rel_alt, mavlink.MAV_CMD_NAV_TAKEOFF, param4=math.nan, x=hx, y=hy, z=ALT)]
     for kind, c in TASKS:
         x, y = degE7(c)
         if kind == "waypoint":
-            mission.append(MissionItem(len(mission), 6, 16, param1=2.0, param2=0.75, param4=math.nan, x=x, y=y, z=ALT))
+            mission.append(MissionItem(len(mission), rel_alt, mavlink.MAV_CMD_NAV_WAYPOINT, param1=2.0, param2=0.75,
+                                       param4=math.nan, x=x, y=y, z=ALT))
         else:
-            mission.append(MissionItem(len(mission), 6, 19, param1=2.0, param3=0.75, param4=math.nan, x=x, y=y, z=ALT))
-    mission.append(MissionItem(len(mission), 2, 20))
+            mission.append(MissionItem(len(mission), rel_alt, mavlink.MAV_CMD_NAV_LOITER_TIME, param1=2.0,
+                                       param3=0.75, param4=math.nan, x=x, y=y, z=ALT))
+    mission.append(MissionItem(len(mission), mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH))
 
     fence = []
-    for cmd, poly in [(5001, WORKSPACE)] + [(5002, o) for o in OBSTACLES]:
+    inclusion = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
+    exclusion = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
+    for cmd, poly in [(inclusion, WORKSPACE)] + [(exclusion, o) for o in OBSTACLES]:
         for v in poly:
             x, y = degE7(v)
-            fence.append(MissionItem(len(fence), 5, cmd, param1=float(len(poly)), x=x, y=y, mission_type=1))
-    rally = [MissionItem(0, 6, 5100, x=hx, y=hy, z=ALT, mission_type=2)]
+            fence.append(MissionItem(len(fence), mavlink.MAV_FRAME_GLOBAL_INT, cmd, param1=float(len(poly)), x=x, y=y,
+                                     mission_type=mavlink.MAV_MISSION_TYPE_FENCE))
+    rally = [MissionItem(0, rel_alt, mavlink.MAV_CMD_NAV_RALLY_POINT, x=hx, y=hy, z=ALT,
+                         mission_type=mavlink.MAV_MISSION_TYPE_RALLY)]
 
     poly = []
     for v in M1[0]:
