@@ -62,8 +62,9 @@ from __future__ import annotations
 import logging
 import math
 from collections import OrderedDict, deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Sequence
+from typing import Any
 
 from mission_server.mavlink.links import (
     MISSION_PROTOCOL_TYPES,
@@ -560,7 +561,7 @@ class MissionProtocol:
     def _on_partial(self, src: Partner, msg: Any, now: float) -> list[Any]:
         return [mission_ack(*src, MissionResult.UNSUPPORTED, int(msg.mission_type))]
 
-    _HANDLERS: dict[str, Callable[["MissionProtocol", Partner, Any, float], list[Any]]] = {
+    _HANDLERS: dict[str, Callable[[MissionProtocol, Partner, Any, float], list[Any]]] = {
         "MISSION_COUNT": _on_count,
         "MISSION_ITEM_INT": _on_item,
         "MISSION_ITEM": _on_item,

@@ -13,14 +13,17 @@ two share (the loaded form, the rows, the limits, the error) is in
 
 .plan (QGroundControl JSON, ``fileType: Plan``)
     ``mission.items``: ``SimpleItem`` entries (``command``, ``frame``, ``params`` [p1..p4,
-    lat deg, lon deg, alt]; ``null`` params are NaN, ``autoContinue``). ``ComplexItem``
-    (survey, corridor scan, structure scan) is refused: it is a pattern QGroundControl
+    lat deg, lon deg, alt]; ``null`` params are NaN, ``autoContinue``). A transect-style
+    ``ComplexItem`` (survey, corridor scan) becomes the simple items QGroundControl saved with
+    it (``TransectStyleComplexItem.Items``, exactly what it uploads); another ``ComplexItem``
+    (structure scan, or one without those items) is refused: it is a pattern QGroundControl
     expands only when it uploads. ``mission.plannedHomePosition`` [lat, lon, alt] is the home.
     ``geoFence.polygons`` [{inclusion, polygon [[lat, lon], ...]}] become 5001 / 5002 vertex
     items (p1 = vertex count, frame 5, z 0), then ``geoFence.circles``
     [{inclusion, circle {center [lat, lon], radius}}] 5003 / 5004 items (p1 = radius), in
     that order (QGroundControl's upload order; a fence plan that interleaves circles and
-    polygons is saved in that order). ``rallyPoints.points`` [[lat, lon, alt]] become 5100
+    polygons is saved in that order), then ``geoFence.breachReturn`` [lat, lon, alt] as one
+    5000 item (fence return point, frame 6). ``rallyPoints.points`` [[lat, lon, alt]] become 5100
     items (frame 6, relative altitude). Float global frames in the file (0, 3, 10) map to
     their *_INT twins (5, 6, 11); saving maps them back.
 
@@ -42,7 +45,7 @@ QGC WPL 110 (read with ``pymavlink.mavwp``)
 
     The fence file has the same syntax (MAVProxy's ``fence save`` format): items 5001-5004
     in fence-plan order, and rally points (5100) may follow in the same file; 5000 (fence
-    return point) is ignored. pymavlink's own ``save`` prints lat/lon with 6 decimals
+    return point) is kept as a fence item. pymavlink's own ``save`` prints lat/lon with 6 decimals
     (~0.1 m), which does not round-trip degE7;
     :func:`~mission_server.missions.wpl_file.save_wpl` writes the same layout with 8 decimals.
 

@@ -30,14 +30,14 @@ to velocities and accelerations.
 from __future__ import annotations
 
 import math
-from typing import Union, overload
+from typing import overload
 
 import numpy as np
 from pyproj import CRS, Transformer
 
 __all__ = ["GeodesyError", "LocalFrame", "enu_to_ned", "ned_to_enu", "enu_to_ned_array", "ned_to_enu_array"]
 
-ArrayLike = Union[float, np.ndarray]
+ArrayLike = float | np.ndarray
 
 
 class GeodesyError(ValueError):

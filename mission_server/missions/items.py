@@ -21,27 +21,43 @@ mission (0)
     178  DO_CHANGE_SPEED         p1 speed type 0..3 (integer), p2 speed m/s >= -2
                                  (-1 no change, -2 default), p3 throttle %, no position
     ===  ======================  ========================================================
+
+    Kept commands (:data:`KEPT_COMMANDS`): accepted, stored and downloaded unchanged, reported
+    by the translation ("kept, not acted on"), because they do not change the path: 112 and
+    178 above, and the camera, gimbal, ROI and payload items QGroundControl's Plan view writes
+    for PX4: 115 CONDITION_YAW, 183 DO_SET_SERVO, 187 DO_SET_ACTUATOR, 189 DO_LAND_START,
+    195 DO_SET_ROI_LOCATION (a position), 196 DO_SET_ROI_WPNEXT_OFFSET, 197 DO_SET_ROI_NONE,
+    201 DO_SET_ROI, 202 DO_DIGICAM_CONFIGURE, 203 DO_DIGICAM_CONTROL, 204 DO_MOUNT_CONFIGURE,
+    205 DO_MOUNT_CONTROL, 206 DO_SET_CAM_TRIGG_DIST, 211 DO_GRIPPER, 214
+    DO_SET_CAM_TRIGG_INTERVAL, 530 SET_CAMERA_MODE, 531 SET_CAMERA_ZOOM, 1000 / 1001
+    DO_GIMBAL_MANAGER_PITCHYAW / _CONFIGURE, 2000 / 2001 IMAGE_START / STOP_CAPTURE, 2500 /
+    2501 VIDEO_START / STOP_CAPTURE. Their params are checked against the MAVLink spec's
+    minValue / maxValue / increment / enum (e.g. 206 p1 distance >= 0, p3 0 or 1; 2000 p3 an
+    integer >= 0; 115 p1 in [0, 360]); their empty and reserved params may be NaN. Loops
+    (177 DO_JUMP) and other path commands (17, 31, 93, 4501, ...) stay UNSUPPORTED.
 fence (1)
     5001 / 5002 polygon vertex inclusion / exclusion (p1 vertex count, an integer >= 3;
     5001 p2 inclusion group, an integer >= 0); 5003 / 5004 circle inclusion / exclusion
-    (p1 radius m > 0; 5003 p2 inclusion group).
+    (p1 radius m > 0; 5003 p2 inclusion group); 5000 NAV_FENCE_RETURN_POINT (the breach
+    return point, a position; p1-p4 reserved, NaN allowed), kept and not a region.
 rally (2)
     5100 NAV_RALLY_POINT.
 
 Frames
 ------
-Commands with a position (16, 19, 21, 22, 5001-5004, 5100) must use a global frame with
+Commands with a position (16, 19, 21, 22, 195, 5000-5004, 5100) must use a global frame with
 lat/lon in degE7: ``MAV_FRAME_GLOBAL_INT`` (5) or ``MAV_FRAME_GLOBAL_RELATIVE_ALT_INT`` (6).
 ``MAV_FRAME_GLOBAL`` (0) and ``MAV_FRAME_GLOBAL_RELATIVE_ALT`` (3) are accepted as aliases of
 5 and 6 with degE7 coordinates, as PX4 does, because QGroundControl sends them inside
 MISSION_ITEM_INT. Terrain frames (10, 11) are refused: the planner has no terrain model.
-Commands without a position (20, 112, 178) use ``MAV_FRAME_MISSION`` (2); a global frame
-is also accepted for them, since their x/y/z are not coordinates.
+Commands without a position (20, 112, 178 and the other kept ones) use ``MAV_FRAME_MISSION``
+(2); a global frame is also accepted for them, since their x/y/z are not coordinates.
 
 Parameters
 ----------
 Every float parameter must be finite, except the ones the MAVLink spec lets be NaN to
-mean "default" (listed above: the yaw / xtrack param 4). Infinity is never accepted.
+mean "default" (listed above: the yaw / xtrack param 4; the reserved params of the kept
+commands). Infinity is never accepted.
 Latitude must lie in [-90, 90] deg and longitude in [-180, 180] deg.
 
 Items that did not come from the wire (files, storage, :meth:`MissionProtocol.set_plan`)
@@ -69,9 +85,10 @@ import math
 import numbers
 import struct
 import zlib
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -83,6 +100,7 @@ __all__ = [
     "CommandSpec",
     "COMMANDS",
     "SUPPORTED_COMMANDS",
+    "KEPT_COMMANDS",
     "validate_item",
     "validate_plan",
     "plan_crc32",
@@ -173,7 +191,7 @@ class MissionItem:
     mission_type: int = 0
 
     @classmethod
-    def from_mavlink(cls, msg: Any) -> "MissionItem":
+    def from_mavlink(cls, msg: Any) -> MissionItem:
         """Build from a pymavlink MISSION_ITEM_INT, or a (deprecated) float MISSION_ITEM.
 
         A float MISSION_ITEM in a global frame carries degrees; they are converted to degE7.
@@ -203,7 +221,7 @@ class MissionItem:
         )
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "MissionItem":
+    def from_dict(cls, data: Mapping[str, Any]) -> MissionItem:
         """Inverse of :meth:`to_dict` (for storage); unknown keys are an error."""
         names = {f for f in cls.__dataclass_fields__}
         extra = set(data) - names
@@ -215,7 +233,7 @@ class MissionItem:
         """Plain dict of the fields (JSON friendly except for NaN)."""
         return {name: getattr(self, name) for name in self.__dataclass_fields__}
 
-    def with_seq(self, seq: int) -> "MissionItem":
+    def with_seq(self, seq: int) -> MissionItem:
         return replace(self, seq=seq)
 
     def params(self) -> tuple[float, float, float, float]:
@@ -262,13 +280,38 @@ def _int_range(lo: int, hi: int | None = None) -> Check:
     return check
 
 
+def _range(lo: float, hi: float) -> Check:
+    def check(v: float) -> bool:
+        return lo <= v <= hi
+
+    return check
+
+
+def _enum(name: str) -> tuple[Check, str]:
+    """A check that a param is one of the values of the MAVLink enum ``name`` (pymavlink's table)."""
+    values = frozenset(k for k, e in mavlink.enums[name].items() if not e.name.endswith("ENUM_END"))
+
+    def check(v: float) -> bool:
+        return float(v).is_integer() and int(v) in values
+
+    return check, f"must be a {name} value ({', '.join(str(k) for k in sorted(values))})"
+
+
+#: MAVLink target camera / gimbal ids are 0..255 (0: all)
+_DEVICE_ID = (_int_range(0, 255), "must be an integer id 0..255 (0: all)")
+_BOOL_PARAM = (_zero_or_one, "must be 0 or 1")
+
+
 @dataclass(frozen=True)
 class CommandSpec:
     """What one supported MAV_CMD may carry.
 
     ``positional``: x/y are lat/lon (degE7) and the frame must be global.
-    ``nan_ok``: indices (1..4, 7) of params that may be NaN ("use the default").
+    ``nan_ok``: indices (1..4, 7) of params that may be NaN ("use the default", or a reserved
+    param QGroundControl fills with NaN).
     ``checks``: param index -> predicate a finite value must satisfy, with a description.
+    ``kept``: the command does not change the path (camera, gimbal, payload, speed, delay):
+    it is stored and downloaded unchanged and reported by the translation, not acted on.
     """
 
     name: str
@@ -276,6 +319,7 @@ class CommandSpec:
     positional: bool
     nan_ok: frozenset[int] = frozenset()
     checks: Mapping[int, tuple[Check, str]] = field(default_factory=dict)
+    kept: bool = False
 
 
 COMMANDS: dict[int, CommandSpec] = {
@@ -295,12 +339,12 @@ COMMANDS: dict[int, CommandSpec] = {
     mavlink.MAV_CMD_NAV_TAKEOFF: CommandSpec("NAV_TAKEOFF", MissionType.MISSION, True, frozenset({4})),
     mavlink.MAV_CMD_CONDITION_DELAY: CommandSpec(
         "CONDITION_DELAY", MissionType.MISSION, False, frozenset(),
-        {1: (_nonneg, "delay must be >= 0 s")},
+        {1: (_nonneg, "delay must be >= 0 s")}, kept=True,
     ),
     mavlink.MAV_CMD_DO_CHANGE_SPEED: CommandSpec(
         "DO_CHANGE_SPEED", MissionType.MISSION, False, frozenset(),
         {1: (_int_range(0, 3), "speed type must be an integer 0..3"),
-         2: (lambda v: v >= -2.0, "speed must be >= 0 m/s (-1 no change, -2 default)")},
+         2: (lambda v: v >= -2.0, "speed must be >= 0 m/s (-1 no change, -2 default)")}, kept=True,
     ),
     mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION: CommandSpec(
         "NAV_FENCE_POLYGON_VERTEX_INCLUSION", MissionType.FENCE, True, frozenset(),
@@ -320,8 +364,94 @@ COMMANDS: dict[int, CommandSpec] = {
         "NAV_FENCE_CIRCLE_EXCLUSION", MissionType.FENCE, True, frozenset(),
         {1: (_positive, "circle radius must be > 0 m")},
     ),
+    mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT: CommandSpec(
+        "NAV_FENCE_RETURN_POINT", MissionType.FENCE, True, frozenset({1, 2, 3, 4}), kept=True,
+    ),
     mavlink.MAV_CMD_NAV_RALLY_POINT: CommandSpec("NAV_RALLY_POINT", MissionType.RALLY, True),
 }
+
+
+def _kept(name: str, nan_ok: Iterable[int] = (), checks: Mapping[int, tuple[Check, str]] | None = None, *,
+          positional: bool = False) -> CommandSpec:
+    return CommandSpec(name, MissionType.MISSION, positional, frozenset(nan_ok), dict(checks or {}), kept=True)
+
+
+#: Mission commands that do not change the path, as QGroundControl's Plan view writes them for
+#: PX4 (camera section, survey triggers, ROI, gimbal, payload). Their checks are the MAVLink
+#: spec's minValue / maxValue / increment / enum of each param; "empty" and "reserved" params
+#: may be NaN (QGroundControl sends NaN for reserved ones).
+COMMANDS.update({
+    mavlink.MAV_CMD_CONDITION_YAW: _kept(
+        "CONDITION_YAW", (7,),
+        {1: (_range(0.0, 360.0), "target angle must be in [0, 360] deg"),
+         2: (_nonneg, "angular speed must be >= 0 deg/s"),
+         3: (_int_range(-1, 1), "direction must be -1, 0 or 1"),
+         4: (_zero_or_one, "relative must be 0 or 1")}),
+    mavlink.MAV_CMD_DO_LAND_START: _kept("DO_LAND_START", (1, 2, 3, 4)),
+    mavlink.MAV_CMD_DO_SET_ROI_LOCATION: _kept(
+        "DO_SET_ROI_LOCATION", (1, 2, 3, 4), {1: _DEVICE_ID}, positional=True),
+    mavlink.MAV_CMD_DO_SET_ROI_WPNEXT_OFFSET: _kept("DO_SET_ROI_WPNEXT_OFFSET", (1, 2, 3, 4), {1: _DEVICE_ID}),
+    mavlink.MAV_CMD_DO_SET_ROI_NONE: _kept("DO_SET_ROI_NONE", (1, 2, 3, 4, 7), {1: _DEVICE_ID}),
+    mavlink.MAV_CMD_DO_SET_ROI: _kept(
+        "DO_SET_ROI", (4,),
+        {1: _enum("MAV_ROI"), 2: (_int_range(0), "waypoint index must be an integer >= 0"),
+         3: (_int_range(0), "ROI index must be an integer >= 0")}),
+    mavlink.MAV_CMD_DO_DIGICAM_CONFIGURE: _kept(
+        "DO_DIGICAM_CONFIGURE", (),
+        {1: (_int_range(0), "mode must be an integer >= 0"),
+         2: (_int_range(0), "shutter speed must be an integer >= 0"),
+         3: (_nonneg, "aperture must be >= 0"), 4: (_int_range(0), "ISO must be an integer >= 0"),
+         7: (_int_range(0), "engine cut-off must be an integer >= 0 ds")}),
+    mavlink.MAV_CMD_DO_DIGICAM_CONTROL: _kept("DO_DIGICAM_CONTROL"),
+    mavlink.MAV_CMD_DO_MOUNT_CONFIGURE: _kept(
+        "DO_MOUNT_CONFIGURE", (7,), {1: _enum("MAV_MOUNT_MODE"), 2: _BOOL_PARAM, 3: _BOOL_PARAM, 4: _BOOL_PARAM}),
+    mavlink.MAV_CMD_DO_MOUNT_CONTROL: _kept("DO_MOUNT_CONTROL", (1, 2, 3, 4), {7: _enum("MAV_MOUNT_MODE")}),
+    mavlink.MAV_CMD_DO_SET_CAM_TRIGG_DIST: _kept(
+        "DO_SET_CAM_TRIGG_DIST", (7,),
+        {1: (_nonneg, "trigger distance must be >= 0 m (0 stops)"),
+         2: (_int_range(-1), "shutter integration must be an integer >= -1 ms (-1 or 0: ignore)"),
+         3: (_zero_or_one, "trigger once must be 0 or 1"), 4: _DEVICE_ID}),
+    mavlink.MAV_CMD_DO_SET_CAM_TRIGG_INTERVAL: _kept(
+        "DO_SET_CAM_TRIGG_INTERVAL", (4, 7),
+        {1: (_int_range(-1), "trigger cycle must be an integer >= -1 ms"),
+         2: (_int_range(-1), "shutter integration must be an integer >= -1 ms"), 3: _DEVICE_ID}),
+    mavlink.MAV_CMD_DO_SET_SERVO: _kept(
+        "DO_SET_SERVO", (3, 4, 7),
+        {1: (_int_range(0), "servo instance must be an integer >= 0"),
+         2: (_int_range(0), "PWM must be an integer >= 0 us")}),
+    mavlink.MAV_CMD_DO_SET_ACTUATOR: _kept(
+        "DO_SET_ACTUATOR", (1, 2, 3, 4),
+        {i: (_range(-1.0, 1.0), "actuator value must be in [-1, 1] (NaN: ignore)") for i in (1, 2, 3, 4)}
+        | {7: (_int_range(0), "actuator set index must be an integer >= 0")}),
+    mavlink.MAV_CMD_DO_GRIPPER: _kept(
+        "DO_GRIPPER", (3, 4, 7),
+        {1: (_int_range(0), "gripper id must be an integer >= 0"), 2: _enum("GRIPPER_ACTIONS")}),
+    mavlink.MAV_CMD_SET_CAMERA_MODE: _kept(
+        "SET_CAMERA_MODE", (1, 3, 4, 7), {1: _DEVICE_ID, 2: _enum("CAMERA_MODE")}),
+    mavlink.MAV_CMD_SET_CAMERA_ZOOM: _kept(
+        "SET_CAMERA_ZOOM", (3, 4, 7), {1: _enum("CAMERA_ZOOM_TYPE"), 3: _DEVICE_ID}),
+    mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW: _kept(
+        "DO_GIMBAL_MANAGER_PITCHYAW", (1, 2, 3, 4, 7),
+        {1: (_range(-180.0, 180.0), "pitch must be in [-180, 180] deg"),
+         2: (_range(-180.0, 180.0), "yaw must be in [-180, 180] deg")}),
+    mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: _kept("DO_GIMBAL_MANAGER_CONFIGURE", (1, 2, 3, 4, 7)),
+    mavlink.MAV_CMD_IMAGE_START_CAPTURE: _kept(
+        "IMAGE_START_CAPTURE", (1, 4, 7),
+        {1: _DEVICE_ID, 2: (_nonneg, "interval must be >= 0 s"),
+         3: (_int_range(0), "total images must be an integer >= 0 (0: until stopped)"),
+         4: (_int_range(0), "sequence number must be an integer >= 1 (0: not a single capture)")}),
+    mavlink.MAV_CMD_IMAGE_STOP_CAPTURE: _kept("IMAGE_STOP_CAPTURE", (1, 2, 3, 4, 7), {1: _DEVICE_ID}),
+    mavlink.MAV_CMD_VIDEO_START_CAPTURE: _kept(
+        "VIDEO_START_CAPTURE", (3, 4, 7),
+        {1: (_int_range(0), "stream id must be an integer >= 0 (0: all)"),
+         2: (_nonneg, "status frequency must be >= 0 Hz"), 3: _DEVICE_ID}),
+    mavlink.MAV_CMD_VIDEO_STOP_CAPTURE: _kept(
+        "VIDEO_STOP_CAPTURE", (2, 3, 4, 7),
+        {1: (_int_range(0), "stream id must be an integer >= 0 (0: all)"), 2: _DEVICE_ID}),
+})
+
+#: the commands kept but not acted on (module docstring)
+KEPT_COMMANDS: frozenset[int] = frozenset(c for c, s in COMMANDS.items() if s.kept)
 
 SUPPORTED_COMMANDS: dict[MissionType, frozenset[int]] = {
     t: frozenset(c for c, s in COMMANDS.items() if s.mission_type == t) for t in MissionType

@@ -13,13 +13,14 @@ and the extension data. The readers of :mod:`~mission_server.missions.plan_file`
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from mission_server.missions.items import MissionItem, MissionType
+from mission_server.missions.items import COMMANDS, MissionItem, MissionType
 from mission_server.missions.spec_settings import MovingObstacle
 
 __all__ = [
@@ -120,7 +121,9 @@ def to_mavlink_items(rows: Iterable[WaypointRow], mission_type: int) -> list[Mis
     """Rows (degrees, float or *_INT frames) -> MissionItems as the protocol stores them.
 
     ``seq`` = index from 0; frames 0 / 3 / 10 -> 5 / 6 / 11; lat / lon of global frames ->
-    degE7 (rounded); for other frames params 5 / 6 are rounded to integers (NaN -> 0).
+    degE7 (rounded); for other frames params 5 / 6 are rounded to integers (NaN -> 0), and a
+    NaN param 7 becomes 0 unless the command lets it be NaN (the reserved param 7 of the
+    camera items QGroundControl writes as null).
     Raises ValueError for a global frame whose lat / lon is not finite.
     """
     out = []
@@ -132,7 +135,8 @@ def to_mavlink_items(rows: Iterable[WaypointRow], mission_type: int) -> list[Mis
             x = int(round(r.lat)) if math.isfinite(r.lat) else 0
             y = int(round(r.lon)) if math.isfinite(r.lon) else 0
         z = float(r.alt)
-        if math.isnan(z) and int(r.frame) not in GLOBAL_FRAMES_FLOAT_OR_INT:
+        spec = COMMANDS.get(int(r.command))
+        if math.isnan(z) and int(r.frame) not in GLOBAL_FRAMES_FLOAT_OR_INT and (spec is None or 7 not in spec.nan_ok):
             z = 0.0
         out.append(MissionItem(
             seq=seq, frame=frame, command=int(r.command), current=0, autocontinue=int(r.autocontinue),

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -172,16 +173,8 @@ def plan_from_json(data: Any, path: str | Path = "<plan>") -> MissionFile:
     mission = _mapping(data.get("mission"), p, "mission")
     rows: list[WaypointRow] = []
     raw_items = _list(mission.get("items"), p, "mission.items", "mission items")
-    for i, it in enumerate(raw_items):
-        key = f"mission.items[{i}]"
-        if not isinstance(it, Mapping):
-            raise MissionFileError(p, f"must be an object, got {_kind(it)}", key)
+    for key, it in _simple_items(raw_items, p):
         kind = it.get("type", "SimpleItem")
-        if kind == "ComplexItem":
-            what = it.get("complexItemType", "complex item")
-            raise MissionFileError(p, f"{cut_text(what)} (ComplexItem) is not supported: it is a pattern "
-                                      "QGroundControl expands on upload; upload it from QGroundControl, or replace it by simple "
-                                      "waypoints", key)
         if kind != "SimpleItem":
             raise MissionFileError(p, f"unknown item type {_short(kind)} (expected SimpleItem)", f"{key}.type")
         for k in ("command", "params"):
@@ -242,7 +235,9 @@ def plan_from_json(data: Any, path: str | Path = "<plan>") -> MissionFile:
         raise MissionFileError(p, f"{len(fence_rows)} fence items is more than {MAX_ITEMS} (MAVLink counts are 16-bit)",
                                "geoFence")
     if geofence.get("breachReturn") is not None:
-        notes.append("geoFence.breachReturn ignored")
+        la, lo, al = _latlon(geofence["breachReturn"], p, "geoFence.breachReturn", 3)
+        fence_rows.append(WaypointRow(mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT,
+                                      lat=la, lon=lo, alt=al))
     rally_rows = []
     rp = _mapping(data.get("rallyPoints"), p, "rallyPoints")
     for i, pt in enumerate(_list(rp.get("points"), p, "rallyPoints.points", "[lat, lon, alt] points")):
@@ -269,6 +264,34 @@ def plan_from_json(data: Any, path: str | Path = "<plan>") -> MissionFile:
         raise MissionFileError(p, str(e)) from None
 
 
+def _simple_items(raw_items: Sequence[Any], p: Path) -> list[tuple[str, Mapping[str, Any]]]:
+    """(key, item) of the mission's items, a transect-style ``ComplexItem`` (survey, corridor
+    scan) replaced by the simple items QGroundControl stored with it
+    (``TransectStyleComplexItem.Items``: what it uploads); another ``ComplexItem`` is refused."""
+    out: list[tuple[str, Mapping[str, Any]]] = []
+    for i, it in enumerate(raw_items):
+        key = f"mission.items[{i}]"
+        if not isinstance(it, Mapping):
+            raise MissionFileError(p, f"must be an object, got {_kind(it)}", key)
+        if it.get("type", "SimpleItem") != "ComplexItem":
+            out.append((key, it))
+            continue
+        what = it.get("complexItemType", "complex item")
+        inner = it.get("TransectStyleComplexItem")
+        stored = inner.get("Items") if isinstance(inner, Mapping) else None
+        if not isinstance(stored, list):
+            raise MissionFileError(p, f"{cut_text(what)} (ComplexItem) is not supported: it is a pattern "
+                                      "QGroundControl expands on upload and this one carries no expanded items "
+                                      "(TransectStyleComplexItem.Items); upload it from QGroundControl, "
+                                      "or replace it by simple waypoints", key)
+        for j, sub in enumerate(stored):
+            sub_key = f"{key}.TransectStyleComplexItem.Items[{j}]"
+            if not isinstance(sub, Mapping):
+                raise MissionFileError(p, f"must be an object, got {_kind(sub)}", sub_key)
+            out.append((sub_key, sub))
+    return out
+
+
 def _json_num(v: float) -> float | None:
     return None if math.isnan(v) else float(v)
 
@@ -285,11 +308,12 @@ def _fence_groups(fence: Sequence[MissionItem]) -> list[tuple[int, list[MissionI
                 raise ValueError(f"fence item {it.seq}: broken polygon (vertex count {it.param1!r})")
             out.append((it.command, list(fence[i:i + n])))
             i += n
-        elif it.command in (_CIRCLE_IN, _CIRCLE_OUT):
+        elif it.command in (_CIRCLE_IN, _CIRCLE_OUT, mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT):
             out.append((it.command, [it]))
             i += 1
         else:
-            raise ValueError(f"fence item {it.seq}: command {it.command} is not a fence polygon or circle")
+            raise ValueError(f"fence item {it.seq}: command {it.command} is not a fence polygon, circle or "
+                             "return point")
     return out
 
 
@@ -313,8 +337,13 @@ def plan_json(mission: Sequence[MissionItem], fence: Sequence[MissionItem] = (),
         })
         items.append(entry)
     polygons, circles = [], []
+    breach_return: list[float] | None = None
     for cmd, group in _fence_groups(list(fence)):
-        if cmd in (_POLYGON_IN, _POLYGON_OUT):
+        if cmd == mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT:
+            if breach_return is not None:
+                raise ValueError(f"fence item {group[0].seq}: a second fence return point (a .plan holds one)")
+            breach_return = [group[0].x / 1e7, group[0].y / 1e7, group[0].z]
+        elif cmd in (_POLYGON_IN, _POLYGON_OUT):
             if cmd == _POLYGON_IN and group[0].param2 != 0:
                 raise ValueError(f"fence item {group[0].seq}: inclusion group {group[0].param2:g} cannot be "
                                  "written to a .plan (no inclusion groups there)")
@@ -337,6 +366,8 @@ def plan_json(mission: Sequence[MissionItem], fence: Sequence[MissionItem] = (),
         "rallyPoints": {"points": [[r.x / 1e7, r.y / 1e7, r.z] for r in rally], "version": 2},
         "version": 1,
     }
+    if breach_return is not None:
+        data["geoFence"]["breachReturn"] = breach_return
     if home is None:
         del data["mission"]["plannedHomePosition"]
     if moving_obstacles:

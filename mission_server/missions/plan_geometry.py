@@ -6,7 +6,8 @@ around home (x east, y north metres): mission items become :class:`SurveyTask` r
 whole steps), fence items become :class:`FenceShape` polygons (vertex sequences, circles as
 inscribed or circumscribed polygons), rally points become points. It checks each item as it
 goes and raises :class:`~mission_server.missions.spec_settings.MissionSpecError` naming the
-item; what it ignores goes to ``notes``. The rules are those of
+item; what it ignores goes to ``notes``, and the items it keeps without acting on them (camera,
+gimbal, payload, speed items, the fence return point) to ``kept`` as well. The rules are those of
 :mod:`mission_server.missions.translation`, which turns the result into a scenario.
 """
 
@@ -50,7 +51,7 @@ def command_name(cmd: int) -> str:
         entry = mavlink.enums["MAV_CMD"].get(int(cmd))
         if entry is not None and not entry.name.endswith("ENUM_END"):
             return entry.name[len("MAV_CMD_"):] if entry.name.startswith("MAV_CMD_") else entry.name
-    except Exception:  # noqa: BLE001 - a name is a nicety
+    except Exception:  # a name is a nicety
         pass
     return f"command {cmd}"
 
@@ -90,6 +91,11 @@ class SurveyTask:
     dwell: float
     coords: list[list[float]]
 
+    @property
+    def pass_through(self) -> bool:
+        """A point the path passes within ``radius`` of, without stopping (dwell 0)."""
+        return self.dwell == 0
+
 
 @dataclass
 class FenceShape:
@@ -109,7 +115,8 @@ class FenceShape:
 
 class PlanReader:
     """Reads mission, fence and rally items in the local frame around ``home`` (see the module
-    docstring); collects what it ignores or rounds in ``notes``."""
+    docstring); collects what it ignores or rounds in ``notes``, and (mission type, seq,
+    command) of the items kept without acting on them in ``kept``."""
 
     def __init__(self, home: Sequence[float], settings: MissionSpecSettings) -> None:
         if home is None or len(home) not in (2, 3):
@@ -120,6 +127,12 @@ class PlanReader:
             raise MissionSpecError(f"home {tuple(home)!r}: {e}") from None
         self.s = settings
         self.notes: list[str] = []
+        self.kept: list[tuple[int, int, int]] = []
+
+    def _keep(self, item: MissionItem, mission_type: int, why: str) -> None:
+        plan = "mission" if mission_type == MissionType.MISSION else MissionType(mission_type).name.lower()
+        self.kept.append((int(mission_type), item.seq, item.command))
+        self.notes.append(f"{plan} item {item.seq} {command_name(item.command)}: kept, not acted on ({why})")
 
     # -- coordinates
     def local_point(self, item: MissionItem, mission_type: int) -> np.ndarray:
@@ -155,7 +168,7 @@ class PlanReader:
                                            f">= 0 s, got {hold!r}", item.seq, mt)
                 if cmd == mavlink.MAV_CMD_NAV_WAYPOINT and hold == 0 and not self.s.waypoints_as_tasks:
                     self.notes.append(f"mission item {item.seq}: NAV_WAYPOINT without hold time ignored "
-                                      "(not a survey task)")
+                                      "(not a survey task; waypoints_as_tasks is off)")
                     continue
                 radius = item.param2 if cmd == mavlink.MAV_CMD_NAV_WAYPOINT else abs(item.param3)
                 rparam = 2 if cmd == mavlink.MAV_CMD_NAV_WAYPOINT else 3
@@ -185,8 +198,7 @@ class PlanReader:
                                        "NAV_LOITER_TIME (19); ignored: NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH",
                                        item.seq, mt)
             else:
-                self.notes.append(f"mission item {item.seq}: {command_name(cmd)} ({cmd}) ignored (no effect on "
-                                  "the path)")
+                self._keep(item, mt, "no effect on the path")
         return out
 
     # -- fence plan
@@ -231,10 +243,11 @@ class PlanReader:
                 grp = int(item.param2) if incl and math.isfinite(item.param2) else 0
                 out.append(FenceShape(cmd, (item.seq,), coords, grp))
             elif cmd == mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT:
-                self.notes.append(f"fence item {item.seq}: FENCE_RETURN_POINT ignored")
+                self._keep(item, mt, "the breach return point is the autopilot's; the plan never leaves the fence")
             else:
                 raise MissionSpecError(f"{command_name(cmd)} ({cmd}) is not a fence item; fence plans hold "
-                                       "5001-5004 (polygon vertices and circles)", item.seq, mt)
+                                       "5001-5004 (polygon vertices and circles) and 5000 (return point)",
+                                       item.seq, mt)
             i += 1
         return out
 

@@ -68,8 +68,9 @@ class MissionSpecSettings:
     :func:`~mission_server.missions.horizon.estimate_horizon`). ``altitude``: the quadrotor's
     initial z (m above home; None: the vehicle block's). ``workspace_margin`` (m): margin of the
     bounding-box workspace. ``task_sides`` / ``circle_sides``: polygon sides of task / HOME /
-    RALLY regions and of fence circles. ``waypoints_as_tasks``: waypoints without hold become
-    pass-through tasks. ``speed_fraction``: fraction of the top speed assumed by the horizon
+    RALLY regions and of fence circles. ``waypoints_as_tasks``: waypoints without hold are
+    pass-through points of the path, in mission order (default; false: they are ignored).
+    ``speed_fraction``: fraction of the top speed assumed by the horizon
     estimate. ``max_distance`` (m): farthest position from home accepted.
     ``name``: scenario name.
     """
@@ -88,7 +89,7 @@ class MissionSpecSettings:
     workspace_margin: float = 2.0
     task_sides: int = 8
     circle_sides: int = 16
-    waypoints_as_tasks: bool = False
+    waypoints_as_tasks: bool = True
     speed_fraction: float = 0.75
     max_distance: float = 20_000.0
     name: str = "mission"
@@ -135,7 +136,7 @@ class MissionSpecSettings:
             raise MissionSpecError(f"setting name must be a non-empty string, got {self.name!r}")
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any] | None, where: str = "mission_spec") -> "MissionSpecSettings":
+    def from_mapping(cls, data: Mapping[str, Any] | None, where: str = "mission_spec") -> MissionSpecSettings:
         """Settings from a configuration mapping (keys = the field names); unknown keys are errors."""
         if data is None:
             return cls()
@@ -163,7 +164,7 @@ class MovingObstacle:
     name: str | None = None
 
     @classmethod
-    def from_mapping(cls, data: Any, where: str = "mtlObstacles[0]") -> "MovingObstacle":
+    def from_mapping(cls, data: Any, where: str = "mtlObstacles[0]") -> MovingObstacle:
         if not isinstance(data, Mapping):
             raise MissionSpecError(f"{where}: expected a mapping with polygon and velocity, got {type(data).__name__}")
         unknown = sorted(str(k) for k in data if k not in ("name", "polygon", "velocity"))
@@ -177,7 +178,8 @@ class MovingObstacle:
             raise MissionSpecError(f"{where}.polygon: expected a list of [lat, lon] pairs")
         for i, p in enumerate(poly):
             if (not isinstance(p, (list, tuple)) or len(p) != 2
-                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in p)):
+                    or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
+                               for c in p)):
                 raise MissionSpecError(f"{where}.polygon[{i}]: expected [lat, lon] in degrees, got {p!r}")
             if not (-90 <= p[0] <= 90 and -180 <= p[1] <= 180):
                 raise MissionSpecError(f"{where}.polygon[{i}]: [lat, lon] = {list(p)} out of range")

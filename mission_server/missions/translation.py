@@ -30,12 +30,20 @@ mission plan
       rounded UP to a whole number of steps of dt (2.2 s at dt = 0.5 -> 2.5 s; the rounding is
       listed in ``notes``). The task is ``F G[0,d] Ti``: some sample s with Ti at every
       sample of [s, s + d/dt], i.e. d seconds inside.
-    * ``NAV_WAYPOINT`` without hold: ignored by default (the planner chooses the path);
-      with ``waypoints_as_tasks`` it is a pass-through task ``F Ti`` (dwell 0).
-    * ``NAV_TAKEOFF`` (22), ``NAV_LAND`` (21), ``NAV_RETURN_TO_LAUNCH`` (20) and the
-      commands >= 100 without a path meaning (``DO_*``, ``CONDITION_*``) are ignored (noted).
-      The end of the mission is the end condition below, whatever RTL / LAND say.
-      ``DO_JUMP`` (177) is refused (a loop over items has no translation).
+    * ``NAV_WAYPOINT`` without hold (QGroundControl's default, p1 = 0) is a pass-through
+      point: a task Ti like the others (same radius rule: p2, or ``default_radius`` when 0)
+      with dwell 0, ``F Ti`` (the path comes within the acceptance radius at some sample).
+      Pass-through points keep their mission order, relative to each other and to the
+      neighbouring tasks: ``{path}`` below. With ``waypoints_as_tasks: false`` they are
+      ignored instead (noted) and the planner chooses the path. Any task of dwell 0 (a
+      ``NAV_LOITER_TIME`` of 0 s too) is a pass-through point.
+    * ``NAV_TAKEOFF`` (22), ``NAV_LAND`` (21), ``NAV_RETURN_TO_LAUNCH`` (20) are ignored
+      (noted): the end of the mission is the end condition below, whatever RTL / LAND say.
+      The commands >= 100 without a path meaning (camera, gimbal, ROI, payload, speed,
+      ``CONDITION_DELAY``: :data:`~mission_server.missions.items.KEPT_COMMANDS`) are kept,
+      not acted on: each is noted (``mission item 7 IMAGE_START_CAPTURE: kept, not acted
+      on (...)``) and listed in ``kept_items``. ``DO_JUMP`` (177) is refused (a loop over
+      items has no translation).
     * any other ``NAV_*`` command (< 100) moves the vehicle in a way the specification
       cannot express: :class:`MissionSpecError`.
 fence plan
@@ -50,7 +58,8 @@ fence plan
       several groups (inside any one group: a union, not convex) are refused.
     * no inclusion fence: the workspace is the bounding box of home, the start, the tasks,
       the rally regions and the static obstacles, grown by ``workspace_margin`` metres.
-    * 5000 (fence return point) is ignored (noted).
+    * 5000 (fence return point) is kept, not acted on (noted, in ``kept_items``): the
+      planned path never leaves the fence, the return point is the autopilot's business.
 rally plan and the end
     * each rally point (5100) is a region RALLY (one point) or RALLY1, RALLY2, ... (several):
       the regular ``task_sides``-gon inscribed in the circle of radius ``home_radius``.
@@ -73,7 +82,8 @@ moving obstacles
 
 The specification
 -----------------
-The default is ``{tasks} & {avoid} & {end}`` (``& {order}`` too when ``ordered``):
+The default is ``{tasks} & {avoid} & {end} & {path}`` (``& {order}`` instead of
+``{path}`` when ``ordered``):
 
 * ``{tasks}``: ``F G[0,d1] T1 & F G[0,d2] T2 & ...``
 * ``{avoid}``: ``G !(O1 | O2 | ... | M1 | ...)`` (``true`` without obstacles)
@@ -83,6 +93,11 @@ The default is ``{tasks} & {avoid} & {end}`` (``& {order}`` too when ``ordered``
   vehicle may touch T_i, visit T_{i+1} and come back to T_i for its dwell. A stricter order
   (no T_{i+1} before T_i's dwell) can be written with ``spec_template``, e.g.
   ``{tasks} & {avoid} & {end} & (!T2 U G[0,2] T1)``.
+* ``{path}``: the clauses of ``{order}`` for the consecutive pairs (T_i, T_{i+1}) of which
+  at least one is a pass-through point: a path through waypoints keeps their order, while
+  two survey tasks with hold times stay unordered unless ``ordered``. A clause whose later
+  region T_{i+1} contains the start (and T_i does not) could never hold (T_{i+1} is entered
+  at sample 0) and is left out, with a note; the same holds for ``{order}``.
 
 Staying in the workspace is not a formula: the workspace constraint of FORMAT.md holds at
 every sample. ``spec_template`` replaces the default with any formula of the MTL grammar
@@ -144,7 +159,7 @@ __all__ = [
 ]
 
 #: The placeholders of ``spec_template``.
-PLACEHOLDERS = ("tasks", "avoid", "end", "order", "default")
+PLACEHOLDERS = ("tasks", "avoid", "end", "order", "path", "default")
 _PLACEHOLDER_RE = re.compile(r"\{([^{}]*)\}")
 _RESERVED_RE = re.compile(r"[TO][0-9]+|RALLY[0-9]*|HOME")
 _INCLUSION_FENCES = (mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, mavlink.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION)
@@ -163,8 +178,11 @@ class MissionScenario(Scenario):
     for moving obstacles); ``workspace_items``: the inclusion fence seqs (empty: bounding box);
     ``rally_items``: rally region -> rally item seq; ``end_region``: the END formula text
     (None without end condition); ``spec_parts``: placeholder -> text; ``frame``: the local
-    frame; ``notes``: what was ignored or rounded; ``mapping``: the FORMAT.md mapping the
-    scenario was validated from (write it as YAML to replay with ``plan``).
+    frame; ``notes``: what was ignored, kept or rounded; ``kept_items``: (mission type, seq,
+    command) of the items stored but not acted on (camera, gimbal, payload, speed items, the
+    fence return point); ``pass_through``: the task names of dwell 0, in mission order;
+    ``mapping``: the FORMAT.md mapping the scenario was validated from (write it as YAML to
+    replay with ``plan``).
     """
 
     task_items: Mapping[str, int] = field(default_factory=dict)
@@ -177,6 +195,8 @@ class MissionScenario(Scenario):
     spec_parts: Mapping[str, str] = field(default_factory=dict)
     frame: LocalFrame | None = None
     notes: tuple[str, ...] = ()
+    kept_items: tuple[tuple[int, int, int], ...] = ()
+    pass_through: tuple[str, ...] = ()
     mapping: Mapping[str, Any] = field(default_factory=dict)
 
     @property
@@ -255,12 +275,15 @@ def mission_to_scenario(
         if s.cost is not None:
             cost = s.cost
     if block.get("model") != s.vehicle:
-        raise MissionSpecError(f"vehicle_config.model is {block.get('model')!r} but the vehicle setting is {s.vehicle!r}")
+        raise MissionSpecError(f"vehicle_config.model is {block.get('model')!r} "
+                               f"but the vehicle setting is {s.vehicle!r}")
     try:
         model = build_model(s.vehicle, block, s.dt)
     except ModelConfigError as e:
-        raise MissionSpecError(f"vehicle configuration: {('vehicle.' + e.key) if e.key else 'vehicle'}: {e.message}") from None
-    x0: dict[str, Any] = dict(block.get("initial_state") or {}) if isinstance(block.get("initial_state"), Mapping) else {}
+        raise MissionSpecError(f"vehicle configuration: {('vehicle.' + e.key) if e.key else 'vehicle'}: "
+                               f"{e.message}") from None
+    x0: dict[str, Any] = (dict(block.get("initial_state") or {}) if isinstance(block.get("initial_state"), Mapping)
+                          else {})
     ix, iy = model.position_index
     xname, yname = model.state_names[ix], model.state_names[iy]
     x0[xname], x0[yname] = 0.0, 0.0
@@ -305,7 +328,8 @@ def mission_to_scenario(
             raise MissionSpecError(f"moving obstacle {mname}: {e}") from None
         coords = local.tolist()
         regions[mname] = tr.region(mname, coords, None, mo.velocity)
-        region_coords[mname] = {"polygon": _round_coords(coords), "velocity": [float(mo.velocity[0]), float(mo.velocity[1])]}
+        region_coords[mname] = {"polygon": _round_coords(coords),
+                                "velocity": [float(mo.velocity[0]), float(mo.velocity[1])]}
         obstacle_items[mname] = ()
         moving.append(mname)
 
@@ -365,8 +389,9 @@ def mission_to_scenario(
                 raise MissionSpecError(f"{where} lies inside obstacle {oname} (exclusion {fz.label})", seq, mt)
 
     if not tasks and s.spec_template is None:
-        raise MissionSpecError("the mission has no survey task: give a NAV_WAYPOINT a hold time (param 1 > 0) "
-                               "or use NAV_LOITER_TIME (19)")
+        hint = ("add a NAV_WAYPOINT (16) or a NAV_LOITER_TIME (19)" if s.waypoints_as_tasks else
+                "give a NAV_WAYPOINT a hold time (param 1 > 0), use NAV_LOITER_TIME (19), or set waypoints_as_tasks")
+        raise MissionSpecError(f"the mission has no survey task: {hint}")
     static_union = unary_union([p for p, _ in obstacle_polys.values()]) if obstacle_polys else None
     for t in tasks:
         check_point(t.center, f"the task point of {t.name} ({command_name(t.command)})", t.seq, MissionType.MISSION)
@@ -391,7 +416,8 @@ def mission_to_scenario(
 
     # -- specification
     parts: dict[str, str] = {}
-    parts["tasks"] = " & ".join(f"F G[0,{format_number(t.dwell)}] {t.name}" if t.dwell > 0 else f"F {t.name}" for t in tasks) or "true"
+    parts["tasks"] = " & ".join(f"F G[0,{format_number(t.dwell)}] {t.name}" if t.dwell > 0 else f"F {t.name}"
+                                for t in tasks) or "true"
     avoid = list(obstacle_items)
     parts["avoid"] = f"G !({' | '.join(avoid)})" if len(avoid) > 1 else (f"G !{avoid[0]}" if avoid else "true")
     end_region: str | None = None
@@ -404,9 +430,10 @@ def mission_to_scenario(
         parts["end"] = f"F G {end_text}"
     else:
         parts["end"] = "true"
-    order = [f"(!{b.name} U {a.name})" for a, b in zip(tasks, tasks[1:])]
+    order, path = _order_clauses(tasks, start, tr.notes)
     parts["order"] = " & ".join(order) if order else "true"
-    default = [parts["tasks"], parts["avoid"], parts["end"]] + ([parts["order"]] if s.ordered else [])
+    parts["path"] = " & ".join(path) if path else "true"
+    default = [parts["tasks"], parts["avoid"], parts["end"], parts["order"] if s.ordered else parts["path"]]
     parts["default"] = " & ".join(p for p in default if p != "true") or "true"
     if s.spec_template is None:
         spec_text = parts["default"]
@@ -439,7 +466,8 @@ def mission_to_scenario(
         if end_region is not None:
             end_point = next(iter(rally.values()))[0] if rally else np.zeros(2)
         horizon = estimate_horizon(start, [(t.center, t.dwell) for t in tasks], end_point,
-                                   s.speed_fraction * top_speed(model), s.dt, ordered=s.ordered)
+                                   s.speed_fraction * top_speed(model), s.dt,
+                                   ordered=s.ordered or any(t.pass_through for t in tasks))
 
     scen_name = name or s.name
     mapping: dict[str, Any] = {
@@ -469,8 +497,29 @@ def mission_to_scenario(
         spec_parts=parts,
         frame=frame,
         notes=tuple(tr.notes),
+        kept_items=tuple(tr.kept),
+        pass_through=tuple(t.name for t in tasks if t.pass_through),
         mapping=_plain(mapping),
     )
+
+
+def _order_clauses(tasks: Sequence[SurveyTask], start: np.ndarray, notes: list[str]) -> tuple[list[str], list[str]]:
+    """(``{order}``, ``{path}``) clauses: ``(!b U a)`` for consecutive tasks (a, b), all pairs for
+    ``{order}``, the pairs with a pass-through point for ``{path}``. A pair whose region b
+    contains the start while a does not is left out of both (``!b`` fails at sample 0 before
+    ``a`` can hold), with a note."""
+    order: list[str] = []
+    path: list[str] = []
+    for a, b in zip(tasks, tasks[1:], strict=False):
+        if _inside(Polygon(b.coords), start) and not _inside(Polygon(a.coords), start):
+            notes.append(f"mission item {b.seq}: the start lies in {b.name}, so '{a.name} before {b.name}' "
+                         f"(!{b.name} U {a.name}) cannot hold and is left out")
+            continue
+        clause = f"(!{b.name} U {a.name})"
+        order.append(clause)
+        if a.pass_through or b.pass_through:
+            path.append(clause)
+    return order, path
 
 
 def _ordered_regions(coords: Mapping[str, Any], tasks: Sequence[SurveyTask]) -> dict[str, Any]:

@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 import re
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 from pymavlink import mavwp
 from pymavlink.dialects.v20 import common as mavlink
@@ -113,7 +114,7 @@ def _read_wpl(loader: Any, p: Path) -> list[Any]:
         raise MissionFileError(p, f"cannot read the file: {e.strerror or e}") from None
     except (mavwp.MAVWPError, ValueError, IndexError) as e:
         raise MissionFileError(p, f"not a valid QGC WPL file: {e}") from None
-    except Exception as e:  # noqa: BLE001 - pymavlink's reader on input the checks above let through
+    except Exception as e:  # pymavlink's reader on input the checks above let through
         raise MissionFileError(p, f"not a valid QGC WPL file (pymavlink: {type(e).__name__}: {e})") from None
     return [loader.wp(i) for i in range(loader.count())]
 
@@ -160,14 +161,12 @@ def load_wpl_fence(path: str | Path) -> tuple[list[MissionItem], list[MissionIte
     rows = [_row(m) for m in _read_wpl(mavwp.MissionItemProtocol_Fence(), p)]
     fence_rows, rally_rows, notes = [], [], []
     for i, r in enumerate(rows):
-        if r.command in FENCE_COMMANDS:
+        if r.command in FENCE_COMMANDS or r.command == mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT:
             fence_rows.append(r)
         elif r.command == mavlink.MAV_CMD_NAV_RALLY_POINT:
             rally_rows.append(r)
-        elif r.command == mavlink.MAV_CMD_NAV_FENCE_RETURN_POINT:
-            notes.append(f"{p.name} item {i}: FENCE_RETURN_POINT ignored")
         else:
-            raise MissionFileError(p, f"command {r.command} is not a fence (5001-5004) or rally (5100) item",
+            raise MissionFileError(p, f"command {r.command} is not a fence (5000-5004) or rally (5100) item",
                                    f"item {i}")
     try:
         return to_mavlink_items(fence_rows, MissionType.FENCE), to_mavlink_items(rally_rows, MissionType.RALLY), notes
