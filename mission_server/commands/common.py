@@ -50,73 +50,69 @@ def eprint(*parts: object) -> None:
     print(*parts, file=sys.stderr, flush=True)
 
 
+def plan_exit_code(result: Any, time_limit: float, what: str = "problem", *, written: bool = False) -> int:
+    """The exit code of a planning command for ``result`` (a PlanResult), with the reason on
+    stderr: 0 a verified plan, 1 a plan that failed its independent verification (a bug), 3
+    proven infeasible, 4 no plan within ``time_limit`` seconds."""
+    if result.has_plan and not result.verified:
+        eprint("internal error: plan failed verification: " + "; ".join(result.verification.problems))
+        if written:
+            eprint("this is a bug; the plan was written with verified = false")
+        return EXIT_INTERNAL
+    if result.has_plan:
+        return EXIT_OK
+    if result.status == "infeasible":
+        eprint(f"no plan: the {what} is infeasible" +
+               (": " + "; ".join(result.infeasible_reasons) if result.infeasible_reasons else ""))
+        return EXIT_INFEASIBLE
+    eprint(f"no plan within the time limit ({time_limit:g} s)")
+    return EXIT_NO_PLAN
+
+
 # --------------------------------------------------------------------------- argument types
+
+
+def _checked(text: str, convert: Callable[[str], Any], ok: Callable[[Any], bool], kind: str,
+             expected: str) -> Any:
+    """``convert(text)`` when it parses (else "expected KIND") and passes ``ok`` (else "expected
+    EXPECTED"): the shape of every numeric argument type below."""
+    try:
+        v = convert(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+    if not ok(v):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    return v
 
 
 def positive_float(text: str) -> float:
     """A finite number > 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return v
+    return _checked(text, float, lambda v: v > 0 and math.isfinite(v), "a number", "a positive number")
 
 
 def non_negative_float(text: str) -> float:
     """A finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return v
+    return _checked(text, float, lambda v: v >= 0 and math.isfinite(v), "a number", "a number >= 0")
 
 
 def finite_float(text: str) -> float:
     """Any finite number."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return v
+    return _checked(text, float, math.isfinite, "a number", "a finite number")
 
 
 def gap(text: str) -> float:
     """A relative optimality gap in [0, 1)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 <= v < 1:
-        raise argparse.ArgumentTypeError(f"expected a relative gap in [0, 1), e.g. 0.01, got {text!r}")
-    return v
+    return _checked(text, float, lambda v: 0 <= v < 1, "a number", "a relative gap in [0, 1), e.g. 0.01")
 
 
 def positive_int(text: str) -> int:
     """A whole number >= 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
-    return v
+    return _checked(text, int, lambda v: v >= 1, "a whole number", "a positive whole number")
 
 
 def non_negative_int(text: str) -> int:
     """A whole number >= 0 (a random seed)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
-    return v
+    return _checked(text, int, lambda v: v >= 0, "a whole number", "a whole number >= 0")
 
 
 def name_list(allowed: Sequence[str]) -> Callable[[str], list[str]]:

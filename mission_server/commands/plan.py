@@ -24,7 +24,6 @@ from mission_server.commands.common import (
     EXIT_INFEASIBLE,
     EXIT_INTERNAL,
     EXIT_NO_PLAN,
-    EXIT_OK,
     ProgressPrinter,
     eprint,
     fmt_num,
@@ -32,6 +31,7 @@ from mission_server.commands.common import (
     fmt_s,
     gap,
     load_scenario,
+    plan_exit_code,
     positive_float,
     positive_int,
     print_summary,
@@ -168,15 +168,4 @@ def run_plan(args: argparse.Namespace) -> int:
             lines.append(("plot", "not written: no plan"))
     print_summary(lines)
 
-    if result.has_plan and not result.verified:
-        eprint("internal error: plan failed verification: " + "; ".join(result.verification.problems))
-        eprint("this is a bug; the plan was written with verified = false")
-        return EXIT_INTERNAL
-    if result.has_plan:
-        return EXIT_OK
-    if status == "infeasible":
-        eprint("no plan: the problem is infeasible" +
-               (": " + "; ".join(result.infeasible_reasons) if result.infeasible_reasons else ""))
-        return EXIT_INFEASIBLE
-    eprint(f"no plan within the time limit ({settings.time_limit:g} s)")
-    return EXIT_NO_PLAN
+    return plan_exit_code(result, settings.time_limit, "problem", written=bool(args.out))

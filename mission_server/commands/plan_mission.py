@@ -73,6 +73,7 @@ from mission_server.commands.common import (
     eprint,
     gap,
     home_position,
+    plan_exit_code,
     positive_float,
     positive_int,
     print_summary,
@@ -441,14 +442,4 @@ def _plan_bare(args: argparse.Namespace, scenario: MissionScenario, lines: list[
     _files(args, lines, result, scenario, horizon_source, {"planner": "bare"})
     print_summary(lines)
 
-    if result.has_plan and not result.verified:
-        eprint("internal error: plan failed verification: " + "; ".join(result.verification.problems))
-        return EXIT_INTERNAL
-    if result.has_plan:
-        return EXIT_OK
-    if status == "infeasible":
-        eprint("no plan: the mission is infeasible" +
-               (": " + "; ".join(result.infeasible_reasons) if result.infeasible_reasons else ""))
-        return EXIT_INFEASIBLE
-    eprint(f"no plan within the time limit ({plan_settings.time_limit:g} s)")
-    return EXIT_NO_PLAN
+    return plan_exit_code(result, plan_settings.time_limit, "mission")
