@@ -17,7 +17,9 @@ What a client sees (see docs in :mod:`sitl_stubs.vehicle` for the command line):
 - Commands (COMMAND_LONG and COMMAND_INT), each answered by COMMAND_ACK: 400 arm/disarm
   (param2 = 21196 forces a disarm in the air), 22 takeoff (param7 altitude AMSL; NaN or 0
   -> MIS_TAKEOFF_ALT), 21 land, 20 return to launch, 176 DO_SET_MODE (PX4 main/sub mode
-  in param2/param3), 300 mission start, 17 loiter, 192 reposition, 92 guided enable,
+  in param2/param3; OFFBOARD without a recent setpoint: TEMPORARILY_REJECTED, as PX4),
+  300 mission start, 17 loiter, 192 reposition (no position: hold where the vehicle is, as
+  PX4's Pause from QGroundControl), 92 guided enable,
   511/510 set/get message interval, 512 request message, 520 autopilot capabilities,
   410 home position. Anything else: MAV_RESULT_UNSUPPORTED.
 - SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
@@ -47,21 +49,20 @@ import os
 import select
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect
 
-import numpy as np  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
+import numpy as np
+from pymavlink import mavutil
 
-from sitl_stubs.control import Setpoint  # noqa: E402
-from sitl_stubs.geo import (LocalFrame, attitude_enu_to_ned, enu_to_ned, ned_to_enu,  # noqa: E402
-                            rates_flu_to_frd, yaw_ned_to_enu)
-from sitl_stubs.models import load_stub_model  # noqa: E402
-from sitl_stubs.px4_modes import MANUAL_MAIN_MODES, custom_mode, decode_custom_mode, mode_from_px4  # noqa: E402
-from sitl_stubs.sim import FlightMode, Severity, VehicleSim  # noqa: E402
+from sitl_stubs.control import Setpoint
+from sitl_stubs.geo import LocalFrame, attitude_enu_to_ned, enu_to_ned, ned_to_enu, rates_flu_to_frd, yaw_ned_to_enu
+from sitl_stubs.models import load_stub_model
+from sitl_stubs.px4_modes import MANUAL_MAIN_MODES, custom_mode, decode_custom_mode, mode_from_px4
+from sitl_stubs.sim import FlightMode, Severity, VehicleSim
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before us
     os.environ["MAVLINK20"] = "1"
@@ -74,6 +75,7 @@ log = logging.getLogger("sitl_stubs")
 DEFAULT_HOME = (47.397742, 8.545594, 488.0)
 
 FORCE_DISARM_MAGIC = 21196
+_INT32_MAX = 2**31 - 1
 
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -167,7 +169,7 @@ class StubVehicle:
 
     def __init__(self, model: str = "quadrotor", mavlink_url: str = "udpin:127.0.0.1:14560",
                  home: Sequence[float] = DEFAULT_HOME, speedup: float = 1.0, *,
-                 scenario: Optional[str | Path] = None, offboard_timeout: float = 1.0,
+                 scenario: str | Path | None = None, offboard_timeout: float = 1.0,
                  physics_rate: float = 100.0, heading_deg: float = 90.0,
                  takeoff_altitude: float = 2.5, system_id: int = 1,
                  component_id: int = 1) -> None:
@@ -200,19 +202,19 @@ class StubVehicle:
         ]
         self._lock = threading.RLock()
         self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self._conn = None
         self._periods = dict(DEFAULT_STREAMS)
         self._next_due: dict[str, float] = {}
         self._statustext_id = 0
         self._warned_frames: set[int] = set()
         self._lagging_warned = False
-        self._last_status: Optional[tuple] = None
+        self._last_status: tuple | None = None
         self._clients = 0
-        self.error: Optional[BaseException] = None
+        self.error: BaseException | None = None
 
     # ---- lifecycle --------------------------------------------------------------------------
-    def start(self) -> "StubVehicle":
+    def start(self) -> StubVehicle:
         """Open the connection and start the worker thread. Raises OSError if the address
         cannot be bound."""
         if self._thread is not None:
@@ -235,7 +237,7 @@ class StubVehicle:
             self._conn.close()
             self._conn = None
 
-    def __enter__(self) -> "StubVehicle":
+    def __enter__(self) -> StubVehicle:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -525,10 +527,10 @@ class StubVehicle:
         params = [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z]
         self._command(msg, msg.command, params, msg.frame)
 
-    def _command(self, msg, cmd: int, p: list, frame: Optional[int]) -> None:
+    def _command(self, msg, cmd: int, p: list, frame: int | None) -> None:
         R = mavlink
         result = R.MAV_RESULT_UNSUPPORTED
-        after: Optional[Callable[[], None]] = None
+        after: Callable[[], None] | None = None
         with self._lock:
             s = self.sim
             if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
@@ -606,26 +608,33 @@ class StubVehicle:
         if mode is None:
             return R.MAV_RESULT_UNSUPPORTED
         ok, _ = self.sim.set_mode(mode)
-        return R.MAV_RESULT_ACCEPTED if ok else R.MAV_RESULT_DENIED
+        if ok:
+            return R.MAV_RESULT_ACCEPTED
+        # PX4 answers a mode its checks refuse now (OFFBOARD without a setpoint stream) so
+        return R.MAV_RESULT_TEMPORARILY_REJECTED if mode == FlightMode.OFFBOARD else R.MAV_RESULT_DENIED
 
-    def _reposition(self, p: list, frame: Optional[int]) -> int:
+    def _reposition(self, p: list, frame: int | None) -> int:
         R = mavlink
         if frame is None:  # COMMAND_LONG: degrees, altitude AMSL
             lat, lon, alt = p[4], p[5], p[6]
             frame = R.MAV_FRAME_GLOBAL
+        elif int(p[4]) in (0, _INT32_MAX) and int(p[5]) in (0, _INT32_MAX):
+            lat, lon, alt = math.nan, math.nan, p[6]
         else:
             lat, lon, alt = p[4] / 1e7, p[5] / 1e7, p[6]
-        if not (math.isfinite(lat) and math.isfinite(lon)):
-            return R.MAV_RESULT_DENIED
         if frame in (R.MAV_FRAME_GLOBAL_RELATIVE_ALT, R.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
             alt = alt + self.frame.home_alt if math.isfinite(alt) else alt
-        n, e, d = self.frame.to_local(lat, lon, alt if math.isfinite(alt) else math.nan)
+        if math.isfinite(lat) and math.isfinite(lon):
+            n, e, d = self.frame.to_local(lat, lon, alt if math.isfinite(alt) else math.nan)
+        else:  # PX4: no position (NaN, or 0/INT32_MAX in COMMAND_INT) holds where the vehicle is
+            n, e, _ = enu_to_ned(self.sim.position)
+            d = self.frame.home_alt - alt if math.isfinite(alt) else math.nan
         target = ned_to_enu((n, e, d))
         ok, _ = self.sim.reposition(target)
         return R.MAV_RESULT_ACCEPTED if ok else R.MAV_RESULT_DENIED
 
     @staticmethod
-    def _message_name(msg_id: int) -> Optional[str]:
+    def _message_name(msg_id: int) -> str | None:
         cls = mavlink.mavlink_map.get(msg_id)
         return None if cls is None else cls.msgname
 
@@ -720,7 +729,7 @@ class StubVehicle:
             prm.name.encode("ascii"), float(prm.value), mavlink.MAV_PARAM_TYPE_REAL32,
             len(self._params), index)
 
-    def _find_param(self, param_id, index: int) -> Optional[int]:
+    def _find_param(self, param_id, index: int) -> int | None:
         if index >= 0:
             return index if index < len(self._params) else None
         name = param_id.decode("ascii", "replace") if isinstance(param_id, bytes) else param_id

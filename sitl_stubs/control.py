@@ -78,7 +78,7 @@ class Setpoint:
         self.yaw_rate = float(self.yaw_rate)
 
     @classmethod
-    def hold(cls, position, yaw: float = math.nan) -> "Setpoint":
+    def hold(cls, position, yaw: float = math.nan) -> Setpoint:
         """Stay at ``position`` (ENU) with zero velocity."""
         return cls(position=position, velocity=(0.0, 0.0, 0.0), yaw=yaw)
 

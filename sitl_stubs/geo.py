@@ -22,7 +22,7 @@ local tangent plane to well under a millimetre.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from pyproj import Transformer

@@ -56,8 +56,8 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Callable, Iterable, Sequence
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -124,7 +124,7 @@ class Faults:
             object.__setattr__(self, name, _seconds(name, getattr(self, name)))
 
     @classmethod
-    def parse(cls, text: str, base: "Faults | None" = None) -> "Faults":
+    def parse(cls, text: str, base: Faults | None = None) -> Faults:
         """``"drop=0.2,duplicate=0.05"`` -> Faults (keys not given are taken from ``base``)."""
         values = asdict(base) if base is not None else {}
         known = [f.name for f in fields(cls)]
@@ -277,7 +277,7 @@ class LossyProxy:
         """The port clients send to (known once started when ``listen_port`` was 0)."""
 
     # ------------------------------------------------------------------ life cycle
-    def start(self) -> "LossyProxy":
+    def start(self) -> LossyProxy:
         if self._thread is not None:
             raise RuntimeError("the proxy is already running")
         client_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -310,7 +310,7 @@ class LossyProxy:
                 s.close()
         self._client_sock = self._target_sock = None
 
-    def __enter__(self) -> "LossyProxy":
+    def __enter__(self) -> LossyProxy:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -8,8 +8,6 @@ param3. These are the values MAVSDK and QGroundControl use for a MAV_AUTOPILOT_P
 
 from __future__ import annotations
 
-from typing import Optional
-
 from sitl_stubs.sim import FlightMode
 
 # PX4's src/modules/commander/px4_custom_mode.h (MAVLink has no enum for these). The stub keeps
@@ -59,7 +57,7 @@ def decode_custom_mode(value: int) -> tuple[int, int]:
     return (value >> 16) & 0xFF, (value >> 24) & 0xFF
 
 
-def mode_from_px4(main: int, sub: int) -> Optional[FlightMode]:
+def mode_from_px4(main: int, sub: int) -> FlightMode | None:
     """The stub mode for a PX4 (main, sub) pair, None if the stub has no such mode.
     OFFBOARD ignores the sub mode; AUTO with sub mode 0 or READY means HOLD."""
     if main == MAIN_OFFBOARD:

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import enum
 import math
-from typing import Optional
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -104,7 +103,7 @@ class VehicleSim:
         self.mode = FlightMode.HOLD
         self.failsafe = False
         self.messages: list[tuple[int, str]] = []
-        self._offboard_sp: Optional[Setpoint] = None
+        self._offboard_sp: Setpoint | None = None
         self._offboard_t = -math.inf
         self._mode_sp = Setpoint.hold(self.position)
         self._ground_time = 0.0
@@ -185,7 +184,7 @@ class VehicleSim:
         return min(float(np.hypot(*self.u)) / (amax * math.sqrt(2.0)), 1.0)
 
     @property
-    def offboard_setpoint(self) -> Optional[Setpoint]:
+    def offboard_setpoint(self) -> Setpoint | None:
         return self._offboard_sp
 
     def _say(self, severity: Severity, text: str) -> None:
@@ -246,7 +245,7 @@ class VehicleSim:
             self._enter_hold()
         return True, mode.value.lower()
 
-    def takeoff(self, altitude: Optional[float] = None) -> Result:
+    def takeoff(self, altitude: float | None = None) -> Result:
         """Climb to ``altitude`` metres above home (default ``takeoff_altitude``)."""
         if not self.armed:
             self._say(Severity.CRITICAL, "Takeoff denied: disarmed")

@@ -63,19 +63,20 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect
 
-import numpy as np  # noqa: E402
-import yaml  # noqa: E402
-from pymavlink import mavutil  # noqa: E402
-from pyproj import Geod  # noqa: E402
+import numpy as np
+import yaml
+from pymavlink import mavutil
+from pyproj import Geod
 
-from sitl_stubs.autopilot import DEFAULT_HOME  # noqa: E402
-from sitl_stubs.geo import LocalFrame  # noqa: E402
+from sitl_stubs.autopilot import DEFAULT_HOME
+from sitl_stubs.geo import LocalFrame
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # pymavlink was imported before us
     os.environ["MAVLINK20"] = "1"
@@ -158,7 +159,7 @@ class ScriptedIntruder:
         return np.asarray(self.position) + v * (s - self.start), v
 
     @classmethod
-    def from_mapping(cls, data: Any, index: int = 0) -> "ScriptedIntruder":
+    def from_mapping(cls, data: Any, index: int = 0) -> ScriptedIntruder:
         """From a YAML entry; ValueError naming ``intruders[index].key``."""
         where = f"intruders[{index}]"
         if not isinstance(data, Mapping):
@@ -302,7 +303,7 @@ class TrafficSender:
         self._conn: Any = None
         self._wall0 = 0.0
 
-    def start(self) -> "TrafficSender":
+    def start(self) -> TrafficSender:
         """Open the connection and start sending (script time 0 is now). Raises OSError."""
         if self._thread is not None:
             raise RuntimeError("the traffic sender is already running")
@@ -325,7 +326,7 @@ class TrafficSender:
             self._conn.close()
             self._conn = None
 
-    def __enter__(self) -> "TrafficSender":
+    def __enter__(self) -> TrafficSender:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

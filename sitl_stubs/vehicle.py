@@ -27,7 +27,7 @@ import logging
 import signal
 import sys
 import threading
-from typing import Sequence
+from collections.abc import Sequence
 
 from sitl_stubs.autopilot import DEFAULT_HOME, StubVehicle
 from sitl_stubs.models import MODEL_NAMES
@@ -40,7 +40,7 @@ def _triple(text: str) -> tuple[float, float, float]:
     try:
         lat, lon, alt = (float(p) for p in parts)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT (three numbers), got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT (three numbers), got {text!r}") from None
     return lat, lon, alt
 
 
@@ -48,7 +48,7 @@ def _positive(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
     if not v > 0:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return v
@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="pymavlink connection string (default: udpin:127.0.0.1:14560)")
     ap.add_argument("--home", type=_triple, default=DEFAULT_HOME, metavar="LAT,LON,ALT",
                     help="home / local origin: degrees, degrees, metres AMSL "
-                         "(default: %s)" % ",".join(str(v) for v in DEFAULT_HOME))
+                         f"(default: {','.join(str(v) for v in DEFAULT_HOME)})")
     ap.add_argument("--speedup", type=_positive, default=1.0, metavar="X",
                     help="simulated seconds per wall second (default 1)")
     ap.add_argument("--scenario", metavar="YAML",

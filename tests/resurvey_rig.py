@@ -131,6 +131,14 @@ def px4_main_mode(hb: Any) -> int:
     return (int(hb.custom_mode) >> 16) & 0xFF
 
 
+def offboard_shown(hb: Any) -> bool:
+    """A relayed HEARTBEAT of the vehicle in OFFBOARD: the server shows the ground station
+    AUTO.MISSION (main 4, sub 4) while it flies the vehicle in OFFBOARD (PX4 main mode 6), and
+    these tests never put the vehicle itself in AUTO.MISSION."""
+    cm = int(hb.custom_mode)
+    return (cm >> 16) & 0xFF == 6 or cm == (4 << 16 | 4 << 24)
+
+
 class StubProcess:
     """``python -m sitl_stubs.vehicle`` as a process (not ``python -m sitl_stubs``: importing
     that package's __main__ starts a vehicle), its output in ``log_path``."""

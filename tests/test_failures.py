@@ -38,7 +38,7 @@ from tests.failures_rig import FailureRig, Watch, max_gap
 from tests.loopback import one_task_mission
 from tests.resurvey_rig import (
     TimedGcs,
-    px4_main_mode,
+    offboard_shown,
     statustexts,
     task_mission,
     texts,
@@ -418,7 +418,7 @@ def _wait_offboard(rig: FailureRig, start: int, timeout: float):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for i, hb in vehicle_heartbeats(list(rig.gcs.msgs)):
-            if i >= start and px4_main_mode(hb) == 6:
+            if i >= start and offboard_shown(hb):
                 return i, hb
         time.sleep(0.05)
     return -1, None

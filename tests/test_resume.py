@@ -33,6 +33,7 @@ from tests.durability_rig import ServeProcess, download, same_items, upload
 from tests.loopback import HOME, Gcs, free_udp_port
 from tests.resurvey_rig import (
     StubProcess,
+    offboard_shown,
     probe_heartbeat,
     px4_main_mode,
     task_mission,
@@ -157,9 +158,9 @@ def test_sigkill_mid_cycle_then_restart_resumes_the_cycle_and_finishes_the_loop(
         # heartbeats relayed to the ground station before the resume decision (none when the
         # resume came before the next 1 Hz heartbeat) say the same
         before = [h for i, h in vehicle_heartbeats(list(gcs.msgs)) if n <= i < j]
-        assert all(h.base_mode & 128 and px4_main_mode(h) != 6 for h in before), before
+        assert all(h.base_mode & 128 and not offboard_shown(h) for h in before), before
         assert text == f"resuming cycle 1/2 after restart: tasks done {first}", text
-        k, _ = _wait_heartbeat(gcs, lambda hb: px4_main_mode(hb) == 6 and hb.base_mode & 128, 60, j)
+        k, _ = _wait_heartbeat(gcs, lambda hb: offboard_shown(hb) and hb.base_mode & 128, 60, j)
         assert k >= 0, servers[1].output()[-3000:]
         t_offboard = time.monotonic()
         # nothing lost: the same plan on download, from the restarted server

@@ -43,7 +43,7 @@ from mission_server.missions.spec_settings import MissionSpecSettings
 from mission_server.missions.translation import mission_to_scenario
 from tests.durability_rig import upload
 from tests.loopback import HOME, Rig, one_task_mission
-from tests.resurvey_rig import exclusion_square, px4_main_mode, task_mission, texts, vehicle_heartbeats, wait_text
+from tests.resurvey_rig import exclusion_square, offboard_shown, task_mission, texts, vehicle_heartbeats, wait_text
 from vehicles import build_model
 
 # ----------------------------------------------------------------------------- settings
@@ -250,10 +250,10 @@ def test_three_resurvey_cycles_each_satisfy_the_spec(tmp_path):
         assert current[-1] == (3, 5) or (3, 5) in current[-3:]  # seq = total, complete
         # no landing between cycles: OFFBOARD and in the air from the first OFFBOARD to the end
         hbs = vehicle_heartbeats(msgs)
-        first = next(i for i, hb in hbs if px4_main_mode(hb) == 6)
+        first = next(i for i, hb in hbs if offboard_shown(hb))
         end, _ = wait_text(rig.gcs, lambda t: t.startswith("mission complete"), 1)
         flying = [hb for i, hb in hbs if first <= i < end]
-        assert flying and all(px4_main_mode(hb) == 6 and hb.base_mode & 128 for hb in flying)
+        assert flying and all(offboard_shown(hb) and hb.base_mode & 128 for hb in flying)
         heights = [-m.z for m in msgs[first:end] if m.get_type() == "LOCAL_POSITION_NED"]
         assert min(heights) > 0.5, min(heights)
         # one record per cycle (and per plan) in the state store; nothing left to resume

@@ -326,8 +326,9 @@ def test_arm_takeoff_offboard_setpoint_and_failsafe_over_pymavlink(stub):
             conn.mav.set_position_target_local_ned_send(
                 0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 3576, *target, 0, 0, 0, 0, 0, 0, 0, 0)
 
-        # offboard without a recent setpoint stream is refused (the takeoff took > 1 s sim)
-        assert command(conn, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mavlink.MAV_RESULT_DENIED
+        # offboard without a recent setpoint stream is refused for now, as PX4 does it
+        # (TEMPORARILY_REJECTED; the takeoff took > 1 s sim)
+        assert command(conn, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         send_setpoint()
         assert command(conn, mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0) == mavlink.MAV_RESULT_ACCEPTED
         wait_msg(conn, "HEARTBEAT", 3.0, lambda m: decode_custom_mode(m.custom_mode)[0] == 6)

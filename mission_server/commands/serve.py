@@ -3,7 +3,10 @@
 ::
 
     python -m mission_server serve --vehicle udpout:127.0.0.1:14560 \\
-                                   --gcs udpin:127.0.0.1:14550 [--config server.yaml]
+                                   --gcs udpout:127.0.0.1:14550 [--config server.yaml]
+
+The default ground-station link speaks first to QGroundControl's default port on this machine
+(``udpout:127.0.0.1:14550``); QGroundControl on another machine: ``--gcs udpout:HOST:14550``.
 
 The server's options (:func:`add_server_arguments`: links, configuration file, state
 directory, telemetry log, signing key, duration, log level) make its
@@ -59,7 +62,9 @@ def add_server_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
     parser.add_argument("--vehicle", metavar="URL", default=None,
                         help=f"MAVLink connection to the vehicle (default {DEFAULT_VEHICLE_URL})")
     parser.add_argument("--gcs", metavar="URL", default=None,
-                        help=f"MAVLink connection for ground stations (default {DEFAULT_GCS_URL})")
+                        help=f"MAVLink connection for ground stations (default {DEFAULT_GCS_URL}: QGroundControl "
+                             "on this machine; on another one udpout:HOST:14550; udpin:0.0.0.0:PORT to be "
+                             "connected to)")
     parser.add_argument("--config", metavar="YAML", default=None,
                         help="server settings (see mission_server.mavlink.server.ServerConfig)")
     parser.add_argument("--state-dir", metavar="DIR", default=None,

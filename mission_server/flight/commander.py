@@ -6,6 +6,7 @@ aborts it (AUTO.LOITER, MISSION_CURRENT paused)."""
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -22,9 +23,16 @@ from mission_server.flight.status_reporter import MISSION_MODE_SUSPENDED
 from mission_server.mavlink.autopilot_modes import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER
 from mission_server.mavlink.links import mavlink
 
-__all__ = ["VehicleCommander"]
+__all__ = ["VehicleCommander", "MODE_TRIES", "MODE_RETRY_WAIT"]
+
+log = logging.getLogger(__name__)
 
 _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+#: a mode switch answered TEMPORARILY_REJECTED (PX4: the vehicle is not ready for it yet) is
+#: asked again, up to this many times in all, this many wall seconds apart
+MODE_TRIES = 4
+MODE_RETRY_WAIT = 0.5
 
 
 class VehicleCommander:
@@ -66,8 +74,18 @@ class VehicleCommander:
         raise FlightAborted(f"{what or f'command {command}'}: no COMMAND_ACK from the vehicle")
 
     def _set_mode(self, main: int, sub: int, *, tries: int = 3, what: str) -> int:
-        """DO_SET_MODE to a PX4 custom mode."""
-        return self.command(mavlink.MAV_CMD_DO_SET_MODE, _CUSTOM, main, sub, tries=tries, what=what)
+        """DO_SET_MODE to a PX4 custom mode (``tries`` sends per request without an answer);
+        TEMPORARILY_REJECTED is asked again, :data:`MODE_TRIES` times in all,
+        :data:`MODE_RETRY_WAIT` s apart."""
+        for attempt in range(MODE_TRIES):
+            r = self.command(mavlink.MAV_CMD_DO_SET_MODE, _CUSTOM, main, sub, tries=tries, what=what)
+            if r != mavlink.MAV_RESULT_TEMPORARILY_REJECTED or attempt == MODE_TRIES - 1:
+                return r
+            log.info("%s: mode %d/%d temporarily rejected by the vehicle; asking again in %g s (%d/%d)", what,
+                     main, sub, MODE_RETRY_WAIT, attempt + 2, MODE_TRIES)
+            if self._stop.wait(MODE_RETRY_WAIT):
+                return r
+        return r  # (not reached: the last try returns)
 
     def ask_streams(self) -> None:
         """LOCAL_POSITION_NED and ATTITUDE at ``telemetry_rate`` (fire and forget, every 10 s)."""
@@ -143,13 +161,15 @@ class VehicleCommander:
             raise FlightAborted(f"take-off did not reach {alt:g} m within {self.settings.takeoff_timeout:g} s")
 
     def _enter_offboard(self) -> None:
-        """Stream ``offboard_warmup`` vehicle seconds, then DO_SET_MODE to OFFBOARD."""
+        """Stream ``offboard_warmup`` vehicle seconds (at least: PX4 wants more than 1 s of
+        setpoints), then DO_SET_MODE to OFFBOARD."""
         tel = self.telemetry
         warm = self.settings.offboard_warmup
         t_w = tel.now() or 0.0
-        tel.wait_for(lambda: False, max(0.2, warm / max(tel.speedup, 0.05)))
-        if (tel.now() or 0.0) - t_w < warm * 0.9:
-            tel.wait_for(lambda: False, 0.5)
+        deadline = time.monotonic() + 2.0 + 2.0 * warm / max(tel.speedup, 0.05)
+        while (tel.now() or t_w) - t_w < warm and time.monotonic() < deadline:
+            if self._stop.wait(0.02):
+                break
         r = self._set_mode(PX4_MAIN_OFFBOARD, 0, what="offboard")
         if r != mavlink.MAV_RESULT_ACCEPTED:
             raise FlightAborted(f"OFFBOARD refused by the vehicle (MAV_RESULT {r})")
@@ -173,7 +193,9 @@ class VehicleCommander:
 
             tel.wait_for(settled, 3.0 / max(tel.speedup, 0.05))
             if self.settings.end_action == "land" and aerial:
-                r = self.command(mavlink.MAV_CMD_NAV_LAND, what="land")
+                # lat/lon NaN: land where it is (0/0 would be a position); altitude and yaw unused
+                r = self.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan,
+                                 what="land")
                 what = "landing"
             else:
                 r = self._set_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, what="hold")

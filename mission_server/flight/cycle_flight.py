@@ -24,12 +24,13 @@ from encoders.encoding.problem import EncoderOptions
 from encoders.mtl import holds, parse
 from encoders.mtl.syntax import format_number
 from encoders.regions import labels
-from mission_server.flight.aborts import FlightAborted, LinkLost
+from mission_server.flight.aborts import FlightAborted, LinkLost, MissionPaused
 from mission_server.flight.checks import dwell_done, plan_holding
-from mission_server.flight.cycles import shift_moving
+from mission_server.flight.cycles import braking_states, shift_moving
 from mission_server.flight.records import FlightRecord, Leg, PlannedMission
 from mission_server.flight.replans import ReplanJob, ReplanRunner, Throttle
 from mission_server.flight.setpoints import PlanReference
+from mission_server.flight.telemetry import planner_state
 from mission_server.flight.traffic_response import RestJob, TrafficMeter, TrafficResponse
 from mission_server.mavlink.links import mavlink
 from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings
@@ -157,6 +158,8 @@ class CycleRun:
         free = self.hold is None and self.job is None
         if free and self._ended(N):
             return True
+        if m.pause.requested():
+            self._pause(now)
         self._check_offboard(now)
         on_time = self.k_rec >= 0 and self.k_rec == kv
         self._collect_replan()
@@ -170,9 +173,26 @@ class CycleRun:
         return False
 
     def on_inactivation(self) -> None:
-        """A replan still running when the cycle ends: no new replan until it returns."""
+        """A replan (or a rest-of-cycle plan) still running when the cycle ends: no new one
+        until it returns."""
         if self.rj is not None and self.rj.thread.is_alive():
             self.flight.replan_stuck = self.rj.thread
+        if self.job is not None and self.job.thread is not None and self.job.thread.is_alive():
+            self.flight.rest_stuck = self.job.thread
+
+    def _pause(self, now: float) -> None:
+        """A ground station paused the mission: brake to a hold where the vehicle is now (a
+        straight deceleration as the reference, from vehicle time ``now``) and cut the cycle."""
+        m, tel = self.m, self.m.telemetry
+        k = min(max(self.k_rec, 0), self.leg.N)
+        st = tel.state_at(now)
+        x = self.leg.states[k].copy()
+        if st is not None:
+            att = tel.attitude if m.settings.measured_attitude or not self.aerial else None
+            x = planner_state(self.model, x, st[0], st[1], att)
+        B, _ = braking_states(self.model, x, self.dt)
+        m.reference.set(PlanReference.from_plan(self.model, B, self.pm.altitude), now)
+        raise MissionPaused(f"paused {now - self.t_start:.1f} s into the cycle")
 
     def on_flown(self) -> None:
         """The cycle flown to its end: the record keeps the plan flown and its truth."""
@@ -196,7 +216,7 @@ class CycleRun:
             self.k_rec = j
             try:
                 self._monitor(self.k_rec)
-            except Exception as exc:  # noqa: BLE001
+            except Exception as exc:
                 log.exception("monitor failed")
                 self.m.reporter.status(mavlink.MAV_SEVERITY_ERROR,
                                        f"manager error (monitor): {exc}; flying the last verified plan")

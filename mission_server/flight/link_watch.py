@@ -102,7 +102,7 @@ class LinkWatch:
             try:
                 self.check_link()
                 self.check_gcs()
-            except Exception:  # noqa: BLE001 - the watch must go on
+            except Exception:  # the watch must go on
                 log.exception("link watch failed")
 
     # -- the vehicle link

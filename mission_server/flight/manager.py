@@ -8,7 +8,9 @@ commander (:mod:`~mission_server.flight.commander`), the reference output
 (:mod:`~mission_server.flight.reference_output`), the cycle flight
 (:mod:`~mission_server.flight.cycle_flight`), the resurvey loop
 (:mod:`~mission_server.flight.resurvey_loop`), resume after a restart
-(:mod:`~mission_server.flight.resume`) and the status reporter
+(:mod:`~mission_server.flight.resume`), pause and resume by a ground station
+(:mod:`~mission_server.flight.pause`), the mode the ground station sees
+(:mod:`~mission_server.flight.mission_mode`) and the status reporter
 (:mod:`~mission_server.flight.status_reporter`). docs/flight.md describes the life cycle of a
 mission, what each part does, and the threads and locks.
 """
@@ -25,7 +27,9 @@ from mission_server.flight.commander import VehicleCommander
 from mission_server.flight.cycle_flight import CycleFlight
 from mission_server.flight.cycles import CycleRecord
 from mission_server.flight.link_watch import LinkWatch, OutageRecovery
+from mission_server.flight.mission_mode import MissionModeView
 from mission_server.flight.mission_planner import MissionPlanner
+from mission_server.flight.pause import PauseResume
 from mission_server.flight.plan_runner import PlanRunner
 from mission_server.flight.records import FlightRecord, PlannedMission
 from mission_server.flight.reference_output import ReferenceOutput
@@ -37,6 +41,7 @@ from mission_server.flight.status_reporter import StatusReporter
 from mission_server.flight.telemetry import VehicleTelemetry
 from mission_server.flight.traffic import TrafficPicture, TrafficSettings
 from mission_server.mavlink.links import mavlink
+from mission_server.mavlink.protocol import PlanRejected
 from mission_server.missions.geodesy import LocalFrame
 from mission_server.missions.items import MissionItem, MissionType
 
@@ -61,7 +66,8 @@ class MissionManager:
     receives every STATUSTEXT the manager sends.
 
     The parts (docs/flight.md): ``gate``, ``plans``, ``links``, ``outage``, ``reference``,
-    ``commander``, ``cycle_flight``, ``resurvey_loop``, ``resume``, ``reporter``. ``lock``
+    ``commander``, ``cycle_flight``, ``resurvey_loop``, ``resume``, ``pause``, ``mode_view``,
+    ``reporter``. ``lock``
     guards ``state``, ``planned``, ``flight`` and the gate's uploads; ``wake`` wakes the
     worker; ``stop_event`` is set by :meth:`stop`; ``epoch`` is the vehicle time of the first
     cycle's time 0.
@@ -86,6 +92,7 @@ class MissionManager:
         self._traffic_home: tuple[float, float, float] | None = None
         self.epoch: float | None = None  # vehicle time of the first cycle's time 0
         self.resumed_at: float | None = None  # monotonic time the resume decision was taken
+        self.mode_view = MissionModeView()
         self.reporter = StatusReporter(server, on_event)
         self.links = LinkWatch(s, self.telemetry, server, self.reporter.status, lambda: self.state == "flying",
                                self._situation, self.stop_event)
@@ -100,18 +107,23 @@ class MissionManager:
         self.cycle_flight = CycleFlight(self)
         self.outage = OutageRecovery(self)
         self.resume = RestartResume(self)
+        self.pause = PauseResume(self)
 
     # ------------------------------------------------------------------ wiring
     def attach(self) -> MissionManager:
         """Install the hooks on the server (chaining hooks already there)."""
         s = self.server
         self._prev_hooks = {"on_plan_changed": s.on_plan_changed, "on_vehicle_message": s.on_vehicle_message,
-                            "on_gcs_message": s.on_gcs_message}
+                            "on_gcs_message": s.on_gcs_message, "on_set_current": s.on_set_current}
+        s.on_set_current = self._on_set_current
         s.on_plan_changed = self._on_plan_changed
         s.on_vehicle_message = self._on_vehicle_message
         s.on_gcs_message = self._on_gcs_message
         s.on_mission_start = self._on_mission_start
         s.on_mission_mode = self._on_mission_mode
+        s.on_mission_mode_message = self._on_mission_mode_message
+        s.on_mission_pause = self.pause.request_pause
+        s.on_heartbeat_mode = self.mode_view.shown
         return self
 
     def start(self) -> MissionManager:
@@ -184,6 +196,16 @@ class MissionManager:
             prev(mission_type, items)  # may veto (PlanRejected propagates)
         self.gate.plan_changed(mission_type, items, flying)
 
+    def _on_set_current(self, seq: int) -> None:
+        """A ground station sets the current item (DO_SET_MISSION_CURRENT, MISSION_SET_CURRENT):
+        refused while a mission flies (PlanRejected: DENIED with a STATUSTEXT), since the
+        manager plans the order of the tasks itself; else the previous hook decides."""
+        if self.state == "flying":
+            raise PlanRejected(reason="the server plans the order")
+        prev = self._prev_hooks.get("on_set_current")
+        if prev is not None:
+            prev(seq)
+
     def _on_vehicle_message(self, msg: Any) -> None:
         if msg.get_type() == "ADSB_VEHICLE":
             self._on_traffic(msg)
@@ -205,10 +227,30 @@ class MissionManager:
             prev(msg)
 
     def _on_mission_start(self, first: int, last: int) -> int:
-        return self.gate.request_start(mavlink.MAV_CMD_MISSION_START)
+        return self._request_start(mavlink.MAV_CMD_MISSION_START)
 
     def _on_mission_mode(self, base: int, main: int, sub: int) -> int:
-        return self.gate.request_start(mavlink.MAV_CMD_DO_SET_MODE)
+        return self._request_start(mavlink.MAV_CMD_DO_SET_MODE)
+
+    def _on_mission_mode_message(self, base: int, main: int, sub: int) -> None:
+        """The SET_MODE message to AUTO.MISSION (QGroundControl): a start like DO_SET_MODE's,
+        without a COMMAND_ACK (the HEARTBEAT shows the mode). Repeated while the mission
+        starts or flies (QGroundControl asks up to three times until the HEARTBEAT says
+        Mission), it is the same request and says nothing."""
+        if self.pause.request_resume():
+            return
+        with self.lock:
+            busy = self.state == "flying" or self.gate.start_request is not None
+        if not busy and self.gate.request_start(mavlink.MAV_CMD_DO_SET_MODE, ack=False) in (
+                mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
+            self.mode_view.start(eager=True)  # QGroundControl looks for the mode now, then arms
+
+    def _request_start(self, command: int) -> int:
+        """The start gate's answer to a start command; a start while paused is the resume
+        (ACCEPTED)."""
+        if self.pause.request_resume():
+            return mavlink.MAV_RESULT_ACCEPTED
+        return self.gate.request_start(command)
 
     def _on_traffic(self, msg: Any) -> None:
         """ADSB_VEHICLE from either link into the traffic picture, stamped with vehicle time."""
@@ -218,7 +260,7 @@ class MissionManager:
             return
         try:
             pic.update(msg, now)
-        except Exception:  # noqa: BLE001 - a malformed report must not stop the relay
+        except Exception:  # a malformed report must not stop the relay
             log.exception("traffic update failed")
 
     def traffic_picture(self) -> Any:
@@ -245,7 +287,7 @@ class MissionManager:
             self.wake.clear()
             try:
                 self._step()
-            except Exception as exc:  # noqa: BLE001 - the worker must survive
+            except Exception as exc:  # the worker must survive
                 log.exception("mission manager step failed")
                 self.reporter.status(mavlink.MAV_SEVERITY_ERROR, f"manager error: {type(exc).__name__}: {exc}")
                 with self.lock:
@@ -274,6 +316,8 @@ class MissionManager:
         pm = self.gate.on_active(request, dirty, home)
         if pm is not None:
             self.resurvey_loop.fly(pm, cycles=self.settings.cycles)
+        elif request is not None and self.mode_view.phase == "starting":
+            self.mode_view.set(None)  # the start was refused: the vehicle's own mode again
 
     # ------------------------------------------------------------------ waiting (tests, demo)
     def wait_state(self, states: Sequence[str], timeout: float) -> bool:

@@ -26,7 +26,7 @@ def run_niced(fn: Callable[[], None], nice: int, timeout: float | None = None) -
                 pass
         try:
             fn()
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+        except BaseException as exc:  # re-raised in the caller
             box["error"] = exc
 
     t = threading.Thread(target=body, name="mission-flight", daemon=True)

@@ -66,7 +66,7 @@ class PlanRunner:
         start = start_position(self.telemetry)
         try:
             pm = self.planner.plan(items, home, key, start, t0=t0, done=tuple(done))
-        except Exception as exc:  # noqa: BLE001 - reported, never raised into the worker
+        except Exception as exc:  # reported, never raised into the worker
             log.exception("planning failed")
             pm = PlannedMission(key, "failed", mavlink.MAV_RESULT_FAILED,
                                 f"no plan: internal error: {type(exc).__name__}: {exc}", start, items=items)

@@ -96,7 +96,7 @@ class ReplanRunner:
         def work() -> None:
             try:
                 job.record = planner.make_step(k1, x1, history)
-            except BaseException as exc:  # noqa: BLE001 - reported by the flight loop
+            except BaseException as exc:  # reported by the flight loop
                 job.error = exc
             finally:
                 job.finished = tel.now()

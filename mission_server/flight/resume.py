@@ -49,7 +49,7 @@ class RestartResume:
             return
         try:
             raw = store.load_progress()
-        except Exception as exc:  # noqa: BLE001 - StateStoreError: named file, reported
+        except Exception as exc:  # StateStoreError: named file, reported
             reporter.status(mavlink.MAV_SEVERITY_ERROR, f"cannot resume: {exc}")
             return
         if raw is None:

@@ -21,7 +21,7 @@ import numpy as np
 
 from encoders.mtl import holds, robustness
 from encoders.regions import labels, margins
-from mission_server.flight.aborts import FlightAborted, LinkLost
+from mission_server.flight.aborts import FlightAborted, LinkLost, MissionPaused
 from mission_server.flight.cycles import CycleRecord, cycles_text, region_clearance
 from mission_server.flight.niced_thread import run_niced
 from mission_server.flight.records import FlightRecord, PlannedMission
@@ -156,6 +156,7 @@ class ResurveyLoop:
         self.cycles: int | None = None
         self.pm: PlannedMission | None = None
         self.rec: FlightRecord | None = None
+        self.ending = False  # the end action runs (a pause is not taken any more)
 
     new_record = staticmethod(new_record)
 
@@ -166,6 +167,8 @@ class ResurveyLoop:
         tasks of the first cycle done before a restart of the server."""
         m = self.m
         self.recorder.reset_tally()
+        self.ending = False
+        m.mode_view.start()
         self.pm, self.rec = pm, new_record(pm, first_cycle, resumed)
         with m.lock:
             m.state = "flying"
@@ -184,7 +187,7 @@ class ResurveyLoop:
             self._abort(cycles, str(exc), str(exc))
             if not m.stop_event.is_set():  # stopping the server keeps the progress: a restart resumes
                 m.reporter.store_call("clear_progress")
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             log.exception("flight failed")
             aborted = True
             self._abort(cycles, f"{type(exc).__name__}: {exc}", f"manager error: {type(exc).__name__}: {exc}")
@@ -192,6 +195,8 @@ class ResurveyLoop:
         finally:
             rec = self.rec
             rec.wall_end = time.monotonic()
+            m.mode_view.set(None)
+            m.pause.reset()
             with m.lock:
                 self.resurveying = False
                 m.state = "complete" if rec.outcome == "complete" and not aborted else "aborted"
@@ -223,6 +228,10 @@ class ResurveyLoop:
                 run_niced(functools.partial(m.cycle_flight.fly, pm, rec), m.settings.replan_nice)
             except LinkLost as lost:  # plan the rest of the cycle once the link is back
                 pm, rec = m.outage.resume_cycle(pm, rec, cycles, str(lost))
+                self._current(pm, rec)
+                continue
+            except MissionPaused:  # hold; plan the rest of the cycle on resume
+                pm, rec = m.pause.hold(pm, rec, cycles)
                 self._current(pm, rec)
                 continue
             self.recorder.complete(pm, rec, cycles)
@@ -326,6 +335,7 @@ class ResurveyLoop:
     def end_mission(self, pm: PlannedMission, cycles: int | None) -> None:
         """MISSION_CURRENT complete, the loop's summary, settle, then the end action."""
         m = self.m
+        self.ending = True
         n_items = len(pm.items[0])
         if cycles is not None:
             count, ok, clear = self.recorder.tally

@@ -49,8 +49,9 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -160,7 +161,7 @@ class PlanReference:
         self.dt, self.t0, self.hermite = float(dt), float(t0), bool(hermite)
 
     @classmethod
-    def from_plan(cls, model: Any, states: np.ndarray, altitude: float = 0.0, t0: float = 0.0) -> "PlanReference":
+    def from_plan(cls, model: Any, states: np.ndarray, altitude: float = 0.0, t0: float = 0.0) -> PlanReference:
         """The reference of a plan's states (see :func:`plan_motion`)."""
         P, V, hermite = plan_motion(model, states, altitude)
         return cls(P, V, model.dt, t0, hermite=hermite)
@@ -244,7 +245,7 @@ class SetpointStreamer:
         r = float(self._rate() if callable(self._rate) else self._rate)
         return r if math.isfinite(r) and r > 0 else 10.0
 
-    def start(self) -> "SetpointStreamer":
+    def start(self) -> SetpointStreamer:
         if self._thread is not None:
             raise RuntimeError("the setpoint streamer is already running")
         self._stop.clear()
@@ -280,7 +281,7 @@ class SetpointStreamer:
                             del self.intervals[:-1000]
                     self._last_sent = now
                     self.count += 1
-            except Exception as exc:  # noqa: BLE001 - the stream must go on
+            except Exception as exc:  # the stream must go on
                 self.errors += 1
                 self.last_error = exc
             period = 1.0 / self.rate()

@@ -45,7 +45,8 @@ class ManagerSettings:
     setpoints per vehicle second. ``type_mask``: 3072 (position, velocity, acceleration; the
     default: without the acceleration feed-forward a position controller lags a / (kp kv)
     behind an accelerating reference), 3520 (position, velocity) or 3576 (position).
-    ``offboard_warmup``: vehicle seconds of setpoints before OFFBOARD. ``takeoff_altitude``
+    ``offboard_warmup``: vehicle seconds of setpoints before OFFBOARD (more than 1: PX4
+    takes OFFBOARD only from a stream it has had for more than a second). ``takeoff_altitude``
     (m above home; None: the NAV_TAKEOFF item's relative altitude, else the first task's, else
     the vehicle block's). ``end_action``: ``land`` or ``hold``. ``preplan_delay``: wall seconds
     of quiet after an upload before planning. ``start_tolerance`` (m): a plan made from
@@ -92,7 +93,7 @@ class ManagerSettings:
     speedup: float | None = None
     setpoint_rate: float = 20.0
     type_mask: int = TYPE_MASK_POSITION_VELOCITY_ACCELERATION
-    offboard_warmup: float = 1.0
+    offboard_warmup: float = 1.5
     takeoff_altitude: float | None = None
     end_action: str = "land"
     preplan_delay: float = 1.5
@@ -149,6 +150,9 @@ class ManagerSettings:
                      "late_report_period"):
             if not (finite_number(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ManagerSettingsError(f"{name} must be a number >= 0, got {_show(getattr(self, name))}")
+        if not self.offboard_warmup > 1.0:
+            raise ManagerSettingsError(f"offboard_warmup must be more than 1 s of vehicle time (PX4 enters OFFBOARD "
+                                       f"only after setpoints for more than 1 s), got {_show(self.offboard_warmup)}")
         if not (finite_number(self.gap) and 0 <= self.gap < 1):
             raise ManagerSettingsError(f"gap must be a relative gap in [0, 1), got {_show(self.gap)}")
         if not (finite_number(self.derate) and 0 < self.derate <= 1):
@@ -163,7 +167,8 @@ class ManagerSettings:
         if self.type_mask not in TYPE_MASKS:
             raise ManagerSettingsError(f"type_mask must be one of {', '.join(map(str, TYPE_MASKS))}, "
                                        f"got {_show(self.type_mask)}")
-        if self.takeoff_altitude is not None and not (finite_number(self.takeoff_altitude) and self.takeoff_altitude > 0):
+        if self.takeoff_altitude is not None \
+                and not (finite_number(self.takeoff_altitude) and self.takeoff_altitude > 0):
             raise ManagerSettingsError(f"takeoff_altitude must be a positive number of metres, got "
                                        f"{_show(self.takeoff_altitude)}")
         if self.end_action not in ("land", "hold"):

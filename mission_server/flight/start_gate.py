@@ -88,8 +88,10 @@ class StartGate:
         return float(np.linalg.norm(np.asarray(a) - np.asarray(b))) <= self.m.settings.start_tolerance
 
     # -- the start (server thread)
-    def request_start(self, command: int) -> int:
-        """COMMAND_ACK result of a start request (docs/flight.md, The start); never blocks."""
+    def request_start(self, command: int, *, ack: bool = True) -> int:
+        """COMMAND_ACK result of a start request (docs/flight.md, The start); never blocks.
+        ``ack``: a final COMMAND_ACK follows an IN_PROGRESS (False for the SET_MODE message,
+        which has none)."""
         m = self.m
         with m.lock:
             if m.state == "flying" or self.start_request is not None:
@@ -113,11 +115,12 @@ class StartGate:
                     return mavlink.MAV_RESULT_ACCEPTED
                 m.reporter.status(mavlink.MAV_SEVERITY_ERROR, pm.message)
                 return pm.result
-            self.start_request = {"command": command, "src": self.last_command_src}
+            self.start_request = {"command": command, "src": self.last_command_src if ack else None}
             if self.planning_key != key:
                 self.dirty_since = -math.inf  # plan now
             m.wake.set()
-            m.reporter.status(mavlink.MAV_SEVERITY_INFO, "mission start: planning, the final COMMAND_ACK follows")
+            m.reporter.status(mavlink.MAV_SEVERITY_INFO, "mission start: planning, the final COMMAND_ACK follows"
+                              if ack else "mission start: planning")
             return mavlink.MAV_RESULT_IN_PROGRESS
 
     # -- the worker

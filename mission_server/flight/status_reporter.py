@@ -61,7 +61,7 @@ class StatusReporter:
         if self.on_event is not None:
             try:
                 self.on_event(text)
-            except Exception:  # noqa: BLE001 - a printing error must not stop the manager
+            except Exception:  # a printing error must not stop the manager
                 log.exception("on_event failed")
 
     @staticmethod
@@ -114,7 +114,7 @@ class StatusReporter:
             return None
         try:
             return getattr(store, method)(*args)
-        except Exception as exc:  # noqa: BLE001 - StateStoreError names the file
+        except Exception as exc:  # StateStoreError names the file
             log.exception("state store %s failed", method)
             if time.monotonic() - self._store_warned > 10.0:
                 self._store_warned = time.monotonic()

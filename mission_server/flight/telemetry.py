@@ -121,9 +121,8 @@ class VehicleTelemetry:
             if len(self._clock) < 2:
                 return 1.0
             w1, t1 = self._clock[-1]
-            for w0, t0 in self._clock:
-                if w1 - w0 <= 4.0:
-                    break
+            # the oldest sample at most 4 s before the newest (at worst the newest itself)
+            w0, t0 = next(c for c in self._clock if w1 - c[0] <= 4.0)
             if w1 - w0 < 0.5:
                 return 1.0
             return min(max((t1 - t0) / (w1 - w0), 0.05), 200.0)

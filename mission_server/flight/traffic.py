@@ -223,7 +223,7 @@ class TrafficSettings:
             object.__setattr__(self, name, int(v))
 
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any] | None, where: str = "traffic") -> "TrafficSettings":
+    def from_mapping(cls, data: Mapping[str, Any] | None, where: str = "traffic") -> TrafficSettings:
         """Settings from a config section; None (an empty section) gives the defaults.
 
         Raises TrafficError naming ``where.key`` for an unknown key or a bad value.
@@ -267,7 +267,8 @@ class Intruder:
         p = np.array(self.position, dtype=float).reshape(-1)
         v = np.array(self.velocity, dtype=float).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p[:2])):
-            raise TrafficError(f"intruder {self.icao:06X}: position must be finite (east, north, up), got {self.position!r}")
+            raise TrafficError(f"intruder {self.icao:06X}: position must be finite (east, north, up), "
+                               f"got {self.position!r}")
         if v.shape != (3,) or not np.all(np.isfinite(v)):
             raise TrafficError(f"intruder {self.icao:06X}: velocity must be finite (v_east, v_north, v_up), "
                                f"got {self.velocity!r}")
@@ -327,7 +328,8 @@ class TrafficPicture:
         if not isinstance(settings, TrafficSettings):
             raise TrafficError(f"settings must be TrafficSettings, got {type(settings).__name__}")
         if not isinstance(frame, LocalFrame):
-            raise TrafficError(f"frame must be a mission_server.missions.geodesy.LocalFrame, got {type(frame).__name__}")
+            raise TrafficError("frame must be a mission_server.missions.geodesy.LocalFrame, "
+                               f"got {type(frame).__name__}")
         self.settings = settings
         self.frame = frame
         self._lock = threading.RLock()
@@ -589,7 +591,8 @@ class TrafficPicture:
                     self._counts["duplicate"] += 1
                 return False
             if d["t_fix"] < old.t_fix:
-                return self._reject(f"out of order: fix {old.t_fix - d['t_fix']:.1f} s older than the last", _Icao(icao))
+                return self._reject(f"out of order: fix {old.t_fix - d['t_fix']:.1f} s older than the last",
+                                    _Icao(icao))
         horizontal, source = d["horizontal"], "reported"
         if horizontal is None:
             horizontal, source = np.zeros(2), "none"
@@ -671,7 +674,8 @@ def _as_area(area: Any) -> BaseGeometry:
     try:
         xmin, ymin, xmax, ymax = (float(v) for v in area)
     except (TypeError, ValueError):
-        raise TrafficError(f"area must be a shapely geometry, a Region or (xmin, ymin, xmax, ymax), got {area!r}") from None
+        raise TrafficError(f"area must be a shapely geometry, a Region or (xmin, ymin, xmax, ymax), "
+                           f"got {area!r}") from None
     if not (xmin <= xmax and ymin <= ymax):
         raise TrafficError(f"area (xmin, ymin, xmax, ymax) has min > max: {area!r}")
     return box(xmin, ymin, xmax, ymax)

@@ -4,7 +4,13 @@ answers the mission protocol itself.
 ::
 
     python -m mission_server serve --vehicle udpout:127.0.0.1:14560 \\
-                                   --gcs udpin:127.0.0.1:14550 [--config server.yaml]
+                                   --gcs udpout:127.0.0.1:14550 [--config server.yaml]
+
+The default ground-station link, ``udpout:127.0.0.1:14550``, speaks first to
+QGroundControl's default UDP port on this machine (QGroundControl listens there and talks to
+no one first); QGroundControl answers to the server's socket, which the link then hears. A
+ground station on another machine: ``--gcs udpout:ITS_ADDRESS:14550``; one that connects to
+the server instead (MAVSDK ``udpout://``, MAVProxy ``--master``): ``--gcs udpin:0.0.0.0:14550``.
 
 Towards the ground station the server stands in for the autopilot:
 
@@ -25,7 +31,14 @@ Towards the ground station the server stands in for the autopilot:
   4, sub mode 4; or MAV_MODE_FLAG_AUTO_ENABLED without a custom mode) ->
   ``on_mission_mode(base_mode, custom_main_mode, custom_sub_mode)``;
   MAV_CMD_DO_SET_MISSION_CURRENT (224) and MAV_CMD_REQUEST_MESSAGE (512) for MISSION_CURRENT
-  are answered directly. Other modes and commands go to the vehicle.
+  are answered directly; while the manager flies, a hold in place (MAV_CMD_DO_REPOSITION
+  without a position, QGroundControl's Pause) -> ``on_mission_pause()``. Other modes and
+  commands go to the vehicle (a mode change away from the mission ends it).
+* the SET_MODE *message* (QGroundControl's way for PX4) asking for AUTO.MISSION ->
+  ``on_mission_mode_message(base_mode, main, sub)``, not relayed and not answered (the mode
+  shows in the HEARTBEAT);
+* the vehicle's HEARTBEAT is relayed with the mode ``on_heartbeat_mode`` says (the mission
+  manager shows AUTO.MISSION while it flies the vehicle in OFFBOARD).
 * everything else from the ground station goes to the vehicle unchanged.
 
 Towards the vehicle the server is a companion computer (default ids 1/191): it sends its
@@ -57,6 +70,7 @@ mission manager keeps its progress and JSON records. The telemetry log (``tlog``
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -66,7 +80,12 @@ from typing import Any
 
 import yaml
 
-from mission_server.mavlink.autopilot_modes import PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION
+from mission_server.mavlink.autopilot_modes import (
+    PX4_MAIN_AUTO,
+    PX4_SUB_AUTO_MISSION,
+    px4_custom_mode,
+    px4_modes_of,
+)
 from mission_server.mavlink.links import (
     MISSION_PROTOCOL_TYPES,
     LinkError,
@@ -90,7 +109,7 @@ __all__ = [
 ]
 
 DEFAULT_VEHICLE_URL = "udpout:127.0.0.1:14560"
-DEFAULT_GCS_URL = "udpin:127.0.0.1:14550"
+DEFAULT_GCS_URL = "udpout:127.0.0.1:14550"  # QGroundControl's default port: the server speaks first
 
 #: AUTOPILOT_VERSION.capabilities bits the server adds: it answers the mission protocol itself
 MISSION_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
@@ -98,8 +117,15 @@ MISSION_CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MA
 
 _OWN_VEHICLE_SIDE = MISSION_PROTOCOL_TYPES | {"MISSION_CURRENT", "MISSION_ITEM_REACHED"}
 
+#: HEARTBEAT.base_mode of PX4 in an AUTO mode (the armed flag is the vehicle's)
+_PX4_AUTO_BASE_MODE = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_AUTO_ENABLED
+                       | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
+_INT32_MAX = 2**31 - 1
+
 MissionStartHook = Callable[[int, int], "int | None"]
 MissionModeHook = Callable[[int, int, int], "int | None"]
+MissionPauseHook = Callable[[], "int | None"]
+HeartbeatModeHook = Callable[[int, int], "tuple[int, int] | None"]
 VehicleMessageHook = Callable[[Any], None]
 """Observer of received messages (vehicle side or ground station side)."""
 
@@ -114,7 +140,7 @@ class ServerConfig:
 
         server:
           vehicle: udpout:127.0.0.1:14560    # --vehicle wins over this
-          gcs: udpin:127.0.0.1:14550         # --gcs wins over this
+          gcs: udpout:127.0.0.1:14550        # --gcs wins over this (QGroundControl here)
           vehicle_system_id: 1               # until the vehicle's heartbeat tells
           server_system_id: 1                # ids of the server towards the vehicle
           server_component_id: 191
@@ -173,7 +199,7 @@ class ServerConfig:
         for name in ("vehicle", "gcs"):
             if not isinstance(getattr(self, name), str) or not getattr(self, name):
                 raise ConfigError(f"{name} must be a MAVLink connection string such as "
-                                  f"'udpin:127.0.0.1:14550'")
+                                  f"'udpout:127.0.0.1:14550'")
         self.check_storage()
         self.check_signing()
 
@@ -263,6 +289,17 @@ class MissionServer:
     ``on_gcs_message(msg)``
         every message received from a ground station, before it is routed (observer, e.g.
         to notice a mode change away from the mission that is relayed to the vehicle).
+    ``on_mission_mode_message(base_mode, custom_main_mode, custom_sub_mode)``
+        the SET_MODE *message* asks for the mission mode (QGroundControl's Start Mission and
+        Continue Mission for PX4). Nothing is answered (the message has no acknowledgement:
+        the mode shows in the HEARTBEAT); the message is not relayed.
+    ``on_mission_pause()``
+        a ground station asks the vehicle to hold where it is: MAV_CMD_DO_REPOSITION without
+        a position (QGroundControl's Pause). Return a MAV_RESULT when the server takes it (the
+        COMMAND_ACK; it is not relayed), None to relay it to the vehicle.
+    ``on_heartbeat_mode(custom_main_mode, custom_sub_mode)``
+        for each relayed HEARTBEAT of a PX4 vehicle: the PX4 (main, sub) mode the ground
+        station is to see instead, or None for the vehicle's own.
 
     ``signing``: the :class:`~mission_server.mavlink.signing.SigningPolicy` of the ground-station
     link (loaded from ``config.signing_key`` by :meth:`start`; may be set before start), or
@@ -281,6 +318,9 @@ class MissionServer:
         on_mission_mode: MissionModeHook | None = None,
         on_vehicle_message: VehicleMessageHook | None = None,
         on_gcs_message: VehicleMessageHook | None = None,
+        on_mission_mode_message: MissionModeHook | None = None,
+        on_mission_pause: MissionPauseHook | None = None,
+        on_heartbeat_mode: HeartbeatModeHook | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = config or ServerConfig()
@@ -303,6 +343,9 @@ class MissionServer:
         self.on_mission_mode = on_mission_mode
         self.on_vehicle_message = on_vehicle_message
         self.on_gcs_message = on_gcs_message
+        self.on_mission_mode_message = on_mission_mode_message
+        self.on_mission_pause = on_mission_pause
+        self.on_heartbeat_mode = on_heartbeat_mode
         self._clock = clock
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -595,7 +638,29 @@ class MissionServer:
             msg.capabilities = int(msg.capabilities) | MISSION_CAPABILITIES
             self._gcs.send_raw(encode(msg, msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq()))
             return
+        if kind == "HEARTBEAT" and self._show_mode(msg):
+            self._gcs.send_raw(encode(msg, msg.get_srcSystem(), msg.get_srcComponent(), msg.get_seq()))
+            return
         self._gcs.send_raw(bytes(msg.get_msgbuf()))
+
+    def _show_mode(self, msg: Any) -> bool:
+        """Rewrite a PX4 autopilot HEARTBEAT's mode as ``on_heartbeat_mode`` says (True when it
+        did): custom_mode packs PX4's (main, sub); base_mode keeps the armed flag and says
+        custom, auto, guided and stabilised, as PX4 does in its AUTO modes."""
+        hook = self.on_heartbeat_mode
+        if hook is None or int(msg.autopilot) != mavlink.MAV_AUTOPILOT_PX4 \
+                or msg.get_srcComponent() != self.protocol.component_id:
+            return False
+        try:
+            shown = hook(*px4_modes_of(int(msg.custom_mode)))
+        except Exception:
+            log.exception("on_heartbeat_mode hook failed")
+            return False
+        if shown is None:
+            return False
+        msg.custom_mode = px4_custom_mode(*shown)
+        msg.base_mode = (int(msg.base_mode) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED) | _PX4_AUTO_BASE_MODE
+        return True
 
     def _learn_vehicle(self, msg: Any) -> None:
         if (msg.get_srcComponent() != self.protocol.component_id
@@ -625,7 +690,39 @@ class MissionServer:
             if replies is not None:
                 self._to_gcs(replies)
                 return
+        if kind == "SET_MODE" and int(msg.target_system) == self.protocol.system_id and self._handle_set_mode(msg):
+            return
         self._vehicle.send_raw(bytes(msg.get_msgbuf()))
+
+    def _handle_set_mode(self, msg: Any) -> bool:
+        """The SET_MODE message asking for the mission mode: True when the server took it (the
+        message has no acknowledgement; the mode shows in the HEARTBEAT), False to relay it
+        (another mode, or no mission manager)."""
+        base = int(msg.base_mode)
+        main, sub = px4_modes_of(int(msg.custom_mode))
+        if _is_mission_mode(base, main, sub):
+            if not self.protocol.plan(MissionType.MISSION):
+                self._to_gcs([mavlink.MAVLink_statustext_message(
+                    mavlink.MAV_SEVERITY_WARNING, b"mission start refused: no mission uploaded")])
+                return True
+            if self.on_mission_mode_message is None:
+                return False
+            try:
+                self.on_mission_mode_message(base, main, sub)
+            except Exception:
+                log.exception("on_mission_mode_message hook failed")
+            return True
+        return False
+
+    def _pause(self) -> int | None:
+        """``on_mission_pause()``: a MAV_RESULT when the server takes the hold, None to relay it."""
+        if self.on_mission_pause is None:
+            return None
+        try:
+            return self.on_mission_pause()
+        except Exception:
+            log.exception("on_mission_pause hook failed")
+            return mavlink.MAV_RESULT_FAILED
 
     def _signing_admits(self, msg: Any, now: float) -> bool:
         """The signing gate of ground-station messages: False = drop it (see the module
@@ -664,7 +761,7 @@ class MissionServer:
             return
         try:
             self.state_store.save_signing_streams(signer.streams())
-        except Exception as exc:  # noqa: BLE001 - a full disk must not stop the relay
+        except Exception as exc:  # a full disk must not stop the relay
             log.warning("signing stream timestamps not saved: %s", exc)
 
     def _signing_warning(self, now: float) -> None:
@@ -690,6 +787,11 @@ class MissionServer:
             if not _is_mission_mode(base, main, sub):
                 return None
             result = self._call_manager(self.on_mission_mode, base, main, sub)
+        elif cmd == mavlink.MAV_CMD_DO_REPOSITION and _hold_in_place(msg):
+            paused = self._pause()
+            if paused is None:
+                return None
+            result = paused
         elif cmd == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
             seq = _to_int(p1, -1)
             if seq < 0:
@@ -724,6 +826,17 @@ def _to_int(value: float, default: int) -> int:
         return int(value)
     except (ValueError, OverflowError):  # NaN / inf from the wire
         return default
+
+
+def _hold_in_place(msg: Any) -> bool:
+    """MAV_CMD_DO_REPOSITION that only holds where the vehicle is (QGroundControl's Pause): no
+    position (latitude and longitude NaN in COMMAND_LONG, 0 or INT32_MAX in COMMAND_INT), no
+    altitude and no yaw (NaN). A change of altitude or heading (QGroundControl's Change
+    Altitude, Change Heading) is not a pause."""
+    if msg.get_type() == "COMMAND_INT":
+        return int(msg.x) in (0, _INT32_MAX) and int(msg.y) in (0, _INT32_MAX) \
+            and math.isnan(float(msg.z)) and math.isnan(float(msg.param4))
+    return all(math.isnan(float(getattr(msg, f"param{i}"))) for i in (4, 5, 6, 7))
 
 
 def _is_mission_mode(base: int, main: int, sub: int) -> bool:
