@@ -24,7 +24,8 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from mission_server.flight.manager import MissionManager  # noqa: E402
 from mission_server.flight.settings import ManagerSettings  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.server import MissionServer  # noqa: E402
+from mission_server.mavlink.server_config import ServerConfig  # noqa: E402
 from mission_server.missions.items import MissionItem  # noqa: E402
 from sitl_stubs import StubVehicle  # noqa: E402
 from sitl_stubs.lossy_proxy import LossyProxy  # noqa: E402

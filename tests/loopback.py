@@ -20,7 +20,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from mission_server.flight.manager import MissionManager  # noqa: E402
 from mission_server.flight.settings import ManagerSettings  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.server import MissionServer  # noqa: E402
+from mission_server.mavlink.server_config import ServerConfig  # noqa: E402
 from mission_server.missions.geodesy import LocalFrame  # noqa: E402
 from mission_server.missions.items import MissionItem  # noqa: E402
 

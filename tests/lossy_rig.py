@@ -32,7 +32,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.server import MissionServer  # noqa: E402
+from mission_server.mavlink.server_config import ServerConfig  # noqa: E402
 from mission_server.missions.items import MissionItem, MissionResult, plan_crc32  # noqa: E402
 from sitl_stubs.lossy_proxy import Faults, LossyProxy  # noqa: E402
 from tests.loopback import HOME, deg, on_free_ports  # noqa: E402

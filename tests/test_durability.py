@@ -23,7 +23,8 @@ import pytest
 from mission_server.commands.serve import add_server_arguments, config_from_args, run_server
 from mission_server.mavlink.links import extension_fields, mavlink
 from mission_server.mavlink.protocol import PlanRejected
-from mission_server.mavlink.server import ConfigError, MissionServer, ServerConfig
+from mission_server.mavlink.server import MissionServer
+from mission_server.mavlink.server_config import ConfigError, ServerConfig
 from mission_server.mavlink.state_store import StateStore, StateStoreError, default_state_dir, to_jsonable
 from mission_server.missions.items import MissionResult, MissionType, plan_crc32
 from tests.durability_rig import (

@@ -361,7 +361,7 @@ def test_config_mutants(tmp_path, run):
         if err is None:
             stats["accepted"] += 1
             from mission_server.flight.settings import ManagerSettings
-            from mission_server.mavlink.server import ServerConfig
+            from mission_server.mavlink.server_config import ServerConfig
 
             data, _ = read_yaml(path)
             ServerConfig.from_mapping(data or {}, str(path))

@@ -27,7 +27,8 @@ from pymavlink import mavutil  # noqa: E402
 from mission_server.flight.manager import MissionManager  # noqa: E402
 from mission_server.flight.mission_mode import MissionModeView  # noqa: E402
 from mission_server.flight.settings import ManagerSettings  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.server import MissionServer  # noqa: E402
+from mission_server.mavlink.server_config import ServerConfig  # noqa: E402
 from sitl_stubs import StubVehicle  # noqa: E402
 from tests.loopback import HOME, on_free_ports, one_task_mission  # noqa: E402
 
@@ -470,7 +471,7 @@ def test_serve_defaults_to_speaking_first_to_qgc_on_this_machine():
     import argparse
 
     from mission_server.commands.serve import config_from_args
-    from mission_server.mavlink.server import DEFAULT_GCS_URL
+    from mission_server.mavlink.server_config import DEFAULT_GCS_URL
 
     assert DEFAULT_GCS_URL == "udpout:127.0.0.1:14550"
     cfg = config_from_args(argparse.Namespace(config=None, vehicle=None, gcs=None, state_dir="none", tlog="none",

@@ -26,7 +26,8 @@ import pytest
 from mission_server.flight.cycles import make_progress
 from mission_server.flight.manager import MissionManager
 from mission_server.flight.settings import ManagerSettings
-from mission_server.mavlink.server import MissionServer, ServerConfig
+from mission_server.mavlink.server import MissionServer
+from mission_server.mavlink.server_config import ServerConfig
 from mission_server.mavlink.state_store import StateStore
 from mission_server.missions.items import MissionResult
 from tests.durability_rig import ServeProcess, download, same_items, upload

@@ -28,7 +28,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from mission_server.mavlink.links import extension_fields, mavlink  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.server import MissionServer  # noqa: E402
+from mission_server.mavlink.server_config import ServerConfig  # noqa: E402
 from mission_server.missions.items import MissionItem as Item  # noqa: E402
 from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E402
 from sitl_stubs.px4_modes import MAIN_AUTO, SUB_AUTO_MISSION  # noqa: E402
@@ -527,7 +528,7 @@ def test_config_file_and_command_line(tmp_path):
     import argparse
 
     from mission_server.commands.serve import add_server_arguments, config_from_args, run_server
-    from mission_server.mavlink.server import ConfigError
+    from mission_server.mavlink.server_config import ConfigError
 
     good = tmp_path / "server.yaml"
     good.write_text("server:\n  gcs: udpin:127.0.0.1:15550\n  max_items: 50\nplanner:\n  x: 1\n")

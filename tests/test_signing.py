@@ -26,7 +26,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from mission_server.mavlink.links import MavlinkLink  # noqa: E402
-from mission_server.mavlink.server import ConfigError, MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.server import MissionServer  # noqa: E402
+from mission_server.mavlink.server_config import ConfigError, ServerConfig  # noqa: E402
 from mission_server.mavlink.signing import (  # noqa: E402
     DEFAULT_UNSIGNED,
     SigningError,

@@ -21,7 +21,8 @@ from pymavlink import mavutil  # noqa: E402
 
 from mission_server.commands.serve import add_server_arguments, config_from_args  # noqa: E402
 from mission_server.mavlink.links import encode, mavlink  # noqa: E402
-from mission_server.mavlink.server import MissionServer, ServerConfig  # noqa: E402
+from mission_server.mavlink.server import MissionServer  # noqa: E402
+from mission_server.mavlink.server_config import ServerConfig  # noqa: E402
 from mission_server.mavlink.tlog import LINK_GCS, LINK_VEHICLE, TlogError, TlogWriter, packet_message_id  # noqa: E402
 from mission_server.missions.items import MissionResult, plan_crc32  # noqa: E402
 from tests.durability_rig import HeartbeatVehicle, SignedGcs, survey_mission, upload, wait_new  # noqa: E402

@@ -116,7 +116,7 @@ def _check_mission_spec_section(path: str, data: dict, lines: dict[str, int]) ->
 
 
 def _check_serve_sections(path: str, data: dict, lines: dict[str, int], args: argparse.Namespace | None) -> None:
-    from mission_server.mavlink.server import ConfigError, ServerConfig
+    from mission_server.mavlink.server_config import ConfigError, ServerConfig
 
     server_fields = [f.name for f in dataclasses.fields(ServerConfig)]
     unused = [k for k in data if k not in CONFIG_SECTIONS and k not in server_fields]

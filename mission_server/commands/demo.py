@@ -68,7 +68,8 @@ from mission_server.commands.common import (
 )
 from mission_server.flight import manager as flight_manager
 from mission_server.flight.settings import ManagerSettings, ManagerSettingsError
-from mission_server.mavlink.server import MissionServer, ServerConfig
+from mission_server.mavlink.server import MissionServer
+from mission_server.mavlink.server_config import ServerConfig
 from mission_server.missions.mission_file import MissionFileError
 from mission_server.missions.plan_file import load_plan_file
 from mission_server.planning.plotting import plot_plan

@@ -40,10 +40,12 @@ from mission_server.flight.manager import MissionManager
 from mission_server.flight.settings import ManagerSettings, ManagerSettingsError
 from mission_server.mavlink.links import LinkError
 from mission_server.mavlink.server import (
+    MissionServer,
+)
+from mission_server.mavlink.server_config import (
     DEFAULT_GCS_URL,
     DEFAULT_VEHICLE_URL,
     ConfigError,
-    MissionServer,
     ServerConfig,
 )
 from mission_server.mavlink.signing import SigningError, load_signing_key
