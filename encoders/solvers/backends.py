@@ -15,8 +15,8 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -59,7 +59,12 @@ class SolveSettings:
     log: Callable[[str], None] | None = None
     stop_at_first: bool = False  # feasibility only: stop at the first incumbent
     seed: int = 0
-    heuristics: str | None = None  # None (solver default), "low", "medium", "high", "very_high"
+    heuristics: str | None = None  # None (solver default), "off", "low", "medium", "high", "very_high"
+    #: cutting-plane effort, same names as ``heuristics``; ignored by backends without the
+    #: setting (``Backend.supports_cuts``). With a good incumbent given as the hint, "off" lets
+    #: SCIP prove a small window's gap by branching several times sooner than its root cuts do
+    cuts: str | None = None
+    presolve: str | None = None  # presolve effort, same names as ``heuristics``
     objective_limit: float | None = None  # stop at the first solution at least this good
     #: register the solver's callbacks for the progress history and the time to the first
     #: solution (without them that time is the solve time); internal solves that read
@@ -113,7 +118,7 @@ def _mathopt():
         parameters_pb2,
         result_pb2,
     )
-    from ortools.math_opt.core.python import solver as core_solver
+    from ortools.math_opt.core.python import solver as core_solver  # noqa: PLC0415 - as above
 
     return callback_pb2, model_parameters_pb2, model_pb2, parameters_pb2, result_pb2, core_solver
 
@@ -159,6 +164,7 @@ class Backend:
     exact_continuous: bool = True
     callback_events: tuple[str, ...] = ("MIP_SOLUTION",)
     supports_objective_limit: bool = True
+    supports_cuts: bool = True  # SolveSettings.cuts is honoured
     description: str = ""
 
     def _solver_type(self):
@@ -190,6 +196,10 @@ class Backend:
             params.objective_limit = settings.objective_limit
         if settings.heuristics is not None:
             params.heuristics = getattr(parameters_pb2, "EMPHASIS_" + settings.heuristics.upper())
+        if settings.cuts is not None and self.supports_cuts:
+            params.cuts = getattr(parameters_pb2, "EMPHASIS_" + settings.cuts.upper())
+        if settings.presolve is not None:
+            params.presolve = getattr(parameters_pb2, "EMPHASIS_" + settings.presolve.upper())
         self._specific_parameters(params, settings)
 
         model_params = model_parameters_pb2.ModelSolveParametersProto()
@@ -325,6 +335,7 @@ class HighsBackend(Backend):
     supports_threads = False  # HiGHS takes threads only as a global setting
     supports_callbacks = False
     supports_objective_limit = False  # MathOpt: "objective_limit not supported for HiGHS ... integer problems"
+    supports_cuts = False  # MathOpt: "cuts solve parameter unsupported for HiGHS"
     description = "HiGHS through OR-Tools MathOpt"
 
     def _solver_type(self):
@@ -440,7 +451,8 @@ class CpSatBackend(Backend):
         ints = model.integrality
         if result.status == "infeasible" and not np.all(ints):
             result.status = "unknown"
-            notes.append(f"CP-SAT found its scaled model infeasible, which does not prove this model infeasible; {advice}")
+            notes.append("CP-SAT found its scaled model infeasible, which does not prove this model infeasible; "
+                         f"{advice}")
         elif result.x is not None and not np.all(ints):
             polished = polish_continuous(model, result.x)
             if polished is None:

@@ -29,10 +29,22 @@ verified plan, which the tracking controller goes on flying. A solve that misses
 also keeps the last verified plan: the vehicle is never without one. So does, off the plan, a
 window plan not proven optimal that costs more than :data:`COSTLIER` times the current plan
 over the same window (a solve cut short can return one far from any optimum).
+
+Warm start (``RecedingSettings.warm_start``): every window is encoded afresh (its structure
+depends on k, on x(k) through the reachable boxes, on the history and on the tail, so no
+model of another tick fits it), and before the solve the current plan is turned into a
+complete feasible point of *this* window's model
+(:func:`encoders.solvers.warm_start.complete_point`): the plan's discrete choices, read off at
+the plan's own states, with the continuous part re-solved as an LP from x(k). The solver starts
+from that incumbent with its root cuts and heuristics off and light presolve (the settings
+``warm_*``), which proves the small window's gap by branching much sooner; if it returns
+nothing better, the warm point itself is the candidate plan, checked like any other. A warm
+point that is not ready by the deadline is dropped, and without one the solve runs as before.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -44,6 +56,7 @@ from encoders.encoding.problem import EncoderOptions, EncodingError
 from encoders.mtl import holds
 from encoders.regions import Region, labels
 from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.solvers.warm_start import WarmStart, complete_point
 
 #: off the current plan, a window plan that is not proven optimal and costs more than this
 #: many times the current plan over the same window is refused (the current plan is kept)
@@ -62,6 +75,16 @@ class RecedingSettings:
     gap: float = 0.02
     threads: int = 1
     encoding: EncoderOptions = field(default_factory=EncoderOptions)
+    #: start each window solve from a complete feasible point: the current plan's discrete
+    #: choices with its continuous part re-solved from the measured state (see _warm_start)
+    warm_start: bool = True
+    #: the solver's cutting planes, primal heuristics and presolve when it starts from a warm
+    #: point (None: the solver's default; names as in SolveSettings). The window MILPs are
+    #: small and the warm point is a good incumbent, so branching alone proves the gap sooner
+    #: than SCIP's root cuts and heuristics do; without a warm point the defaults are kept
+    warm_cuts: str | None = "off"
+    warm_heuristics: str | None = "off"
+    warm_presolve: str | None = "low"
 
 
 @dataclass
@@ -78,10 +101,11 @@ class ReplanRecord:
     accepted: bool
     message: str = ""
     plan_still_valid: bool = False  # not accepted, but the current plan is as good from here
+    warm_time: float = 0.0  # seconds spent completing the warm start (before the solve)
 
     @property
     def latency(self) -> float:
-        return self.solve_time + self.build_time
+        return self.solve_time + self.build_time + self.warm_time
 
     def to_json(self) -> dict:
         return {
@@ -91,6 +115,7 @@ class ReplanRecord:
             "kind": self.kind,
             "solve_time_s": self.solve_time,
             "build_time_s": self.build_time,
+            "warm_start_s": self.warm_time,
             "latency_s": self.latency,
             "objective": self.objective,
             "accepted": self.accepted,
@@ -142,6 +167,7 @@ class RecedingHorizonPlanner:
             )
             full.message = f"window: {rec.status} {rec.message}; " + full.message
             full.build_time += rec.build_time
+            full.warm_time += rec.warm_time
             full.solve_time += rec.solve_time
             rec = full
         if not rec.accepted:
@@ -167,7 +193,8 @@ class RecedingHorizonPlanner:
         try:
             enc = encode(problem, self.settings.encoding)
         except EncodingError as exc:
-            return ReplanRecord(k, k * self.dt, "infeasible", kind, 0.0, time.perf_counter() - t0, None, False, str(exc))
+            return ReplanRecord(k, k * self.dt, "infeasible", kind, 0.0, time.perf_counter() - t0, None, False,
+                                str(exc))
         build = time.perf_counter() - t0
         if enc.infeasible_reasons:
             return ReplanRecord(k, k * self.dt, "infeasible", kind, 0.0, build, None, False, enc.infeasible_reasons[0])
@@ -180,31 +207,53 @@ class RecedingHorizonPlanner:
         # the current plan's cost over the window
         planned = float(np.sum(np.abs(self.plan_inputs[k:end]) @ sc.cost_weights.reshape(-1)))
         current = planned if on_plan else None
+        warm, warm_time = None, 0.0
+        if self.settings.warm_start and deadline - build > 0:
+            t_warm = time.perf_counter()
+            warm = self._warm_start(enc, hint, deadline - build)
+            warm_time = time.perf_counter() - t_warm
+            if build + warm_time > deadline:
+                warm = None  # past the deadline: the tick is as late as a solve that missed it
+        if warm is not None:
+            hint = warm.x
+
+        def record(status, solve_time, objective, accepted, message="", still_valid=False) -> ReplanRecord:
+            return ReplanRecord(k, k * self.dt, status, kind, solve_time, build, objective, accepted, message,
+                                plan_still_valid=still_valid, warm_time=warm_time)
+
         settings = SolveSettings(
-            time_limit=max(deadline - build, 0.02),
+            time_limit=max(deadline - build - warm_time, 0.02),
             relative_gap=self.settings.gap,
             threads=self.settings.threads,
             hint=hint,
             objective_limit=None if current is None else current * (1 - self.settings.gap),
             callbacks=False,  # (the objective limit registers them when SCIP needs them for it)
+            cuts=None if warm is None else self.settings.warm_cuts,
+            heuristics=None if warm is None else self.settings.warm_heuristics,
+            presolve=None if warm is None else self.settings.warm_presolve,
         )
         res = self.backend.solve(enc.model, settings)
-        if on_plan and (not res.has_solution or res.objective >= current * (1 - 1e-6)):
-            return ReplanRecord(
-                k, k * self.dt, res.status, kind, res.solve_time, build, current, False,
-                "no better plan than the current one", plan_still_valid=True,
+        if warm is not None and (not res.has_solution or warm.objective < res.objective - 1e-9):
+            # the solver returned nothing better than its starting point: that point is the plan
+            res = dataclasses.replace(
+                res, x=warm.x, objective=warm.objective, status=res.status if res.has_solution else "feasible",
+                message="the warm start (the current plan's choices from the measured state)"
+                + (f"; solver: {res.message}" if res.message else ""),
             )
+        if on_plan and (not res.has_solution or res.objective >= current * (1 - 1e-6)):
+            return record(res.status, res.solve_time, current, False, "no better plan than the current one",
+                          still_valid=True)
         if not res.has_solution:
-            return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, None, False, res.message)
+            return record(res.status, res.solve_time, None, False, res.message)
         if not on_plan and res.status != "optimal" and res.objective > COSTLIER * planned:
             # off the plan, a solve cut short by its deadline can return a plan far from any
             # optimum (the demo: 0.16 where the plan's window costs about 0.01, flown fast
             # through the 0.1 m gap between O3 and the fence); the verified plan is kept and
             # the tracking controller brings the vehicle back onto it
-            return ReplanRecord(
-                k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False,
+            return record(
+                res.status, res.solve_time, res.objective, False,
                 f"a plan of cost {res.objective:.4g}, not proven optimal, where the current one costs "
-                f"{planned:.4g} over the window; kept the current plan", plan_still_valid=True,
+                f"{planned:.4g} over the window; kept the current plan", still_valid=True,
             )
         traj = enc.decode(res.x)
         states = self.plan_states.copy()
@@ -213,15 +262,24 @@ class RecedingHorizonPlanner:
         inputs[k:end] = traj.inputs
         positions = np.vstack([np.asarray(history).reshape(k, 2), states[k:, self._pos]])
         if not use_tail and end < self.N:
-            return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False, "no tail")
+            return record(res.status, res.solve_time, res.objective, False, "no tail")
         ok = holds(sc.spec, labels(self.regions, positions, self.dt), self.dt)
         if not ok:
-            return ReplanRecord(
-                k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, False,
-                "BUG: the window plan failed its own monitor; kept the last verified plan",
-            )
+            return record(res.status, res.solve_time, res.objective, False,
+                          "BUG: the window plan failed its own monitor; kept the last verified plan")
         self.plan_states, self.plan_inputs = states, inputs
-        return ReplanRecord(k, k * self.dt, res.status, kind, res.solve_time, build, res.objective, True)
+        return record(res.status, res.solve_time, res.objective, True)
+
+    def _warm_start(self, enc, hint: np.ndarray, budget: float) -> WarmStart | None:
+        """A complete feasible point of the window from the current plan (or None).
+
+        The hint holds the current plan's states and inputs over the window. Its initial state
+        may differ from the measured one (a disturbance), so the plan's own initial state is
+        allowed while the binaries are chosen (:func:`encoders.solvers.warm_start.complete_point`);
+        the continuous part is then re-solved as an LP from the measured state with those
+        binaries fixed. The point is made for this model only: nothing is kept between ticks.
+        """
+        return complete_point(enc.model, hint, relax=enc.states[0], time_limit=max(0.25 * budget, 0.01))
 
     def _plan_holds(self, k: int, history: np.ndarray) -> bool:
         positions = np.vstack([np.asarray(history).reshape(k, 2), self.plan_positions()[k:]])
