@@ -21,12 +21,24 @@ callback lines are filtered from stderr while it runs.
 Exit status: 0 stopped by a signal or after ``--duration``; 2 a configuration, link, state
 directory or key that cannot be used (one ``error:`` line, before anything opens); 1 the
 server thread stopped by itself.
+
+Stopping (SIGINT, SIGTERM, ``--duration``) is clean at any moment: the mission manager is
+stopped (a flight is cut as :meth:`~mission_server.flight.manager.MissionManager.stop` does,
+its progress kept for a restart), waited for at most :data:`STOP_WAIT` s, the server stopped
+(the state store closed; every file in it is written atomically, so what is on disk is a
+whole version), and the solver threads given :data:`SOLVER_WAIT` s more to return. A solver
+still running then (a planning within its time limit) cannot be interrupted from Python, and
+letting the interpreter finalize under it can abort natively (a solver thread that comes
+back into Python while the interpreter finalizes is ended inside C++ frames: "terminate
+called"); so the process then ends at once with its exit status (``os._exit``), after
+flushing its output.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -54,6 +66,15 @@ from mission_server.mavlink.tlog import TlogError
 from mission_server.planning.scenario import ScenarioError
 
 __all__ = ["add_server_arguments", "config_from_args", "run_server", "add_serve_arguments", "run_serve"]
+
+log = logging.getLogger(__name__)
+
+#: wall seconds ``serve`` waits for the mission manager's worker to stop
+STOP_WAIT = 3.0
+#: wall seconds ``serve`` then waits for the threads that may be inside a solver
+SOLVER_WAIT = 1.0
+#: the names of the mission manager's threads that may be inside a native solver
+SOLVER_THREADS = frozenset({"mission-manager", "mission-flight", "replan", "traffic-replan"})
 
 
 # --------------------------------------------------------------------------- the server alone
@@ -222,7 +243,37 @@ def run_serve(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
 
     def attach(server: MissionServer) -> Callable[[], None]:
-        return MissionManager(server, settings).attach().start().stop
+        manager = MissionManager(server, settings).attach().start()
+        return lambda: manager.stop(STOP_WAIT)
 
     with filtered_native_stderr():  # gSCIP's harmless callback noise
-        return run_server(args, attach=attach)
+        code = run_server(args, attach=attach)
+        solving = _wait_for_solvers(SOLVER_WAIT)
+    if solving and threading.current_thread() is threading.main_thread():
+        log.warning("stopped while %s still solved: the process ends without waiting for the solver",
+                    ", ".join(sorted({t.name for t in solving})))
+        _end_process(code)
+    return code
+
+
+def _wait_for_solvers(timeout: float) -> list[threading.Thread]:
+    """Wait at most ``timeout`` s for the threads of :data:`SOLVER_THREADS` to end; the ones
+    still alive then."""
+    deadline = time.monotonic() + timeout
+    while True:
+        alive = [t for t in threading.enumerate() if t.name in SOLVER_THREADS and t.is_alive()]
+        if not alive or time.monotonic() >= deadline:
+            return alive
+        alive[0].join(min(0.05, max(deadline - time.monotonic(), 0.0)))
+
+
+def _end_process(code: int) -> None:
+    """End the process now with ``code``, skipping the interpreter's finalization (a native
+    solver thread still running would abort it); the output is flushed first."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)

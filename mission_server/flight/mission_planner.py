@@ -1,7 +1,8 @@
 """Planning a mission for the mission manager: :class:`MissionPlanner` turns the uploaded
 mission, fence and rally plans into a verified :class:`~mission_server.flight.records.
 PlannedMission` (the scenario with the flight margins and the traffic, the staged first
-plan improved by the full MILP, or the full MILP alone); ``traffic_regions`` gives the
+plan improved by the full MILP unless a start waits for it, or the full MILP alone);
+``traffic_regions`` gives the
 traffic picture's obstacles for a plan."""
 
 from __future__ import annotations
@@ -94,15 +95,18 @@ class MissionPlanner:
     ``telemetry``: its :class:`~mission_server.flight.telemetry.VehicleTelemetry` (the vehicle's
     time); ``traffic_picture()``: the traffic picture now (None: no traffic); ``epoch()``: the
     vehicle time of the first cycle's time 0 (None before the first flight), where the
-    moving obstacles are placed from.
+    moving obstacles are placed from; ``hurry()``: True when a start waits for this plan (a
+    verified staged plan is then flown as it is, without the improvement: the receding
+    horizon improves it in flight, each replan from a future sample and verified).
     """
 
     def __init__(self, settings: ManagerSettings, telemetry: Any, traffic_picture: Callable[[], Any],
-                 epoch: Callable[[], float | None]) -> None:
+                 epoch: Callable[[], float | None], hurry: Callable[[], bool] | None = None) -> None:
         self.settings = settings
         self.telemetry = telemetry
         self._traffic_picture = traffic_picture
         self._epoch = epoch
+        self._hurry = hurry if hurry is not None else (lambda: False)
 
     def plan(self, items: tuple[tuple[MissionItem, ...], ...], home: tuple[float, float, float], key: tuple,
              start: np.ndarray, *, t0: float | None = None, done: tuple[str, ...] = ()) -> PlannedMission:
@@ -250,6 +254,10 @@ class MissionPlanner:
             state_names=tuple(model.state_names), input_names=tuple(model.input_names),
             times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
             verification=report, obstacles=list(windows))
+        if report.ok and self._hurry():  # a start waits: fly the verified staged plan now
+            log.info("a start waits: the staged plan (cost %.4g) is flown without improvement", cost)
+            best.solve_time = time.monotonic() - t0
+            return best, planning, check
         left = min(deadline - time.monotonic(), s.improve_time)
         bound = _task_bound(planning, n, min(max(left, 0.0) / 4, TASK_BOUND_TIME), s.gap, options)
         if bound is not None:
