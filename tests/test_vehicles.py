@@ -458,4 +458,4 @@ def test_shared_scenario_vehicles_build(path):
     assert plant.state_names == model.state_names and plant.input_names == model.input_names
     u = np.clip(np.zeros(model.n_inputs), model.input_lower, model.input_upper)
     assert np.all(np.isfinite(plant.step(x0, u, model.dt)))
-    assert vehicles.MODEL_NAMES == ("quadrotor", "car", "double_integrator", "linear")
+    assert vehicles.MODEL_NAMES == ("quadrotor", "car", "unicycle", "double_integrator", "linear")

@@ -7,15 +7,16 @@ gives the matching nonlinear plant. Models, state and input names (in order):
 - ``quadrotor``: states x y z vx vy vz phi theta p q; inputs thrust (= F - m g),
   torque_x (the paper's u1), torque_y (u2)
 - ``car``: states x y theta; inputs speed (u1), turn_rate (u2)
+- ``unicycle``: the exact unicycle (arcs, no linearization); states and inputs as the car's
 - ``double_integrator``: states x y vx vy; inputs ax ay
 - ``linear``: states s0 .. s{n-1}; inputs u0 .. u{m-1}
 """
 
 from __future__ import annotations
 
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
-from vehicles import car, double_integrator, linear, quadrotor
+from vehicles import car, double_integrator, linear, quadrotor, unicycle
 from vehicles.base import AffineMode, ModelConfigError, VehicleModel, check_dt, describe, zoh
 from vehicles.plants import Plant
 
@@ -23,6 +24,7 @@ from vehicles.plants import Plant
 BUILDERS: Mapping[str, Callable[[Mapping, float], VehicleModel]] = {
     "quadrotor": quadrotor.from_config,
     "car": car.from_config,
+    "unicycle": unicycle.from_config,
     "double_integrator": double_integrator.from_config,
     "linear": linear.from_config,
 }

@@ -31,12 +31,21 @@ modes whose interval overlaps it are kept, and the outer intervals are clipped t
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
-from vehicles.base import (ModelConfigError, VehicleModel, check_keys, check_mapping,
-                           integer, interval, magnitude, real, zoh)
+from vehicles.base import (
+    ModelConfigError,
+    VehicleModel,
+    check_keys,
+    check_mapping,
+    integer,
+    interval,
+    magnitude,
+    real,
+    zoh,
+)
 
 STATE_NAMES = ("x", "y", "theta")
 INPUT_NAMES = ("speed", "turn_rate")

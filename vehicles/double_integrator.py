@@ -13,7 +13,7 @@ Config keys: optional ``bounds`` with optional ``velocity`` (|vx|, |vy|) and ``a
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 

@@ -19,12 +19,12 @@ from __future__ import annotations
 
 import math
 import numbers
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
-from vehicles.base import (AffineMode, ModelConfigError, VehicleModel, check_keys, describe,
-                           interval, real)
+from vehicles.base import AffineMode, ModelConfigError, VehicleModel, check_keys, describe, interval, real
 
 CONFIG_KEYS = ("model", "initial_state", "A", "B", "position", "state_bounds", "input_bounds")
 

@@ -17,7 +17,8 @@ units (``plant.state_names``, ``plant.input_names`` equal the model's).
   drops psi, r at the end. :meth:`QuadrotorPlant.step_full` carries all 12 states for
   simulations that want to see the yaw drift.
 - :class:`UnicyclePlant`: the exact unicycle x' = u1 cos θ, y' = u1 sin θ, θ' = u2 in closed
-  form for constant inputs (no integration error); θ is not wrapped.
+  form for constant inputs (no integration error); θ is not wrapped. The plant of both the
+  ``car`` (whose planning model is a linearization of it) and the ``unicycle`` (exact).
 - :class:`DoubleIntegratorPlant`: the exact point mass at any ``dt``.
 - :class:`DiscreteModelPlant`: a discrete model used as its own plant (``linear``); ``dt`` must
   equal the model's step.
@@ -26,7 +27,8 @@ units (``plant.state_names``, ``plant.input_names`` equal the model's).
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Callable, Protocol, Sequence, runtime_checkable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -203,7 +205,7 @@ class DoubleIntegratorPlant:
 class DiscreteModelPlant:
     """A discrete-time model used as its own plant; only its own step ``model.dt`` exists."""
 
-    def __init__(self, model: "VehicleModel") -> None:
+    def __init__(self, model: VehicleModel) -> None:
         self.model = model
         self.state_names = model.state_names
         self.input_names = model.input_names
@@ -216,12 +218,12 @@ class DiscreteModelPlant:
         return self.model.step(x, u)
 
 
-def plant_for(model: "VehicleModel") -> Plant:
+def plant_for(model: VehicleModel) -> Plant:
     """The nonlinear plant matching ``model`` (by ``model.name``)."""
     if model.name == "quadrotor":
         return QuadrotorPlant(model.extras["mass"], model.extras["inertia"],
                               g=model.extras.get("g", G))
-    if model.name == "car":
+    if model.name in ("car", "unicycle"):
         return UnicyclePlant()
     if model.name == "double_integrator":
         return DoubleIntegratorPlant()

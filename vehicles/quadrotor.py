@@ -31,12 +31,23 @@ one magnitude per component. x and y are not bounded here (the workspace polygon
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
-from vehicles.base import (G, ModelConfigError, VehicleModel, check_keys, check_mapping,
-                           describe, interval, magnitude, magnitudes, positive, zoh)
+from vehicles.base import (
+    G,
+    ModelConfigError,
+    VehicleModel,
+    check_keys,
+    check_mapping,
+    describe,
+    interval,
+    magnitude,
+    magnitudes,
+    positive,
+    zoh,
+)
 
 STATE_NAMES = ("x", "y", "z", "vx", "vy", "vz", "phi", "theta", "p", "q")
 INPUT_NAMES = ("thrust", "torque_x", "torque_y")

@@ -6,7 +6,8 @@ Given a :class:`~encoders.encoding.problem.PlanningProblem` over the planned sam
 * states X[s] (s = start..end) and inputs U[s] (s = start..end-1), with the model's bounds,
   X[start] fixed to the initial state, positions also kept in the workspace's bounding box and
   in the reachable box of their step;
-* the dynamics X[s+1] = A X[s] + B U[s] + c. For a piecewise-affine model (the car) a binary
+* the dynamics X[s+1] = A X[s] + B U[s] + c (for the exact unicycle instead its arc lattice,
+  :mod:`encoders.encoding.arc_lattice`, which also writes its cost). For a piecewise-affine model (the car) a binary
   mu[s, k] per reachable mode, sum_k mu[s, k] = 1, selects the mode: the selector state lies in
   the mode's interval, lo_k mu_k summed <= theta <= hi_k mu_k summed, and the dynamics of mode
   k hold when mu[s, k] = 1 (big-M on each state row, M from the reachable boxes);
@@ -23,12 +24,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from encoders.milp.linarray import LinArray
-from encoders.milp.model import MilpModel
+from encoders.encoding.arc_lattice import ArcLattice, is_arc_model, unicycle_boxes
 from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.encoding.reachability import reachable_boxes
+from encoders.milp.linarray import LinArray
+from encoders.milp.model import MilpModel
 from vehicles.quanta import integer_quanta
-
 
 #: metres: rows that keep the vehicle *inside* a polygon are tightened by this much, so that a
 #: solution within the solvers' feasibility tolerance (about 1e-6) is still inside by the
@@ -50,6 +51,7 @@ class ModelContext:
         self.end = problem.end
         self.horizon = problem.horizon
         self.infeasible_reasons: list[str] = []
+        self.lattice: ArcLattice | None = None  # the exact unicycle's motions, when it is the vehicle
         self._setup_boxes()
         self._add_states()
         self._add_dynamics()
@@ -68,7 +70,9 @@ class ModelContext:
             pos_box = (np.array([x0, y0]), np.array([x1, y1]))
         steps = self.end - self.start
         x_init = np.asarray(self.problem.initial_state, dtype=float)
-        if self.options.reachability:
+        if is_arc_model(v):
+            lo, hi = unicycle_boxes(v, x_init, steps, pos_box)
+        elif self.options.reachability:
             lo, hi = reachable_boxes(v, x_init, steps, pos_box)
         else:
             lo = np.tile(v.state_lower, (steps + 1, 1))
@@ -120,6 +124,10 @@ class ModelContext:
         W = self.end - self.start
         if W == 0:
             self.mode_vars = None
+            return
+        if is_arc_model(v):
+            self.mode_vars = None
+            self.lattice = ArcLattice(self, SOLVER_MARGIN)
             return
         if v.is_lti:
             self._affine_rows(np.arange(W), v.modes[0], None)
@@ -192,7 +200,8 @@ class ModelContext:
         hasf = has.astype(float)
         for which, idx, base, Mat, lo_all, hi_all in (
             ("x", var_x, self.X[steps], A, self.state_lo[steps], self.state_hi[steps]),
-            ("u", var_u, self.U[steps], B, np.broadcast_to(v.input_lower, (T, m)), np.broadcast_to(v.input_upper, (T, m))),
+            ("u", var_u, self.U[steps], B,
+             np.broadcast_to(v.input_lower, (T, m)), np.broadcast_to(v.input_upper, (T, m))),
         ):
             for j in idx:
                 lo = np.broadcast_to(lo_all[:, j][:, None], (T, K)).copy()
@@ -204,10 +213,13 @@ class ModelContext:
                     (T, K), np.minimum(lo, 0.0), np.maximum(hi, 0.0), name=f"hull_{which}{j}"
                 )
                 # v = sum_k v^k
-                self.model.add_rows(np.hstack([base[:, [j]], copies]), np.hstack([np.ones((T, 1)), -hasf]), 0.0, 0.0, name="hull_sum")
+                self.model.add_rows(np.hstack([base[:, [j]], copies]), np.hstack([np.ones((T, 1)), -hasf]), 0.0, 0.0,
+                                    name="hull_sum")
                 # lo_k mu_k <= v^k <= hi_k mu_k
-                self.model.add_rows(np.stack([copies.ravel(), mode_cols.ravel()], 1), np.stack([np.ones(T * K), -lo.ravel()], 1), lo=0.0, name="hull_lo")
-                self.model.add_rows(np.stack([copies.ravel(), mode_cols.ravel()], 1), np.stack([np.ones(T * K), -hi.ravel()], 1), hi=0.0, name="hull_hi")
+                self.model.add_rows(np.stack([copies.ravel(), mode_cols.ravel()], 1),
+                                    np.stack([np.ones(T * K), -lo.ravel()], 1), lo=0.0, name="hull_lo")
+                self.model.add_rows(np.stack([copies.ravel(), mode_cols.ravel()], 1),
+                                    np.stack([np.ones(T * K), -hi.ravel()], 1), hi=0.0, name="hull_hi")
                 cols_list.append(np.broadcast_to(copies[:, None, :], (T, n, K)))
                 coef_list.append(-(Mat[:, :, j].T[None] * hasf[:, None, :]))
         cols_list.append(np.broadcast_to(mode_cols[:, None, :], (T, n, K)))
@@ -269,6 +281,9 @@ class ModelContext:
         w = self.problem.weights
         self.abs_U = None
         if W == 0:
+            return
+        if self.lattice is not None:
+            self.lattice.add_cost(w)
             return
         nonneg = v.input_lower >= 0
         for j in np.flatnonzero(nonneg & (w != 0)):
@@ -383,6 +398,7 @@ class ModelContext:
         coefs = has.astype(float)
         self.model.add_rows(cols, coefs, hi=1.0, name=name + "_atmost1")
         en = enable.take(entries)
-        self.model.add_rows(np.hstack([cols, en.cols]), np.hstack([coefs, -en.coefs]), lo=en.const, name=name + "_cover")
+        self.model.add_rows(np.hstack([cols, en.cols]), np.hstack([coefs, -en.coefs]), lo=en.const,
+                            name=name + "_cover")
         return d
 

@@ -4,7 +4,9 @@
 :mod:`encoders.encoding.context`), the inter-sample safety rows (:mod:`encoders.encoding.safety`) and the
 temporal part, either the default polarity encoding (:mod:`encoders.encoding.polarity`) or the seed
 paper's reference encoding (:mod:`encoders.encoding.paper`). ``Encoding.decode(x)`` inverts: it reads
-the states and inputs of the planned samples back out of a solution vector. The option
+the states and inputs of the planned samples back out of a solution vector (for the exact
+unicycle, its arc lattice's inputs integrated exactly: :mod:`encoders.encoding.arc_lattice`,
+whose arc rows replace the straight segments' rows). The option
 ``options.task_bound`` is not acted on here: the bounds layer computes the task-structure bound
 and adds it as a cut (:func:`encoders.bounds.decomposition.encode_with_task_bound`, which fills
 ``Encoding.task_bound`` and ``Encoding.notes``), or proves the optimum with it.
@@ -17,7 +19,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from encoders.encoding.arc_lattice import ArcLattice, add_arc_clearance
 from encoders.encoding.context import ModelContext
+from encoders.encoding.paper import PaperEncoder
+from encoders.encoding.polarity import PolarityEncoder
 from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.encoding.safety import add_intersample_constraints, always_avoided
 from encoders.encoding.static_truth import StaticTruth, literal_truth
@@ -58,8 +63,20 @@ class Encoding:
     avoided: dict[str, tuple[int, int]] = field(default_factory=dict)
     task_bound: object | None = None  # encoders.bounds.search.TaskBound, set by the bounds layer
     notes: list[str] = field(default_factory=list)
+    lattice: ArcLattice | None = None  # the exact unicycle's arc lattice (its own decoding)
+    model_bound: float | None = None  # with a lattice: a lower bound valid for the exact model, when known
+
+    @property
+    def bound_is_subset(self) -> bool:
+        """True when the MILP searches only a subset of the model's motions (the unicycle's
+        lattice): its bound is then valid for that subset only, not for the model."""
+        return self.lattice is not None
 
     def decode(self, x: np.ndarray) -> Trajectory:
+        if self.lattice is not None:  # the lattice's inputs, integrated exactly
+            states, inputs, _ = self.lattice.decode(x)
+            return Trajectory(start=self.problem.start, dt=self.problem.dt, states=states, inputs=inputs,
+                              position_index=self.problem.vehicle.position_index)
         return Trajectory(
             start=self.problem.start,
             dt=self.problem.dt,
@@ -88,14 +105,11 @@ def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> E
     ctx = ModelContext(problem, options, name=options.encoding)
     spec = to_nnf(problem.spec)
     avoided = always_avoided(spec, problem.dt, problem.horizon) if options.intersample else {}
-    covered = add_intersample_constraints(ctx, avoided) if avoided else {}
+    clearance = add_arc_clearance if ctx.lattice is not None else add_intersample_constraints
+    covered = clearance(ctx, avoided) if avoided else {}
     if options.encoding == "paper":
-        from encoders.encoding.paper import PaperEncoder
-
         PaperEncoder(ctx).encode(problem.spec)
     else:
-        from encoders.encoding.polarity import PolarityEncoder
-
         static = static_truth(ctx, spec)
         if not static.possible(spec)[0]:
             ctx.infeasible_reasons.append(
@@ -112,6 +126,7 @@ def encode(problem: PlanningProblem, options: EncoderOptions | None = None) -> E
         build_time=time.perf_counter() - t0,
         infeasible_reasons=ctx.infeasible_reasons,
         avoided=avoided,
+        lattice=ctx.lattice,
     )
 
 

@@ -150,6 +150,9 @@ def run_plan(args: argparse.Namespace) -> int:
                                 f"first plan after {fmt_s(result.time_to_first)}"))
         lines.append(("objective", f"{fmt_num(result.objective)}  (bound {fmt_num(result.bound)}, "
                                    f"gap {fmt_pct(result.gap)})"))
+        if result.subset_only:  # the MILP searched a subset of the model's motions (FORMAT.md)
+            lines.append(("subset", f"bound {fmt_num(result.subset_bound)}, gap {fmt_pct(result.subset_gap)}: "
+                                    "valid only for the motions the encoder searched"))
         lines.append(("verified", result.verification.summary()))
     elif status == "infeasible":
         lines.append(("status", f"infeasible: proven by {result.backend} in {result.solve_time:.2f} s"))

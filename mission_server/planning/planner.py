@@ -49,6 +49,7 @@ from encoders.mtl.syntax import (
     Until,
 )
 from encoders.solvers.backends import BACKENDS, Progress, SolveResult, SolveSettings, get_backend, relative_gap
+from mission_server.planning.arc_start import arc_first_hint
 from mission_server.planning.json_numbers import json_number, json_rows
 from mission_server.planning.strategies import guide_budget, guided_first_hint, needs_guide, solve
 from mission_server.planning.verification import VerificationReport, always_avoided_windows, check_plan
@@ -268,6 +269,11 @@ def plan_scenario(
         hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
         left = max(settings.time_limit - (time.perf_counter() - t0), 1.0)
         settings = dataclasses.replace(settings, time_limit=left)
+    elif hint is None and enc.lattice is not None and not stop_at_first:  # the exact unicycle
+        t0 = time.perf_counter()
+        hint = arc_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
+        left = max(settings.time_limit - (time.perf_counter() - t0), 1.0)
+        settings = dataclasses.replace(settings, time_limit=left)
     return solve_encoding(scenario, settings, enc, progress, hint=hint, stop_at_first=stop_at_first,
                           progress_every=progress_every)
 
@@ -345,12 +351,15 @@ def plan_result(scenario, settings: PlanSettings, enc: Encoding, res: SolveResul
         if cost < out.objective:
             out.objective = cost
             out.gap = relative_gap(cost, out.bound)
-    if enc.bound_is_subset:  # the solver's bound holds for the lattice only: no valid bound known
+    if enc.bound_is_subset:  # the solver's bound holds for the lattice only; bound: the model's
         out.subset_only = True
         out.subset_bound, out.subset_gap = out.bound, out.gap
-        out.bound = out.gap = None
-        if out.status == "optimal":
+        out.bound = enc.model_bound
+        out.gap = relative_gap(out.objective, out.bound) if out.objective is not None else None
+        if out.status == "optimal" and not (out.gap is not None and out.gap <= settings.gap):
             out.status = "feasible"
+        elif out.status == "infeasible" and not enc.infeasible_reasons:
+            out.status = "unknown"  # no lattice plan, which does not prove that no unicycle plan exists
     return out
 
 

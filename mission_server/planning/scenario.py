@@ -70,7 +70,7 @@ from encoders.encoding.problem import PlanningProblem
 from encoders.mtl import MTLError, MTLSyntaxError, atoms, parse
 from encoders.mtl.syntax import KEYWORDS, NAME_RE, Formula, Interval
 from encoders.regions import Region, RegionError
-from vehicles import build_model
+from vehicles import MODEL_NAMES, build_model
 from vehicles.base import ModelConfigError, VehicleModel
 
 __all__ = [
@@ -223,11 +223,11 @@ class Scenario:
         values["initial_state"] = np.asarray(fields.get("initial_state", self.initial_state), dtype=float)
         return PlanningProblem(**values)
 
-    def with_horizon(self, horizon: int) -> "Scenario":
+    def with_horizon(self, horizon: int) -> Scenario:
         """A copy with another horizon N (a positive integer)."""
         return dataclasses.replace(self, horizon=_check_horizon(horizon, self.source))
 
-    def with_initial_state(self, state: np.ndarray | list[float]) -> "Scenario":
+    def with_initial_state(self, state: np.ndarray | list[float]) -> Scenario:
         """A copy starting from another full state vector (ordered as vehicle.state_names)."""
         x0 = np.asarray(state, dtype=float)
         n = self.vehicle.n_states
@@ -242,7 +242,7 @@ class Scenario:
     # -- construction
     @classmethod
     def from_mapping(cls, data: Any, source: str = EMBEDDED, *,
-                     lines: Mapping[str, int] | None = None) -> "Scenario":
+                     lines: Mapping[str, int] | None = None) -> Scenario:
         """Validate a parsed scenario mapping; ``source`` names it in errors.
 
         ``lines`` (dotted key -> 1-based line), filled by :func:`load_scenario`, adds line
@@ -253,7 +253,8 @@ class Scenario:
 
 def _check_horizon(value: Any, source: str, line: int | None = None, limit: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ScenarioError(source, "horizon", f"must be a positive integer number of steps, got {_describe(value)}", line)
+        raise ScenarioError(source, "horizon", f"must be a positive integer number of steps, got {_describe(value)}",
+                            line)
     if value < 1:
         raise ScenarioError(source, "horizon", f"must be a positive integer number of steps, got {_short(value)}", line)
     if limit is not None and value > limit:
@@ -267,7 +268,7 @@ def _short(value: Any, limit: int = _MAX_REPR) -> str:
     """repr of a value, cut to about ``limit`` characters (messages stay one short line)."""
     try:
         text = repr(value)
-    except Exception:  # noqa: BLE001 - a repr that fails (huge int, odd object) must not hide the error
+    except Exception:  # a repr that fails (huge int, odd object) must not hide the error
         text = f"<{type(value).__name__}>"
     return text if len(text) <= limit else f"{text[: limit - 4]} ..."
 
@@ -350,7 +351,8 @@ class _Validator:
     # -- top level
     def scenario(self, data: Any) -> Scenario:
         if data is None:
-            raise self.error(DOCUMENT_KEY, f"the scenario is empty; expected a mapping with keys {', '.join(REQUIRED_KEYS)}")
+            raise self.error(DOCUMENT_KEY,
+                             f"the scenario is empty; expected a mapping with keys {', '.join(REQUIRED_KEYS)}")
         if not isinstance(data, Mapping):
             raise self.error(DOCUMENT_KEY, f"the top level must be a mapping with keys {', '.join(REQUIRED_KEYS)}, "
                                            f"got {_describe(data)}")
@@ -424,10 +426,12 @@ class _Validator:
             if any(v is None for v in xy):
                 raise self.error(key, f"vertex {i} must be a pair of numbers [x, y], got {_short(c)}")
             if not all(math.isfinite(v) for v in xy):
-                raise self.error(f"{key}[{i}]", f"vertex {i} must be finite, got [{_short(c[0], 24)}, {_short(c[1], 24)}]")
+                raise self.error(f"{key}[{i}]",
+                                 f"vertex {i} must be finite, got [{_short(c[0], 24)}, {_short(c[1], 24)}]")
             if max(abs(xy[0]), abs(xy[1])) > MAX_COORDINATE:
                 raise self.error(f"{key}[{i}]", f"vertex {i} = ({_fmt(xy[0])}, {_fmt(xy[1])}) is farther than "
-                                                f"{_fmt(MAX_COORDINATE)} m from the origin along an axis (local metres)")
+                                                f"{_fmt(MAX_COORDINATE)} m from the origin along an axis "
+                                                "(local metres)")
             pts.append((xy[0], xy[1]))
         if len(set(pts)) <= 3:
             return
@@ -466,7 +470,8 @@ class _Validator:
         if value is None:
             return {}
         if not isinstance(value, Mapping):
-            raise self.error("regions", f"expected a mapping of region name to {{polygon, velocity}}, got {_describe(value)}")
+            raise self.error("regions",
+                             f"expected a mapping of region name to {{polygon, velocity}}, got {_describe(value)}")
         if len(value) > MAX_REGIONS:
             raise self.error("regions", f"{len(value)} regions is more than {MAX_REGIONS}")
         out: dict[str, Region] = {}
@@ -490,7 +495,7 @@ class _Validator:
         if not isinstance(value, Mapping):
             raise self.error("vehicle", f"expected a mapping with at least 'model', got {_describe(value)}")
         if "model" not in value:
-            raise self.error("vehicle.model", "required key is missing (quadrotor, car, double_integrator or linear)")
+            raise self.error("vehicle.model", f"required key is missing ({', '.join(MODEL_NAMES)})")
         model_name = value["model"]
         if not isinstance(model_name, str):
             raise self.error("vehicle.model", f"must be a model name, got {_describe(model_name)}")
@@ -504,7 +509,7 @@ class _Validator:
             raise self.error("vehicle", f"the {_short(model_name, 30)} model cannot be built from these values "
                                         f"(dt = {_fmt(dt)} s): {_cut(str(e), 120)}") from None
         biggest = max(float(np.max(np.abs(np.concatenate([m.A.ravel(), m.B.ravel(), np.ravel(m.c)]))))
-                      for m in model.modes)
+                      for m in model.modes) if model.modes else 0.0  # the unicycle has no affine modes
         if not biggest <= MAX_COEFFICIENT:
             raise self.error("vehicle", f"the {model.name} model's discrete dynamics (dt = {_fmt(dt)} s) have an entry "
                                         f"of {_fmt(biggest)}, more than {_fmt(MAX_COEFFICIENT)}: check the values "
@@ -550,7 +555,8 @@ class _Validator:
             tol_lo = _BOUND_TOL * max(1.0, abs(lo[i])) if math.isfinite(lo[i]) else 0.0
             tol_hi = _BOUND_TOL * max(1.0, abs(hi[i])) if math.isfinite(hi[i]) else 0.0
             if x0[i] < lo[i] - tol_lo or x0[i] > hi[i] + tol_hi:
-                where = "(not named, so 0) " if isinstance(value, Mapping) and names[i] not in value or value is None else ""
+                unnamed = isinstance(value, Mapping) and names[i] not in value or value is None
+                where = "(not named, so 0) " if unnamed else ""
                 raise self.error(item_keys[i], f"{names[i]} = {_fmt(x0[i])} {where}is outside its bounds "
                                                f"[{_fmt(lo[i])}, {_fmt(hi[i])}]")
         x0.setflags(write=False)
@@ -564,7 +570,8 @@ class _Validator:
         inputs = ", ".join(model.input_names)
         if isinstance(w, (list, tuple)):
             if len(w) != m:
-                raise self.error(key, f"expected one weight or {m} weights (inputs {inputs}), got a list of length {len(w)}")
+                raise self.error(key, f"expected one weight or {m} weights (inputs {inputs}), "
+                                      f"got a list of length {len(w)}")
             vals = [(_number(v), f"{key}[{i}]", v) for i, v in enumerate(w)]
         else:
             vals = [(_number(w), key, w)] * m
@@ -590,7 +597,8 @@ class _Validator:
         except MTLSyntaxError as e:
             col = max(1, int(e.column))
             text, caret = _caret_window(value, col)
-            raise self.error("spec", f"syntax error at column {col}: {e.message}\n    {text}\n    {' ' * caret}^") from None
+            raise self.error("spec",
+                             f"syntax error at column {col}: {e.message}\n    {text}\n    {' ' * caret}^") from None
         except MTLError as e:
             raise self.error("spec", str(e)) from None
         unknown = sorted(atoms(formula) - set(regions))
@@ -643,7 +651,7 @@ class _Loader(yaml.SafeLoader):
         super().__init__(stream)
         self._depth = 0
 
-    def compose_node(self, parent, index):  # noqa: ANN001 - PyYAML's signature
+    def compose_node(self, parent, index):  # PyYAML's signature
         self._depth += 1
         try:
             if self._depth > MAX_YAML_DEPTH:
@@ -653,7 +661,7 @@ class _Loader(yaml.SafeLoader):
         finally:
             self._depth -= 1
 
-    def construct_yaml_int(self, node):  # noqa: ANN001 - PyYAML's signature
+    def construct_yaml_int(self, node):  # PyYAML's signature
         try:
             return super().construct_yaml_int(node)
         except ValueError:

@@ -93,8 +93,8 @@ def solve(enc: Encoding, backend: Backend, settings: SolveSettings, *, near: np.
 
 def needs_guide(enc: Encoding) -> bool:
     """Whether a solve of ``enc`` should start from the guided first plan: the vehicle is
-    piecewise affine (the car)."""
-    return not enc.problem.vehicle.is_lti
+    piecewise affine (the car; the unicycle has no affine modes)."""
+    return enc.problem.vehicle.n_modes > 1
 
 
 def guide_budget(time_limit: float) -> float:

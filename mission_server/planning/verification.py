@@ -16,10 +16,20 @@ u(0..N-1)) is checked against the scenario with the project's monitor and plain 
 
   a straight segment when the vehicle moves straight between the samples (relative motion of
   two constant velocities), checked with ``shapely.intersects`` against the t = 0 polygon.
+* **arcs** (the exact ``unicycle``): between samples the vehicle drives the arc of its held
+  inputs, so instead of the chord, every arc must stay in the workspace and miss every avoided
+  region (in a moving region's frame the relative path q(tau) = p(tau) - v tau). Each arc is
+  cut into :data:`ARC_PIECES` chords at exact points of the arc (the plant's closed form); the
+  path is within d = |u1 u2| (dt / n)^2 / 8 of that polyline (|q''| = |u1 u2|), so a polyline
+  farther than d from a region, or inside the (convex) workspace at least d from its
+  boundary, proves the arc clear. An arc whose triangle (tail, head, tangents' apex), which
+  contains it, lies in the workspace passes that check exactly.
 * **dynamics**: ``r = max_s ||x(s+1) - f(x(s), u(s))||_inf <= tol * max(1, ||x||_inf)``
   (tol = 1e-5), with f the model's discrete step. For a piecewise-affine model (the car) a
   step may use any mode whose heading interval contains theta(s) within 1e-6 rad, since the
-  MILP may choose either mode on a shared boundary.
+  MILP may choose either mode on a shared boundary. For the ``unicycle`` f is the exact arc
+  (:class:`vehicles.plants.UnicyclePlant`), and the states integrated from x(0) under all the
+  inputs must also reproduce the trajectory to the same tolerance (no drift over the horizon).
 * **bounds**: states and inputs within the model's bounds up to 1e-6 (scaled by
   max(1, |bound|)).
 * **initial state**: x(0) equals the scenario's initial state up to 1e-6 (scaled).
@@ -44,6 +54,7 @@ from encoders.mtl import holds, robustness, to_nnf
 from encoders.mtl.syntax import Always, And, Atom, Formula, Not
 from encoders.regions import labels as region_labels
 from encoders.regions import margins as region_margins
+from vehicles.plants import UnicyclePlant
 
 if TYPE_CHECKING:  # pragma: no cover
     from mission_server.planning.scenario import Scenario
@@ -53,6 +64,8 @@ __all__ = ["VerificationReport", "check_plan", "always_avoided_windows", "DYNAMI
 DYNAMICS_TOL = 1e-5  # relative to max(1, largest state magnitude)
 BOUND_TOL = 1e-6  # relative to max(1, |bound|)
 MODE_TOL = 1e-6  # radians: a theta this close to a mode boundary may use either mode
+#: chords per step on which the unicycle's arcs are checked
+ARC_PIECES = 256
 # at most this many failing samples/segments are named per problem
 _MAX_LISTED = 5
 
@@ -165,7 +178,7 @@ def always_avoided_windows(spec: Formula, dt: float, horizon: int) -> Windows:
 
 
 def check_plan(
-    scenario: "Scenario",
+    scenario: Scenario,
     states: np.ndarray,
     inputs: np.ndarray,
     avoided: Collection[str] | Mapping[str, list[tuple[int, int]]] | None = None,
@@ -219,6 +232,14 @@ def check_plan(
     # -- inter-sample clearance
     windows = _windows(scenario, avoided, N)
     intersample_ok = True
+    arcs = model.name == "unicycle"
+    if arcs:
+        arc_points, arc_dev = _arc_polylines(X, U, dt)
+        outside = _arcs_outside(scenario.workspace.polygon, X, U, dt, arc_points, arc_dev)
+        if outside:
+            workspace_ok = False
+            problems.append(f"the arc between samples leaves the workspace at "
+                            f"{_listed([f'{times[k]:g}-{times[k + 1]:g} s' for k in outside])}")
     for name, wins in windows.items():
         region = scenario.regions[name]
         segs = sorted({s for a, b in wins for s in range(a, min(b, N))})
@@ -226,17 +247,24 @@ def check_plan(
             continue
         s = np.asarray(segs)
         v = region.velocity
-        q0 = P[s] - (s[:, None] * dt) * v[None, :]
-        q1 = P[s + 1] - ((s[:, None] + 1) * dt) * v[None, :]
-        lines = shapely.linestrings(np.stack([q0, q1], axis=1))
-        hit = shapely.intersects(region.polygon, lines)
+        if arcs:
+            tau = (s[:, None] + np.linspace(0.0, 1.0, ARC_PIECES + 1)[None, :]) * dt
+            rel = arc_points[s] - tau[:, :, None] * v[None, None, :]
+            hit = shapely.distance(region.polygon, shapely.linestrings(rel)) <= arc_dev[s]
+            what = "arc"
+        else:
+            q0 = P[s] - (s[:, None] * dt) * v[None, :]
+            q1 = P[s + 1] - ((s[:, None] + 1) * dt) * v[None, :]
+            lines = shapely.linestrings(np.stack([q0, q1], axis=1))
+            hit = shapely.intersects(region.polygon, lines)
+            what = "segment"
         if np.any(hit):
             intersample_ok = False
             bad = [f"{times[k]:g}-{times[k + 1]:g} s" for k in s[hit]]
-            problems.append(f"the segment between samples crosses {name} at {_listed(bad)}")
+            problems.append(f"the {what} between samples crosses {name} at {_listed(bad)}")
 
     # -- dynamics
-    resid = _dynamics_residuals(model, X, U)
+    resid = _arc_residuals(X, U, dt) if arcs else _dynamics_residuals(model, X, U)
     max_res = float(resid.max()) if resid.size else 0.0
     scale = max(1.0, float(np.max(np.abs(X))))
     dynamics_ok = max_res <= DYNAMICS_TOL * scale
@@ -299,7 +327,7 @@ def check_plan(
     )
 
 
-def _windows(scenario: "Scenario", avoided, N: int) -> Windows:
+def _windows(scenario: Scenario, avoided, N: int) -> Windows:
     if avoided is None:
         return always_avoided_windows(scenario.spec, scenario.dt, N)
     unknown = set(avoided) - set(scenario.regions)
@@ -308,6 +336,54 @@ def _windows(scenario: "Scenario", avoided, N: int) -> Windows:
     if isinstance(avoided, Mapping):
         return {k: [(int(a), int(b)) for a, b in v] for k, v in avoided.items()}
     return {k: [(0, N)] for k in avoided}
+
+
+def _arc_polylines(X: np.ndarray, U: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact points (N, ARC_PIECES + 1, 2) of each step's arc (from the sampled state under the
+    held inputs) and the bound d (N,) on the distance of the path from their polyline."""
+    plant = UnicyclePlant()
+    N = U.shape[0]
+    fractions = np.linspace(0.0, 1.0, ARC_PIECES + 1)
+    pts = np.empty((N, ARC_PIECES + 1, 2))
+    for s in range(N):
+        pts[s, 0] = X[s, :2]
+        for i, f in enumerate(fractions[1:], start=1):
+            pts[s, i] = plant.step(X[s], U[s], f * dt)[:2]
+    dev = np.abs(U[:, 0] * U[:, 1]) * (dt / ARC_PIECES) ** 2 / 8.0
+    return pts, dev
+
+
+def _arcs_outside(workspace, X: np.ndarray, U: np.ndarray, dt: float, pts: np.ndarray,
+                  dev: np.ndarray) -> list[int]:
+    """Steps whose arc is not proven inside the convex ``workspace`` (module docstring)."""
+    out = []
+    boundary = workspace.exterior
+    for s in range(U.shape[0]):
+        w = U[s, 1] * dt
+        if abs(w) > 1e-12 and abs(w) < np.pi:
+            ahead = U[s, 0] * dt * np.tan(w / 2.0) / w
+            apex = X[s, :2] + ahead * np.array([np.cos(X[s, 2]), np.sin(X[s, 2])])
+            tri = shapely.points(np.array([X[s, :2], pts[s, -1], apex]))
+            if np.all(shapely.covers(workspace, tri)):
+                continue
+        line = shapely.linestrings(pts[s])
+        if not (shapely.covers(workspace, line) and (dev[s] == 0 or shapely.distance(boundary, line) >= dev[s])):
+            out.append(s)
+    return out
+
+
+def _arc_residuals(X: np.ndarray, U: np.ndarray, dt: float) -> np.ndarray:
+    """Per step, the larger of ||x(s+1) - f(x(s), u(s))||_inf (f the exact arc) and the
+    distance of x(s+1) from the state integrated from x(0) under all inputs up to s."""
+    plant = UnicyclePlant()
+    N = U.shape[0]
+    out = np.zeros(N)
+    x = X[0].copy()
+    for s in range(N):
+        x = plant.step(x, U[s], dt)
+        out[s] = max(float(np.max(np.abs(X[s + 1] - plant.step(X[s], U[s], dt)))),
+                     float(np.max(np.abs(X[s + 1] - x))))
+    return out
 
 
 def _dynamics_residuals(model, X: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -320,7 +396,8 @@ def _dynamics_residuals(model, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         admissible = np.ones((N, 1), dtype=bool)
     else:
         v = X[:-1, model.mode_state]
-        admissible = (model.mode_lower[None, :] - MODE_TOL <= v[:, None]) & (v[:, None] <= model.mode_upper[None, :] + MODE_TOL)
+        admissible = ((model.mode_lower[None, :] - MODE_TOL <= v[:, None])
+                      & (v[:, None] <= model.mode_upper[None, :] + MODE_TOL))
         # outside every interval: the model's own choice (clamped to the first / last mode)
         for s in np.flatnonzero(~admissible.any(axis=1)):
             admissible[s, model.mode_of(X[s])] = True

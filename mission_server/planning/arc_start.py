@@ -1,0 +1,91 @@
+"""The exact unicycle's start: a bound valid for the model, a cost cut, and a first plan.
+
+For an encoding over the unicycle's arc lattice (:mod:`encoders.encoding.arc_lattice`),
+:func:`arc_first_hint`
+
+1. computes the task bound of the chord relaxation
+   (:func:`encoders.bounds.chord_relaxation.chord_task_bound`), a lower bound valid for the
+   exact unicycle, kept as ``Encoding.model_bound`` (the plan file's ``bound``) and added to the
+   lattice MILP as the row cost >= bound (valid for the lattice too, a subset of the model);
+2. plans the lattice leg by leg (:func:`encoders.heuristics.arc_legs.leg_plan`) between the
+   dwell starts of slower point vehicles (:func:`encoders.bounds.chord_relaxation.slow_task_plan`,
+   timings that leave the unicycle time to turn) and of the relaxation, while the budget
+   lasts, and returns the cheapest, completed, as a hint of the full MILP.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from encoders.bounds.chord_relaxation import chord_task_bound, slow_task_plan
+from encoders.bounds.decomposition import add_cost_cut
+from encoders.bounds.relaxation import NotApplicable
+from encoders.encoding.encoder import Encoding
+from encoders.heuristics.arc_legs import leg_plan
+from encoders.solvers.backends import SolveSettings, get_backend
+
+#: share of the budget for the chord relaxation's bound
+BOUND_SHARE = 0.3
+#: seconds at most for the slow point vehicle's dwell starts
+STARTS_TIME = 3.0
+#: the point vehicles whose dwell starts are tried, by their speed's share of the unicycle's
+#: (1.0: the chord relaxation of the bound itself), while the budget lasts; the cheapest plan wins
+SPEED_SCALES = (0.6, 0.8, 1.0, 0.45, 0.7)
+#: seconds at most per leg plan, and kept for completing the hint
+ATTEMPT_TIME = 20.0
+RESERVE = 2.0
+
+
+def arc_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | None:
+    """A hint for ``enc``'s lattice MILP within ``budget`` seconds (module docstring), or None;
+    sets ``enc.model_bound`` and the cost cut when the bound applies, and notes what was done."""
+    t0 = time.perf_counter()
+    try:
+        tb = chord_task_bound(enc.problem, time_limit=max(BOUND_SHARE * budget, 0.5))
+    except (NotApplicable, ValueError) as exc:
+        enc.notes.append(f"chord bound not applicable: {exc}")
+        return None
+    enc.model_bound = float(tb.bound)
+    add_cost_cut(enc.model, tb.bound)
+    enc.notes.append(f"chord bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
+    plan, best = None, math.inf
+    weights = enc.problem.weights
+    for scale in SPEED_SCALES:
+        left = budget - (time.perf_counter() - t0) - RESERVE
+        if left <= 0.5:
+            break
+        src = tb if scale == 1.0 else slow_task_plan(enc.problem, min(STARTS_TIME, left / 4), scale)
+        if src.starts is None:
+            continue
+        dwells = [(task.region, int(s), int(task.length)) for task, s in zip(src.tasks, src.starts, strict=False)]
+        t1 = time.perf_counter()
+        left = budget - (t1 - t0) - RESERVE
+        found = leg_plan(enc.problem, dwells, get_backend(backend), max(min(left, ATTEMPT_TIME), 0.5), enc.options)
+        cost = math.inf if found is None else float(np.sum(np.abs(found[1]) @ weights))
+        enc.notes.append(f"leg plan at the dwell starts {src.starts} (speed scale {scale:g}): "
+                         + ("none" if found is None else f"{cost:.6g}") + f" ({time.perf_counter() - t1:.2f} s)")
+        if cost < best:
+            plan, best = found, cost
+    if plan is None:
+        return None
+    hint = np.full(enc.model.num_variables, np.nan)
+    if not enc.lattice.hint(hint, *plan):
+        return None
+    return _completed(enc, hint, get_backend(backend), max(budget - (time.perf_counter() - t0), 2.0))
+
+
+def _completed(enc: Encoding, hint: np.ndarray, backend, time_limit: float) -> np.ndarray:
+    """A complete solution of ``enc``'s MILP with the lattice's edges fixed to ``hint``'s (the
+    spec's and obstacles' binaries solved for), or ``hint`` itself when there is none."""
+    m = enc.model
+    y = enc.lattice.y
+    lo, hi = m.lower_bounds[y].copy(), m.upper_bounds[y].copy()
+    m.set_bounds(y, hint[y], hint[y])
+    try:
+        res = backend.solve(m, SolveSettings(time_limit=time_limit, relative_gap=0.01, threads=2))
+    finally:
+        m.set_bounds(y, lo, hi)
+    return np.asarray(res.x, dtype=float) if res.has_solution else hint
