@@ -1,4 +1,4 @@
-"""The MAVLink side of the stub vehicle: a PX4-like autopilot around :class:`VehicleSim`.
+"""The MAVLink side of the stub vehicle: a PX4-like (or ArduCopter-like) autopilot around :class:`VehicleSim`.
 
 :class:`StubVehicle` owns one pymavlink connection (MAVLink 2, system 1, component 1) and
 one worker thread that does everything in turn: advance the physics to the simulated time
@@ -24,7 +24,14 @@ What a client sees (see docs in :mod:`sitl_stubs.vehicle` for the command line):
   410 home position. Anything else: MAV_RESULT_UNSUPPORTED.
 - SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
   BODY_OFFSET_NED) and SET_POSITION_TARGET_GLOBAL_INT; type_mask bits set = field ignored.
-- Parameters: a small table (MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_LAND_SPEED), all REAL32.
+- Parameters: a small table (MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_LAND_SPEED, all REAL32;
+  the failsafe choices NAV_DLL_ACT, COM_DLL_EXCEPT, COM_RCL_EXCEPT, COM_OBL_RC_ACT reported
+  at PX4's defaults and not acted on).
+- ``autopilot="ardupilot"``: ArduCopter instead (:mod:`sitl_stubs.ardupilot_modes`):
+  HEARTBEAT autopilot MAV_AUTOPILOT_ARDUPILOTMEGA with ArduCopter's mode numbers and base
+  mode, its rules for modes, arming (GUIDED), take-off (param7 above home, in GUIDED),
+  setpoints (GUIDED only, GUID_TIMEOUT hold), LAND / RTL / LOITER_UNLIM as mode changes,
+  MISSION_START FAILED (no on-board mission), and ArduCopter's parameters (typed).
 - Missions: none on board (the mission server runs them): MISSION_REQUEST_LIST gets
   MISSION_COUNT 0 for every mission type, an upload of n > 0 items MISSION_ACK UNSUPPORTED,
   a clear MISSION_ACK ACCEPTED.
@@ -58,6 +65,8 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect
 import numpy as np
 from pymavlink import mavutil
 
+from sitl_stubs.ardupilot_modes import FLIGHT_SW_VERSION as ARDUCOPTER_SW_VERSION
+from sitl_stubs.ardupilot_modes import ArduCopterDialect
 from sitl_stubs.control import Setpoint
 from sitl_stubs.geo import LocalFrame, attitude_enu_to_ned, enu_to_ned, ned_to_enu, rates_flu_to_frd, yaw_ned_to_enu
 from sitl_stubs.models import load_stub_model
@@ -88,6 +97,9 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
 
 #: PX4 version reported in AUTOPILOT_VERSION: 1.15.0 release (major, minor, patch, type)
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
+
+#: the dialects the stub speaks: name -> HEARTBEAT.autopilot
+AUTOPILOTS = {"px4": mavlink.MAV_AUTOPILOT_PX4, "ardupilot": mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}
 
 #: default stream periods in wall seconds, by message name
 DEFAULT_STREAMS = {
@@ -133,6 +145,52 @@ class _Param:
     name: str
     value: float
     apply: Callable[[VehicleSim, float], None]
+    ptype: int = mavlink.MAV_PARAM_TYPE_REAL32
+
+
+def _keep(sim: VehicleSim, value: float) -> None:
+    """A parameter the stub reports and stores but does not act on."""
+
+
+def _px4_params(sim: VehicleSim) -> list[_Param]:
+    return [
+        _Param("MIS_TAKEOFF_ALT", sim.takeoff_altitude, lambda s, v: setattr(s, "takeoff_altitude", v)),
+        _Param("COM_OF_LOSS_T", sim.offboard_timeout, lambda s, v: setattr(s, "offboard_timeout", max(v, 0.01))),
+        _Param("MPC_LAND_SPEED", sim.land_speed, lambda s, v: setattr(s, "land_speed", max(v, 0.05))),
+        _Param("NAV_DLL_ACT", 0.0, _keep),     # data link loss action: disabled
+        _Param("COM_DLL_EXCEPT", 0.0, _keep),  # modes exempt from the data link loss action
+        _Param("COM_RCL_EXCEPT", 0.0, _keep),  # modes exempt from the RC loss action (bit 2: offboard)
+        _Param("COM_OBL_RC_ACT", 0.0, _keep),  # offboard loss action: position mode
+    ]
+
+
+def _ardupilot_params(sim: VehicleSim) -> list[_Param]:
+    i8, i16, i32, f = (mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_INT32,
+                       mavlink.MAV_PARAM_TYPE_REAL32)
+    modes = (0, 2, 5, 6, 9, 4)  # FLTMODE1..6: STABILIZE ALT_HOLD LOITER RTL LAND GUIDED
+    return [
+        _Param("SYSID_THISMAV", 1, _keep, i16),
+        _Param("SYSID_MYGCS", 255, _keep, i16),
+        _Param("FRAME_CLASS", 1, _keep, i8),  # quad
+        _Param("FRAME_TYPE", 1, _keep, i8),   # X
+        _Param("FLTMODE_CH", 5, _keep, i8),
+        *(_Param(f"FLTMODE{k + 1}", m, _keep, i8) for k, m in enumerate(modes)),
+        _Param("FS_GCS_ENABLE", 0, _keep, i8),
+        _Param("FS_GCS_TIMEOUT", 5.0, _keep, f),
+        _Param("FS_THR_ENABLE", 1, _keep, i8),
+        _Param("FS_OPTIONS", 0, _keep, i32),
+        _Param("GUID_TIMEOUT", sim.offboard_timeout, lambda s, v: setattr(s, "offboard_timeout", max(v, 0.1)), f),
+        _Param("GUID_OPTIONS", 0, _keep, i32),
+        _Param("PILOT_TKOFF_ALT", 0.0, _keep, f),
+        _Param("WPNAV_SPEED", 1000.0, _keep, f),
+        _Param("LAND_SPEED", sim.land_speed * 100.0, lambda s, v: setattr(s, "land_speed", max(v / 100.0, 0.05)),
+               i16),
+        _Param("RTL_ALT", 1500, _keep, i32),
+        _Param("ARMING_CHECK", 1, _keep, i32),
+        _Param("DISARM_DELAY", 10, _keep, i8),
+        _Param("BATT_MONITOR", 4, _keep, i8),
+        _Param("FENCE_ENABLE", 0, _keep, i8),
+    ]
 
 
 def _normalize_url(url: str) -> str:
@@ -172,13 +230,15 @@ class StubVehicle:
                  scenario: str | Path | None = None, offboard_timeout: float = 1.0,
                  physics_rate: float = 100.0, heading_deg: float = 90.0,
                  takeoff_altitude: float = 2.5, system_id: int = 1,
-                 component_id: int = 1) -> None:
+                 component_id: int = 1, autopilot: str = "px4") -> None:
         if not (speedup > 0 and math.isfinite(speedup)):
             raise ValueError(f"speedup must be a positive number, got {speedup}")
         if not (physics_rate > 0 and math.isfinite(physics_rate)):
             raise ValueError(f"physics_rate must be a positive number of Hz, got {physics_rate}")
         if len(home) != 3:
             raise ValueError(f"home must be (lat, lon, alt), got {home!r}")
+        if autopilot not in AUTOPILOTS:
+            raise ValueError(f"autopilot must be one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
         self.model_name = model
         self.url = _normalize_url(mavlink_url)
         self.speedup = float(speedup)
@@ -192,14 +252,11 @@ class StubVehicle:
                               heading=yaw_ned_to_enu(math.radians(heading_deg)))
         self.mav_type = (mavlink.MAV_TYPE_QUADROTOR if stub_model.aerial
                          else mavlink.MAV_TYPE_GROUND_ROVER)
-        self._params = [
-            _Param("MIS_TAKEOFF_ALT", self.sim.takeoff_altitude,
-                   lambda s, v: setattr(s, "takeoff_altitude", v)),
-            _Param("COM_OF_LOSS_T", self.sim.offboard_timeout,
-                   lambda s, v: setattr(s, "offboard_timeout", max(v, 0.01))),
-            _Param("MPC_LAND_SPEED", self.sim.land_speed,
-                   lambda s, v: setattr(s, "land_speed", max(v, 0.05))),
-        ]
+        self.autopilot = autopilot
+        #: HEARTBEAT.autopilot (a test may set another to play an autopilot the server does not fly)
+        self.mav_autopilot = AUTOPILOTS[autopilot]
+        self._ardu = ArduCopterDialect(self.sim) if autopilot == "ardupilot" else None
+        self._params = _ardupilot_params(self.sim) if self._ardu is not None else _px4_params(self.sim)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -261,9 +318,15 @@ class StubVehicle:
 
     @property
     def mode(self) -> str:
-        """HOLD, OFFBOARD, MISSION, TAKEOFF, LAND or RTL."""
+        """HOLD, OFFBOARD, MISSION, TAKEOFF, LAND or RTL (the simulation's mode, either dialect)."""
         with self._lock:
             return self.sim.mode.value
+
+    @property
+    def custom_mode(self) -> int:
+        """HEARTBEAT.custom_mode now (PX4 main/sub bytes, or the ArduCopter mode number)."""
+        with self._lock:
+            return self._ardu.custom_mode() if self._ardu is not None else custom_mode(self.sim.mode)
 
     @property
     def failsafe(self) -> bool:
@@ -417,7 +480,10 @@ class StubVehicle:
             base |= (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                      | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
         status = mavlink.MAV_STATE_ACTIVE if s.armed else mavlink.MAV_STATE_STANDBY
-        return self._conn.mav.heartbeat_encode(self.mav_type, mavlink.MAV_AUTOPILOT_PX4, base,
+        if self._ardu is not None:
+            return self._conn.mav.heartbeat_encode(self.mav_type, self.mav_autopilot, self._ardu.base_mode(),
+                                                   self._ardu.custom_mode(), status)
+        return self._conn.mav.heartbeat_encode(self.mav_type, self.mav_autopilot, base,
                                                custom_mode(s.mode), status)
 
     def _msg_sys_status(self):
@@ -488,8 +554,9 @@ class StubVehicle:
 
     def _msg_autopilot_version(self):
         uid = 0x5354554200000000 | (self.system_id << 8) | self.component_id  # "STUB"
+        version = FLIGHT_SW_VERSION if self._ardu is None else ARDUCOPTER_SW_VERSION
         return self._conn.mav.autopilot_version_encode(
-            CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
+            CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
 
     # ---- receiving --------------------------------------------------------------------------
     def _for_me(self, msg, component: bool = True) -> bool:
@@ -533,7 +600,10 @@ class StubVehicle:
         after: Callable[[], None] | None = None
         with self._lock:
             s = self.sim
-            if cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
+            ardu = self._ardu.command(cmd, p) if self._ardu is not None else None
+            if ardu is not None:
+                result = ardu
+            elif cmd == R.MAV_CMD_COMPONENT_ARM_DISARM:
                 if p[0] >= 0.5:
                     ok, _ = s.arm()
                 else:
@@ -661,7 +731,10 @@ class StubVehicle:
             return
         main, sub = decode_custom_mode(msg.custom_mode)
         with self._lock:
-            self._set_mode_px4(msg.base_mode, main, sub)
+            if self._ardu is not None:
+                self._ardu.set_mode(msg.base_mode, int(msg.custom_mode))
+            else:
+                self._set_mode_px4(msg.base_mode, main, sub)
 
     def _on_set_position_target_local_ned(self, msg) -> None:
         if not self._for_me(msg):
@@ -692,7 +765,7 @@ class StubVehicle:
                     self.sim.messages.append((int(Severity.WARNING),
                                               f"Setpoint frame {frame} unsupported"))
                 return
-            self.sim.set_setpoint(self._setpoint_from_ned(pos, vel, acc, yaw, yaw_rate))
+            self._take_setpoint(self._setpoint_from_ned(pos, vel, acc, yaw, yaw_rate))
 
     def _on_set_position_target_global_int(self, msg) -> None:
         if not self._for_me(msg):
@@ -711,7 +784,14 @@ class StubVehicle:
         yaw = math.nan if m & _MASK_YAW else msg.yaw
         yaw_rate = math.nan if m & _MASK_YAW_RATE else msg.yaw_rate
         with self._lock:
-            self.sim.set_setpoint(self._setpoint_from_ned(pos, vel, acc, yaw, yaw_rate))
+            self._take_setpoint(self._setpoint_from_ned(pos, vel, acc, yaw, yaw_rate))
+
+    def _take_setpoint(self, sp: Setpoint) -> None:
+        """PX4: every setpoint is kept (OFFBOARD flies it); ArduCopter: only in GUIDED."""
+        if self._ardu is not None:
+            self._ardu.setpoint(sp)
+        else:
+            self.sim.set_setpoint(sp)
 
     def _setpoint_from_ned(self, pos, vel, acc, yaw: float, yaw_rate: float) -> Setpoint:
         pos_enu = ned_to_enu(pos)
@@ -726,8 +806,7 @@ class StubVehicle:
     def _param_value(self, index: int):
         prm = self._params[index]
         return self._conn.mav.param_value_encode(
-            prm.name.encode("ascii"), float(prm.value), mavlink.MAV_PARAM_TYPE_REAL32,
-            len(self._params), index)
+            prm.name.encode("ascii"), float(prm.value), prm.ptype, len(self._params), index)
 
     def _find_param(self, param_id, index: int) -> int | None:
         if index >= 0:

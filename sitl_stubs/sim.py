@@ -102,6 +102,10 @@ class VehicleSim:
         self.armed = False
         self.mode = FlightMode.HOLD
         self.failsafe = False
+        #: False (PX4): setpoint loss is a failsafe into HOLD at the current position. True
+        #: (ArduCopter's GUIDED): the vehicle stops at the last position target and holds
+        #: there, quietly; the autopilot's dialect still calls it its setpoint mode
+        self.setpoint_loss_holds_in_mode = False
         self.messages: list[tuple[int, str]] = []
         self._offboard_sp: Setpoint | None = None
         self._offboard_t = -math.inf
@@ -318,6 +322,16 @@ class VehicleSim:
         self._mode_sp = Setpoint.hold(p)
         self.controller.reset(self.x)
 
+    def _hold_last_target(self) -> None:
+        """HOLD at the last setpoint's position (its axes not given: where the vehicle is)."""
+        p = self.position
+        if self._offboard_sp is not None:
+            target = self._offboard_sp.position
+            p = np.where(np.isfinite(target), target, p)
+        self.mode = FlightMode.HOLD
+        self._mode_sp = Setpoint.hold(p)
+        self.controller.reset(self.x)
+
     # ---- one physics step ---------------------------------------------------------------------
     def active_setpoint(self) -> Setpoint:
         if self.mode == FlightMode.OFFBOARD and self._offboard_sp is not None:
@@ -326,7 +340,10 @@ class VehicleSim:
 
     def step(self) -> None:
         """Advance ``dt`` seconds: failsafe check, control, plant, ground, mode progress."""
-        if self.mode == FlightMode.OFFBOARD and self.offboard_age > self.offboard_timeout:
+        if self.mode == FlightMode.OFFBOARD and self.offboard_age > self.offboard_timeout \
+                and self.setpoint_loss_holds_in_mode:
+            self._hold_last_target()
+        elif self.mode == FlightMode.OFFBOARD and self.offboard_age > self.offboard_timeout:
             self.mode = FlightMode.HOLD
             self.failsafe = True
             self._enter_hold()

@@ -1,10 +1,12 @@
 """Command line of the stub vehicle.
 
     python -m sitl_stubs.vehicle --model quadrotor|car|double_integrator \\
-        --mavlink udpin:127.0.0.1:14560 --home LAT,LON,ALT [--speedup X]
+        --mavlink udpin:127.0.0.1:14560 --home LAT,LON,ALT [--speedup X] [--autopilot px4|ardupilot]
 
 runs a MAVLink 2 autopilot (system 1, component 1) that MAVSDK and QGroundControl accept
 as a PX4 vehicle, flying the planner's own dynamics (see :mod:`sitl_stubs.autopilot`).
+``--autopilot ardupilot`` makes it an ArduCopter instead (quadrotor only: ArduCopter's modes,
+GUIDED for setpoints, take-off altitude above home, GUID_TIMEOUT; :mod:`sitl_stubs.ardupilot_modes`).
 With ``udpin:`` the stub binds the address and answers every client that has sent it
 something: MAVSDK connects with ``udpout://127.0.0.1:14560``, pymavlink with
 ``udpout:127.0.0.1:14560``, QGroundControl through a UDP comm link with that server
@@ -70,9 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", metavar="YAML",
                     help="take the vehicle parameters from this scenario "
                          "(default: the embedded ws1-<model>-phi1.yaml)")
-    ap.add_argument("--offboard-timeout", type=_positive, default=1.0, metavar="S",
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                    help="the autopilot the stub plays: px4 (default) or ardupilot (ArduCopter)")
+    ap.add_argument("--offboard-timeout", type=_positive, default=None, metavar="S",
                     help="simulated seconds without a setpoint before the offboard "
-                         "failsafe holds position (default 1, PX4's COM_OF_LOSS_T)")
+                         "failsafe holds position (default 1, PX4's COM_OF_LOSS_T; "
+                         "ardupilot: GUID_TIMEOUT, default 3)")
     ap.add_argument("--physics-rate", type=_positive, default=100.0, metavar="HZ",
                     help="physics steps per simulated second (default 100)")
     ap.add_argument("--heading", type=float, default=90.0, metavar="DEG",
@@ -87,8 +92,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         stub = StubVehicle(args.model, args.mavlink, args.home, args.speedup,
-                           scenario=args.scenario, offboard_timeout=args.offboard_timeout,
-                           physics_rate=args.physics_rate, heading_deg=args.heading)
+                           scenario=args.scenario, offboard_timeout=args.offboard_timeout or 1.0,
+                           physics_rate=args.physics_rate, heading_deg=args.heading,
+                           autopilot=args.autopilot)
+        if args.autopilot == "ardupilot" and args.offboard_timeout is not None:
+            stub.sim.offboard_timeout = args.offboard_timeout
         stub.start()
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -2,10 +2,11 @@
 
 ::
 
-    python -m mission_server demo [--speedup X] [--out DIR] [--vehicle quadrotor]
+    python -m mission_server demo [--speedup X] [--out DIR] [--vehicle quadrotor] [--autopilot px4|ardupilot]
 
 1. starts the stub vehicle (``python -m sitl_stubs.vehicle`` as a subprocess, ``udpin`` on a
-   free UDP port of 127.0.0.1, PX4 SITL's Zurich home, ``--speedup X``);
+   free UDP port of 127.0.0.1, PX4 SITL's Zurich home, ``--speedup X``, ``--autopilot``: a
+   PX4 (default) or an ArduCopter, which the server flies in GUIDED);
 2. starts the mission server with its mission manager in this process (vehicle link
    ``udpout`` to the stub, ground-station link ``udpin`` on another free port); the manager's
    settings are the demo's (below), with the moving obstacle M1 of ``ws1.plan``'s
@@ -111,6 +112,8 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="demo-out", metavar="DIR",
                    help="folder for demo.png and demo_flight.json (default ./demo-out)")
     p.add_argument("--vehicle", choices=VEHICLES, default="quadrotor", help="vehicle model (default quadrotor)")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                   help="the autopilot the stub vehicle plays: px4 (default) or ardupilot (ArduCopter, quadrotor only)")
     p.add_argument("--time-limit", type=positive_float, default=20.0, metavar="S",
                    help="seconds for the initial plan (default 20)")
     p.add_argument("--ordered", action="store_true", help="tasks in upload order (A, B, C)")
@@ -138,13 +141,15 @@ class _Console:
 class _Stub:
     """The stub vehicle subprocess."""
 
-    def __init__(self, vehicle: str, port: int, home: tuple[float, float, float], speedup: float) -> None:
+    def __init__(self, vehicle: str, port: int, home: tuple[float, float, float], speedup: float,
+                 autopilot: str = "px4") -> None:
         root = Path(__file__).resolve().parents[2]
         env = dict(os.environ)
         env["PYTHONPATH"] = str(root) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_stubs.vehicle", "--model", vehicle, "--mavlink", f"udpin:127.0.0.1:{port}",
-             "--home", ",".join(repr(float(h)) for h in home), "--speedup", repr(float(speedup))],
+             "--home", ",".join(repr(float(h)) for h in home), "--speedup", repr(float(speedup)),
+             "--autopilot", autopilot],
             cwd=str(root), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
             start_new_session=True)  # Ctrl-C in the terminal is ours to handle, not the child's
         self.ready_line = ""
@@ -308,7 +313,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
             gport = free_udp_port()
         say(f"mission {plan_path.name}: {len(mf.mission)} mission, {len(mf.fence)} fence, {len(mf.rally)} rally "
             f"items, {len(mf.moving_obstacles)} moving obstacle(s) for the server's config")
-        stub = _Stub(args.vehicle, vport, home, args.speedup)
+        stub = _Stub(args.vehicle, vport, home, args.speedup, args.autopilot)
         say(stub.wait_ready(20.0))
         server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vport}", gcs=f"udpin:127.0.0.1:{gport}"))
         server.start()
@@ -358,7 +363,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
         if manager.state == "refused":
             say(f"the server refused the mission: {manager.planned.message if manager.planned else '?'}")
             return EXIT_REFUSED
-        say("starting the mission (MissionRaw.start_mission: PX4 AUTO.MISSION)")
+        say("starting the mission (MissionRaw.start_mission: " + ("PX4 AUTO.MISSION)" if args.autopilot == "px4"
+                                                                  else "ArduCopter AUTO, then MISSION_START)"))
         _bounded(raw.start_mission)
         t_fly = time.monotonic()
         while True:

@@ -1,8 +1,10 @@
 """What the mission manager commands the vehicle: :class:`VehicleCommander` sends
 COMMAND_LONG and waits for its COMMAND_ACK (three tries), asks for the telemetry streams and
 the home position, prepares a flight (arm, take off to the plan's altitude, warm up the
-setpoint stream, switch to PX4's OFFBOARD), ends it (settle, then LAND or AUTO.LOITER) and
-aborts it (AUTO.LOITER, MISSION_CURRENT paused)."""
+setpoint stream, switch to the setpoint mode), ends it (settle, then LAND or the hold) and
+aborts it (the hold, MISSION_CURRENT paused). The modes, their order and the take-off's
+altitude frame are the vehicle's autopilot's (:mod:`~mission_server.flight.autopilot`: PX4
+OFFBOARD and AUTO.LOITER; ArduCopter GUIDED before arming, BRAKE then LOITER)."""
 
 from __future__ import annotations
 
@@ -13,21 +15,21 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from mission_server.flight.aborts import FlightAborted
+from mission_server.flight.autopilot import PX4, AutopilotProfile, refusal
 from mission_server.flight.link_watch import LinkWatch
 from mission_server.flight.records import PlannedMission
 from mission_server.flight.reference_output import ReferenceOutput
 from mission_server.flight.setpoints import PlanReference
 from mission_server.flight.settings import ManagerSettings
 from mission_server.flight.status_reporter import MISSION_MODE_SUSPENDED
-from mission_server.mavlink.autopilot_modes import PX4_MAIN_AUTO, PX4_MAIN_OFFBOARD, PX4_SUB_AUTO_LOITER
 from mission_server.mavlink.links import mavlink
 
 __all__ = ["VehicleCommander", "MODE_TRIES", "MODE_RETRY_WAIT"]
 
 log = logging.getLogger(__name__)
-
-_CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 
 #: a mode switch answered TEMPORARILY_REJECTED (PX4: the vehicle is not ready for it yet) is
 #: asked again, up to this many times in all, this many wall seconds apart
@@ -73,16 +75,31 @@ class VehicleCommander:
                 break
         raise FlightAborted(f"{what or f'command {command}'}: no COMMAND_ACK from the vehicle")
 
+    #: the vehicle's autopilot profile, taken from the telemetry at each flight's start, end and abort
+    profile: AutopilotProfile = PX4
+
+    def _sync_profile(self) -> AutopilotProfile:
+        """The profile of the autopilot the HEARTBEAT tells (PX4's until one does)."""
+        self.profile = self.telemetry.profile or PX4
+        return self.profile
+
+    def autopilot_refusal(self) -> str | None:
+        """Why no mission can start on this vehicle's autopilot (None: it can, or no HEARTBEAT yet)."""
+        ap = self.telemetry.autopilot
+        return None if ap < 0 else refusal(ap, self.telemetry.mav_type)
+
     def _set_mode(self, main: int, sub: int, *, tries: int = 3, what: str) -> int:
-        """DO_SET_MODE to a PX4 custom mode (``tries`` sends per request without an answer);
-        TEMPORARILY_REJECTED is asked again, :data:`MODE_TRIES` times in all,
+        """DO_SET_MODE to the autopilot's custom ``mode`` (``tries`` sends per request without
+        an answer); TEMPORARILY_REJECTED is asked again, :data:`MODE_TRIES` times in all,
         :data:`MODE_RETRY_WAIT` s apart."""
+        mode = (main, sub)
+        params = self.profile.set_mode_params(mode)
         for attempt in range(MODE_TRIES):
-            r = self.command(mavlink.MAV_CMD_DO_SET_MODE, _CUSTOM, main, sub, tries=tries, what=what)
+            r = self.command(mavlink.MAV_CMD_DO_SET_MODE, *params, tries=tries, what=what)
             if r != mavlink.MAV_RESULT_TEMPORARILY_REJECTED or attempt == MODE_TRIES - 1:
                 return r
-            log.info("%s: mode %d/%d temporarily rejected by the vehicle; asking again in %g s (%d/%d)", what,
-                     main, sub, MODE_RETRY_WAIT, attempt + 2, MODE_TRIES)
+            log.info("%s: %s temporarily rejected by the vehicle; asking again in %g s (%d/%d)", what,
+                     self.profile.mode_name(mode), MODE_RETRY_WAIT, attempt + 2, MODE_TRIES)
             if self._stop.wait(MODE_RETRY_WAIT):
                 return r
         return r  # (not reached: the last try returns)
@@ -115,10 +132,17 @@ class VehicleCommander:
 
     # -- a flight's start
     def prepare(self, pm: PlannedMission, takeoff_seq: int | None) -> None:
-        """Arm, take off (aerial vehicles), warm up the stream, switch to OFFBOARD."""
+        """(ArduCopter: GUIDED first,) arm, take off (aerial vehicles), warm up the stream,
+        switch to the setpoint mode (PX4 OFFBOARD; ArduCopter is in GUIDED already)."""
         tel = self.telemetry
         if not tel.wait_for(lambda: tel.custom_main >= 0 and tel.latest() is not None, 5.0):
             raise FlightAborted("no heartbeat or position from the vehicle")
+        why = self.autopilot_refusal()
+        if why is not None:
+            raise FlightAborted(why)
+        self._sync_profile()
+        if self.profile.setpoint_mode_before_arming and not tel.in_offboard():
+            self._enter_setpoint_mode()
         if not tel.armed:
             self._arm()
         if "z" in pm.planning.vehicle.state_names:
@@ -139,13 +163,13 @@ class VehicleCommander:
             raise FlightAborted("the vehicle did not arm")
 
     def _take_off(self, alt: float) -> None:
-        """MAV_CMD_NAV_TAKEOFF to ``alt`` m above home (AMSL in the command) unless the vehicle
-        is there already; waits until it holds that height."""
+        """MAV_CMD_NAV_TAKEOFF to ``alt`` m above home (param7 AMSL for PX4, above home for
+        ArduCopter) unless the vehicle is there already; waits until it holds that height."""
         tel = self.telemetry
         pos = tel.position()
         if not (pos is None or pos[0][2] < alt - 0.3):
             return
-        home_alt = (self._home() or (0.0, 0.0, 0.0))[2]
+        home_alt = (self._home() or (0.0, 0.0, 0.0))[2] if self.profile.takeoff_amsl else 0.0
         r = self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, home_alt + alt,
                          what="takeoff")
         if r != mavlink.MAV_RESULT_ACCEPTED:
@@ -161,25 +185,58 @@ class VehicleCommander:
             raise FlightAborted(f"take-off did not reach {alt:g} m within {self.settings.takeoff_timeout:g} s")
 
     def _enter_offboard(self) -> None:
-        """Stream ``offboard_warmup`` vehicle seconds (at least: PX4 wants more than 1 s of
-        setpoints), then DO_SET_MODE to OFFBOARD."""
+        """PX4: stream ``offboard_warmup`` vehicle seconds (at least: PX4 wants more than 1 s
+        of setpoints), then DO_SET_MODE to OFFBOARD. ArduCopter flies the stream in GUIDED at
+        once: only make sure it is (still) in GUIDED."""
         tel = self.telemetry
+        if not self.profile.needs_warmup:
+            if not tel.in_offboard():
+                self._enter_setpoint_mode()
+            return
         warm = self.settings.offboard_warmup
         t_w = tel.now() or 0.0
         deadline = time.monotonic() + 2.0 + 2.0 * warm / max(tel.speedup, 0.05)
         while (tel.now() or t_w) - t_w < warm and time.monotonic() < deadline:
             if self._stop.wait(0.02):
                 break
-        r = self._set_mode(PX4_MAIN_OFFBOARD, 0, what="offboard")
+        self._enter_setpoint_mode()
+
+    def _enter_setpoint_mode(self) -> None:
+        """DO_SET_MODE to the setpoint mode (OFFBOARD, GUIDED), then wait for the HEARTBEAT to say so."""
+        tel = self.telemetry
+        label = "OFFBOARD" if self.profile is PX4 else "GUIDED"
+        r = self._set_mode(*self.profile.setpoint_mode, what=label.lower())
         if r != mavlink.MAV_RESULT_ACCEPTED:
-            raise FlightAborted(f"OFFBOARD refused by the vehicle (MAV_RESULT {r})")
-        if not tel.wait_for(lambda: tel.custom_main == PX4_MAIN_OFFBOARD, 3.0):
-            raise FlightAborted("the vehicle did not enter OFFBOARD")
+            raise FlightAborted(f"{label} refused by the vehicle (MAV_RESULT {r})")
+        if not tel.wait_for(tel.in_offboard, 3.0):
+            raise FlightAborted(f"the vehicle did not enter {label}")
+
+    def _hold(self, *, tries: int = 3) -> int:
+        """The autopilot's holds in order (PX4 AUTO.LOITER; ArduCopter BRAKE, then LOITER once
+        stopped or after 3 vehicle seconds); the first hold's MAV_RESULT (a refused later one
+        leaves the vehicle in the earlier)."""
+        tel = self.telemetry
+        holds = self._sync_profile().hold_modes
+        first = self._set_mode(*holds[0], tries=tries, what="hold")
+        if first != mavlink.MAV_RESULT_ACCEPTED:
+            return first
+
+        def stopped() -> bool:
+            last = tel.latest()
+            return last is not None and float(np.linalg.norm(last.vel)) < 0.2
+
+        for mode in holds[1:]:
+            tel.wait_for(stopped, 3.0 / max(tel.speedup, 0.05))
+            r = self._set_mode(*mode, tries=tries, what="hold")
+            if r != mavlink.MAV_RESULT_ACCEPTED:
+                log.info("hold: %s refused (MAV_RESULT %d); the vehicle stays in %s", self.profile.mode_name(mode),
+                         r, self.profile.mode_name(holds[0]))
+        return first
 
     # -- a flight's end
     def end_action(self, aerial: bool, what_end: str) -> None:
         """Let the vehicle settle on the last setpoint, then LAND (aerial, ``end_action: land``)
-        or AUTO.LOITER; the setpoint stream stops."""
+        or the hold; the setpoint stream stops."""
         tel = self.telemetry
         try:
             if self.links.lost:  # the vehicle holds by itself meanwhile: act once the link is back
@@ -198,10 +255,10 @@ class VehicleCommander:
                                  what="land")
                 what = "landing"
             else:
-                r = self._set_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, what="hold")
+                r = self._hold()
                 what = "holding"
             if r == mavlink.MAV_RESULT_ACCEPTED:
-                tel.wait_for(lambda: tel.custom_main != PX4_MAIN_OFFBOARD, 2.0)
+                tel.wait_for(lambda: not tel.in_offboard(), 2.0)
                 self._status(mavlink.MAV_SEVERITY_INFO, f"{what} at the end of {what_end}")
             else:
                 self._status(mavlink.MAV_SEVERITY_WARNING, f"{what} refused by the vehicle (MAV_RESULT {r})")
@@ -211,13 +268,13 @@ class VehicleCommander:
             self.reference.stop_streaming()
 
     def abort(self, reason: str) -> None:
-        """MISSION_CURRENT paused, STATUSTEXT ``mission aborted: ...``, AUTO.LOITER (one try,
-        when the manager still has the vehicle in OFFBOARD); the stream stops."""
+        """MISSION_CURRENT paused, STATUSTEXT ``mission aborted: ...``, the hold (one try,
+        when the manager still has the vehicle in its setpoint mode); the stream stops."""
         self.server.set_progress(state=mavlink.MISSION_STATE_PAUSED, mode=MISSION_MODE_SUSPENDED)
         self._status(mavlink.MAV_SEVERITY_CRITICAL, f"mission aborted: {reason}")
         try:
             if self.reference.streamer is not None and self.telemetry.in_offboard() and not self._stop.is_set():
-                self._set_mode(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER, tries=1, what="hold")
+                self._hold(tries=1)
         except FlightAborted:
             pass
         finally:

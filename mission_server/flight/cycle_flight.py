@@ -283,11 +283,10 @@ class CycleRun:
             return
         self.off_since = now if self.off_since is None else self.off_since
         if now - self.off_since > self.m.settings.offboard_grace:
-            main, sub = tel.mode()
             if self.m.links.failsafe_after_outage():
                 raise LinkLost(f"the vehicle link fell silent for {tel.last_gap[1]:.1f} s and the "
-                               f"vehicle failed safe (PX4 mode {main}/{sub})")
-            raise FlightAborted(f"the vehicle left OFFBOARD (PX4 mode {main}/{sub}); holding")
+                               f"vehicle failed safe ({tel.mode_name()})")
+            raise FlightAborted(f"the vehicle left OFFBOARD ({tel.mode_name()}); holding")
 
     def _collect_replan(self) -> None:
         """The replan in its thread: take it when it returned, else note that it is late / stuck."""

@@ -22,17 +22,11 @@ from mission_server.flight.cycles import cycles_text
 from mission_server.flight.records import FlightRecord, PlannedMission
 from mission_server.flight.settings import ManagerSettings
 from mission_server.flight.status_reporter import MISSION_MODE_SUSPENDED
-from mission_server.mavlink.autopilot_modes import (
-    PX4_MAIN_AUTO,
-    PX4_MAIN_OFFBOARD,
-    PX4_SUB_AUTO_LOITER,
-    PX4_SUB_AUTO_READY,
-)
 from mission_server.mavlink.links import mavlink
 
 log = logging.getLogger(__name__)
 
-__all__ = ["LinkWatch", "OutageRecovery", "MODE_COMMANDS", "auto_holding", "on_surface"]
+__all__ = ["LinkWatch", "OutageRecovery", "MODE_COMMANDS", "on_surface"]
 
 #: commands of a ground station that change what the vehicle flies (loiter, RTL, land,
 #: DO_SET_MODE, reposition, pause/continue, arm/disarm)
@@ -49,11 +43,6 @@ _SURFACE_TYPES = frozenset({mavlink.MAV_TYPE_GROUND_ROVER, mavlink.MAV_TYPE_SURF
 def on_surface(mav_type: int) -> bool:
     """A rover, a boat or a submarine (HEARTBEAT ``type``)."""
     return mav_type in _SURFACE_TYPES
-
-
-def auto_holding(main: int, sub: int) -> bool:
-    """PX4 in an AUTO hold: AUTO with no sub mode (0), READY or LOITER."""
-    return main == PX4_MAIN_AUTO and sub in (0, PX4_SUB_AUTO_READY, PX4_SUB_AUTO_LOITER)
 
 
 class LinkWatch:
@@ -173,15 +162,14 @@ class LinkWatch:
         short to be declared a loss, and no ground station asked for a mode change: its
         offboard failsafe, not a person (then the manager takes it back as after a loss)."""
         tel = self.telemetry
-        main, sub = tel.mode()
         end, length = tel.last_gap
         now = time.monotonic()
-        return auto_holding(main, sub) and tel.armed and length >= 0.3 and now - end < 10.0 \
+        return tel.in_hold() and tel.armed and length >= 0.3 and now - end < 10.0 \
             and now - self.gcs_command_wall > 10.0
 
     def check_vehicle_holding(self, what: str) -> None:
         """After the vehicle link came back (or its failsafe fired), the vehicle must be armed,
-        in the air and holding (OFFBOARD or AUTO.LOITER / READY) to be taken back; else
+        in the air and holding (its setpoint mode or a hold of its own) to be taken back; else
         FlightAborted (the vehicle is left to its pilot or failsafe). Waits (up to 5 s) for
         telemetry from after the return."""
         tel = self.telemetry
@@ -196,14 +184,13 @@ class LinkWatch:
         since = tel.last_gap[0] - tel.last_gap[1]  # the start of the latest silence of the link
         if self.gcs_command_wall >= since:
             raise FlightAborted(f"{what}: a ground station commanded the vehicle during the link outage; left to it")
-        main, sub = tel.mode()
         pos = tel.position()
         aerial = not on_surface(tel.mav_type)
         if not tel.armed or (aerial and (pos is None or pos[0][2] < 0.3)
                              and tel.landed_state != mavlink.MAV_LANDED_STATE_IN_AIR):
             raise FlightAborted(f"{what}: the vehicle is not flying any more (armed {tel.armed})")
-        if not (main == PX4_MAIN_OFFBOARD or auto_holding(main, sub)):
-            raise FlightAborted(f"{what}: the vehicle is in PX4 mode {main}/{sub}, not holding; left to it")
+        if not (tel.in_offboard() or tel.in_hold()):
+            raise FlightAborted(f"{what}: the vehicle is in {tel.mode_name()}, not holding; left to it")
 
     # -- the ground station
     def check_gcs(self) -> None:

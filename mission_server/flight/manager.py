@@ -23,6 +23,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from mission_server.flight.autopilot import StartPair
 from mission_server.flight.commander import VehicleCommander
 from mission_server.flight.cycle_flight import CycleFlight
 from mission_server.flight.cycles import CycleRecord
@@ -92,7 +93,8 @@ class MissionManager:
         self._traffic_home: tuple[float, float, float] | None = None
         self.epoch: float | None = None  # vehicle time of the first cycle's time 0
         self.resumed_at: float | None = None  # monotonic time the resume decision was taken
-        self.mode_view = MissionModeView()
+        self.mode_view = MissionModeView(lambda: self.telemetry.profile)
+        self.start_pair = StartPair()
         self.reporter = StatusReporter(server, on_event)
         self.links = LinkWatch(s, self.telemetry, server, self.reporter.status, lambda: self.state == "flying",
                                self._situation, self.stop_event)
@@ -101,7 +103,8 @@ class MissionManager:
         self.commander = VehicleCommander(s, self.telemetry, server, self.links, self.reference, self.reporter.status,
                                           self.home, self.stop_event)
         self.plans = PlanRunner(s, self.telemetry, MissionPlanner(s, self.telemetry, self.traffic_picture,
-                                                                  lambda: self.epoch), self.reporter)
+                                                                  lambda: self.epoch, self._start_waits),
+                                self.reporter)
         self.gate = StartGate(self)
         self.resurvey_loop = ResurveyLoop(self)
         self.cycle_flight = CycleFlight(self)
@@ -184,6 +187,10 @@ class MissionManager:
         t = self.telemetry
         return t.origin or t.home or self.settings.home
 
+    def _start_waits(self) -> bool:
+        """A start waits for the planning under way (before any flight)."""
+        return self.state != "flying" and self.gate.start_request is not None
+
     def _situation(self) -> str:
         return self.reporter.situation(self.state, self.flight, self.resurvey_loop.cycles, self.cycle_time(),
                                        self.links.lost)
@@ -230,7 +237,10 @@ class MissionManager:
         return self._request_start(mavlink.MAV_CMD_MISSION_START)
 
     def _on_mission_mode(self, base: int, main: int, sub: int) -> int:
-        return self._request_start(mavlink.MAV_CMD_DO_SET_MODE)
+        result = self._request_start(mavlink.MAV_CMD_DO_SET_MODE)
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            self.mode_view.start(eager=True)  # the mode change is taken: Mission while it starts
+        return result
 
     def _on_mission_mode_message(self, base: int, main: int, sub: int) -> None:
         """The SET_MODE message to AUTO.MISSION (QGroundControl): a start like DO_SET_MODE's,
@@ -241,7 +251,9 @@ class MissionManager:
             return
         with self.lock:
             busy = self.state == "flying" or self.gate.start_request is not None
-        if not busy and self.gate.request_start(mavlink.MAV_CMD_DO_SET_MODE, ack=False) in (
+        if busy or self._autopilot_refused():
+            return
+        if self.gate.request_start(mavlink.MAV_CMD_DO_SET_MODE, ack=False) in (
                 mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
             self.mode_view.start(eager=True)  # QGroundControl looks for the mode now, then arms
 
@@ -250,7 +262,21 @@ class MissionManager:
         (ACCEPTED)."""
         if self.pause.request_resume():
             return mavlink.MAV_RESULT_ACCEPTED
-        return self.gate.request_start(command)
+        if self._autopilot_refused():
+            return mavlink.MAV_RESULT_DENIED
+        src, profile = self.gate.last_command_src, self.telemetry.profile
+        if self.start_pair.completes(profile, command, src):
+            return mavlink.MAV_RESULT_ACCEPTED
+        result = self.gate.request_start(command)
+        self.start_pair.note(profile, command, result, src)
+        return result
+
+    def _autopilot_refused(self) -> bool:
+        """The vehicle's autopilot is not one the server flies: STATUSTEXT why (a start is DENIED)."""
+        why = self.commander.autopilot_refusal()
+        if why is not None:
+            self.reporter.status(mavlink.MAV_SEVERITY_ERROR, why)
+        return why is not None
 
     def _on_traffic(self, msg: Any) -> None:
         """ADSB_VEHICLE from either link into the traffic picture, stamped with vehicle time."""

@@ -15,12 +15,21 @@ one. So the relayed HEARTBEAT says:
 * ``paused``: AUTO.LOITER (QGroundControl's "Hold") while the vehicle is in OFFBOARD;
 * otherwise, and in any other vehicle mode, the vehicle's true mode (a failsafe, a person's
   mode change, the landing at the end are seen as they are).
+
+Only a PX4 vehicle's mode is rewritten (the autopilot profile's ``shows_mission_mode``). An
+ArduCopter is shown in GUIDED, as it is: Mission Planner and QGroundControl read ArduCopter's
+AUTO as "flying its own on-board mission" and answer it with AUTO-mode actions (Resume and
+Start Mission send DO_SET_MODE AUTO, which would hand the vehicle to its own mission
+executor), while GUIDED is how both show every companion-computer flight of an ArduCopter
+(reasons in :mod:`~mission_server.flight.autopilot`).
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
+from mission_server.flight.autopilot import AutopilotProfile
 from mission_server.mavlink.autopilot_modes import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
@@ -41,11 +50,15 @@ _STARTING_SUBS = frozenset({0, PX4_SUB_AUTO_READY, PX4_SUB_AUTO_LOITER, PX4_SUB_
 class MissionModeView:
     """The phase of the server's flight and the PX4 (main, sub) mode it shows for a vehicle
     mode (:meth:`shown`; None = show the vehicle's own). Thread-safe: the server thread asks
-    at every relayed HEARTBEAT, the manager's threads set the phase."""
+    at every relayed HEARTBEAT, the manager's threads set the phase.
 
-    def __init__(self) -> None:
+    ``profile()``: the vehicle's autopilot profile (None: not known yet, shown as PX4); a
+    profile without ``shows_mission_mode`` always shows the vehicle's own mode."""
+
+    def __init__(self, profile: Callable[[], AutopilotProfile | None] | None = None) -> None:
         self._lock = threading.Lock()
         self._phase: str | None = None
+        self._profile = profile
 
     @property
     def phase(self) -> str | None:
@@ -68,6 +81,9 @@ class MissionModeView:
 
     def shown(self, main: int, sub: int) -> tuple[int, int] | None:
         """The mode to show for the vehicle's (main, sub), or None for its own."""
+        profile = self._profile() if self._profile is not None else None
+        if profile is not None and not profile.shows_mission_mode:
+            return None
         with self._lock:
             phase = self._phase
             if phase == "starting" and main == PX4_MAIN_OFFBOARD:

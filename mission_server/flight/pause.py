@@ -29,7 +29,6 @@ from typing import Any
 
 from mission_server.flight.aborts import FlightAborted
 from mission_server.flight.cycles import cycles_text
-from mission_server.flight.link_watch import auto_holding
 from mission_server.flight.records import FlightRecord, PlannedMission
 from mission_server.flight.status_reporter import MISSION_MODE_SUSPENDED
 from mission_server.mavlink.links import mavlink
@@ -125,13 +124,12 @@ class PauseResume:
         """The vehicle must hold: in OFFBOARD, or in a hold of its own (armed); anything else
         for ``offboard_grace`` vehicle seconds aborts the mission."""
         m, tel = self.m, self.m.telemetry
-        main, sub = tel.mode()
-        if tel.in_offboard() or (auto_holding(main, sub) and tel.armed):
+        if tel.in_offboard() or (tel.in_hold() and tel.armed):
             return None
         now = tel.now() or 0.0
         off_since = now if off_since is None else off_since
         if now - off_since > m.settings.offboard_grace:
-            raise FlightAborted(f"the vehicle left OFFBOARD while paused (PX4 mode {main}/{sub}); left to it")
+            raise FlightAborted(f"the vehicle left OFFBOARD while paused ({tel.mode_name()}); left to it")
         return off_since
 
     def _resume(self, pm: PlannedMission, rec: FlightRecord, cycles: int | None

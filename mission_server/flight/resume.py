@@ -14,9 +14,8 @@ from typing import Any
 import numpy as np
 
 from mission_server.flight.cycles import ResurveyError, check_progress, cycles_text
-from mission_server.flight.link_watch import auto_holding, on_surface
+from mission_server.flight.link_watch import on_surface
 from mission_server.flight.start_gate import plan_key
-from mission_server.mavlink.autopilot_modes import PX4_MAIN_OFFBOARD
 from mission_server.mavlink.links import mavlink
 
 log = logging.getLogger(__name__)
@@ -135,10 +134,9 @@ class RestartResume:
             m.reporter.status(mavlink.MAV_SEVERITY_INFO,
                               f"progress of cycle {n} found, but the vehicle is not flying: not resuming")
             return False
-        main, sub = tel.mode()
-        if not (main == PX4_MAIN_OFFBOARD or auto_holding(main, sub)):
+        if not (tel.in_offboard() or tel.in_hold()):
             # a pilot (manual modes) or the autopilot's own failsafe (RTL, LAND) has the vehicle
-            m.reporter.status(mavlink.MAV_SEVERITY_WARNING, f"not resuming cycle {n}: the vehicle is in PX4 mode "
-                              f"{main}/{sub}, not holding")
+            m.reporter.status(mavlink.MAV_SEVERITY_WARNING, f"not resuming cycle {n}: the vehicle is in "
+                              f"{tel.mode_name()}, not holding")
             return False
         return True

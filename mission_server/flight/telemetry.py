@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from mission_server.mavlink.autopilot_modes import PX4_MAIN_OFFBOARD
+from mission_server.flight.autopilot import PX4, AutopilotProfile, profile_for
 from mission_server.mavlink.links import mavlink
 
 __all__ = ["VehicleTelemetry", "PositionSample", "planner_state"]
@@ -34,7 +34,9 @@ class VehicleTelemetry:
     """What the vehicle tells, kept from the messages the server relays (thread-safe).
 
     Vehicle time and its speedup (docs/flight.md), LOCAL_POSITION_NED in ENU with its
-    times, the last ATTITUDE, armed state and PX4 custom mode from the HEARTBEAT, the home
+    times, the last ATTITUDE, armed state, autopilot and its custom mode (decoded by the
+    autopilot's :class:`~mission_server.flight.autopilot.AutopilotProfile`; an autopilot
+    the server does not fly is read as PX4 and refused at the start) from the HEARTBEAT, the home
     (HOME_POSITION) and origin (GPS_GLOBAL_ORIGIN), and COMMAND_ACKs addressed to the
     manager's ids.
     """
@@ -51,6 +53,8 @@ class VehicleTelemetry:
         self.custom_sub = -1
         self.heartbeat_wall = -math.inf
         self.mav_type = -1
+        self.autopilot = -1  # HEARTBEAT.autopilot (MAV_AUTOPILOT_*), -1 before the first
+        self.profile: AutopilotProfile | None = None  # None: not seen yet, or not one the server flies
         self.home: tuple[float, float, float] | None = None
         self.origin: tuple[float, float, float] | None = None
         self.landed_state = 0
@@ -88,8 +92,9 @@ class VehicleTelemetry:
                 if int(msg.autopilot) != mavlink.MAV_AUTOPILOT_INVALID and int(msg.type) != mavlink.MAV_TYPE_GCS \
                         and msg.get_srcComponent() == 1:
                     self.armed = bool(int(msg.base_mode) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                    cm = int(msg.custom_mode)
-                    self.custom_main, self.custom_sub = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+                    self.autopilot = int(msg.autopilot)
+                    self.profile = profile_for(self.autopilot)
+                    self.custom_main, self.custom_sub = (self.profile or PX4).decode(int(msg.custom_mode))
                     self.heartbeat_wall = now
                     self.mav_type = int(msg.type)
             elif kind == "HOME_POSITION":
@@ -188,8 +193,19 @@ class VehicleTelemetry:
             return self.custom_main, self.custom_sub
 
     def in_offboard(self) -> bool:
+        """In the mode that flies the server's setpoints (PX4 OFFBOARD, ArduCopter GUIDED)."""
         with self._lock:
-            return self.custom_main == PX4_MAIN_OFFBOARD
+            return (self.profile or PX4).in_setpoint_mode((self.custom_main, self.custom_sub))
+
+    def in_hold(self) -> bool:
+        """In one of the autopilot's own holds (PX4 AUTO.LOITER / READY, ArduCopter BRAKE / LOITER)."""
+        with self._lock:
+            return (self.profile or PX4).in_own_hold((self.custom_main, self.custom_sub))
+
+    def mode_name(self) -> str:
+        """The vehicle's mode as a message says it (``PX4 mode 4/3``, ``ArduCopter BRAKE``)."""
+        with self._lock:
+            return (self.profile or PX4).mode_name((self.custom_main, self.custom_sub))
 
     def clear_ack(self, command: int) -> None:
         with self._lock:

@@ -1,4 +1,4 @@
-"""PX4's custom flight modes: the autopilot numbers MAVLink itself has no enum for.
+"""PX4's and ArduCopter's custom flight modes: the autopilot numbers MAVLink itself has no enum for.
 
 A PX4 vehicle puts its flight mode in the 32-bit ``custom_mode`` of HEARTBEAT, and takes one
 in MAV_CMD_DO_SET_MODE (param1 = base mode with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 =
@@ -7,6 +7,10 @@ main mode, param3 = sub mode). The numbers are those of PX4's
 from 1) and ``enum PX4_CUSTOM_SUB_MODE_AUTO`` (the sub modes of AUTO, from 1; 0 = none). Its
 ``union px4_custom_mode`` lays the 32 bits out as (reserved 16 bits, main_mode byte, sub_mode
 byte), so ``custom_mode = main << 16 | sub << 24``.
+
+ArduCopter (``MAV_AUTOPILOT_ARDUPILOTMEGA``) puts the plain number of its mode, from
+``ArduCopter/mode.h`` (``enum class Mode::Number``), in ``custom_mode`` and takes it in
+DO_SET_MODE's param2 (param1 with MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param3 unused).
 
 Every other MAVLink number (commands, results, flags, frames, severities, message ids) comes
 from pymavlink's enums (``mission_server.mavlink.links.mavlink``).
@@ -28,6 +32,17 @@ __all__ = [
     "PX4_SUB_AUTO_MISSION",
     "PX4_SUB_AUTO_RTL",
     "PX4_SUB_AUTO_LAND",
+    "COPTER_STABILIZE",
+    "COPTER_ALT_HOLD",
+    "COPTER_AUTO",
+    "COPTER_GUIDED",
+    "COPTER_LOITER",
+    "COPTER_RTL",
+    "COPTER_LAND",
+    "COPTER_POSHOLD",
+    "COPTER_BRAKE",
+    "COPTER_SMART_RTL",
+    "COPTER_MODE_NAMES",
     "px4_modes_of",
     "px4_custom_mode",
 ]
@@ -49,11 +64,30 @@ PX4_SUB_AUTO_MISSION = 4  # PX4_CUSTOM_SUB_MODE_AUTO_MISSION: fly the uploaded m
 PX4_SUB_AUTO_RTL = 5      # PX4_CUSTOM_SUB_MODE_AUTO_RTL: return to launch
 PX4_SUB_AUTO_LAND = 6     # PX4_CUSTOM_SUB_MODE_AUTO_LAND
 
+# ArduCopter's enum class Mode::Number (the ones the server meets; the table names them all up to 27)
+COPTER_STABILIZE = 0   # manual angle, manual throttle
+COPTER_ALT_HOLD = 2    # manual angle, automatic throttle
+COPTER_AUTO = 3        # the autopilot flies its own on-board mission
+COPTER_GUIDED = 4      # position / velocity targets from a ground station or companion computer
+COPTER_LOITER = 5      # hold position, the pilot's sticks move it
+COPTER_RTL = 6         # return to launch
+COPTER_LAND = 9        # land where it is
+COPTER_POSHOLD = 16    # position hold, pilot controlled
+COPTER_BRAKE = 17      # stop at once and hold, no pilot input
+COPTER_SMART_RTL = 21  # return along the path flown
+
+#: ArduCopter mode number -> name as ground stations show it
+COPTER_MODE_NAMES = {
+    0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL", 7: "CIRCLE",
+    9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD", 17: "BRAKE", 18: "THROW",
+    19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL", 22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG",
+    25: "SYSTEMID", 26: "AUTOROTATE", 27: "AUTO_RTL",
+}
+
 
 def px4_modes_of(custom_mode: int) -> tuple[int, int]:
     """(main, sub) of a PX4 HEARTBEAT.custom_mode (bytes 2 and 3)."""
     return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
-
 
 
 def px4_custom_mode(main: int, sub: int) -> int:

@@ -28,7 +28,8 @@ Towards the ground station the server stands in for the autopilot:
 * commands for the mission manager are answered with COMMAND_ACK by the server:
   MAV_CMD_MISSION_START (300) -> ``on_mission_start(first, last)``;
   MAV_CMD_DO_SET_MODE (176) asking for the mission mode (PX4 AUTO.MISSION: custom main mode
-  4, sub mode 4; or MAV_MODE_FLAG_AUTO_ENABLED without a custom mode) ->
+  4, sub mode 4; ArduCopter's AUTO, custom mode 3, when the vehicle's HEARTBEAT says
+  ArduPilot; or MAV_MODE_FLAG_AUTO_ENABLED without a custom mode) ->
   ``on_mission_mode(base_mode, custom_main_mode, custom_sub_mode)``;
   MAV_CMD_DO_SET_MISSION_CURRENT (224) and MAV_CMD_REQUEST_MESSAGE (512) for MISSION_CURRENT
   are answered directly; while the manager flies, a hold in place (MAV_CMD_DO_REPOSITION
@@ -78,6 +79,7 @@ from pathlib import Path
 from typing import Any
 
 from mission_server.mavlink.autopilot_modes import (
+    COPTER_AUTO,
     PX4_MAIN_AUTO,
     PX4_SUB_AUTO_MISSION,
     px4_custom_mode,
@@ -215,6 +217,7 @@ class MissionServer:
         self._signing_dirty = False
         self._next_signing_save = 0.0
         self.vehicle_seen = threading.Event()
+        self.vehicle_autopilot = -1  # HEARTBEAT.autopilot of the vehicle (MAV_AUTOPILOT_*), -1 before one
         """Set once a heartbeat of the vehicle's autopilot arrived."""
 
     # ------------------------------------------------------------------ hooks
@@ -529,6 +532,7 @@ class MissionServer:
         if sysid != self.protocol.system_id:
             log.info("vehicle system id is %d (was %d)", sysid, self.protocol.system_id)
             self.protocol.system_id = sysid
+        self.vehicle_autopilot = int(msg.autopilot)
         self.vehicle_seen.set()
 
     def _from_gcs(self, msg: Any, now: float) -> None:
@@ -558,8 +562,11 @@ class MissionServer:
         message has no acknowledgement; the mode shows in the HEARTBEAT), False to relay it
         (another mode, or no mission manager)."""
         base = int(msg.base_mode)
-        main, sub = px4_modes_of(int(msg.custom_mode))
-        if _is_mission_mode(base, main, sub):
+        if self.vehicle_autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            main, sub = int(msg.custom_mode), 0
+        else:
+            main, sub = px4_modes_of(int(msg.custom_mode))
+        if _is_mission_mode(base, main, sub, self.vehicle_autopilot):
             if not self.protocol.plan(MissionType.MISSION):
                 self._to_gcs([mavlink.MAVLink_statustext_message(
                     mavlink.MAV_SEVERITY_WARNING, b"mission start refused: no mission uploaded")])
@@ -643,7 +650,7 @@ class MissionServer:
             result = self._call_manager(self.on_mission_start, _to_int(p1, 0), _to_int(p2, -1))
         elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             base, main, sub = _to_int(p1, 0), _to_int(p2, 0), _to_int(p3, 0)
-            if not _is_mission_mode(base, main, sub):
+            if not _is_mission_mode(base, main, sub, self.vehicle_autopilot):
                 return None
             result = self._call_manager(self.on_mission_mode, base, main, sub)
         elif cmd == mavlink.MAV_CMD_DO_REPOSITION and _hold_in_place(msg):
@@ -698,7 +705,10 @@ def _hold_in_place(msg: Any) -> bool:
     return all(math.isnan(float(getattr(msg, f"param{i}"))) for i in (4, 5, 6, 7))
 
 
-def _is_mission_mode(base: int, main: int, sub: int) -> bool:
+def _is_mission_mode(base: int, main: int, sub: int, autopilot: int) -> bool:
+    """The mode asked for is the mission mode: ArduCopter's AUTO for an ArduPilot vehicle, else PX4's AUTO.MISSION."""
     if base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+        if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            return main == COPTER_AUTO
         return main == PX4_MAIN_AUTO and sub == PX4_SUB_AUTO_MISSION
     return bool(base & mavlink.MAV_MODE_FLAG_AUTO_ENABLED)
