@@ -66,6 +66,12 @@ directory is locked: a second server on it is refused. ``server.state_store`` is
 mission manager keeps its progress and JSON records. The telemetry log (``tlog``, ``serve
 --tlog FILE``, default ``DIR/logs/<UTC time>.tlog`` with a state directory;
 :mod:`mission_server.mavlink.tlog`) holds every packet received and sent on both links.
+
+Why one module of this size: it is the relay's one loop, and every part of it (routing, the
+commands it answers, the heartbeat it rewrites, MISSION_CURRENT) reads the same two links and
+the same vehicle ids. The jobs that stand alone already live beside it: the protocol state
+machine (:mod:`~mission_server.mavlink.protocol`), its settings
+(:mod:`~mission_server.mavlink.server_config`), persistence, signing and the mode tables.
 """
 
 from __future__ import annotations
