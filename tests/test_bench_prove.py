@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from encoders.bounds.block_lp import Lp
 from encoders.bounds.decomposition import solve_with_task_bound
 from encoders.bounds.relaxation import _displacement_lp, reach_table
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions
 from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.solvers.highs_lp import Lp
 from mission_server.planning.planner import PlanSettings, plan_result
 from mission_server.planning.scenario import load_scenario
 from mission_server.simulation.bench import _first_of_prove

@@ -252,12 +252,12 @@ def test_a_warm_lp_over_its_time_is_solved_again_from_scratch(monkeypatch):
     whole run time: the limit is offset by it, and lifted for the retry)."""
     import scipy.sparse as sp
 
-    import encoders.bounds.block_lp as block_lp
+    import encoders.solvers.highs_lp as highs_lp
 
     n = 300  # big enough that HiGHS checks its clock before the optimum
     A = sp.random(n, n, density=0.05, random_state=1, format="csr") + sp.eye(n, format="csr")
     args = (np.random.default_rng(1).random(n), A, np.ones(n), np.full(n, np.inf), np.zeros(n), np.full(n, 10.0))
-    status, ref, _ = block_lp.Lp(*args).solve()
+    status, ref, _ = highs_lp.Lp(*args).solve()
     assert status == "optimal"
 
     class Counting:
@@ -273,8 +273,8 @@ def test_a_warm_lp_over_its_time_is_solved_again_from_scratch(monkeypatch):
         def __getattr__(self, name):
             return getattr(self.h, name)
 
-    monkeypatch.setattr(block_lp, "WARM_LP_TIME", 1e-9)
-    lp = block_lp.Lp(*args)
+    monkeypatch.setattr(highs_lp, "WARM_LP_TIME", 1e-9)
+    lp = highs_lp.Lp(*args)
     lp.h = Counting(lp.h)
     status, val, x = lp.solve()
     assert status == "optimal" and x is not None and val == pytest.approx(ref, rel=1e-9)

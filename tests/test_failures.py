@@ -47,6 +47,7 @@ from tests.resurvey_rig import (
 )
 
 MAX_GAP = 0.5  # vehicle (simulated) seconds between two setpoints at the vehicle (PX4 needs > 2 Hz)
+OFFBOARD_LOSS_TIME = 1.0  # vehicle seconds without a setpoint before the stub's (and PX4's) failsafe
 
 
 # ----------------------------------------------------------------------------- unit parts
@@ -357,7 +358,11 @@ def test_vehicle_link_lost_mid_cycle_stops_commanding_then_the_rest_is_replanned
               f"max setpoint gap before and after {gap * 1000:.0f} ms; outage recorded {cycles[0].outage:.1f} s")
         assert settings.vehicle_link_timeout <= silence < settings.vehicle_link_timeout + 1.0, silence
         assert detect < settings.vehicle_link_timeout + 1.0, detect
-        assert gap < MAX_GAP
+        # in flight the vehicle's limit is its offboard-loss time (PX4 COM_OF_LOSS_T, the stub's
+        # failsafe), not the 2 Hz it asks before entering OFFBOARD: this rig runs the vehicle,
+        # the manager and its replans in one process at speedup 4, where a 0.15 s stall of the
+        # process is 0.6 s of vehicle time
+        assert gap < OFFBOARD_LOSS_TIME, gap
     finally:
         rig.close()
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 
+from mission_server.flight.start_gate import REPEAT_WINDOW
 from mission_server.mavlink.state_store import StateStore
 from mission_server.missions.items import MissionItem, MissionResult
 from tests.durability_rig import ServeProcess, download, same_items, upload
@@ -171,7 +172,11 @@ def test_soak_resurvey_with_uploads_starts_and_clears_keeps_memory_and_files_ste
                 if t.startswith("resurvey ends"):
                     break
                 in_loop += 1
-                # a start while flying is refused, the loop goes on
+                # a start while flying is refused, the loop goes on; the same start within
+                # REPEAT_WINDOW of the flight's start is a retransmission and gets its answer
+                # again, so the first cycle's is sent after that window
+                if in_loop == 1:
+                    time.sleep(REPEAT_WINDOW + 0.3)
                 n = len(gcs.msgs)
                 gcs.command(300, 0, 0)
                 ack = _ack(gcs, n, 300, 10)

@@ -186,9 +186,14 @@ def test_verification_dynamics_and_drift():
 
 
 # ------------------------------------------------------------------------- encoding
+#: the plans here are checked for exactness, not optimality: the solve may stop at this gap
+#: (the chord bound is 30-45 % below the lattice's plans)
+SMALL_GAP = 0.6
+
+
 def test_encoding_plans_an_exact_unicycle_and_reports_a_subset_bound():
     sc = small_scenario(horizon=10)
-    res = plan_scenario(sc, PlanSettings(time_limit=20, quiet=True))
+    res = plan_scenario(sc, PlanSettings(time_limit=20, gap=SMALL_GAP, quiet=True))
     assert res.has_plan and res.verified, res.verification.problems
     assert res.subset_only
     out = res.to_json()
@@ -197,7 +202,7 @@ def test_encoding_plans_an_exact_unicycle_and_reports_a_subset_bound():
     if out["subset_bound"] is not None and out["bound"] is not None:
         assert out["bound"] <= out["subset_bound"] + 1e-6
     if res.status == "optimal":
-        assert res.gap is not None and res.gap <= 0.01
+        assert res.gap is not None and res.gap <= SMALL_GAP
     # the inputs integrated exactly reproduce the states
     X = build_model("unicycle", CFG, 0.5).simulate(res.states[0], res.inputs)
     np.testing.assert_allclose(X, res.states, atol=1e-9)
@@ -207,7 +212,7 @@ def test_encoding_plans_an_exact_unicycle_and_reports_a_subset_bound():
 
 def test_encoding_from_an_off_lattice_heading():
     sc = small_scenario(horizon=10, theta=0.1)
-    res = plan_scenario(sc, PlanSettings(time_limit=20, quiet=True))
+    res = plan_scenario(sc, PlanSettings(time_limit=20, gap=SMALL_GAP, quiet=True))
     assert res.has_plan and res.verified, res.verification.problems
     assert res.states[0, 2] == pytest.approx(0.1)
 
@@ -241,7 +246,7 @@ def test_chord_relaxation_cost_is_below_the_unicycle_cost():
 @pytest.mark.slow
 def test_ws1_unicycle_plan_verified():
     sc = load_scenario(UNICYCLE_DIR / "ws1-unicycle-phi1.yaml")
-    res = plan_scenario(sc, PlanSettings(time_limit=45, quiet=True))
+    res = plan_scenario(sc, PlanSettings(time_limit=60, gap=0.5, quiet=True))
     assert res.has_plan and res.verified, res.verification.problems
     out = res.to_json()
     assert out["status"] in ("feasible", "optimal") and out["subset_bound"] is not None

@@ -49,11 +49,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from encoders.bounds.block_lp import BlockLp, Lp, column_components
+from encoders.bounds.block_lp import BlockLp, column_components
 from encoders.encoding.problem import PlanningProblem
 from encoders.mtl.nnf import to_nnf
 from encoders.mtl.syntax import Always, And, Atom, Eventually, Formula, Not, Until
 from encoders.regions import ConvexPiece
+from encoders.solvers.highs_lp import Lp
 
 __all__ = ["NotApplicable", "DwellTask", "TaskRelaxation", "task_relaxation", "reach_table", "BoxLp", "DWELL_TOL"]
 

@@ -24,13 +24,12 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import linprog
 
 from encoders.encoding.context import SOLVER_MARGIN
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, EncodingError, PlanningProblem
 from encoders.solvers.backends import Backend, SolveSettings
+from encoders.solvers.highs_lp import Lp
 
 #: a binary further than this from 0 and 1 is fractional
 FRACTIONAL = 1e-6
@@ -38,6 +37,9 @@ FRACTIONAL = 1e-6
 BATCH = 1
 #: share of a leg's time for the dive; a leg whose dive fails is solved by the MILP solver
 DIVE_SHARE = 0.5
+#: infeasible LPs after which a dive gives up (the leg's MILP gets the rest of its time): a
+#: dive that has to back off this often is lost in a search the MILP solver does better
+MAX_BACKTRACKS = 40
 
 
 def leg_plan(problem: PlanningProblem, dwells: Sequence[tuple[str, int, int]], backend: Backend,
@@ -121,33 +123,42 @@ def dive(enc, deadline: float) -> bool:
     the largest edge of each of the :data:`BATCH` earliest steps whose lattice edges are
     fractional (when none is, the other fractional binaries closest to 1), repeat; an
     infeasible LP undoes the last batch and goes on one binary at a time, and forbids a single
-    binary whose fixing made it infeasible. True when the LP
-    solution is integral (its binaries then fixed as bounds of ``enc.model``); False (bounds
-    unchanged) when the LP is infeasible or the time is up."""
+    binary whose fixing made it infeasible (a depth-first search: what was forbidden below a
+    fixing is allowed again when that fixing is undone, since it was infeasible only with
+    it). True when the LP solution is integral (its binaries then fixed as bounds of
+    ``enc.model``); False (bounds unchanged) when the LP is infeasible, the time is up or the
+    search backed off :data:`MAX_BACKTRACKS` times."""
     m = enc.model
-    lp = _Lp(m)
+    lp = Lp(m.objective, m.matrix, m.row_lower, m.row_upper, m.lower_bounds, m.upper_bounds)
+    every = np.arange(m.num_variables)
     lb, ub = m.lower_bounds.copy(), m.upper_bounds.copy()
     binaries = np.flatnonzero(m.integrality)
     y, step = enc.lattice.y, enc.lattice.edges.step
     step_of = np.full(m.num_variables, -1, dtype=np.int64)
     step_of[y] = step
     fixed: list[list[int]] = []  # the batches fixed to 1, in order
-    batch = BATCH
+    forbidden: list[list[int]] = [[]]  # forbidden[d]: binaries ruled out with fixed[:d] fixed
+    batch, backtracks = BATCH, 0
     for _ in range(4 * binaries.size + 10):
         if time.perf_counter() >= deadline:
             return False
-        x = lp.solve(lb, ub, deadline - time.perf_counter())
-        if x is None and time.perf_counter() >= deadline:
+        lp.set_cols(every, lb, ub)
+        status, _, x = lp.solve()
+        if status == "error" or time.perf_counter() >= deadline:
             return False
         if x is None:
-            if not fixed:
+            backtracks += 1
+            if not fixed or backtracks > MAX_BACKTRACKS:
                 return False
+            released = forbidden.pop()  # ruled out only under the fixing undone now
+            ub[released] = m.upper_bounds[released]
             last = fixed.pop()
+            lb[last] = m.lower_bounds[last]
             if len(last) > 1:  # undo the batch, go on one at a time
-                lb[last] = 0.0
                 batch = 1
                 continue
-            lb[last], ub[last] = 0.0, 0.0  # that choice leads nowhere: forbid it
+            ub[last] = 0.0  # that choice leads nowhere: forbid it
+            forbidden[-1].extend(last)
             continue
         v = x[binaries]
         frac = (v > FRACTIONAL) & (v < 1.0 - FRACTIONAL)
@@ -166,22 +177,5 @@ def dive(enc, deadline: float) -> bool:
             pick = [int(j) for j in cand[np.argsort(-x[cand])[:batch]]]
         lb[pick] = 1.0
         fixed.append(pick)
+        forbidden.append([])
     return False
-
-
-class _Lp:
-    """The LP relaxation of a MILP, solved by HiGHS (scipy's linprog) for given column bounds."""
-
-    def __init__(self, m) -> None:
-        A = m.matrix
-        up, dn = np.isfinite(m.row_upper), np.isfinite(m.row_lower)
-        self.A_ub = sp.vstack([A[up], -A[dn]]).tocsr()
-        self.b_ub = np.concatenate([m.row_upper[up], -m.row_lower[dn]])
-        self.c = np.asarray(m.objective, dtype=float)
-
-    def solve(self, lb: np.ndarray, ub: np.ndarray, time_limit: float) -> np.ndarray | None:
-        """The LP's solution with the column bounds ``lb``, ``ub`` within ``time_limit`` s; None
-        when not optimal (or not solved in time)."""
-        r = linprog(self.c, A_ub=self.A_ub, b_ub=self.b_ub, bounds=np.stack([lb, ub], 1), method="highs",
-                    options={"time_limit": max(float(time_limit), 0.01)})
-        return r.x if r.status == 0 else None

@@ -37,6 +37,10 @@ SPEED_SCALES = (0.6, 0.8, 1.0, 0.45, 0.7)
 #: seconds at most per leg plan, and kept for completing the hint
 ATTEMPT_TIME = 20.0
 RESERVE = 2.0
+#: the solver of the legs' MILPs, whatever the plan's backend: HiGHS finds a leg's first lattice
+#: plan in about a second where SCIP takes ten and more, and SCIP's time there depends on the
+#: order of the model's rows (docs/benchmarks.md, the unicycle's legs)
+LEG_BACKEND = "highs"
 
 
 def arc_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | None:
@@ -63,7 +67,7 @@ def arc_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | N
         dwells = [(task.region, int(s), int(task.length)) for task, s in zip(src.tasks, src.starts, strict=False)]
         t1 = time.perf_counter()
         left = budget - (t1 - t0) - RESERVE
-        found = leg_plan(enc.problem, dwells, get_backend(backend), max(min(left, ATTEMPT_TIME), 0.5), enc.options)
+        found = leg_plan(enc.problem, dwells, get_backend(LEG_BACKEND), max(min(left, ATTEMPT_TIME), 0.5), enc.options)
         cost = math.inf if found is None else float(np.sum(np.abs(found[1]) @ weights))
         enc.notes.append(f"leg plan at the dwell starts {src.starts} (speed scale {scale:g}): "
                          + ("none" if found is None else f"{cost:.6g}") + f" ({time.perf_counter() - t1:.2f} s)")
