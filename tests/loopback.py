@@ -189,3 +189,10 @@ class Rig:
         self.manager.stop()
         self.server.stop()
         self.stub.stop()
+
+
+def quick_flight() -> dict:
+    """The flight tests' ManagerSettings keys: steps of 1 s, and 2 s of improvement of the staged
+    first plan (the manager's default is 15 s): they check the flight and its failures, not the
+    plan's cost."""
+    return {"spec": {"dt": 1.0}, "improve_time": 2.0}

@@ -28,7 +28,7 @@ from mission_server.mavlink.autopilot_modes import COPTER_BRAKE, COPTER_GUIDED, 
 from mission_server.mavlink.links import mavlink  # noqa: E402
 from sitl_stubs import StubVehicle  # noqa: E402
 from sitl_stubs.ardupilot_modes import GUIDED, LOITER, STABILIZE  # noqa: E402
-from tests.loopback import HOME, Rig, on_free_ports, one_task_mission  # noqa: E402
+from tests.loopback import HOME, Rig, on_free_ports, one_task_mission, quick_flight  # noqa: E402
 from tests.test_stub_vehicle import command, connect, wait_msg  # noqa: E402
 
 CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -133,7 +133,7 @@ def test_stub_speaks_arducopter():
 @pytest.mark.slow
 def test_manager_flies_arducopter_in_guided(monkeypatch):
     monkeypatch.setattr(sitl_stubs, "StubVehicle", functools.partial(StubVehicle, autopilot="ardupilot"))
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, preplan_delay=0.2, speedup=None)
+    settings = ManagerSettings(**quick_flight(), time_limit=15, preplan_delay=0.2, speedup=None)
     rig = Rig(settings, speedup=4.0)
     commands: list[tuple[int, list[float], str, bool]] = []
     handle = rig.stub._command

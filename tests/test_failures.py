@@ -35,7 +35,7 @@ from mission_server.flight.manager import MissionManager
 from mission_server.flight.settings import ManagerSettings, ManagerSettingsError, finite_number
 from mission_server.planning.receding import RecedingHorizonPlanner
 from tests.failures_rig import FailureRig, Watch, max_gap
-from tests.loopback import one_task_mission
+from tests.loopback import one_task_mission, quick_flight
 from tests.resurvey_rig import (
     TimedGcs,
     offboard_shown,
@@ -157,7 +157,7 @@ def test_replans_that_crash_or_hang_leave_the_stream_on_the_last_verified_plan(m
         return real(self, k, x, history)
 
     monkeypatch.setattr(RecedingHorizonPlanner, "make_step", faulty)
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, window=4, late_report_period=0.0)
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, window=4, late_report_period=0.0)
     rig = FailureRig(settings, speedup=4.0, proxy=False)
     try:
         _fly(rig, task_mission([(3.0, 0.0), (3.0, 3.0)]))
@@ -207,7 +207,7 @@ def _faulty_first_plans(monkeypatch, manager: MissionManager, faults: dict[int, 
 @pytest.mark.slow
 def test_the_first_plan_of_a_cycle_crashes_then_hangs_the_vehicle_holds_then_flies_it(monkeypatch):
     # (time limit 4 s, hang 6.5 s and speedup 4 aborted once in CI: kept at the timings of before)
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=6, solver_grace=1.0, preplan_delay=0.2, resurvey=2,
+    settings = ManagerSettings(**quick_flight(), time_limit=6, solver_grace=1.0, preplan_delay=0.2, resurvey=2,
                                cycle_plan_tries=3, cycle_retry_wait=1.0, end_action="land")
     rig = FailureRig(settings, speedup=2.0, proxy=False)
     watch = Watch(lambda: (rig.stub.mode, *rig.stub.position_ned), 0.05)
@@ -250,7 +250,7 @@ def test_the_first_plan_of_a_cycle_crashes_then_hangs_the_vehicle_holds_then_fli
 
 @pytest.mark.slow
 def test_a_cycle_that_can_never_be_planned_holds_at_home_then_the_loop_ends(monkeypatch):
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=6, preplan_delay=0.2, resurvey=3, cycle_plan_tries=2,
+    settings = ManagerSettings(**quick_flight(), time_limit=6, preplan_delay=0.2, resurvey=3, cycle_plan_tries=2,
                                cycle_retry_wait=0.5, end_action="land")
     rig = FailureRig(settings, speedup=4.0, proxy=False)
     try:
@@ -293,7 +293,7 @@ def _mission_current(rig: FailureRig, start: int = 0) -> list[tuple[float, int, 
 
 @pytest.mark.slow
 def test_vehicle_link_lost_mid_cycle_stops_commanding_then_the_rest_is_replanned():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, resurvey=2,
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, resurvey=2,
                                vehicle_link_timeout=1.5, vehicle_link_wait=30, end_action="land")
     rig = FailureRig(settings, speedup=4.0)
     try:
@@ -368,7 +368,7 @@ def test_vehicle_link_lost_mid_cycle_stops_commanding_then_the_rest_is_replanned
 
 
 def test_vehicle_link_lost_while_idle_refuses_a_start_and_sends_nothing():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=2.0)
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, vehicle_link_timeout=2.0)
     rig = FailureRig(settings, speedup=2.0)
     try:
         rig.upload(one_task_mission(2.0, 0.0))
@@ -397,7 +397,7 @@ def test_vehicle_link_lost_while_idle_refuses_a_start_and_sends_nothing():
 
 @pytest.mark.slow
 def test_a_vehicle_link_that_stays_away_aborts_the_mission_and_the_vehicle_is_not_taken_back():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=2.0,
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, vehicle_link_timeout=2.0,
                                vehicle_link_wait=3.0)
     rig = FailureRig(settings, speedup=4.0)
     try:
@@ -431,7 +431,7 @@ def _wait_offboard(rig: FailureRig, start: int, timeout: float):
 
 @pytest.mark.slow
 def test_a_link_silence_too_short_to_be_a_loss_that_trips_the_failsafe_is_recovered():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, vehicle_link_timeout=3.0,
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, vehicle_link_timeout=3.0,
                                end_action="land")
     rig = FailureRig(settings, speedup=4.0)
     try:
@@ -460,7 +460,7 @@ def test_a_link_silence_too_short_to_be_a_loss_that_trips_the_failsafe_is_recove
 
 @pytest.mark.slow
 def test_ground_station_lost_the_loop_goes_on_and_a_returning_one_gets_mission_current():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, resurvey=2, gcs_link_timeout=2.0,
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, resurvey=2, gcs_link_timeout=2.0,
                                end_action="hold")
     rig = FailureRig(settings, speedup=3.0, proxy=False)
     gcs2 = None

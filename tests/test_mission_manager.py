@@ -39,7 +39,7 @@ from mission_server.flight.telemetry import VehicleTelemetry, planner_state  # n
 from mission_server.mavlink.links import mavlink  # noqa: E402
 from mission_server.mavlink.statustext import statustext_messages  # noqa: E402
 from mission_server.missions.items import MissionItem  # noqa: E402
-from tests.loopback import HOME, Rig, deg, one_task_mission  # noqa: E402
+from tests.loopback import HOME, Rig, deg, one_task_mission, quick_flight  # noqa: E402
 from vehicles import build_model  # noqa: E402
 
 
@@ -258,7 +258,7 @@ def test_infeasible_mission_is_refused_and_the_vehicle_never_arms():
 
 
 def test_mission_the_translation_rejects_is_refused():
-    rig = Rig(ManagerSettings(spec={"dt": 1.0}, time_limit=10, preplan_delay=0.2))
+    rig = Rig(ManagerSettings(**quick_flight(), time_limit=10, preplan_delay=0.2))
     try:
         hx, hy = deg(0.0, 0.0)
         fence = [MissionItem(i, 5, 5002, param1=4.0, x=deg(*v)[0], y=deg(*v)[1], mission_type=1)
@@ -336,7 +336,7 @@ def test_one_task_mission_is_flown_to_the_end():
 
 
 def test_a_mode_change_by_the_ground_station_aborts_the_mission():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=15, preplan_delay=0.2)
+    settings = ManagerSettings(**quick_flight(), time_limit=15, preplan_delay=0.2)
     rig = Rig(settings, speedup=2.0)
     try:
         rig.upload(one_task_mission(2.5, 1.0))

@@ -31,7 +31,7 @@ from mission_server.mavlink.server_config import ServerConfig
 from mission_server.mavlink.state_store import StateStore
 from mission_server.missions.items import MissionResult
 from tests.durability_rig import ServeProcess, download, same_items, upload
-from tests.loopback import HOME, Gcs, free_udp_port
+from tests.loopback import HOME, Gcs, free_udp_port, quick_flight
 from tests.resurvey_rig import (
     StubProcess,
     offboard_shown,
@@ -64,7 +64,7 @@ class _StoreRig:
                                                  state_dir=str(state), tlog="none")).start()
         assert self.server.state_store is not None
         self.gcs = Gcs(gp)
-        self.manager = MissionManager(self.server, ManagerSettings(spec={"dt": 1.0}, resume_wait=10)).attach().start()
+        self.manager = MissionManager(self.server, ManagerSettings(**quick_flight(), resume_wait=10)).attach().start()
 
     def close(self) -> None:
         self.gcs.close()

@@ -42,7 +42,7 @@ from mission_server.missions.items import MissionResult, plan_crc32
 from mission_server.missions.spec_settings import MissionSpecSettings
 from mission_server.missions.translation import mission_to_scenario
 from tests.durability_rig import upload
-from tests.loopback import HOME, Rig, one_task_mission
+from tests.loopback import HOME, Rig, one_task_mission, quick_flight
 from tests.resurvey_rig import exclusion_square, offboard_shown, task_mission, texts, vehicle_heartbeats, wait_text
 from vehicles import build_model
 
@@ -216,7 +216,7 @@ def _crc(items, mission_type=0):
 
 @pytest.mark.slow
 def test_three_resurvey_cycles_each_satisfy_the_spec(tmp_path):
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, resurvey=3)
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, resurvey=3)
     rig = Rig(settings, speedup=4.0)
     store = StateStore(tmp_path / "state")
     rig.server.state_store = store  # as serve --state-dir gives it
@@ -271,7 +271,7 @@ def test_three_resurvey_cycles_each_satisfy_the_spec(tmp_path):
 
 @pytest.mark.slow
 def test_an_upload_during_a_cycle_changes_the_next_and_a_clear_ends_the_loop():
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2, resurvey=True, end_action="hold")
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2, resurvey=True, end_action="hold")
     rig = Rig(settings, speedup=4.0)
     try:
         a, b = one_task_mission(2.5, 1.0), one_task_mission(-2.0, 2.0)
@@ -308,7 +308,7 @@ def test_an_upload_during_a_cycle_changes_the_next_and_a_clear_ends_the_loop():
 
 
 def test_a_single_mission_still_refuses_uploads_while_it_flies():
-    rig = Rig(ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2), speedup=4.0)
+    rig = Rig(ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2), speedup=4.0)
     try:
         a = one_task_mission(2.5, 1.0)
         rig.upload(a)

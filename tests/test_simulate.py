@@ -270,17 +270,19 @@ def test_cli_bad_input_and_infeasible_initial_plan(tmp_path, capsys):
 # --------------------------------------------------------------------------- shared scenarios (slow)
 
 
-def _initial_plan_within(sc: Scenario, settings: SimulateSettings, fallback: float):
+def _initial_plan_within(sc: Scenario, settings: SimulateSettings, fallback: float, first: bool = False):
     """The closed loop's initial plan made within ``settings.time_limit``, or, when a loaded
-    machine found no verified plan by then, within ``fallback`` seconds.
+    machine found no verified plan by then, within ``fallback`` seconds; ``first``: the first
+    verified plan (the double integrator's flight check needs no better one; the quadrotor's
+    first plan is a poor reference for its disturbed flight, which then takes longer).
 
     The ws1 initial plans never reach the 1 % gap (no bound proves them in that time), so the solver always runs to its
     limit; their first verified plan comes within a few seconds (unloaded: quadrotor ~7 s,
     double integrator ~4 s), and the closed loop checks the flight, not the plan's optimality.
     """
-    plan = initial_plan(sc, settings)
+    plan = initial_plan(sc, settings, stop_at_first=first)
     if not (plan.has_plan and plan.verified):
-        plan = initial_plan(sc, dataclasses.replace(settings, time_limit=fallback))
+        plan = initial_plan(sc, dataclasses.replace(settings, time_limit=fallback), stop_at_first=first)
     return plan
 
 
@@ -288,7 +290,7 @@ def _initial_plan_within(sc: Scenario, settings: SimulateSettings, fallback: flo
 def test_double_integrator_ws1_linear_closed_loop():
     sc = load_scenario(resolve_scenario("ws1-double_integrator-phi1"))
     settings = SimulateSettings(window=10, time_limit=15)
-    plan = _initial_plan_within(sc, settings, fallback=40)
+    plan = _initial_plan_within(sc, settings, fallback=40, first=True)
     r = run_closed_loop(sc, settings, plan=plan)
     assert r.satisfied and r.robustness > 0 and r.inside_workspace
     assert r.flown_cost <= r.reference_cost * (1 + 1e-6)  # no disturbance: the plan or cheaper

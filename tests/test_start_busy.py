@@ -120,11 +120,15 @@ class Gcs:
         self.acks: list = []
         self.texts: list[str] = []
         deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:  # the server learns our address; the vehicle's position is known
-            self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)
-            if self.recv("GLOBAL_POSITION_INT", 0.3) is not None:
+        seen: set[str] = set()
+        while time.monotonic() < deadline:  # the server learns our address; the vehicle's position and
+            self.conn.mav.heartbeat_send(6, 8, 0, 0, 4)  # home are known (a start without a home is DENIED)
+            m = self.recv(["GLOBAL_POSITION_INT", "HOME_POSITION"], 0.3)
+            if m is not None:
+                seen.add(m.get_type())
+            if seen == {"GLOBAL_POSITION_INT", "HOME_POSITION"}:
                 return
-        raise AssertionError("nothing from the vehicle relayed by the server")
+        raise AssertionError(f"from the vehicle, relayed by the server: only {sorted(seen)}")
 
     def recv(self, kinds, timeout: float, pred=None):
         kinds = {kinds} if isinstance(kinds, str) else set(kinds)

@@ -25,7 +25,7 @@ from mission_server.flight.settings import ManagerSettings  # noqa: E402
 from mission_server.flight.traffic import TrafficSettings  # noqa: E402
 from sitl_stubs.geo import LocalFrame as StubFrame  # noqa: E402
 from sitl_stubs.traffic import ScriptedIntruder, TrafficSender, adsb_message  # noqa: E402
-from tests.loopback import HOME, Rig, one_task_mission  # noqa: E402
+from tests.loopback import HOME, Rig, one_task_mission, quick_flight  # noqa: E402
 from tests.resurvey_rig import TimedGcs, texts  # noqa: E402
 
 RADIUS = 1.5
@@ -35,7 +35,7 @@ def test_adsb_from_the_vehicle_link_enters_the_picture_and_traffic_false_ignores
     it = ScriptedIntruder(position=(10.0, 0.0, 1.0), velocity=(0.0, 2.0, 0.0), icao=0x4840D6)
     msg = adsb_message(StubFrame(*HOME), it, 0.0)
     for traffic, expect in ((TrafficSettings(radius=RADIUS), True), (False, False)):
-        rig = Rig(ManagerSettings(spec={"dt": 1.0}, traffic=traffic), speedup=2.0)
+        rig = Rig(ManagerSettings(**quick_flight(), traffic=traffic), speedup=2.0)
         try:
             rig.manager._on_vehicle_message(msg)  # the server's hook for what the vehicle link brings
             pic = rig.manager.traffic
@@ -59,7 +59,7 @@ def test_an_intruder_crossing_the_path_is_kept_clear_of_and_the_cycle_completes(
     there is too little wall time to plan around it before the conflict on this machine (the
     vehicle holds, then goes on); at speedup 2 the manager usually plans around it in flight.
     Both ways the vehicle must keep clear and finish."""
-    settings = ManagerSettings(spec={"dt": 1.0}, time_limit=20, preplan_delay=0.2,
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2,
                                traffic=TrafficSettings(radius=RADIUS, height=5.0), traffic_replan_time=1.0)
     rig = Rig(settings, speedup=speedup)
     gcs_port = int(rig.server.config.gcs.rsplit(":", 1)[1])

@@ -260,9 +260,11 @@ def true_regions(regions: dict[str, Region], drift: float) -> dict[str, Region]:
     return out
 
 
-def initial_plan(scenario, settings: SimulateSettings) -> PlanResult:
+def initial_plan(scenario, settings: SimulateSettings, *, stop_at_first: bool = False) -> PlanResult:
     """The full-horizon plan with the closed-loop margins (never raises for a failed plan;
-    raises EncodingError for a problem that cannot be encoded)."""
+    raises EncodingError for a problem that cannot be encoded). ``stop_at_first``: the first
+    verified plan, not the best one within the time limit (a flight check that does not need
+    the optimum)."""
     problem = scenario.problem()
     problem.validate()
     # the default encoding proves its optimum through the task bound (planner.DEFAULT_TASK_BOUND)
@@ -272,7 +274,7 @@ def initial_plan(scenario, settings: SimulateSettings) -> PlanResult:
     hint = None
     if needs_guide(enc):  # the car: see mission_server.planning.strategies
         hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
-    return solve_encoding(scenario, plan_settings, enc, hint=hint)
+    return solve_encoding(scenario, plan_settings, enc, hint=hint, stop_at_first=stop_at_first)
 
 
 class _Plant:
