@@ -108,6 +108,7 @@ def test_bound_below_the_exact_optimum_and_decomposition_finds_it(tmp_path, name
     assert report.ok, report.problems
 
 
+@pytest.mark.slow
 def test_the_cut_keeps_the_optimum(tmp_path):
     sc = _scenario(tmp_path, "cut", TWO_TASKS, "F G[0,1] A & F G[0,1] B & G !(O | W)", 20)
     problem = sc.problem()

@@ -130,6 +130,7 @@ def test_guide_settings_validation():
 
 
 # ------------------------------------------------------------------------ reduced car case
+@pytest.mark.slow
 def test_car_first_plan_reduced_ws1():
     """ws1-car-phi1 with two tasks and N = 36: a verified plan whose dynamics are the MILP's
     own PWA model exactly, and a complete hint of the full encoding from it."""

@@ -128,6 +128,7 @@ def test_help_lists_the_commands():
         assert command in r.stdout, command
 
 
+@pytest.mark.slow
 def test_bench_on_the_tiny_scenario(tiny_file, tmp_path):
     js = tmp_path / "bench.json"
     r = run("bench", "--scenarios", str(tiny_file), "ws1-quadrotor-phi1", "--backends", "highs",

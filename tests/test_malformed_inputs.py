@@ -103,6 +103,7 @@ def test_the_real_files_are_accepted(tmp_path):
 # ----------------------------------------------------------------------------- scenarios
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("run", RUNS)
 def test_scenario_mutants_are_refused_clearly_or_encode(tmp_path, run):
     stats: collections.Counter = collections.Counter()

@@ -369,6 +369,7 @@ def xy(items) -> list[tuple[int, int, int]]:
     return [(int(it.seq), int(it.x), int(it.y)) for it in items]
 
 
+@pytest.mark.slow
 def test_forged_uploads_change_nothing_signed_upload_accepted(setup: Setup) -> None:
     good = setup.add(SignedGcs(setup.gp, KEY))
     assert good.wait(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1, 20)

@@ -193,6 +193,7 @@ def test_verification_dynamics_and_drift():
 SMALL_GAP = 0.95
 
 
+@pytest.mark.slow
 def test_encoding_plans_an_exact_unicycle_and_reports_a_subset_bound():
     sc = small_scenario(horizon=10)
     res = plan_scenario(sc, PlanSettings(time_limit=20, gap=SMALL_GAP, quiet=True))
@@ -212,6 +213,7 @@ def test_encoding_plans_an_exact_unicycle_and_reports_a_subset_bound():
     assert res.objective == pytest.approx(float(np.abs(res.inputs).sum()), rel=1e-6)
 
 
+@pytest.mark.slow
 def test_encoding_from_an_off_lattice_heading():
     sc = small_scenario(horizon=10, theta=0.1)
     res = plan_scenario(sc, PlanSettings(time_limit=20, gap=SMALL_GAP, quiet=True))
