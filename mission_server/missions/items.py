@@ -603,9 +603,10 @@ _CRC_STRUCT = struct.Struct("<BHBffffiif")
 
 
 def plan_crc32(items: Iterable[MissionItem]) -> int:
-    """opaque_id of a plan: CRC32 over (frame, command, autocontinue, p1..p4, x, y, z) of
-    every item, as PX4 computes it. 0 means "no plan", so a non-empty plan whose CRC is 0
-    gets 1 instead."""
+    """opaque_id of a plan: zlib's CRC-32 over (frame, command, autocontinue, p1..p4, x, y, z)
+    of every item. MAVLink asks only that the id change when the plan changes (MISSION_ACK
+    opaque_id); it is not PX4's own checksum, which ground stations do not compare with it.
+    0 means "no plan", so a non-empty plan whose CRC is 0 gets 1 instead."""
     crc = 0
     count = 0
     for item in items:
