@@ -37,9 +37,10 @@ SPEED_SCALES = (0.6, 0.8, 1.0, 0.45, 0.7)
 #: seconds at most per leg plan, and kept for completing the hint
 ATTEMPT_TIME = 20.0
 RESERVE = 2.0
-#: the solver of the legs' MILPs, whatever the plan's backend: HiGHS finds a leg's first lattice
-#: plan in about a second where SCIP takes ten and more, and SCIP's time there depends on the
-#: order of the model's rows (docs/benchmarks.md, the unicycle's legs)
+#: the solver of the legs' MILPs, whatever the plan's backend: on ws1-unicycle-phi1 and the test
+#: scenarios HiGHS finds a leg's first lattice plan in about a second where SCIP takes ten and
+#: more (and SCIP's time there depends on the order of the model's rows), but on
+#: ws2-unicycle-phi3 only SCIP found the legs (docs/benchmarks.md, the unicycle's legs)
 LEG_BACKEND = "highs"
 
 
