@@ -86,29 +86,27 @@ class Lp:
         self.changes = 0  # bound changes so far (a block of a BlockLp is re-solved after one)
 
     def set_rows(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
-        if self.inf != math.inf:  # HiGHS's infinity is inf (kHighsInf): nothing to map
-            lo = np.where(np.isfinite(lo), lo, -self.inf)
-            hi = np.where(np.isfinite(hi), hi, self.inf)
-        changed = (self.row_lo[idx] != lo) | (self.row_hi[idx] != hi)
-        if np.any(changed):
-            i = idx[changed].astype(np.int32)
-            self.h.changeRowsBounds(i.size, i, lo[changed], hi[changed])
-            self.changes += 1
-            self.row_lo[idx] = lo
-            self.row_hi[idx] = hi
+        """Change the bounds of the rows ``idx`` (only those that differ are sent)."""
+        self._set_bounds(self.row_lo, self.row_hi, self.h.changeRowsBounds, idx, lo, hi)
 
     def set_cols(self, idx: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
         """Change the bounds of the columns ``idx`` (only those that differ are sent)."""
-        if self.inf != math.inf:
-            lb = np.where(np.isfinite(lb), lb, -self.inf)
-            ub = np.where(np.isfinite(ub), ub, self.inf)
-        changed = (self.col_lb[idx] != lb) | (self.col_ub[idx] != ub)
+        self._set_bounds(self.col_lb, self.col_ub, self.h.changeColsBounds, idx, lb, ub)
+
+    def _set_bounds(self, low: np.ndarray, high: np.ndarray, send, idx: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> None:
+        """Send HiGHS (``send``: changeRowsBounds or changeColsBounds) the bounds of ``idx`` that
+        differ from the ones kept in ``low`` / ``high``, and keep the new ones."""
+        if self.inf != math.inf:  # HiGHS's infinity is inf (kHighsInf): nothing to map
+            lo = np.where(np.isfinite(lo), lo, -self.inf)
+            hi = np.where(np.isfinite(hi), hi, self.inf)
+        changed = (low[idx] != lo) | (high[idx] != hi)
         if np.any(changed):
             i = idx[changed].astype(np.int32)
-            self.h.changeColsBounds(i.size, i, lb[changed], ub[changed])
+            send(i.size, i, lo[changed], hi[changed])
             self.changes += 1
-            self.col_lb[idx] = lb
-            self.col_ub[idx] = ub
+            low[idx] = lo
+            high[idx] = hi
 
     def set_cost(self, c: np.ndarray) -> None:
         idx = np.arange(c.size, dtype=np.int32)
