@@ -404,12 +404,19 @@ class Region:
         ``times`` may be a scalar. Returns bool array (n,).
         """
         Q = self._to_body(positions, times)
-        inside = shapely.intersects_xy(self.polygon, Q[:, 0], Q[:, 1])
-        if not np.all(inside):
-            near = shapely.distance(self._boundary, shapely.points(Q[~inside])) <= BOUNDARY_TOL
-            inside = inside.copy()
-            inside[~inside] = near
-        return np.asarray(inside, dtype=bool)
+        x0, y0, x1, y1 = self.polygon.bounds
+        tol = BOUNDARY_TOL
+        # only the points in the polygon's bounding box (grown by the tolerance) are asked of shapely
+        cand = (Q[:, 0] >= x0 - tol) & (Q[:, 0] <= x1 + tol) & (Q[:, 1] >= y0 - tol) & (Q[:, 1] <= y1 + tol)
+        inside = np.zeros(Q.shape[0], dtype=bool)
+        if np.any(cand):
+            C = Q[cand]
+            hit = shapely.intersects_xy(self.polygon, C[:, 0], C[:, 1])
+            if not np.all(hit):
+                hit = np.asarray(hit, dtype=bool).copy()
+                hit[~hit] = shapely.distance(self._boundary, shapely.points(C[~hit])) <= tol
+            inside[cand] = hit
+        return inside
 
     def signed_distance(self, positions: np.ndarray, times: np.ndarray | float) -> np.ndarray:
         """Signed distance (metres) of position i to the region at time times[i].

@@ -333,7 +333,9 @@ class ModelContext:
         if p.terminal_state is None or self.end == self.start:
             return
         target = np.asarray(p.terminal_state, dtype=float)
-        self.model.add_rows(self.X[-1], np.ones(self.vehicle.n_states), target, target, name="terminal")
+        fixed = np.flatnonzero(np.isfinite(target))  # NaN entries are free (e.g. "at rest, anywhere")
+        if fixed.size:
+            self.model.add_rows(self.X[-1][fixed], np.ones(fixed.size), target[fixed], target[fixed], name="terminal")
 
     # ---------------------------------------------------------- row helpers
     def enabled_halfspaces(

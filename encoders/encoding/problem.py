@@ -108,7 +108,7 @@ class PlanningProblem:
     window_end: int | None = None
     loop_position: np.ndarray | None = None  # where the loop must end (default: start position)
     tail_positions: np.ndarray | None = None  # (horizon - end, 2): positions after the window
-    terminal_state: np.ndarray | None = None  # state at window_end when a tail is given
+    terminal_state: np.ndarray | None = None  # state at window_end when a tail is given (NaN: free)
 
     @property
     def dt(self) -> float:

@@ -123,18 +123,25 @@ def literal_truth(
             cin[end + 1 :] = inside
         at_start = bool(region.contains(np.asarray(first_position)[None, :], start * dt)[0])
         pin[start] = cin[start] = at_start
-        if box_lo is not None:
-            for t in range(start + 1, end + 1):
-                lo, hi = box_lo[t - start], box_hi[t - start]
-                poly = region.polygon_at(t * dt)
-                if hi[0] - lo[0] < 1e-12 and hi[1] - lo[1] < 1e-12:
-                    inside = bool(region.contains(lo[None, :], t * dt)[0])
-                    pin[t] = cin[t] = inside
-                    continue
-                box = shapely.box(lo[0], lo[1], hi[0], hi[1])
-                # "inside" is planned `inset` deep, "outside" `clearance` beyond
-                pin[t] = bool(poly.distance(box) <= clearance)
-                cin[t] = bool(poly.buffer(-inset).covers(box)) if inset > 0 else bool(poly.covers(box))
+        if box_lo is not None and end > start:
+            ts = np.arange(start + 1, end + 1)
+            lo, hi = box_lo[1:], box_hi[1:]
+            point = (hi[:, 0] - lo[:, 0] < 1e-12) & (hi[:, 1] - lo[:, 1] < 1e-12)
+            if np.any(point):  # a box of one point: the point's truth
+                pin[ts[point]] = cin[ts[point]] = region.contains(lo[point], ts[point] * dt)
+            wide = ~point
+            if region.is_moving:
+                for t in ts[wide]:
+                    poly = region.polygon_at(t * dt)
+                    box = shapely.box(*box_lo[t - start], *box_hi[t - start])
+                    # "inside" is planned `inset` deep, "outside" `clearance` beyond
+                    pin[t] = bool(poly.distance(box) <= clearance)
+                    cin[t] = bool(poly.buffer(-inset).covers(box)) if inset > 0 else bool(poly.covers(box))
+            elif np.any(wide):
+                boxes = shapely.box(lo[wide, 0], lo[wide, 1], hi[wide, 0], hi[wide, 1])
+                deep = region.polygon.buffer(-inset) if inset > 0 else region.polygon
+                pin[ts[wide]] = shapely.distance(region.polygon, boxes) <= clearance
+                cin[ts[wide]] = shapely.covers(deep, boxes)
         possible[name] = pin
         certain[name] = cin
         possible["not_" + name] = ~cin

@@ -44,6 +44,7 @@ import shapely
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.encoding.static_truth import literal_key, map_literals
+from encoders.heuristics.task_route import TaskRoute, avoided_regions, route_of, target_point
 from encoders.mtl import atoms, holds, parse
 from encoders.mtl.nnf import to_nnf
 from encoders.mtl.syntax import (
@@ -212,16 +213,28 @@ def _completion(problem: PlanningProblem, task: Formula, history_states: np.ndar
     full = np.vstack([history_states, stage_states])[:, [ix, iy]]
     inset = options.inset if options is not None else 0.0
     clearance = options.clearance if options is not None else 0.0
-    nnf = to_nnf(task)
-    relabelled = relabel_literals(nnf)
-    for c in range(s, full.shape[0]):
-        if inset == 0.0 and clearance == 0.0:
-            ok = holds(task, labels(problem.regions, full[: c + 1], problem.dt), problem.dt)
-        else:
-            lab = margin_labels(nnf, problem.regions, full[: c + 1], problem.dt, inset - 1e-7,
-                                max(clearance - 1e-7, 1e-7))
-            ok = holds(relabelled, lab, problem.dt)
-        if ok:
+    dt = problem.dt
+    if inset == 0.0 and clearance == 0.0:
+        formula, lab = task, labels(problem.regions, full, dt)
+    else:  # (a sample's label does not depend on the samples after it: computed once)
+        nnf = to_nnf(task)
+        formula = relabel_literals(nnf)
+        lab = margin_labels(nnf, problem.regions, full, dt, inset - 1e-7, max(clearance - 1e-7, 1e-7))
+
+    def holds_until(c: int, first: int = 0) -> bool:
+        return holds(formula, {k: v[first: c + 1] for k, v in lab.items()}, dt)
+
+    if holds_until(s):
+        return s
+    # F[0, inf) phi holds on 0..c but not on 0..s iff phi holds at some t >= s - reach: the
+    # samples before that are not needed (nor the cost of the monitor on them)
+    first = 0
+    r = formula_reach(task.arg, dt) if isinstance(task, Eventually) else math.inf
+    if isinstance(task, Eventually) and task.interval.lo == 0 and not math.isfinite(task.interval.hi) \
+            and math.isfinite(r):
+        first = max(0, s - int(math.ceil(r / dt)) - 1)
+    for c in range(s + 1, full.shape[0]):
+        if holds_until(c, first):
             return c
     return None
 
@@ -248,11 +261,125 @@ def _solve_stage(enc: Any, backend: Backend, settings: SolveSettings) -> tuple[n
     return tr.states, tr.inputs
 
 
+# ----------------------------------------------------------------------------- the route
+#: steps of the longest transit window (the route's long segments are cut into pieces of
+#: TRANSIT_STEPS steps at the planning speed)
+TRANSIT_STEPS = 30
+#: the last transit stage of a leg ends this many steps (at the transit speed) before the
+#: task's target point
+APPROACH_STEPS = 6
+#: share of the top speed a transit window is planned for (the rest of the window brakes)
+TRANSIT_SPEED = 0.8
+#: share of a transit window kept (the rest, the stop at its goal, is only its proof of safety)
+TRANSIT_KEEP = 0.6
+#: metres added to the flight clearance around the route's corners
+ROUTE_CLEARANCE = 0.05
+
+
+def _route(problem: PlanningProblem, tasks: list[Eventually], ends: list[Eventually], start: np.ndarray,
+           options: EncoderOptions, speed: float, n_stages: int, time_limit: float) -> TaskRoute | None:
+    """The route of the tasks (:func:`encoders.heuristics.task_route.route_of`) to the end
+    region's target point, around the avoided obstacles grown by the largest stage clearance."""
+    regions = problem.regions
+    end_names = [n for f in ends for n in sorted(atoms(f)) if n in regions and not regions[n].is_moving]
+    end_point = None
+    if end_names:
+        p = shapely.Point(start)
+        end_point = target_point(min((regions[n] for n in end_names), key=lambda r: r.polygon.distance(p)),
+                                 options.inset)
+    clearance = options.clearance + (n_stages + 1) * 1e-4 + ROUTE_CLEARANCE
+    try:
+        return route_of(regions, problem.workspace, problem.spec, tasks, start, end_point, clearance=clearance,
+                        speed=speed, inset=options.inset, time_limit=time_limit,
+                        dwell=[formula_reach(t.arg, problem.dt) for t in tasks])
+    except Exception:  # a route is a help: the nearest-first order stands without it
+        log.debug("no route", exc_info=True)
+        return None
+
+
+#: solver settings of a stage MILP (few binaries once the far obstacles are left out: SCIP's
+#: root cuts and presolve cost more than the search, docs/benchmarks.md)
+STAGE_EFFORT: dict[str, dict[str, str]] = {"scip": {"cuts": "off", "presolve": "off", "heuristics": "off"}}
+
+#: an obstacle farther than this share of the stage's straight line (and LAZY_DISTANCE m) from
+#: it is left out of the stage MILP until the plan comes near it
+LAZY_SHARE = 0.3
+LAZY_DISTANCE = 1.0
+
+
+def _lazy_obstacles(regions: Mapping[str, Region], avoided: set[str], here: np.ndarray, goal: np.ndarray | None,
+                    clearance: float) -> frozenset[str]:
+    """The static avoided regions a stage from ``here`` to ``goal`` leaves out at first: those
+    farther than clearance + max(LAZY_DISTANCE, LAZY_SHARE |goal - here|) from the segment."""
+    if goal is None or not avoided:
+        return frozenset()
+    seg = shapely.LineString([tuple(here), tuple(goal)]) if np.any(here != goal) else shapely.Point(tuple(here))
+    reach = clearance + max(LAZY_DISTANCE, LAZY_SHARE * float(np.linalg.norm(goal - here)))
+    return frozenset(n for n in avoided if regions[n].polygon.distance(seg) > reach)
+
+
+def _without_obstacles(parts: list[Formula], names: frozenset[str]) -> list[Formula]:
+    """``parts`` (NNF) with the literals !O of the regions ``names`` made true: a relaxation."""
+    if not names:
+        return parts
+    drop = lambda lit: Const(True) if isinstance(lit, Not) and lit.arg.name in names else lit  # noqa: E731
+    return [map_literals(p, drop) for p in parts]
+
+
+def _too_close(regions: Mapping[str, Region], names: frozenset[str], positions: np.ndarray, clearance: float
+               ) -> set[str]:
+    """The regions of ``names`` (static) that a sample of ``positions`` is not ``clearance``
+    beyond some face of every convex piece of, or a segment between samples passes nearer
+    than ``clearance`` to: what the stage's encoding would have forbidden."""
+    out = set()
+    segs = shapely.linestrings(np.stack([positions[:-1], positions[1:]], axis=1)) if len(positions) > 1 else None
+    for n in names:
+        region = regions[n]
+        beyond = np.full(len(positions), np.inf)
+        for piece in region.pieces:
+            beyond = np.minimum(beyond, (positions @ piece.H.T - piece.k[None, :]).max(axis=1))
+        if np.any(beyond < clearance) or (segs is not None and
+                                          np.any(shapely.distance(region.polygon, segs) < clearance)):
+            out.add(n)
+    return out
+
+
+def _goal(regions: Mapping[str, Region], task: Formula, here: np.ndarray) -> np.ndarray | None:
+    """Where a task stage heads: the target point of the task's region nearest ``here``."""
+    names = [n for n in atoms(task) if n in regions and not regions[n].is_moving]
+    if not names:
+        return None
+    p = shapely.Point(tuple(here))
+    return target_point(min((regions[n] for n in names), key=lambda r: r.polygon.distance(p)))
+
+
+def _waypoints(leg: np.ndarray, chunk: float, approach: float) -> list[np.ndarray]:
+    """The goals of the transit stages along ``leg`` (a polyline whose last point is the
+    task's target): its inner corners, points every ``chunk`` metres on long segments, and
+    the point ``approach`` metres before the target (the task stage covers the rest, so
+    its window, and its binaries of the dwell's start, stay few)."""
+    out: list[np.ndarray] = []
+    for k in range(len(leg) - 1):
+        a, b = leg[k], leg[k + 1]
+        length = float(np.linalg.norm(b - a))
+        last = k + 1 == len(leg) - 1
+        if last:
+            if length <= approach:
+                break
+            b = a + (b - a) * (1.0 - approach / length)
+            length -= approach
+        n = int(math.floor(length / chunk))
+        out += [a + (b - a) * (i / (n + 1)) for i in range(1, n + 1)]
+        out.append(b)
+    return out
+
+
 # ----------------------------------------------------------------------------- the manager's staged plan
 def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str, *, stage_time: float = 3.0,
                 deadline: float | None = None, speed_fraction: float = 0.5,
                 rest: Callable[[np.ndarray], np.ndarray | None] | None = None,
-                max_horizon: int | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+                max_horizon: int | None = None, use_route: bool = True, route_time: float | None = None
+                ) -> tuple[np.ndarray, np.ndarray] | None:
     """A plan that does the tasks one at a time: states (N+1, n) and inputs (N, m), N chosen here.
 
     ``problem`` is a full-horizon problem (start 0); its horizon only sets the default longest
@@ -274,6 +401,8 @@ def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str,
     prefix does) -- the caller verifies it.
     """
     be = get_backend(backend)
+    stage_effort = STAGE_EFFORT.get(be.name, {})
+    lp_backend = get_backend("highs")
     model, dt, regions = problem.vehicle, problem.dt, problem.regions
     nnf = to_nnf(problem.spec)
     conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
@@ -288,32 +417,81 @@ def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str,
     lo, hi = np.asarray(model.state_lower, float), np.asarray(model.state_upper, float)
     X[0] = np.clip(np.asarray(problem.initial_state, dtype=float), lo, hi)
     speed = speed_fraction * top_speed(model)
+    names = list(model.state_names)
+    stop = stop_state(model, float(X[0][names.index("z")]) if "z" in names else 0.0)
+    avoided = {n for n in avoided_regions(problem.spec) if n in regions and not regions[n].is_moving}
 
     def distance(f: Formula, s: int) -> float:
         return _distance(regions, f, X[s, [ix, iy]], s * dt)
 
-    def solve(parts: list, s: int, end: int, j: int, terminal: np.ndarray | None = None
-              ) -> tuple[np.ndarray, np.ndarray] | None:
+    def solve(parts: list, s: int, end: int, j: int, terminal: np.ndarray | None = None,
+              goal: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The stage MILP of ``parts`` over s..end; with a ``goal``, the static obstacles far
+        from the segment to it are left out and added back when the plan comes near them
+        (:func:`_lazy_obstacles`, :func:`_too_close`)."""
         bump = (n_stages - j) * 1e-4
         opts = dataclasses.replace(options, inset=options.inset + bump, clearance=options.clearance + bump)
         x0 = np.clip(X[s], lo, hi)
         extra = {} if terminal is None else {"tail_positions": np.zeros((0, 2)), "terminal_state": terminal}
-        try:
-            enc = encode(_stage_problem(problem, X, s, _conj(parts), horizon=end, initial_state=x0, **extra), opts)
-        except Exception:  # a stage that cannot be encoded is a failed stage
-            log.debug("stage encoding failed", exc_info=True)
-            return None
-        if enc.infeasible_reasons:
-            return None
-        tl = stage_time if deadline is None else min(stage_time, deadline - time.monotonic())
-        if tl <= 0.05:
-            return None
-        return _solve_stage(enc, be, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1, callbacks=False))
+        left_out = _lazy_obstacles(regions, avoided, X[s, [ix, iy]], goal, opts.clearance)
+        while True:
+            staged_parts = _without_obstacles(parts, left_out)
+            try:
+                enc = encode(_stage_problem(problem, X, s, _conj(staged_parts), horizon=end, initial_state=x0,
+                                            **extra), opts)
+            except Exception:  # a stage that cannot be encoded is a failed stage
+                log.debug("stage encoding failed", exc_info=True)
+                return None
+            if enc.infeasible_reasons:
+                return None
+            tl = stage_time if deadline is None else min(stage_time, deadline - time.monotonic())
+            if tl <= 0.05:
+                return None
+            stage_be = be if enc.model.num_binaries > 0 else lp_backend  # (an open-field transit: an LP)
+            out = _solve_stage(enc, stage_be, SolveSettings(time_limit=tl, relative_gap=0.2, threads=1, callbacks=False,
+                                                      **stage_effort))
+            if out is None or not left_out:  # (a relaxation without a plan: none with every obstacle)
+                return out
+            near = _too_close(regions, left_out, out[0][:, [ix, iy]], opts.clearance)
+            if not near:
+                return out
+            left_out = left_out - near
+
+    def transit(s: int, goal: np.ndarray, j: int) -> int:
+        """Stages towards ``goal`` (a point of the route), each window ending at rest there; the
+        first TRANSIT_KEEP of each kept. The new current sample (``s`` when none is feasible)."""
+        dist = float(np.linalg.norm(X[s, [ix, iy]] - goal))
+        w = int(math.ceil(dist / cruise / dt)) + 4
+        while w <= limit - s:
+            if deadline is not None and time.monotonic() >= deadline:
+                return s
+            term = stop.copy()
+            term[ix], term[iy] = goal
+            leg = solve(rest_parts + done, s, s + w, j, term, goal)
+            if leg is not None:
+                st, inp = leg
+                c = s + max(1, int(TRANSIT_KEEP * w))
+                X[s:c + 1], U[s:c] = st[: c - s + 1], inp[: c - s]
+                return c
+            w = int(w * 1.5) + 1
+        return s
+
+    route = None
+    if use_route and tasks and stop is not None:
+        rt = route_time if route_time is not None else min(0.2 + 0.02 * len(tasks), 2.0)
+        route = _route(problem, tasks, ends, X[0, [ix, iy]], options, speed, n_stages, rt)
+    rank = {id(tasks[i]): r for r, i in enumerate(route.order)} if route is not None else {}
+    cruise = TRANSIT_SPEED * top_speed(model)
+    chunk = cruise * dt * TRANSIT_STEPS
+    approach = cruise * dt * APPROACH_STEPS
 
     s, done, todo = 0, [], list(tasks)
     j = 0
     while todo:
-        todo.sort(key=lambda f: distance(f, s))
+        todo.sort(key=lambda f: (rank.get(id(f), math.inf), distance(f, s)))
+        if route is not None and rank.get(id(todo[0])) == len(done):  # on the route: its corners first
+            for goal in _waypoints(route.legs[len(done)], chunk, approach):
+                s = transit(s, goal, j)
         progressed = False
         for task in todo:
             e = formula_reach(task.arg, dt)
@@ -325,7 +503,7 @@ def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str,
                 end = s + w
                 bounded = _decided_by(task, end * dt - e)
                 if bounded is not None:
-                    stage = solve(rest_parts + done + [bounded], s, end, j)
+                    stage = solve(rest_parts + done + [bounded], s, end, j, stop, _goal(regions, task, X[s, [ix, iy]]))
                 if stage is None:
                     w = int(w * 1.5) + 1
             if stage is None:
@@ -346,6 +524,9 @@ def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str,
         if not progressed:
             return None
     # the last stage: every task done (history), the end conditions
+    if route is not None and len(route.legs) > len(tasks):
+        for goal in _waypoints(route.legs[-1], chunk, approach):
+            s = transit(s, goal, n_stages)
     target = [n for f in ends for n in atoms(f) if n in regions]
     p = shapely.Point(X[s, [ix, iy]])
     dist = min((regions[n].polygon.distance(p) for n in target), default=0.0)
@@ -354,7 +535,8 @@ def staged_plan(problem: PlanningProblem, options: EncoderOptions, backend: str,
     while w <= limit - s:
         if deadline is not None and time.monotonic() >= deadline:
             return None
-        final = solve(rest_parts + done + ends, s, s + w, n_stages, terminal)
+        final = solve(rest_parts + done + ends, s, s + w, n_stages, terminal,
+                      None if terminal is None else terminal[[ix, iy]])
         if final is not None:
             st, inp = final
             X[s:s + w + 1], U[s:s + w] = st, inp
@@ -374,15 +556,31 @@ def top_speed(model: VehicleModel) -> float:
     return v if math.isfinite(v) and v > 0 else 1.0
 
 
+def stop_state(vehicle: VehicleModel, altitude: float) -> np.ndarray | None:
+    """The state at rest anywhere: velocities, tilts and rates 0, z = ``altitude``, the
+    position free (NaN, see ``PlanningProblem.terminal_state``); None for a model without
+    velocity states (the car and the unicycle stop by themselves)."""
+    names = list(vehicle.state_names)
+    if "vx" not in names or "vy" not in names:
+        return None
+    x = np.zeros(len(names))
+    if "z" in names:
+        x[names.index("z")] = altitude
+    x = np.clip(x, np.asarray(vehicle.state_lower, float), np.asarray(vehicle.state_upper, float))
+    ix, iy = vehicle.position_index
+    x[ix] = x[iy] = np.nan
+    return x
+
+
 def rest_at_end(vehicle: VehicleModel, regions: Mapping[str, Region], end_region: str | None, altitude: float
                 ) -> Callable[[np.ndarray], np.ndarray | None]:
     """``rest(position)``: the state at rest (velocities, tilts, rates 0) at the centroid of the
     static end region nearest ``position``, at ``altitude`` (z); None for a model without
     velocity states (the car stops by itself) or without an end region. ``end_region``: a
     formula over the names of ``regions`` (e.g. ``HOME | R1``)."""
-    names = list(vehicle.state_names)
     ends: list[Region] = []
-    if end_region and "vx" in names and "vy" in names:
+    stop = stop_state(vehicle, altitude)
+    if end_region and stop is not None:
         try:
             ends = [regions[n] for n in sorted(atoms(parse(end_region)))
                     if n in regions and not regions[n].is_moving]
@@ -397,10 +595,8 @@ def rest_at_end(vehicle: VehicleModel, regions: Mapping[str, Region], end_region
         p = shapely.Point(float(position[0]), float(position[1]))
         r = min(ends, key=lambda r: r.polygon.distance(p))
         c = r.polygon.centroid
-        x = np.zeros(len(names))
+        x = stop.copy()
         x[ix], x[iy] = c.x, c.y
-        if "z" in names:
-            x[names.index("z")] = altitude
         return np.clip(x, lo, hi)
 
     return rest

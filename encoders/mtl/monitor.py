@@ -114,6 +114,20 @@ def _as_float(name: str, arr: np.ndarray) -> np.ndarray:
     return out
 
 
+def _windows(n: int, a: int, b: int | None, last: int) -> tuple[np.ndarray, np.ndarray]:
+    """[lo, hi] = [t+a, min(t+b, N)] for t = 0..n-1 (empty where lo > hi)."""
+    t = np.arange(n)
+    return t + a, np.full(n, last) if b is None else np.minimum(t + b, last)
+
+
+def _count(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Number of True in p[lo..hi] for each pair (0 where lo > hi)."""
+    c = np.concatenate([[0], np.cumsum(p, dtype=np.int64)])
+    lo_c = np.clip(lo, 0, p.size)
+    hi_c = np.clip(hi + 1, 0, p.size)
+    return np.where(hi_c > lo_c, c[hi_c] - c[lo_c], 0)
+
+
 def _window(t: int, a: int, b: int | None, last: int) -> tuple[int, int]:
     """[lo, hi] = [t+a, min(t+b, N)] (empty when lo > hi)."""
     return t + a, last if b is None else min(t + b, last)
@@ -175,24 +189,19 @@ class _Boolean:
             out = np.zeros(n, dtype=bool)
             out[:-1] = p[1:]
             return out
-        if isinstance(f, Eventually):
+        if isinstance(f, Eventually):  # some p in [t+a, min(t+b, N)] (prefix sums)
             p = self.eval(f.arg)
             a, b = f.interval.steps(self.dt)
-            out = np.zeros(n, dtype=bool)
-            for t in range(n):
-                lo, hi = _window(t, a, b, last)
-                out[t] = lo <= hi and bool(p[lo : hi + 1].any())
-            return out
+            lo, hi = _windows(n, a, b, last)
+            return (lo <= hi) & (_count(p, lo, hi) > 0)
         if isinstance(f, Always):
             p = self.eval(f.arg)
             a, b = f.interval.steps(self.dt)
-            out = np.zeros(n, dtype=bool)
-            for t in range(n):
-                if b is None:
-                    out[t] = bool(p[t + a :].all())  # vacuously true once t + a > N
-                else:
-                    out[t] = t + b <= last and bool(p[t + a : t + b + 1].all())
-            return out
+            lo, hi = _windows(n, a, b, last)
+            bad = _count(~p, lo, hi)
+            if b is None:
+                return bad == 0  # vacuously true once t + a > N
+            return (np.arange(n) + b <= last) & (bad == 0)
         if isinstance(f, Until):
             a, b = f.interval.steps(self.dt)
             return self._until(self.eval(f.left), self.eval(f.right), a, b)
@@ -202,16 +211,14 @@ class _Boolean:
         raise MTLError(f"not an MTL formula: {f!r}")
 
     def _until(self, p: np.ndarray, q: np.ndarray, a: int, b: int | None) -> np.ndarray:
-        out = np.zeros(self.n, dtype=bool)
-        for t in range(self.n):
-            lo, hi = _window(t, a, b, self.last)
-            for s in range(t, hi + 1):  # invariant: p holds on [t, s-1]
-                if s >= lo and q[s]:
-                    out[t] = True
-                    break
-                if not p[s]:
-                    break
-        return out
+        """Some s in [t+a, min(t+b, N)] with q(s) and p on [t, s-1]: s <= the first sample
+        >= t where p fails (prefix sums of q over [t+a, min(hi, that sample)])."""
+        n = self.n
+        lo, hi = _windows(n, a, b, self.last)
+        fails = np.where(~p, np.arange(n), n)
+        first_fail = np.minimum.accumulate(fails[::-1])[::-1]
+        hi = np.minimum(hi, first_fail)
+        return (lo <= hi) & (_count(q, lo, hi) > 0)
 
 
 # --------------------------------------------------------------------------- robustness

@@ -60,6 +60,15 @@ def traffic_regions(pic: Any, t0: float | None, altitude: float, scenario: Any, 
 
 #: seconds at most for the task-structure bound of a plan (encoders.bounds.search)
 TASK_BOUND_TIME = 5.0
+#: the longest staged plan (steps) that the full MILP tries to improve: beyond it the MILP
+#: (and its task bound) of the whole mission takes longer to build than the plan took
+#: (docs/benchmarks.md, missions); the receding horizon improves the plan in flight
+IMPROVE_MAX_STEPS = 200
+#: missions of at most this many (estimated) steps are encoded whole before the staged plan, for
+#: the encoder's infeasibility reasons; longer ones only when the staged plan fails
+EARLY_ENCODE_MAX_STEPS = 400
+#: the longest mission (steps) planned as one MILP when the staged plan fails
+FULL_MILP_MAX_STEPS = 1500
 #: seconds of the time limit that the staged plan leaves to its improvement at least (it
 #: returns as soon as it has a plan: 3 s for the demo's quadrotor, 14 s for its car)
 STAGED_RESERVE = 5.0
@@ -169,13 +178,15 @@ class MissionPlanner:
                                   truth, planning, items=items)
         options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
         t0 = time.monotonic()
-        try:
-            enc = encode(planning.problem(), options)
-        except EncodingError as e:
-            return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth, planning,
-                                  items=items)
         fixed_horizon = s.spec.horizon is not None
-        reasons = list(enc.infeasible_reasons)
+        enc, reasons = None, []
+        if fixed_horizon or s.first_plan != "staged" or planning.horizon <= EARLY_ENCODE_MAX_STEPS:
+            try:
+                enc = encode(planning.problem(), options)
+            except EncodingError as e:
+                return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth,
+                                      planning, items=items)
+            reasons = list(enc.infeasible_reasons)
         if reasons and fixed_horizon:  # a horizon the user set: proven for it
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
                                   "mission infeasible: " + "; ".join(reasons), start, truth, planning, items=items)
@@ -192,6 +203,19 @@ class MissionPlanner:
                 ix, iy = planning.vehicle.position_index
                 result, planning, check = self._improve(planning, check, options, staged, t0 + s.time_limit,
                                                         keep_end=rest(staged[0][-1, [ix, iy]]) is not None)
+        if result is None and enc is None:  # a long mission whose staged plan failed
+            if planning.horizon > FULL_MILP_MAX_STEPS:
+                return PlannedMission(key, "failed", MAV_RESULT_FAILED,
+                                      f"no plan: the task-by-task plan found none within the time limit of "
+                                      f"{s.time_limit:g} s, and the mission's {planning.horizon} steps are too many "
+                                      f"for one MILP (at most {FULL_MILP_MAX_STEPS}); try a longer time limit",
+                                      start, truth, planning, items=items)
+            try:
+                enc = encode(planning.problem(), options)
+            except EncodingError as e:
+                return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth,
+                                      planning, items=items)
+            reasons = list(enc.infeasible_reasons)
         if result is None and reasons:  # only an estimated horizon, but nothing better found
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
                                   f"mission infeasible within the estimated {planning.horizon} steps: "
@@ -238,10 +262,6 @@ class MissionPlanner:
         planning, check = planning.with_horizon(n), check.with_horizon(n)
         t0 = time.monotonic()
         model = planning.vehicle
-        extra = {}
-        if keep_end:  # keep the staged plan's stop at the end
-            extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
-        enc = encode(planning.problem(**extra), options)
         ix, iy = model.position_index
         windows = always_avoided_windows(check.spec, check.dt, n)
         report = check_plan(check, X, U, avoided=windows)
@@ -249,8 +269,8 @@ class MissionPlanner:
         cost = float(np.sum(np.abs(U) @ w))
         best = PlanResult(
             scenario=planning.name, status="feasible", verified=report.ok, objective=cost, bound=None, gap=None,
-            backend=f"staged/{s.backend}", encoding=options.encoding, solve_time=0.0, build_time=enc.build_time,
-            time_to_first=0.0, time_limit=s.time_limit, dt=planning.dt, horizon=n, model=enc.model.summary(),
+            backend=f"staged/{s.backend}", encoding=options.encoding, solve_time=0.0, build_time=0.0,
+            time_to_first=0.0, time_limit=s.time_limit, dt=planning.dt, horizon=n, model={},
             state_names=tuple(model.state_names), input_names=tuple(model.input_names),
             times=np.arange(n + 1) * planning.dt, positions=X[:, [ix, iy]].copy(), states=X.copy(), inputs=U.copy(),
             verification=report, obstacles=list(windows))
@@ -258,6 +278,16 @@ class MissionPlanner:
             log.info("a start waits: the staged plan (cost %.4g) is flown without improvement", cost)
             best.solve_time = time.monotonic() - t0
             return best, planning, check
+        if report.ok and n > IMPROVE_MAX_STEPS:  # the full MILP of a long mission finds nothing better in time
+            log.info("the staged plan (cost %.4g, %d steps) is flown as it is: the full MILP is tried up to %d steps",
+                     cost, n, IMPROVE_MAX_STEPS)
+            best.solve_time = time.monotonic() - t0
+            return best, planning, check
+        extra = {}
+        if keep_end:  # keep the staged plan's stop at the end
+            extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
+        enc = encode(planning.problem(**extra), options)
+        best.build_time, best.model = enc.build_time, enc.model.summary()
         left = min(deadline - time.monotonic(), s.improve_time)
         bound = _task_bound(planning, n, min(max(left, 0.0) / 4, TASK_BOUND_TIME), s.gap, options)
         if bound is not None:

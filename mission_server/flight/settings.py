@@ -77,7 +77,7 @@ class ManagerSettings:
     spec: Any = None
     moving_obstacles: tuple = ()
     home: tuple[float, float, float] | None = None
-    backend: str = "highs"
+    backend: str = "scip"
     time_limit: float = 30.0
     first_plan: str = "staged"
     stage_time: float = 3.0
