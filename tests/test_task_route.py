@@ -20,6 +20,7 @@ from encoders.mtl.syntax import And
 from mission_server.commands import cli
 from mission_server.missions.geodesy import LocalFrame
 from mission_server.missions.survey_generator import HOME, generate_survey, save_survey
+from mission_server.simulation.mission_bench import MissionCase, format_mission_table, run_mission_case
 
 
 def test_visibility_graph_goes_round_a_box_with_its_clearance():
@@ -140,3 +141,11 @@ def test_generated_twenty_task_survey_gets_a_verified_plan(tmp_path):
           if it.command == MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION]
     for k in range(0, len(xs), 4):
         assert lines.distance(Polygon(xs[k:k + 4])) > 0.0
+
+
+@pytest.mark.solo
+def test_missions_benchmark_plans_a_generated_survey():
+    run = run_mission_case(MissionCase(5, 14.0, seed=1), time_limit=30.0)
+    assert run.ok and run.verified and run.steps is not None and run.steps > 0
+    table = format_mission_table([run], 30.0)
+    assert "| 5 | 14 m | 3 | 1 |" in table and "verified" in table

@@ -356,15 +356,16 @@ def _goal(regions: Mapping[str, Region], task: Formula, here: np.ndarray) -> np.
 def _waypoints(leg: np.ndarray, chunk: float, approach: float) -> list[np.ndarray]:
     """The goals of the transit stages along ``leg`` (a polyline whose last point is the
     task's target): its inner corners, points every ``chunk`` metres on long segments, and
-    the point ``approach`` metres before the target (the task stage covers the rest, so
-    its window, and its binaries of the dwell's start, stay few)."""
+    the point ``approach`` metres before the target when the last segment is longer than
+    twice that (the task stage covers the rest, so its window, and its binaries of the
+    dwell's start, stay few). A leg of one short segment has no transit."""
     out: list[np.ndarray] = []
     for k in range(len(leg) - 1):
         a, b = leg[k], leg[k + 1]
         length = float(np.linalg.norm(b - a))
         last = k + 1 == len(leg) - 1
         if last:
-            if length <= approach:
+            if length <= 2 * approach:  # a short last segment: the task stage flies it
                 break
             b = a + (b - a) * (1.0 - approach / length)
             length -= approach

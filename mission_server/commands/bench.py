@@ -9,6 +9,8 @@ runs the closed-loop section instead. Exit 0 when every cell ran and every plan 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import platform
 import sys
 import time
 
@@ -20,6 +22,7 @@ from mission_server.commands.common import (
     name_list,
     positive_float,
     positive_int,
+    write_json,
 )
 from mission_server.simulation.bench import (
     RECEDING_CONFIGS,
@@ -30,6 +33,12 @@ from mission_server.simulation.bench import (
     format_table,
     run_benchmark,
     run_receding_benchmark,
+)
+from mission_server.simulation.mission_bench import (
+    MISSION_CASES,
+    MissionRun,
+    format_mission_table,
+    run_mission_benchmark,
 )
 
 __all__ = ["add_bench_arguments", "run_bench"]
@@ -60,6 +69,12 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--receding", action="store_true",
                    help="run the receding-horizon section instead: closed-loop simulate per scenario "
                         "(quadrotor, double integrator), window 10/20/30, linear and nonlinear plant")
+    p.add_argument("--missions", action="store_true",
+                   help="run the missions section instead: generated QGC surveys (3-50 tasks, 10 m - 2 km) "
+                        "planned as serve plans them; --time-limit per survey (default there 60 s)")
+    p.add_argument("--seeds", type=positive_int, default=1, metavar="N",
+                   help="--missions: surveys per size (seeds 0..N-1, default 1)")
+    p.add_argument("--plot", metavar="PNG", default=None, help="--missions: plot the time against the tasks here")
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -77,6 +92,8 @@ def run_bench(args: argparse.Namespace) -> int:
     )
     if settings.receding:
         return _run_receding(settings, args.json)
+    if args.missions:
+        return _run_missions(args)
     t_start = time.perf_counter()
 
     def started(paths: list[tuple[str, str]], jobs: list[Job]) -> None:
@@ -148,6 +165,53 @@ def _run_receding(settings: BenchSettings, json_path: str | None) -> int:
     ok = all(not r.get("error") and r.get("runs") and all(x.get("satisfied") for x in r["runs"])
              for r in results)
     return 0 if ok else 1
+
+
+def _run_missions(args: argparse.Namespace) -> int:
+    """``bench --missions``: 0 when every survey got a verified plan, else 1."""
+    limit = args.time_limit if args.time_limit != 300.0 else 60.0
+    cases = [dataclasses.replace(c, seed=seed) for c in MISSION_CASES for seed in range(args.seeds)]
+    if not args.quiet:
+        eprint(f"bench --missions: {len(cases)} generated surveys, time limit {limit:g} s each")
+
+    def done(i: int, n: int, run: MissionRun) -> None:
+        if not args.quiet:
+            what = f"verified plan in {run.seconds:.2f} s, cost {run.cost:.4g}, {run.steps} steps" if run.ok \
+                else f"no plan ({run.message})"
+            eprint(f"[{i}/{n}] {run.case.k} tasks, {run.case.size:g} m, seed {run.case.seed}: {what}")
+
+    runs = run_mission_benchmark(cases, limit, progress=done)
+    print(format_mission_table(runs, limit))
+    if args.json:
+        write_json(args.json, {"machine": platform.platform(), "time_limit_s": limit,
+                               "runs": [dataclasses.asdict(r) for r in runs]})
+    if args.plot:
+        _plot_missions(runs, args.plot)
+        eprint(f"plot {args.plot}")
+    sys.stdout.flush()
+    return 0 if all(r.ok and r.verified for r in runs) else 1
+
+
+def _plot_missions(runs: list[MissionRun], path: str) -> None:
+    """Time to the first verified plan against the number of tasks (one point per survey)."""
+    import matplotlib  # noqa: PLC0415 - only for --plot
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for size in sorted({r.case.size for r in runs}):
+        rs = [r for r in runs if r.case.size == size and r.ok]
+        ax.scatter([r.case.k for r in rs], [r.seconds for r in rs], label=f"{size:g} m")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("tasks")
+    ax.set_ylabel("first verified plan (s)")
+    ax.legend(title="square")
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def _seconds(x: float | None, limit: float) -> str:
