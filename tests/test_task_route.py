@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,8 +20,12 @@ from encoders.mtl.nnf import to_nnf
 from encoders.mtl.syntax import And
 from mission_server.commands import cli
 from mission_server.missions.geodesy import LocalFrame
+from mission_server.missions.spec_settings import MissionSpecSettings
 from mission_server.missions.survey_generator import HOME, generate_survey, save_survey
+from mission_server.missions.translation import default_vehicle_block, vehicle_block
 from mission_server.simulation.mission_bench import MissionCase, format_mission_table, run_mission_case
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_visibility_graph_goes_round_a_box_with_its_clearance():
@@ -149,3 +154,24 @@ def test_missions_benchmark_plans_a_generated_survey():
     assert run.ok and run.verified and run.steps is not None and run.steps > 0
     table = format_mission_table([run], 30.0)
     assert "| 5 | 14 m | 3 | 1 |" in table and "verified" in table
+
+
+def test_vehicle_config_is_merged_over_the_shipped_block():
+    block, cost = vehicle_block(MissionSpecSettings(vehicle_config={"bounds": {"velocity": 8.0}}))
+    default, default_cost, _ = default_vehicle_block("quadrotor")
+    assert block["bounds"]["velocity"] == 8.0 and block["bounds"]["angle"] == default["bounds"]["angle"]
+    assert block["mass"] == default["mass"] and cost == default_cost
+    assert vehicle_block(MissionSpecSettings(cost=2.0))[1] == 2.0
+
+
+@pytest.mark.solo
+def test_the_example_config_plans_a_fast_survey(tmp_path):
+    """docs/serve.example.yaml (8 m/s, dt 1 s) as plan-mission --config reads it."""
+    path = save_survey(tmp_path / "k10.plan", generate_survey(10, 200.0, seed=2))
+    out = tmp_path / "plan.json"
+    example = ROOT / "docs" / "serve.example.yaml"
+    assert cli.main(["plan-mission", str(path), "--config", str(example), "--out", str(out), "--quiet"]) == 0
+    plan = json.loads(out.read_text())
+    speed = np.linalg.norm(np.diff(np.asarray(plan["positions"]), axis=0), axis=1) / plan["dt"]
+    assert plan["verified"] is True and plan["dt"] == 1.0 and plan["margin"] == 0.3
+    assert speed.max() > 2.0  # faster than the shipped quadrotor's 2 m/s

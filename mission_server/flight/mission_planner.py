@@ -7,7 +7,6 @@ traffic picture's obstacles for a plan."""
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
 import time
@@ -40,7 +39,7 @@ from mission_server.flight.records import PlannedMission
 from mission_server.flight.settings import ManagerSettings, finite_number
 from mission_server.missions.items import MissionItem
 from mission_server.missions.spec_settings import MissionSpecError
-from mission_server.missions.translation import default_vehicle_block, mission_to_scenario
+from mission_server.missions.translation import mission_to_scenario, vehicle_block
 from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
 from mission_server.planning.verification import always_avoided_windows, check_plan
 
@@ -337,7 +336,4 @@ class MissionPlanner:
         return float(alt)
 
     def _vehicle_block(self, spec_settings: Any) -> tuple[dict, Any]:
-        if spec_settings.vehicle_config is not None:
-            return copy.deepcopy(dict(spec_settings.vehicle_config)), spec_settings.cost
-        block, cost, _ = default_vehicle_block(spec_settings.vehicle)
-        return copy.deepcopy(block), spec_settings.cost if spec_settings.cost is not None else cost
+        return vehicle_block(spec_settings)

@@ -118,6 +118,7 @@ translation, a template naming an unknown region.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import re
 from collections.abc import Iterable, Mapping, Sequence
@@ -155,6 +156,7 @@ __all__ = [
     "MissionScenario",
     "mission_to_scenario",
     "default_vehicle_block",
+    "vehicle_block",
     "PLACEHOLDERS",
 ]
 
@@ -223,6 +225,36 @@ def default_vehicle_block(vehicle: str) -> tuple[dict[str, Any], Any, float]:
     return dict(data["vehicle"]), data.get("cost", {}).get("input_l1", 1.0), float(data["dt"])
 
 
+def _merged(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` with the keys of ``over`` put in, mappings merged key by key."""
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else copy.deepcopy(v)
+    return out
+
+
+def vehicle_block(s: MissionSpecSettings) -> tuple[dict[str, Any], Any]:
+    """(vehicle block, cost.input_l1) of the settings: ``vehicle_config`` merged key by key over
+    the shipped block of ``vehicle`` (so ``{bounds: {velocity: 10}}`` changes the top speed
+    alone), or as it is for a model without a shipped block; the cost is ``cost``, else the
+    shipped one (1.0 without a shipped block)."""
+    try:
+        default, default_cost, _ = default_vehicle_block(s.vehicle)
+    except MissionSpecError:
+        if s.vehicle_config is None:
+            raise
+        default, default_cost = {}, 1.0
+    if s.vehicle_config is not None:
+        over = dict(s.vehicle_config)
+        if over.get("model", s.vehicle) != default.get("model", s.vehicle):
+            default, default_cost = {}, 1.0  # another model's block: nothing to merge with
+        block = _merged(default, over)
+        block.setdefault("model", s.vehicle)
+    else:
+        block = default
+    return block, (s.cost if s.cost is not None else default_cost)
+
+
 # ----------------------------------------------------------------------------- translation
 
 
@@ -266,14 +298,7 @@ def mission_to_scenario(
     fences = tr.fences(fence_items)
 
     # -- vehicle and start
-    if s.vehicle_config is not None:
-        block = dict(s.vehicle_config)
-        block.setdefault("model", s.vehicle)
-        cost = s.cost if s.cost is not None else 1.0
-    else:
-        block, cost, _ = default_vehicle_block(s.vehicle)
-        if s.cost is not None:
-            cost = s.cost
+    block, cost = vehicle_block(s)
     if block.get("model") != s.vehicle:
         raise MissionSpecError(f"vehicle_config.model is {block.get('model')!r} "
                                f"but the vehicle setting is {s.vehicle!r}")
