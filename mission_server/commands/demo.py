@@ -98,7 +98,7 @@ def demo_config(vehicle: str = "quadrotor", time_limit: float = 20.0, ordered: b
     """The configuration mapping of the demo's server (``mission_spec`` + ``mission_manager``)."""
     return {
         "mission_spec": {"dt": 1.0, "vehicle": vehicle, "ordered": bool(ordered), "name": name},
-        "mission_manager": {"backend": "highs", "time_limit": float(time_limit), "margin": 0.2, "derate": 0.75,
+        "mission_manager": {"backend": "scip", "time_limit": float(time_limit), "margin": 0.2, "derate": 0.75,
                             "replan_backend": "scip", "window": 10, "preplan_delay": 1.0},
     }
 

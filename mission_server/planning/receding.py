@@ -72,6 +72,11 @@ class RecedingSettings:
     backend: str = "scip"
     deadline: float | None = None  # seconds per window solve; default 0.8 dt
     full_replan_deadline: float = 10.0
+    #: a failed window falls back to a full replan of the rest only when the rest has at most
+    #: this many steps: the MILP of a longer rest takes seconds to build (holding the
+    #: interpreter, and with it the setpoint stream) and rarely finishes in time; the last
+    #: verified plan is flown instead
+    full_replan_max_steps: int = 200
     gap: float = 0.02
     threads: int = 1
     encoding: EncoderOptions = field(default_factory=EncoderOptions)
@@ -160,7 +165,8 @@ class RecedingHorizonPlanner:
         deadline = self.settings.deadline if self.settings.deadline is not None else 0.8 * self.dt
         end = min(k + self.settings.window, self.N)
         rec = self._solve(k, x_meas, history, end, use_tail=end < self.N, deadline=deadline, kind="window")
-        if not rec.accepted and not rec.plan_still_valid and end < self.N:
+        if (not rec.accepted and not rec.plan_still_valid and end < self.N
+                and self.N - k <= self.settings.full_replan_max_steps):
             full = self._solve(
                 k, x_meas, history, self.N, use_tail=False,
                 deadline=self.settings.full_replan_deadline, kind="full",
