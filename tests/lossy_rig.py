@@ -318,6 +318,24 @@ class RetryingGcs:
             if accept(m):
                 return m
 
+    def discard(self, seconds: float, frames: int = 0, limit: float = 10.0) -> int:
+        """Read and drop what comes in for ``seconds`` and until ``frames`` frames came (at most
+        ``limit`` s): a late copy of an earlier answer is then not read as one to the next
+        transfer. Returns how many frames were dropped."""
+        t0 = time.monotonic()
+        got = 0
+
+        def drop(m: Any) -> bool:
+            nonlocal got
+            got += 1
+            return False
+
+        while True:
+            now = time.monotonic()
+            if (now - t0 >= seconds and got >= frames) or now - t0 >= limit:
+                return got
+            self._recv(min(now + 0.05, t0 + limit), drop)
+
     # -- transfers ----------------------------------------------------------
     def _item_msg(self, it: MissionItem) -> Any:
         return mavlink.MAVLink_mission_item_int_message(

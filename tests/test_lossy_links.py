@@ -358,8 +358,15 @@ def test_link_lost_in_the_middle_of_an_upload_keeps_the_old_plan(rig):
         timeout = rig.server.protocol.upload_timeout_s
         assert time.monotonic() - cut_at >= timeout - 0.2  # it waited its retries out
         assert rig.stored(MISSION) == plan_key(old)
-        # the link comes back: the same upload goes through
+        # the server's step that ended the upload sent its OPERATION_CANCELLED into the cut link
+        # holding the server's lock: send_to_gcs takes the lock, so that frame has been written
+        # when it returns; but the proxy may read it only after the link is back (a loaded
+        # machine), and the client would take that late ACK for the answer to its next upload
+        rig.server.send_to_gcs(rig.server.protocol.mission_current_message())
+        # the link comes back: the client drops what comes in for a moment, then the same
+        # upload goes through
         rig.proxy.set_faults("both", LOSSY)
+        gcs.discard(0.5, frames=10)
         assert gcs.upload(new)[0].name == "ACCEPTED"
         assert rig.stored(MISSION) == plan_key(new)
     finally:

@@ -55,6 +55,7 @@ def test_plan_found_says_its_gap_to_the_bound():
 
 
 @pytest.mark.slow
+@pytest.mark.solo  # a wall-clock solver budget with little to spare
 def test_the_staged_plan_is_improved_by_its_obstacle_sides(monkeypatch):
     """The demo's mission and settings: the staged first plan (0.0456 when measured) is
     improved, the MILP with its obstacle sides fixed round after round and then the full MILP

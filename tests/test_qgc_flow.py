@@ -220,10 +220,18 @@ class QgcRig:
             self.manager.events
 
     def wait_offboard(self, timeout: float) -> None:
+        """Until the vehicle is in OFFBOARD and the server has relayed a HEARTBEAT saying so (the
+        mode view is ``flying`` then): a mode change before that one is a change during the start,
+        which QGC is shown as Mission (the view's ``starting``), the stub's mode being ahead of
+        what its HEARTBEAT has said so far."""
         deadline = time.monotonic() + timeout
-        while self.stub.mode != "OFFBOARD" and time.monotonic() < deadline:
+
+        def flying() -> bool:
+            return self.stub.mode == "OFFBOARD" and self.manager.mode_view.phase == "flying"
+
+        while not flying() and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert self.stub.mode == "OFFBOARD", self.manager.events
+        assert flying(), (self.stub.mode, self.manager.mode_view.phase, self.manager.events)
 
     def close(self) -> None:
         self.qgc.close()

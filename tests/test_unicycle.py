@@ -194,6 +194,7 @@ SMALL_GAP = 0.95
 
 
 @pytest.mark.slow
+@pytest.mark.solo  # a wall-clock solver budget with little to spare
 def test_encoding_plans_an_exact_unicycle_and_reports_a_subset_bound():
     sc = small_scenario(horizon=10)
     res = plan_scenario(sc, PlanSettings(time_limit=20, gap=SMALL_GAP, quiet=True))
@@ -214,6 +215,7 @@ def test_encoding_plans_an_exact_unicycle_and_reports_a_subset_bound():
 
 
 @pytest.mark.slow
+@pytest.mark.solo  # a wall-clock solver budget with little to spare
 def test_encoding_from_an_off_lattice_heading():
     sc = small_scenario(horizon=10, theta=0.1)
     res = plan_scenario(sc, PlanSettings(time_limit=20, gap=SMALL_GAP, quiet=True))
@@ -248,6 +250,7 @@ def test_chord_relaxation_cost_is_below_the_unicycle_cost():
 
 
 @pytest.mark.slow
+@pytest.mark.solo  # a wall-clock solver budget with little to spare
 def test_ws1_unicycle_leg_plan_is_a_verified_lattice_plan_above_the_bound():
     """ws1-unicycle-phi1's first plan, step by step: the chord bound (valid for the exact
     model), a leg-by-leg lattice plan at fixed dwell starts (those of a slower point vehicle, as
