@@ -655,7 +655,8 @@ class MissionProtocol:
         if mt != MissionType.MISSION:
             return items
         cur = self.current_seq
-        return tuple(i if bool(i.current) == (i.seq == cur) else replace(i, current=int(i.seq == cur))
+        # (exactly 0 or 1: an item uploaded with current = 2 downloads as 1 when it is current)
+        return tuple(i if i.current == int(i.seq == cur) else replace(i, current=int(i.seq == cur))
                      for i in items)
 
 
