@@ -27,6 +27,11 @@ plans the rest with every task done. Two window policies share these pieces:
 
 The labels with margins (:func:`margin_labels`) let a stage be cut only where its task holds
 with the encoder's inset, as the full encoding would ask.
+
+Why one module of over 700 lines: both policies share the stage pieces (the split, the cut,
+the margins, the stage problem), and :func:`staged_plan`'s route pieces (transit goals, lazy
+obstacles, the stop at a window's end) are its own steps, read with it; the route itself is
+:mod:`encoders.heuristics.task_route`.
 """
 
 from __future__ import annotations
