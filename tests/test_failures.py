@@ -142,6 +142,7 @@ def _assert_no_abort(rig: FailureRig) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.solo  # the setpoint stream's gap is wall-clock: no second worker's load
 def test_replans_that_crash_or_hang_leave_the_stream_on_the_last_verified_plan(monkeypatch):
     real = RecedingHorizonPlanner.make_step
     calls = {"n": 0, "crash": 0, "hang": 0}
@@ -205,6 +206,7 @@ def _faulty_first_plans(monkeypatch, manager: MissionManager, faults: dict[int, 
 
 
 @pytest.mark.slow
+@pytest.mark.solo  # the setpoint stream's gap is wall-clock: no second worker's load
 def test_the_first_plan_of_a_cycle_crashes_then_hangs_the_vehicle_holds_then_flies_it(monkeypatch):
     # (time limit 4 s, hang 6.5 s and speedup 4 aborted once in CI: kept at the timings of before)
     settings = ManagerSettings(**quick_flight(), time_limit=6, solver_grace=1.0, preplan_delay=0.2, resurvey=2,
@@ -249,6 +251,7 @@ def test_the_first_plan_of_a_cycle_crashes_then_hangs_the_vehicle_holds_then_fli
 
 
 @pytest.mark.slow
+@pytest.mark.solo  # the setpoint stream's gap is wall-clock: no second worker's load
 def test_a_cycle_that_can_never_be_planned_holds_at_home_then_the_loop_ends(monkeypatch):
     settings = ManagerSettings(**quick_flight(), time_limit=6, preplan_delay=0.2, resurvey=3, cycle_plan_tries=2,
                                cycle_retry_wait=0.5, end_action="land")
