@@ -49,7 +49,7 @@ import shapely
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, PlanningProblem
 from encoders.encoding.static_truth import literal_key, map_literals
-from encoders.heuristics.task_route import TaskRoute, avoided_regions, route_of, target_point
+from encoders.heuristics.task_route import TaskRoute, avoided_regions, nearest_target, route_of
 from encoders.mtl import atoms, holds, parse
 from encoders.mtl.nnf import to_nnf
 from encoders.mtl.syntax import (
@@ -287,11 +287,7 @@ def _route(problem: PlanningProblem, tasks: list[Eventually], ends: list[Eventua
     region's target point, around the avoided obstacles grown by the largest stage clearance."""
     regions = problem.regions
     end_names = [n for f in ends for n in sorted(atoms(f)) if n in regions and not regions[n].is_moving]
-    end_point = None
-    if end_names:
-        p = shapely.Point(start)
-        end_point = target_point(min((regions[n] for n in end_names), key=lambda r: r.polygon.distance(p)),
-                                 options.inset)
+    end_point = nearest_target(regions, end_names, start, options.inset)
     clearance = options.clearance + (n_stages + 1) * 1e-4 + ROUTE_CLEARANCE
     try:
         return route_of(regions, problem.workspace, problem.spec, tasks, start, end_point, clearance=clearance,
@@ -351,11 +347,7 @@ def _too_close(regions: Mapping[str, Region], names: frozenset[str], positions: 
 
 def _goal(regions: Mapping[str, Region], task: Formula, here: np.ndarray) -> np.ndarray | None:
     """Where a task stage heads: the target point of the task's region nearest ``here``."""
-    names = [n for n in atoms(task) if n in regions and not regions[n].is_moving]
-    if not names:
-        return None
-    p = shapely.Point(tuple(here))
-    return target_point(min((regions[n] for n in names), key=lambda r: r.polygon.distance(p)))
+    return nearest_target(regions, [n for n in atoms(task) if n in regions and not regions[n].is_moving], here)
 
 
 def _waypoints(leg: np.ndarray, chunk: float, approach: float) -> list[np.ndarray]:

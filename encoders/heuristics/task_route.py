@@ -40,7 +40,7 @@ from encoders.mtl.syntax import Always, And, Atom, Eventually, Formula, Not, Unt
 from encoders.regions import Region
 
 __all__ = ["VisibilityGraph", "TaskRoute", "task_order", "route_of", "avoided_regions", "precedences",
-           "target_point"]
+           "target_point", "nearest_target"]
 
 #: metres between a corner node and the obstacle's clearance boundary (see the module docstring)
 DELTA = 1e-3
@@ -200,6 +200,16 @@ def target_point(region: Region, inset: float = 0.0) -> np.ndarray:
     return np.array([p.x, p.y])
 
 
+def nearest_target(regions: Mapping[str, Region], names: Sequence[str], here: np.ndarray,
+                   inset: float = 0.0) -> np.ndarray | None:
+    """:func:`target_point` of the region among ``names`` nearest ``here`` at t = 0 (the first
+    of equally near ones); None for no names."""
+    if not names:
+        return None
+    p = Point(float(here[0]), float(here[1]))
+    return target_point(min((regions[n] for n in names), key=lambda r: r.polygon.distance(p)), inset)
+
+
 def avoided_regions(spec: Formula) -> set[str]:
     """Names of the regions the NNF ``spec`` avoids at all times: the atoms under a top-level
     ``G`` that occur there only negated (``G !(O1 | O2)``, ``G !O1 & G !O2``)."""
@@ -242,13 +252,9 @@ def route_of(regions: Mapping[str, Region], workspace: Region | None, spec: Form
     avoid = [regions[n].polygon for n in sorted(avoided_regions(spec)) if n in regions and not regions[n].is_moving]
     graph = VisibilityGraph(avoid, workspace.polygon if workspace is not None else None, clearance)
     start = np.asarray(start, dtype=float)
-    targets = []
-    for t in tasks:
-        names = [n for n in sorted(atoms(t)) if n in regions]
-        if not names:
-            return None
-        best = min(names, key=lambda n: regions[n].polygon.distance(Point(start)))
-        targets.append(target_point(regions[best], inset))
+    targets = [nearest_target(regions, [n for n in sorted(atoms(t)) if n in regions], start, inset) for t in tasks]
+    if any(t is None for t in targets):
+        return None
     pts = [start, *targets] + ([np.asarray(end_point, dtype=float)] if end_point is not None else [start])
     D, P = graph.paths(np.array(pts))
     deadlines = {i: t.interval.hi for i, t in enumerate(tasks) if math.isfinite(t.interval.hi)}

@@ -178,13 +178,20 @@ class MissionPlanner:
         options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
         t0 = time.monotonic()
         fixed_horizon = s.spec.horizon is not None
+
+        def encode_whole() -> tuple[Any, PlannedMission | None]:
+            """(the whole mission's encoding, None), or (None, the refusal naming the encoder's error)."""
+            try:
+                return encode(planning.problem(), options), None
+            except EncodingError as e:
+                return None, PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth,
+                                            planning, items=items)
+
         enc, reasons = None, []
         if fixed_horizon or s.first_plan != "staged" or planning.horizon <= EARLY_ENCODE_MAX_STEPS:
-            try:
-                enc = encode(planning.problem(), options)
-            except EncodingError as e:
-                return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth,
-                                      planning, items=items)
+            enc, refused = encode_whole()
+            if refused is not None:
+                return refused
             reasons = list(enc.infeasible_reasons)
         if reasons and fixed_horizon:  # a horizon the user set: proven for it
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,
@@ -209,11 +216,9 @@ class MissionPlanner:
                                       f"{s.time_limit:g} s, and the mission's {planning.horizon} steps are too many "
                                       f"for one MILP (at most {FULL_MILP_MAX_STEPS}); try a longer time limit",
                                       start, truth, planning, items=items)
-            try:
-                enc = encode(planning.problem(), options)
-            except EncodingError as e:
-                return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, truth,
-                                      planning, items=items)
+            enc, refused = encode_whole()
+            if refused is not None:
+                return refused
             reasons = list(enc.infeasible_reasons)
         if result is None and reasons:  # only an estimated horizon, but nothing better found
             return PlannedMission(key, "infeasible", MAV_RESULT_DENIED,

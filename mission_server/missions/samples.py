@@ -20,6 +20,7 @@ from mission_server.missions.geodesy import LocalFrame
 from mission_server.missions.items import MissionItem
 from mission_server.missions.plan_file import save_plan_file
 from mission_server.missions.spec_settings import MovingObstacle
+from mission_server.missions.survey_generator import fence_polygon_items
 from mission_server.missions.wpl_file import save_wpl
 
 HERE = Path(__file__).resolve().parent
@@ -57,14 +58,7 @@ def main() -> None:
                                        param3=0.75, param4=math.nan, x=x, y=y, z=ALT))
     mission.append(MissionItem(len(mission), mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH))
 
-    fence = []
-    inclusion = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION
-    exclusion = mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION
-    for cmd, poly in [(inclusion, WORKSPACE)] + [(exclusion, o) for o in OBSTACLES]:
-        for v in poly:
-            x, y = degE7(v)
-            fence.append(MissionItem(len(fence), mavlink.MAV_FRAME_GLOBAL_INT, cmd, param1=float(len(poly)), x=x, y=y,
-                                     mission_type=mavlink.MAV_MISSION_TYPE_FENCE))
+    fence = fence_polygon_items(WORKSPACE, OBSTACLES, degE7)
     rally = [MissionItem(0, rel_alt, mavlink.MAV_CMD_NAV_RALLY_POINT, x=hx, y=hy, z=ALT,
                          mission_type=mavlink.MAV_MISSION_TYPE_RALLY)]
 

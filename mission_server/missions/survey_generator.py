@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from mission_server.missions.geodesy import LocalFrame
 from mission_server.missions.items import MissionItem
 from mission_server.missions.plan_file import save_plan_file
 
-__all__ = ["HOME", "Survey", "generate_survey", "save_survey"]
+__all__ = ["HOME", "Survey", "fence_polygon_items", "generate_survey", "save_survey"]
 
 HOME = (47.397742, 8.545594, 488.0)  # PX4 SITL's home
 ALTITUDE = 1.0  # m above home
@@ -76,18 +77,27 @@ def generate_survey(k: int, size: float, *, zones: int = 3, seed: int = 0, dwell
         mission.append(MissionItem(len(mission), rel, mavlink.MAV_CMD_NAV_LOITER_TIME, param1=dwell, param3=radius,
                                    param4=math.nan, x=x, y=y, z=altitude))
     mission.append(MissionItem(len(mission), mavlink.MAV_FRAME_MISSION, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH))
-    fence: list[MissionItem] = []
     square = [(lo, lo), (hi, lo), (hi, hi), (lo, hi)]
-    polys = [(mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, square)]
-    polys += [(mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION, list(b.exterior.coords)[:-1]) for b in boxes]
+    fence = fence_polygon_items(square, [list(b.exterior.coords)[:-1] for b in boxes], lat_lon)
+    rally = [MissionItem(0, rel, mavlink.MAV_CMD_NAV_RALLY_POINT, x=hx, y=hy, z=altitude,
+                         mission_type=mavlink.MAV_MISSION_TYPE_RALLY)]
+    return mission, fence, rally
+
+
+def fence_polygon_items(inclusion: Sequence[tuple[float, float]], exclusions: Sequence[Sequence[tuple[float, float]]],
+                        lat_lon: Callable[[tuple[float, float]], tuple[int, int]]) -> list[MissionItem]:
+    """The fence plan of one inclusion polygon and exclusion polygons (local vertices;
+    ``lat_lon`` gives a vertex's lat/lon in degE7): a FENCE_POLYGON_VERTEX item per vertex,
+    param1 the polygon's vertex count."""
+    polys = [(mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, list(inclusion))]
+    polys += [(mavlink.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION, list(o)) for o in exclusions]
+    fence: list[MissionItem] = []
     for cmd, poly in polys:
         for v in poly:
             x, y = lat_lon(v)
             fence.append(MissionItem(len(fence), mavlink.MAV_FRAME_GLOBAL_INT, cmd, param1=float(len(poly)), x=x, y=y,
                                      mission_type=mavlink.MAV_MISSION_TYPE_FENCE))
-    rally = [MissionItem(0, rel, mavlink.MAV_CMD_NAV_RALLY_POINT, x=hx, y=hy, z=altitude,
-                         mission_type=mavlink.MAV_MISSION_TYPE_RALLY)]
-    return mission, fence, rally
+    return fence
 
 
 def save_survey(path: str | Path, survey: Survey, home: tuple[float, float, float] = HOME) -> Path:
