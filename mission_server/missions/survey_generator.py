@@ -115,7 +115,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--zones", type=int, default=3, help="exclusion zones (default 3)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
-    print(save_survey(a.out, generate_survey(a.k, a.size, zones=a.zones, seed=a.seed)))
+    try:
+        survey = generate_survey(a.k, a.size, zones=a.zones, seed=a.seed)
+    except ValueError as e:
+        ap.error(str(e))  # exit 2 with the reason, no traceback
+    print(save_survey(a.out, survey))
 
 
 if __name__ == "__main__":
