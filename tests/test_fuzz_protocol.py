@@ -685,6 +685,8 @@ class ProtocolMachine(RuleBasedStateMachine):
                              *[data.draw(f32s) for _ in range(4)],
                              data.draw(st.integers(-(2**31), 2**31 - 1)),
                              data.draw(st.integers(-(2**31), 2**31 - 1)), data.draw(f32s), t)
+        if content is None and up is not None and up.partner == src and up.intent is None:
+            content = "garbage"  # an upload of unknown intent (a replayed COUNT, say): the validator judges
         if how in ("float", "garbage") and data.draw(st.booleans()):
             glob = it.frame in (0, 3, 5, 6, 10, 11)
             msg = mavlink.MAVLink_mission_item_message(
