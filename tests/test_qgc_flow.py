@@ -53,6 +53,9 @@ class QgcStation:
     """A ground station that behaves as QGroundControl does with a PX4 vehicle (module
     docstring): system 255, component 190, HEARTBEAT at 1 Hz, listening on ``port``."""
 
+    #: the vehicle's HEARTBEAT.autopilot (the firmware plugin QGC picks)
+    AUTOPILOT = mavlink.MAV_AUTOPILOT_PX4
+
     def __init__(self, port: int) -> None:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255, source_component=190)
         self.msgs: list = []
@@ -74,8 +77,7 @@ class QgcStation:
                 continue
             if m.get_type() == "BAD_DATA":
                 continue
-            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 \
-                    and m.autopilot == mavlink.MAV_AUTOPILOT_PX4:
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and m.autopilot == self.AUTOPILOT:
                 self.heartbeat = m
             self.msgs.append(m)
 
@@ -169,11 +171,12 @@ class QgcRig:
     """The stub vehicle (a thread), the server with ``serve``'s mission manager, and a
     QGroundControl-like station listening on the server's ``udpout`` ground-station port."""
 
-    def __init__(self, settings: ManagerSettings, speedup: float = 4.0) -> None:
+    def __init__(self, settings: ManagerSettings, speedup: float = 4.0, station: type = QgcStation,
+                 autopilot: str = "px4") -> None:
         def start(vp: int, gp: int):
-            qgc = QgcStation(gp)
+            qgc = station(gp)
             try:
-                stub = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
+                stub = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup, autopilot=autopilot).start()
             except BaseException:
                 qgc.close()
                 raise

@@ -15,12 +15,12 @@ A profile says, in the autopilot's own numbers:
   the hold a pilot expects);
 * the take-off altitude's frame: PX4 reads MAV_CMD_NAV_TAKEOFF's param7 as AMSL, ArduCopter
   as metres above home;
-* whether the relayed HEARTBEAT shows the mission mode while the server flies (PX4: AUTO.MISSION,
-  :mod:`~mission_server.flight.mission_mode`). ArduCopter's GUIDED is shown as it is: to Mission
-  Planner and QGroundControl an ArduCopter in AUTO flies its *own* mission, and their Resume /
-  Start Mission there sends DO_SET_MODE AUTO, which would hand the vehicle to the on-board
-  mission executor. GUIDED is also what both show for every companion-computer flight of an
-  ArduCopter, and what its failsafes (FS_GCS_ENABLE) and GUID_TIMEOUT act on.
+* what the relayed HEARTBEAT shows while the server flies (:mod:`~mission_server.flight.mission_mode`):
+  the autopilot's own mission mode (PX4 AUTO.MISSION, ArduCopter AUTO) and its pause (PX4
+  AUTO.LOITER, QGroundControl's Hold; ArduCopter BRAKE, QGroundControl's pause for a copter), so
+  that a ground station offers and checks what it does for that autopilot's own mission. The
+  server answers those modes itself (the mission mode is the start or the resume, ArduCopter's
+  BRAKE the pause); they never reach the vehicle, which stays in its setpoint mode.
 """
 
 from __future__ import annotations
@@ -30,14 +30,19 @@ import time
 from dataclasses import dataclass
 
 from mission_server.mavlink.autopilot_modes import (
+    COPTER_ALT_HOLD,
+    COPTER_AUTO,
     COPTER_BRAKE,
     COPTER_GUIDED,
     COPTER_LOITER,
     COPTER_MODE_NAMES,
+    COPTER_STABILIZE,
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_SUB_AUTO_LOITER,
+    PX4_SUB_AUTO_MISSION,
     PX4_SUB_AUTO_READY,
+    PX4_SUB_AUTO_TAKEOFF,
     px4_modes_of,
 )
 from mission_server.mavlink.links import mavlink
@@ -59,7 +64,9 @@ class AutopilotProfile:
     setpoint_mode_before_arming: bool
     takeoff_amsl: bool              # MAV_CMD_NAV_TAKEOFF param7 AMSL (else above home)
     needs_warmup: bool              # setpoints must stream before the setpoint mode is asked for
-    shows_mission_mode: bool        # the relayed HEARTBEAT shows the mission mode while the server flies
+    mission_shown: Mode             # the mode the ground station sees while the server flies
+    paused_shown: Mode              # ... while the server holds the vehicle paused
+    starting_modes: frozenset[Mode]  # vehicle modes of a start (before the setpoint mode) shown as the mission
     own_holds: frozenset[Mode]      # the autopilot's own holds (its failsafe's, a person's): taken back from
 
     def decode(self, custom_mode: int) -> Mode:
@@ -97,14 +104,21 @@ class AutopilotProfile:
 PX4 = AutopilotProfile(
     name="PX4", autopilot=mavlink.MAV_AUTOPILOT_PX4,
     setpoint_mode=(PX4_MAIN_OFFBOARD, 0), hold_modes=((PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),),
-    setpoint_mode_before_arming=False, takeoff_amsl=True, needs_warmup=True, shows_mission_mode=True,
+    setpoint_mode_before_arming=False, takeoff_amsl=True, needs_warmup=True,
+    mission_shown=(PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION), paused_shown=(PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER),
+    starting_modes=frozenset({(PX4_MAIN_AUTO, 0), (PX4_MAIN_AUTO, PX4_SUB_AUTO_READY),
+                              (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER), (PX4_MAIN_AUTO, PX4_SUB_AUTO_TAKEOFF),
+                              (PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION)}),
     own_holds=frozenset({(PX4_MAIN_AUTO, 0), (PX4_MAIN_AUTO, PX4_SUB_AUTO_READY),
                          (PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER)}))
 
 ARDUPILOT = AutopilotProfile(
     name="ArduPilot", autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
     setpoint_mode=(COPTER_GUIDED, 0), hold_modes=((COPTER_BRAKE, 0), (COPTER_LOITER, 0)),
-    setpoint_mode_before_arming=True, takeoff_amsl=False, needs_warmup=False, shows_mission_mode=False,
+    setpoint_mode_before_arming=True, takeoff_amsl=False, needs_warmup=False,
+    mission_shown=(COPTER_AUTO, 0), paused_shown=(COPTER_BRAKE, 0),
+    starting_modes=frozenset({(COPTER_STABILIZE, 0), (COPTER_ALT_HOLD, 0), (COPTER_LOITER, 0), (COPTER_BRAKE, 0),
+                              (COPTER_AUTO, 0)}),
     own_holds=frozenset({(COPTER_BRAKE, 0), (COPTER_LOITER, 0)}))
 
 _PROFILES = {p.autopilot: p for p in (PX4, ARDUPILOT)}

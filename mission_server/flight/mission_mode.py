@@ -1,27 +1,30 @@
 """The flight mode a ground station sees while the server flies: :class:`MissionModeView`.
 
-The server flies a mission with the vehicle in PX4's OFFBOARD, but to a ground station the
-vehicle is flying its mission, as PX4 itself would be in AUTO.MISSION. QGroundControl starts
-a PX4 mission by asking for AUTO.MISSION (the SET_MODE message) and then watches the
-HEARTBEAT for that mode; it offers Pause only in a mission, and Continue Mission only out of
-one. So the relayed HEARTBEAT says:
+The server flies a mission with the vehicle in its setpoint mode (PX4's OFFBOARD, ArduCopter's
+GUIDED), but to a ground station the vehicle is flying its mission, as the autopilot itself
+would be in its mission mode (PX4 AUTO.MISSION, ArduCopter AUTO). A ground station offers its
+mission actions from the mode it sees and checks its mode changes in the HEARTBEAT:
+QGroundControl starts a PX4 mission by asking for AUTO.MISSION (the SET_MODE message) and then
+watches for that mode (3 x 1.3 s); it pauses a PX4 mission with DO_REPOSITION (Hold) and an
+ArduCopter by asking for BRAKE, offers Continue Mission only out of the mission mode, and
+continues by asking for the mission mode again (AUTO for an ArduCopter). So the relayed
+HEARTBEAT says, in the autopilot profile's numbers (``mission_shown``, ``paused_shown``):
 
-* ``starting`` (a start by the SET_MODE message was taken: planning, arming, take-off,
-  warm-up): AUTO.MISSION while the vehicle is in a mode the manager drives it through (AUTO
-  with no sub mode, READY, LOITER, TAKEOFF or MISSION, or OFFBOARD), since QGroundControl
-  checks for it within 3 x 1.3 s and then arms; the first OFFBOARD seen makes it ``flying``;
+* ``starting`` (a start by a mode change was taken, or a resume: planning, arming, take-off,
+  warm-up): the mission mode while the vehicle is in the setpoint mode or a mode the manager
+  drives it through (the profile's ``starting_modes``: PX4's AUTO with no sub mode, READY,
+  LOITER, TAKEOFF or MISSION; ArduCopter's STABILIZE, ALT_HOLD, LOITER, BRAKE), since
+  QGroundControl checks for it at once; the first setpoint mode seen makes it ``flying``;
 * ``flying`` (also the start of any other flight: MISSION_START, DO_SET_MODE, a resume after
-  a restart): AUTO.MISSION while the vehicle is in OFFBOARD;
-* ``paused``: AUTO.LOITER (QGroundControl's "Hold") while the vehicle is in OFFBOARD;
+  a restart): the mission mode while the vehicle is in the setpoint mode;
+* ``paused``: the pause (PX4 AUTO.LOITER, ArduCopter BRAKE) while the vehicle is in the
+  setpoint mode (the server holds it there);
 * otherwise, and in any other vehicle mode, the vehicle's true mode (a failsafe, a person's
   mode change, the landing at the end are seen as they are).
 
-Only a PX4 vehicle's mode is rewritten (the autopilot profile's ``shows_mission_mode``). An
-ArduCopter is shown in GUIDED, as it is: Mission Planner and QGroundControl read ArduCopter's
-AUTO as "flying its own on-board mission" and answer it with AUTO-mode actions (Resume and
-Start Mission send DO_SET_MODE AUTO, which would hand the vehicle to its own mission
-executor), while GUIDED is how both show every companion-computer flight of an ArduCopter
-(reasons in :mod:`~mission_server.flight.autopilot`).
+The modes shown are answered by the server (start, resume, pause) and never reach the
+vehicle, so a ground station's mission action cannot hand the vehicle to its own on-board
+mission executor.
 """
 
 from __future__ import annotations
@@ -29,31 +32,20 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable
 
-from mission_server.flight.autopilot import AutopilotProfile
-from mission_server.mavlink.autopilot_modes import (
-    PX4_MAIN_AUTO,
-    PX4_MAIN_OFFBOARD,
-    PX4_SUB_AUTO_LOITER,
-    PX4_SUB_AUTO_MISSION,
-    PX4_SUB_AUTO_READY,
-    PX4_SUB_AUTO_TAKEOFF,
-)
+from mission_server.flight.autopilot import PX4, AutopilotProfile
 
 __all__ = ["MissionModeView", "PHASES"]
 
 PHASES = (None, "starting", "flying", "paused")
 
-#: AUTO sub modes the vehicle passes through while the manager starts a flight
-_STARTING_SUBS = frozenset({0, PX4_SUB_AUTO_READY, PX4_SUB_AUTO_LOITER, PX4_SUB_AUTO_TAKEOFF, PX4_SUB_AUTO_MISSION})
-
 
 class MissionModeView:
-    """The phase of the server's flight and the PX4 (main, sub) mode it shows for a vehicle
-    mode (:meth:`shown`; None = show the vehicle's own). Thread-safe: the server thread asks
-    at every relayed HEARTBEAT, the manager's threads set the phase.
+    """The phase of the server's flight and the (main, sub) mode it shows for a vehicle mode
+    (:meth:`shown`; None = show the vehicle's own), in the autopilot's numbers (PX4: main and
+    sub mode; ArduCopter: the mode number, sub 0). Thread-safe: the server thread asks at
+    every relayed HEARTBEAT, the manager's threads set the phase.
 
-    ``profile()``: the vehicle's autopilot profile (None: not known yet, shown as PX4); a
-    profile without ``shows_mission_mode`` always shows the vehicle's own mode."""
+    ``profile()``: the vehicle's autopilot profile (None: not known yet, taken as PX4)."""
 
     def __init__(self, profile: Callable[[], AutopilotProfile | None] | None = None) -> None:
         self._lock = threading.Lock()
@@ -81,17 +73,17 @@ class MissionModeView:
 
     def shown(self, main: int, sub: int) -> tuple[int, int] | None:
         """The mode to show for the vehicle's (main, sub), or None for its own."""
-        profile = self._profile() if self._profile is not None else None
-        if profile is not None and not profile.shows_mission_mode:
-            return None
+        profile = (self._profile() if self._profile is not None else None) or PX4
+        mode = (int(main), int(sub))
+        flies = profile.in_setpoint_mode(mode)
         with self._lock:
             phase = self._phase
-            if phase == "starting" and main == PX4_MAIN_OFFBOARD:
+            if phase == "starting" and flies:
                 self._phase = phase = "flying"
-        if phase == "starting" and (main == PX4_MAIN_OFFBOARD or (main == PX4_MAIN_AUTO and sub in _STARTING_SUBS)):
-            return PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION
-        if phase == "flying" and main == PX4_MAIN_OFFBOARD:
-            return PX4_MAIN_AUTO, PX4_SUB_AUTO_MISSION
-        if phase == "paused" and main == PX4_MAIN_OFFBOARD:
-            return PX4_MAIN_AUTO, PX4_SUB_AUTO_LOITER
+        if phase == "starting" and mode in profile.starting_modes:
+            return profile.mission_shown
+        if phase == "flying" and flies:
+            return profile.mission_shown
+        if phase == "paused" and flies:
+            return profile.paused_shown
         return None

@@ -1,15 +1,16 @@
 """Pause and resume by a ground station: :class:`PauseResume`.
 
 QGroundControl pauses a PX4 mission with MAV_CMD_DO_REPOSITION (param1 -1, no position: hold
-where you are) and resumes it by asking for AUTO.MISSION again (the SET_MODE message); MAVSDK
-resumes with ``start_mission`` (DO_SET_MODE) and MISSION_START does the same. While the server
-flies:
+where you are) and resumes it by asking for AUTO.MISSION again (the SET_MODE message); it
+pauses an ArduCopter by asking for BRAKE and resumes it by asking for AUTO (the server takes
+both, the vehicle stays in GUIDED); MAVSDK resumes with ``start_mission`` (DO_SET_MODE) and
+MISSION_START does the same. While the server flies:
 
 * **pause**: the command is ACCEPTED; at its next pass the flight loop brakes the reference
   to a hold where the vehicle is (a straight deceleration, still in OFFBOARD) and cuts the
   cycle; MISSION_CURRENT says PAUSED, STATUSTEXT ``mission paused: holding position``, and the
-  HEARTBEAT the ground station sees says AUTO.LOITER (QGroundControl's Hold, so that it
-  offers to continue the mission);
+  HEARTBEAT the ground station sees says AUTO.LOITER for PX4, BRAKE for an ArduCopter
+  (QGroundControl's paused states, so that it offers to continue the mission);
 * **resume**: the rest of the cycle (the tasks not done yet, the end) is planned from where
   the vehicle holds, as after a link outage, OFFBOARD entered again on the new plan and the
   cycle goes on (MISSION_CURRENT ACTIVE on the next task). A resume with no plan leaves the

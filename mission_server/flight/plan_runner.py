@@ -21,7 +21,8 @@ from mission_server.flight.records import PlannedMission
 from mission_server.flight.settings import ManagerSettings
 from mission_server.flight.status_reporter import StatusReporter
 from mission_server.mavlink.links import mavlink
-from mission_server.missions.items import MissionItem
+from mission_server.missions.items import MissionItem, MissionType
+from mission_server.missions.plan_geometry import command_name
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,8 @@ class PlanRunner:
             log.warning("a planning given up as hung returned after %.1f s: %s", pm.wall_time, pm.message)
             self.reporter.write_plan_record(pm, cycle)
             return
+        if not in_flight:
+            self._report_kept(pm)
         if pm.ok:
             r = pm.plan
             what = f"cycle {cycle} plan" if cycle is not None else "plan found"
@@ -97,6 +100,23 @@ class PlanRunner:
             severity = mavlink.MAV_SEVERITY_ERROR if pm.status != "failed" else mavlink.MAV_SEVERITY_WARNING
             self.reporter.status(severity, pm.message)
         self.reporter.write_plan_record(pm, cycle)
+
+    def _report_kept(self, pm: PlannedMission) -> None:
+        """One STATUSTEXT for the items stored but not acted on (camera, gimbal, speed, payload
+        items, the fence return point: ``N items kept, not acted on: mission 2 SET_CAMERA_MODE,
+        ...``), each also in the log with its reason."""
+        scenario = pm.scenario
+        kept = getattr(scenario, "kept_items", ())
+        if not kept:
+            return
+        for note in getattr(scenario, "notes", ()):
+            if "kept, not acted on" in note:
+                log.info("%s", note)
+        plans = {int(MissionType.MISSION): "mission", int(MissionType.FENCE): "fence",
+                 int(MissionType.RALLY): "rally"}
+        listed = ", ".join(f"{plans.get(int(t), t)} {seq} {command_name(cmd)}" for t, seq, cmd in kept)
+        self.reporter.status(mavlink.MAV_SEVERITY_INFO, f"{len(kept)} item{'s' if len(kept) > 1 else ''} "
+                                                        f"kept, not acted on: {listed}")
 
     def plan(self, items: Plans, home: Home, key: tuple, *, t0: float | None = None, done: Sequence[str] = (),
              cycle: int | None = None, abandoned: threading.Event | None = None) -> PlannedMission:

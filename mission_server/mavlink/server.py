@@ -33,13 +33,16 @@ Towards the ground station the server stands in for the autopilot:
   ``on_mission_mode(base_mode, custom_main_mode, custom_sub_mode)``;
   MAV_CMD_DO_SET_MISSION_CURRENT (224) and MAV_CMD_REQUEST_MESSAGE (512) for MISSION_CURRENT
   are answered directly; while the manager flies, a hold in place (MAV_CMD_DO_REPOSITION
-  without a position, QGroundControl's Pause) -> ``on_mission_pause()``. Other modes and
-  commands go to the vehicle (a mode change away from the mission ends it).
+  without a position, QGroundControl's Pause of PX4; or, for an ArduPilot vehicle, DO_SET_MODE
+  or the SET_MODE message asking for BRAKE, QGroundControl's Pause of a copter) ->
+  ``on_mission_pause()``. Other modes and commands go to the vehicle (a mode change away
+  from the mission ends it).
 * the SET_MODE *message* (QGroundControl's way for PX4) asking for AUTO.MISSION ->
   ``on_mission_mode_message(base_mode, main, sub)``, not relayed and not answered (the mode
   shows in the HEARTBEAT);
 * the vehicle's HEARTBEAT is relayed with the mode ``on_heartbeat_mode`` says (the mission
-  manager shows AUTO.MISSION while it flies the vehicle in OFFBOARD).
+  manager shows PX4's AUTO.MISSION or ArduCopter's AUTO while it flies the vehicle in OFFBOARD
+  or GUIDED).
 * everything else from the ground station goes to the vehicle unchanged.
 
 Towards the vehicle the server is a companion computer (default ids 1/191): it sends its
@@ -86,6 +89,7 @@ from typing import Any
 
 from mission_server.mavlink.autopilot_modes import (
     COPTER_AUTO,
+    COPTER_BRAKE,
     PX4_MAIN_AUTO,
     PX4_SUB_AUTO_MISSION,
     px4_custom_mode,
@@ -158,15 +162,19 @@ class MissionServer:
         to notice a mode change away from the mission that is relayed to the vehicle).
     ``on_mission_mode_message(base_mode, custom_main_mode, custom_sub_mode)``
         the SET_MODE *message* asks for the mission mode (QGroundControl's Start Mission and
-        Continue Mission for PX4). Nothing is answered (the message has no acknowledgement:
-        the mode shows in the HEARTBEAT); the message is not relayed.
+        Continue Mission for PX4, Continue Mission for ArduCopter: AUTO). Nothing is
+        answered (the message has no acknowledgement: the mode shows in the HEARTBEAT); the
+        message is not relayed.
     ``on_mission_pause()``
         a ground station asks the vehicle to hold where it is: MAV_CMD_DO_REPOSITION without
-        a position (QGroundControl's Pause). Return a MAV_RESULT when the server takes it (the
-        COMMAND_ACK; it is not relayed), None to relay it to the vehicle.
+        a position (QGroundControl's Pause of PX4), or BRAKE for an ArduPilot vehicle
+        (DO_SET_MODE or the SET_MODE message: QGroundControl's Pause of a copter). Return a
+        MAV_RESULT when the server takes it (the COMMAND_ACK, none for the message; it is not
+        relayed), None to relay it to the vehicle.
     ``on_heartbeat_mode(custom_main_mode, custom_sub_mode)``
-        for each relayed HEARTBEAT of a PX4 vehicle: the PX4 (main, sub) mode the ground
-        station is to see instead, or None for the vehicle's own.
+        for each relayed HEARTBEAT of a PX4 or ArduPilot vehicle: the (main, sub) mode the
+        ground station is to see instead (ArduPilot: the mode number, sub 0), or None for the
+        vehicle's own.
 
     ``signing``: the :class:`~mission_server.mavlink.signing.SigningPolicy` of the ground-station
     link (loaded from ``config.signing_key`` by :meth:`start`; may be set before start), or
@@ -512,22 +520,29 @@ class MissionServer:
         self._gcs.send_raw(bytes(msg.get_msgbuf()))
 
     def _show_mode(self, msg: Any) -> bool:
-        """Rewrite a PX4 autopilot HEARTBEAT's mode as ``on_heartbeat_mode`` says (True when it
-        did): custom_mode packs PX4's (main, sub); base_mode keeps the armed flag and says
-        custom, auto, guided and stabilised, as PX4 does in its AUTO modes."""
+        """Rewrite an autopilot HEARTBEAT's mode as ``on_heartbeat_mode`` says (True when it
+        did). PX4: custom_mode packs (main, sub); base_mode keeps the armed flag and says custom,
+        auto, guided and stabilised, as PX4 does in its AUTO modes. ArduPilot: custom_mode is
+        the mode number (sub 0); base_mode stays, as ArduCopter sets the same flags in GUIDED,
+        AUTO and BRAKE."""
         hook = self.on_heartbeat_mode
-        if hook is None or int(msg.autopilot) != mavlink.MAV_AUTOPILOT_PX4 \
+        autopilot = int(msg.autopilot)
+        if hook is None or autopilot not in (mavlink.MAV_AUTOPILOT_PX4, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA) \
                 or msg.get_srcComponent() != self.protocol.component_id:
             return False
+        px4 = autopilot == mavlink.MAV_AUTOPILOT_PX4
         try:
-            shown = hook(*px4_modes_of(int(msg.custom_mode)))
+            shown = hook(*(px4_modes_of(int(msg.custom_mode)) if px4 else (int(msg.custom_mode), 0)))
         except Exception:
             log.exception("on_heartbeat_mode hook failed")
             return False
         if shown is None:
             return False
-        msg.custom_mode = px4_custom_mode(*shown)
-        msg.base_mode = (int(msg.base_mode) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED) | _PX4_AUTO_BASE_MODE
+        if px4:
+            msg.custom_mode = px4_custom_mode(*shown)
+            msg.base_mode = (int(msg.base_mode) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED) | _PX4_AUTO_BASE_MODE
+        else:
+            msg.custom_mode = int(shown[0])
         return True
 
     def _learn_vehicle(self, msg: Any) -> None:
@@ -572,6 +587,8 @@ class MissionServer:
             main, sub = int(msg.custom_mode), 0
         else:
             main, sub = px4_modes_of(int(msg.custom_mode))
+        if _is_pause_mode(base, main, self.vehicle_autopilot):
+            return self._pause() is not None  # not flying: the vehicle brakes itself
         if _is_mission_mode(base, main, sub, self.vehicle_autopilot):
             if not self.protocol.plan(MissionType.MISSION):
                 self._to_gcs([mavlink.MAVLink_statustext_message(
@@ -656,9 +673,15 @@ class MissionServer:
             result = self._call_manager(self.on_mission_start, _to_int(p1, 0), _to_int(p2, -1))
         elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
             base, main, sub = _to_int(p1, 0), _to_int(p2, 0), _to_int(p3, 0)
-            if not _is_mission_mode(base, main, sub, self.vehicle_autopilot):
+            if _is_pause_mode(base, main, self.vehicle_autopilot):
+                paused = self._pause()
+                if paused is None:
+                    return None
+                result = paused
+            elif not _is_mission_mode(base, main, sub, self.vehicle_autopilot):
                 return None
-            result = self._call_manager(self.on_mission_mode, base, main, sub)
+            else:
+                result = self._call_manager(self.on_mission_mode, base, main, sub)
         elif cmd == mavlink.MAV_CMD_DO_REPOSITION and _hold_in_place(msg):
             paused = self._pause()
             if paused is None:
@@ -709,6 +732,12 @@ def _hold_in_place(msg: Any) -> bool:
         return int(msg.x) in (0, _INT32_MAX) and int(msg.y) in (0, _INT32_MAX) \
             and math.isnan(float(msg.z)) and math.isnan(float(msg.param4))
     return all(math.isnan(float(getattr(msg, f"param{i}"))) for i in (4, 5, 6, 7))
+
+
+def _is_pause_mode(base: int, main: int, autopilot: int) -> bool:
+    """The mode asked for is ArduCopter's BRAKE (QGroundControl's pause of a copter)."""
+    return (autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA and bool(base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
+            and main == COPTER_BRAKE)
 
 
 def _is_mission_mode(base: int, main: int, sub: int, autopilot: int) -> bool:
