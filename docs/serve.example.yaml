@@ -32,6 +32,7 @@ mission_manager:                       # how the mission is planned and flown
   replan_backend: scip                 # solver of the in-flight window replans (scip)
   window: 20                           # steps of an in-flight replan window (10)
   resurvey: false                      # true or a number: fly the survey again and again
+  push_geofence: true                  # give the fence and rally plans to the autopilot too (false)
 
 traffic:                               # ADS-B aircraft become moving no-fly zones
   radius: 30.0                         # m around each aircraft (15)

@@ -32,9 +32,10 @@ What a client sees (see docs in :mod:`sitl_stubs.vehicle` for the command line):
   mode, its rules for modes, arming (GUIDED), take-off (param7 above home, in GUIDED),
   setpoints (GUIDED only, GUID_TIMEOUT hold), LAND / RTL / LOITER_UNLIM as mode changes,
   MISSION_START FAILED (no on-board mission), and ArduCopter's parameters (typed).
-- Missions: none on board (the mission server runs them): MISSION_REQUEST_LIST gets
-  MISSION_COUNT 0 for every mission type, an upload of n > 0 items MISSION_ACK UNSUPPORTED,
-  a clear MISSION_ACK ACCEPTED.
+- Missions: none on board (the mission server runs them): an upload of n > 0 mission items
+  gets MISSION_ACK UNSUPPORTED, a download MISSION_COUNT 0. Fence and rally plans are taken
+  and kept, as an autopilot keeps them for its failsafes (:mod:`sitl_stubs.onboard_plans`;
+  ``stub.onboard.plans``); a clear MISSION_ACK ACCEPTED.
 - STATUSTEXT for arming, takeoff, landing, refusals and the offboard failsafe
   ("Offboard lost: no setpoint for 1 s, holding").
 
@@ -70,6 +71,7 @@ from sitl_stubs.ardupilot_modes import ArduCopterDialect
 from sitl_stubs.control import Setpoint
 from sitl_stubs.geo import LocalFrame, attitude_enu_to_ned, enu_to_ned, ned_to_enu, rates_flu_to_frd, yaw_ned_to_enu
 from sitl_stubs.models import load_stub_model
+from sitl_stubs.onboard_plans import KEPT_TYPES, OnboardPlans
 from sitl_stubs.px4_modes import MANUAL_MAIN_MODES, custom_mode, decode_custom_mode, mode_from_px4
 from sitl_stubs.sim import FlightMode, Severity, VehicleSim
 
@@ -256,6 +258,7 @@ class StubVehicle:
         #: HEARTBEAT.autopilot (a test may set another to play an autopilot the server does not fly)
         self.mav_autopilot = AUTOPILOTS[autopilot]
         self._ardu = ArduCopterDialect(self.sim) if autopilot == "ardupilot" else None
+        self.onboard = OnboardPlans()  # fence and rally uploads (the mission server's push)
         self._params = _ardupilot_params(self.sim) if self._ardu is not None else _px4_params(self.sim)
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -843,13 +846,13 @@ class StubVehicle:
             prm.value = float(msg.param_value)
         self._send(self._param_value(i))
 
-    # missions: none on board
+    # missions: none on board; fence and rally kept (sitl_stubs.onboard_plans)
     def _on_mission_request_list(self, msg) -> None:
         if not self._for_me(msg):
             return
+        t = getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
         self._send(self._conn.mav.mission_count_encode(
-            msg.get_srcSystem(), msg.get_srcComponent(), 0,
-            getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)))
+            msg.get_srcSystem(), msg.get_srcComponent(), len(self.onboard.plans.get(t, [])), t))
 
     def _mission_ack(self, msg, result: int) -> None:
         self._send(self._conn.mav.mission_ack_encode(
@@ -859,20 +862,36 @@ class StubVehicle:
     def _on_mission_count(self, msg) -> None:
         if not self._for_me(msg):
             return
-        if msg.count == 0:
+        if getattr(msg, "mission_type", 0) in KEPT_TYPES:
+            for m in self.onboard.count(msg):
+                self._send(m)
+        elif msg.count == 0:
             self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
         else:
             self._send_statustext(int(Severity.WARNING),
                                   "No onboard missions: the mission server flies them")
             self._mission_ack(msg, mavlink.MAV_MISSION_UNSUPPORTED)
 
+    def _on_mission_item_int(self, msg) -> None:
+        if self._for_me(msg):
+            if getattr(msg, "mission_type", 0) in KEPT_TYPES:
+                for m in self.onboard.item(msg):
+                    self._send(m)
+            else:
+                self._mission_ack(msg, mavlink.MAV_MISSION_ERROR)
+
     def _on_mission_clear_all(self, msg) -> None:
         if self._for_me(msg):
+            t = getattr(msg, "mission_type", mavlink.MAV_MISSION_TYPE_MISSION)
+            for k in self.onboard.plans:
+                if t in (k, mavlink.MAV_MISSION_TYPE_ALL):
+                    self.onboard.plans[k] = []
             self._mission_ack(msg, mavlink.MAV_MISSION_ACCEPTED)
 
     def _on_mission_request_int(self, msg) -> None:
         if self._for_me(msg):
-            self._mission_ack(msg, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+            for m in self.onboard.request(msg):
+                self._send(m)
 
     _on_mission_request = _on_mission_request_int
 

@@ -27,6 +27,7 @@ from mission_server.flight.autopilot import StartPair
 from mission_server.flight.commander import VehicleCommander
 from mission_server.flight.cycle_flight import CycleFlight
 from mission_server.flight.cycles import CycleRecord
+from mission_server.flight.geofence_push import GeofencePush
 from mission_server.flight.link_watch import LinkWatch, OutageRecovery
 from mission_server.flight.mission_mode import MissionModeView
 from mission_server.flight.mission_planner import MissionPlanner
@@ -49,6 +50,9 @@ from mission_server.missions.items import MissionItem, MissionType
 log = logging.getLogger(__name__)
 
 __all__ = ["MissionManager"]
+
+#: the vehicle's side of an upload the server makes to it (the fence and rally push)
+_UPLOAD_REPLIES = frozenset({"MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"})
 
 
 class MissionManager:
@@ -111,6 +115,9 @@ class MissionManager:
         self.outage = OutageRecovery(self)
         self.resume = RestartResume(self)
         self.pause = PauseResume(self)
+        self.geofence = GeofencePush(self.links.send_vehicle, self.links.target, server.protocol.plan,
+                                     self.reporter.status, self.stop_event)
+        self._vehicle_seen = False
 
     # ------------------------------------------------------------------ wiring
     def attach(self) -> MissionManager:
@@ -202,6 +209,8 @@ class MissionManager:
         if prev is not None:
             prev(mission_type, items)  # may veto (PlanRejected propagates)
         self.gate.plan_changed(mission_type, items, flying)
+        if self.settings.push_geofence:
+            self.geofence.changed(mission_type)
 
     def _on_set_current(self, seq: int) -> None:
         """A ground station sets the current item (DO_SET_MISSION_CURRENT, MISSION_SET_CURRENT):
@@ -214,10 +223,17 @@ class MissionManager:
             prev(seq)
 
     def _on_vehicle_message(self, msg: Any) -> None:
-        if msg.get_type() == "ADSB_VEHICLE":
+        kind = msg.get_type()
+        if kind == "ADSB_VEHICLE":
             self._on_traffic(msg)
         else:
+            if kind in _UPLOAD_REPLIES:
+                self.geofence.feed(msg)
             self.telemetry.update(msg)
+            if kind == "HEARTBEAT" and not self._vehicle_seen and msg.get_srcComponent() == 1:
+                self._vehicle_seen = True
+                if self.settings.push_geofence:
+                    self.geofence.vehicle_seen()
         prev = self._prev_hooks.get("on_vehicle_message")
         if prev is not None:
             prev(msg)

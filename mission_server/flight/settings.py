@@ -72,6 +72,8 @@ class ManagerSettings:
     past its time limit before it is given up as hung; ``cycle_plan_tries`` tries, each
     ``cycle_retry_wait`` wall seconds after the last, to plan a cycle (or the rest of one
     after a link loss) that fails (solver timeout or error; traffic) before giving up.
+    ``push_geofence``: the fence and rally plans accepted are uploaded to the autopilot too, so
+    that its own failsafes know them (:mod:`~mission_server.flight.geofence_push`).
     """
 
     spec: Any = None
@@ -115,6 +117,7 @@ class ManagerSettings:
     solver_grace: float = 5.0
     cycle_plan_tries: int = 3
     cycle_retry_wait: float = 2.0
+    push_geofence: bool = False
 
     @property
     def cycles(self) -> int | None:
@@ -173,8 +176,9 @@ class ManagerSettings:
                                        f"{_show(self.takeoff_altitude)}")
         if self.end_action not in ("land", "hold"):
             raise ManagerSettingsError(f"end_action must be 'land' or 'hold', got {_show(self.end_action)}")
-        if not isinstance(self.replan, bool):
-            raise ManagerSettingsError(f"replan must be true or false, got {_show(self.replan)}")
+        for name in ("replan", "push_geofence"):
+            if not isinstance(getattr(self, name), bool):
+                raise ManagerSettingsError(f"{name} must be true or false, got {_show(getattr(self, name))}")
         try:
             parse_resurvey(self.resurvey, "resurvey")
         except ResurveyError as e:
