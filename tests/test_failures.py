@@ -175,7 +175,9 @@ def test_replans_that_crash_or_hang_leave_the_stream_on_the_last_verified_plan(m
         assert any("injected solver crash" in t for t in texts(rig.gcs)), texts(rig.gcs)
         c = rig.manager.cycles[0]
         assert c.satisfied and c.robustness > 0 and c.late >= 1, c.to_json()
-        assert c.accepted >= 1  # replans went on after the hung one returned
+        # replans went on after the hung one returned (the 4th call on), each with its record
+        # (on the plan they find no better one: a tracking error is the controller's)
+        assert c.replans >= calls["n"] - calls["crash"] - 1 >= 2, (c.replans, calls)
         gap = _stream_gap(rig)
         n_sp = len(rig.stub.setpoint_walls)
         print(f"replans: {calls['n']} calls, {calls['crash']} crashed, {calls['hang']} hung 3 s; "

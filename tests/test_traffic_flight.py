@@ -114,3 +114,53 @@ def test_an_intruder_crossing_the_path_is_kept_clear_of_and_the_cycle_completes(
         if sender is not None:
             sender.stop()
         rig.close()
+
+
+@pytest.mark.slow
+def test_an_intruder_parked_on_the_path_is_flown_around_through_the_passage_it_leaves():
+    """Issue 18's case: the workspace-1 survey, an ADS-B intruder that appears 3 s into the
+    flight and stays on the planned path (4.5 m east, 0.4 m north: its 1.5 m protection disc
+    leaves a 1.1 m passage below O1). The vehicle stops or dodges, goes round through the
+    passage, completes the survey with the spec satisfied on the flown samples, and never
+    enters the protection disc (the ground station's telemetry against the intruder)."""
+    from importlib import resources
+    from pathlib import Path
+
+    from mission_server.missions.files import load_mission_file
+
+    mf = load_mission_file(Path(str(resources.files("mission_server") / "missions" / "ws1.plan")))
+    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2,
+                               traffic=TrafficSettings(radius=RADIUS, height=5.0))
+    speedup = 2.0
+    rig = Rig(settings, speedup=speedup)
+    gcs_port = int(rig.server.config.gcs.rsplit(":", 1)[1])
+    rig.gcs.close()
+    rig.gcs = TimedGcs(gcs_port)
+    sender = None
+    try:
+        rig.upload(mf.mission, mf.fence, mf.rally)
+        assert rig.manager.wait_state(["ready", "refused"], 40) and rig.manager.state == "ready", rig.manager.events
+        rig.gcs.command(300, 0, 0)
+        deadline = time.monotonic() + 60
+        while (rig.manager.cycle_time() or -1.0) < 3.0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rig.manager.cycle_time() is not None, rig.manager.events
+        where = np.array([4.5, 0.4])
+        plan = np.asarray(rig.manager.flight.plan_positions)
+        assert np.min(np.linalg.norm(plan - where, axis=1)) < RADIUS  # it is on the planned path
+        it = ScriptedIntruder(position=(*where, 1.0), velocity=(0.0, 0.0, 0.0), icao=0xABC124)
+        sender = TrafficSender(f"udpout:127.0.0.1:{gcs_port}", HOME, [it], rate=2.0, speedup=speedup).start()
+        w_first = time.monotonic()
+        assert rig.manager.wait_state(["complete", "aborted"], 120), rig.manager.events
+        f = rig.manager.flight
+        assert rig.manager.state == "complete", (f.outcome, f.message, rig.manager.events)
+        assert f.satisfied and set(f.tasks_done) == {"T1", "T2", "T3"}, (f.message, f.tasks_done)
+        all_texts = texts(rig.gcs)
+        assert any(t.startswith("traffic: new plan around ADSBABC124") for t in all_texts), all_texts
+        rows = [m for w, m in zip(rig.gcs.walls, rig.gcs.msgs) if w >= w_first and m.get_type() == "LOCAL_POSITION_NED"]
+        P = np.array([[m.y, m.x] for m in rows])  # east, north
+        assert len(P) > 50 and float(np.min(np.linalg.norm(P - where, axis=1))) > RADIUS
+    finally:
+        if sender is not None:
+            sender.stop()
+        rig.close()

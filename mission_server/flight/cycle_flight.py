@@ -134,7 +134,7 @@ class CycleRun:
         if not s.replan:
             return None
         return RecedingHorizonPlanner(
-            sc, RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1,
+            sc, RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1, nominal_within=s.margin,
                                  full_replan_deadline=0.05, threads=1, encoding=self.encoding),
             self.leg.states, self.leg.inputs)
 

@@ -30,6 +30,16 @@ also keeps the last verified plan: the vehicle is never without one. So does, of
 window plan not proven optimal that costs more than :data:`COSTLIER` times the current plan
 over the same window (a solve cut short can return one far from any optimum).
 
+Tracking errors (``RecedingSettings.nominal_within``): a measured position within that distance
+of the plan's starts the window from the plan's own state, as tube MPC does: the tracking
+controller holds the vehicle near its plan, the margins every plan keeps are the tube, and the
+plan changes only ahead of the vehicle and only for a better one (the current plan is then a
+solution of the window, so only a cheaper plan is taken). Starting every window from the
+measured state made the reference churn: each new plan starts where the error put it, the
+window optimum moves with it, and after a staged plan around traffic (far from optimal) it
+moved 0.3-0.9 m a tick, the tracking error grew to 0.8 m and the flight touched a no-fly zone
+in 4 runs out of 5. Farther off, the window starts from the measured state as before.
+
 Warm start (``RecedingSettings.warm_start``): every window is encoded afresh (its structure
 depends on k, on x(k) through the reachable boxes, on the history and on the tail, so no
 model of another tick fits it), and before the solve the current plan is turned into a
@@ -90,6 +100,10 @@ class RecedingSettings:
     warm_cuts: str | None = "off"
     warm_heuristics: str | None = "off"
     warm_presolve: str | None = "low"
+    #: a measured position within this many metres of the plan's is a tracking error, left to
+    #: the tracking controller: the window starts from the plan's own state (None: always from
+    #: the measured one). The flight margin is the natural value: every plan keeps it clear.
+    nominal_within: float | None = None
 
 
 @dataclass
@@ -163,6 +177,10 @@ class RecedingHorizonPlanner:
             self.records.append(rec)
             return rec
         deadline = self.settings.deadline if self.settings.deadline is not None else 0.8 * self.dt
+        tol = self.settings.nominal_within
+        off = float(np.linalg.norm(np.asarray(x_meas)[self._pos] - self.plan_states[k, self._pos]))
+        if tol is not None and off <= tol:
+            x_meas = self.plan_states[k].copy()  # a tracking error: the controller's (module docstring)
         end = min(k + self.settings.window, self.N)
         rec = self._solve(k, x_meas, history, end, use_tail=end < self.N, deadline=deadline, kind="window")
         if (not rec.accepted and not rec.plan_still_valid and end < self.N
