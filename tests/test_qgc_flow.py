@@ -525,3 +525,22 @@ def test_a_udpout_ground_station_link_relays_and_signs():
         qgc.close()
         server.stop()
         stub.stop()
+
+
+def test_qgc_survey_with_camera_items_fence_return_point_and_zero_holds_flies_on_px4():
+    """QGC's Plan-view survey (camera and DO items, waypoints with its default hold 0, a fence
+    with its return point, a rally point) uploads, is reported kept-not-acted-on, and flies to
+    the end through QGC's Start (as tests/test_qgc_ardupilot.py does on an ArduCopter)."""
+    from tests.test_qgc_uploads import survey_fence, survey_mission, survey_rally
+
+    rig = QgcRig(demo_settings())
+    try:
+        assert rig.qgc.upload(survey_fence(), mavlink.MAV_MISSION_TYPE_FENCE) == mavlink.MAV_MISSION_ACCEPTED
+        assert rig.qgc.upload(survey_rally(), mavlink.MAV_MISSION_TYPE_RALLY) == mavlink.MAV_MISSION_ACCEPTED
+        rig.upload(survey_mission())
+        assert any("kept, not acted on" in t for t in rig.qgc.texts()), rig.qgc.texts()
+        assert rig.qgc.start_mission(), ("QGC: Unable to start mission", rig.manager.events)
+        assert rig.manager.wait_state(["complete", "aborted"], 60), rig.manager.events
+        assert rig.manager.state == "complete" and rig.manager.flight.satisfied, rig.manager.events
+    finally:
+        rig.close()

@@ -66,6 +66,7 @@ from mission_server.commands.common import (
     EXIT_OK,
     EXIT_VIOLATED,
     positive_float,
+    positive_int,
 )
 from mission_server.flight import manager as flight_manager
 from mission_server.flight.settings import ManagerSettings, ManagerSettingsError
@@ -94,12 +95,12 @@ def free_udp_port() -> int:
 
 
 def demo_config(vehicle: str = "quadrotor", time_limit: float = 20.0, ordered: bool = False,
-                name: str = "ws1") -> dict[str, Any]:
+                name: str = "ws1", window: int = 10) -> dict[str, Any]:
     """The configuration mapping of the demo's server (``mission_spec`` + ``mission_manager``)."""
     return {
         "mission_spec": {"dt": 1.0, "vehicle": vehicle, "ordered": bool(ordered), "name": name},
         "mission_manager": {"backend": "scip", "time_limit": float(time_limit), "margin": 0.2, "derate": 0.75,
-                            "replan_backend": "scip", "window": 10, "preplan_delay": 1.0},
+                            "replan_backend": "scip", "window": int(window), "preplan_delay": 1.0},
     }
 
 
@@ -117,6 +118,8 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time-limit", type=positive_float, default=20.0, metavar="S",
                    help="seconds for the initial plan (default 20)")
     p.add_argument("--ordered", action="store_true", help="tasks in upload order (A, B, C)")
+    p.add_argument("--window", type=positive_int, default=10, metavar="W",
+                   help="steps of each in-flight replan window (default 10)")
     p.add_argument("--mission", default=None, metavar="PLAN",
                    help="a QGroundControl .plan file instead of the workspace 1 mission")
     p.add_argument("--timeout", type=positive_float, default=240.0, metavar="S",
@@ -291,7 +294,8 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     home = mf.home or (47.397742, 8.545594, 488.0)
     try:
         settings = ManagerSettings.from_config(demo_config(args.vehicle, args.time_limit, args.ordered,
-                                                           "ws1" if not args.mission else plan_path.stem))
+                                                           "ws1" if not args.mission else plan_path.stem,
+                                                           args.window))
         settings.moving_obstacles = tuple(mf.moving_obstacles)
         settings.home = tuple(home)  # type: ignore[assignment]
     except ManagerSettingsError as exc:
@@ -433,7 +437,11 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
     lines.append(("flown spec", f"{verdict}: MTL monitor on the flown LOCAL_POSITION_NED at the {len(f.positions)} "
                                 f"samples, true regions"))
     acc = sum(1 for r in f.replans if r.accepted)
-    lines.append(("replans", f"{len(f.replans)} ({acc} accepted, {f.late} late) at speedup {args.speedup:g}"))
+    lat = [r.latency for r in f.replans if r.status != "skipped"]
+    pct = (f", latency p50 {np.percentile(lat, 50) * 1e3:.0f} ms p95 {np.percentile(lat, 95) * 1e3:.0f} ms"
+           if lat else "")
+    lines.append(("replans", f"{len(f.replans)} ({acc} accepted, {f.late} late) at speedup {args.speedup:g}, "
+                             f"window {args.window}{pct}"))
     lines.append(("progress", f"MAVSDK mission progress {progress['current']}/{progress['total']}"))
     png = out / "demo.png"
     flown = f.flown
