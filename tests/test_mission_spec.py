@@ -402,3 +402,22 @@ def test_task_region_fully_covered_by_obstacles():
         + polygon(8, 5002, [(3, 2), (4, 2), (4, 4), (3, 4)])
     with pytest.raises(MissionSpecError, match=r"mission item 0: .*no free area"):
         mission_to_scenario([wp(0, 3, 3.5, radius=0.5), wp(1, 6, 6)], fence, [], HOME, None)
+
+
+def test_a_flight_margin_that_leaves_no_point_of_a_region_is_refused_at_once_with_the_fix():
+    """Issue 18: a margin close to the task radius timed out (27 s, then a proof of
+    infeasibility) instead of saying why. Now the planner's margins refuse it at once, naming
+    the region, how deep it is and what to change."""
+    from mission_server.flight.margins import inner_radius, with_margin
+    from mission_server.missions.survey_generator import HOME, generate_survey
+
+    mission, fence, rally = generate_survey(5, 30.0, seed=3)
+    sc = mission_to_scenario(mission, fence, rally, HOME)
+    depth = inner_radius(sc.regions["T1"])
+    assert 0.6 < depth < 0.75  # the 0.75 m disc as the encoder's polygon
+    with pytest.raises(ValueError, match=r"task T1 \(mission item 1\) is at most 0\.\d\d m deep.*margin below"):
+        with_margin(sc, 0.8)
+    with pytest.raises(ValueError, match=r"end region RALLY is at most 0\.4\d m deep.*home_radius"):
+        with_margin(sc, 0.6)
+    plan, check = with_margin(sc, 0.3)
+    assert plan.workspace.polygon.area < sc.workspace.polygon.area

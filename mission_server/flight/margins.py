@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 from collections.abc import Mapping
 from typing import Any
+
+from shapely.ops import polylabel
 
 from encoders.regions import Region
 
@@ -46,6 +49,48 @@ def with_margin(scenario: Any, margin: float) -> tuple[Any, Any]:
             raise ValueError(f"the workspace (inclusion fence) is thinner than twice the flight margin {margin:g} m")
         return Region("workspace", inner)
 
+    _check_regions_keep_a_point(scenario, margin)
     plan = dataclasses.replace(scenario, workspace=shrunk(margin))
     check = dataclasses.replace(scenario, workspace=shrunk(max(margin - 1e-3, 0.0))) if margin > 1e-3 else scenario
     return plan, check
+
+
+def inner_radius(region: Region) -> float:
+    """The radius of the largest disc inside ``region`` (its polygon's pole of inaccessibility):
+    the largest flight margin that leaves a point of it."""
+    poly = region.polygon
+    if poly.is_empty:
+        return 0.0
+    if poly.geom_type != "Polygon":
+        return max(inner_radius(Region(region.name, g)) for g in poly.geoms)
+    return float(polylabel(poly, tolerance=1e-3).distance(poly.exterior))
+
+
+def _check_regions_keep_a_point(scenario: Any, margin: float) -> None:
+    """Every task region, and one of the end regions, must keep a point ``margin`` inside it
+    (the encoder asks the plan to be that deep in a region it visits): else ValueError naming
+    the region, how deep it is, and what to change. Scenarios without task names (a plain
+    FORMAT.md scenario) are left to the planner."""
+    tasks = list(getattr(scenario, "task_items", None) or ())
+    regions = scenario.regions
+    for name in tasks:
+        r = regions.get(name)
+        if r is None or r.is_moving:
+            continue
+        depth = inner_radius(r)
+        if depth <= margin:
+            seq = scenario.task_items[name]
+            raise ValueError(
+                f"task {name} (mission item {seq}) is at most {depth:.2f} m deep, so no point of it is the flight "
+                f"margin {margin:g} m inside; use a margin below {depth:.2f} m (mission_manager.margin) or a larger "
+                "acceptance radius on the item")
+    end = getattr(scenario, "end_region", None)
+    if end:
+        names = [n for n in re.findall(r"[A-Za-z_][A-Za-z0-9_]*", end) if n in regions]
+        depths = {n: inner_radius(regions[n]) for n in names}
+        if depths and max(depths.values()) <= margin:
+            best = max(depths.values())
+            raise ValueError(
+                f"the end region {end} is at most {best:.2f} m deep, so no point of it is the flight margin "
+                f"{margin:g} m inside; use a margin below {best:.2f} m (mission_manager.margin) or a larger "
+                "mission_spec.home_radius")
