@@ -535,3 +535,27 @@ def test_ground_station_lost_the_loop_goes_on_and_a_returning_one_gets_mission_c
         if gcs2 is not None:
             gcs2.close()
         rig.close()
+
+
+def test_a_server_stopped_in_flight_leaves_the_vehicle_in_its_own_hold():
+    """serve stopped (SIGTERM / Ctrl-C stop the manager) while it flies: the vehicle is asked
+    to hold (AUTO.LOITER) at once, not left in OFFBOARD to its offboard-loss failsafe."""
+    from tests.loopback import Rig
+
+    rig = Rig(ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2), speedup=4.0)
+    try:
+        rig.upload(task_mission([(3.0, 0.0), (3.0, 3.0)]))
+        assert rig.manager.wait_state(["ready", "refused"], 40) and rig.manager.state == "ready", rig.manager.events
+        rig.gcs.command(300, 0, 0)
+        deadline = time.monotonic() + 30
+        while not (rig.stub.mode == "OFFBOARD" and (rig.manager.cycle_time() or 0) > 1.0) \
+                and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert rig.stub.mode == "OFFBOARD", rig.manager.events
+        t0 = time.monotonic()
+        rig.manager.stop()
+        assert time.monotonic() - t0 < 5.0
+        assert rig.stub.mode == "HOLD" and not rig.stub.failsafe, (rig.stub.mode, rig.manager.events)
+        assert any(t.startswith("mission aborted: the mission server stops") for t in rig.manager.events)
+    finally:
+        rig.close()

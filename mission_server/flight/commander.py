@@ -269,12 +269,19 @@ class VehicleCommander:
 
     def abort(self, reason: str) -> None:
         """MISSION_CURRENT paused, STATUSTEXT ``mission aborted: ...``, the hold (one try,
-        when the manager still has the vehicle in its setpoint mode); the stream stops."""
+        when the manager still has the vehicle in its setpoint mode); the stream stops. The
+        server stopping (a signal to ``serve``) asks for the first hold only (AUTO.LOITER,
+        BRAKE), once: without it the vehicle would be left in its setpoint mode without
+        setpoints, to its offboard-loss action (PX4's default, Position, needs a pilot), and a
+        restart takes a vehicle in its own hold back."""
         self.server.set_progress(state=mavlink.MISSION_STATE_PAUSED, mode=MISSION_MODE_SUSPENDED)
         self._status(mavlink.MAV_SEVERITY_CRITICAL, f"mission aborted: {reason}")
         try:
-            if self.reference.streamer is not None and self.telemetry.in_offboard() and not self._stop.is_set():
-                self._hold(tries=1)
+            if self.reference.streamer is not None and self.telemetry.in_offboard():
+                if self._stop.is_set():
+                    self._set_mode(*self._sync_profile().hold_modes[0], tries=1, what="hold")
+                else:
+                    self._hold(tries=1)
         except FlightAborted:
             pass
         finally:
