@@ -108,7 +108,7 @@ class ManagerSettings:
     replan_nice: int = 5
     resurvey: Any = None
     traffic: Any = None
-    traffic_replan_time: float = 2.0
+    traffic_replan_time: float = 1.0
     traffic_hold_timeout: float = 120.0
     resume_wait: float = 10.0
     vehicle_link_timeout: float = 3.0
