@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 
 from mission_server.mavlink.autopilot_modes import COPTER_AUTO, COPTER_BRAKE, COPTER_GUIDED, COPTER_LAND
@@ -153,24 +152,11 @@ def test_qgc_pause_of_an_arducopter_holds_in_guided_and_continue_replans_the_res
         time.sleep(1.0)  # braking
         hb = next_heartbeat(rig)
         assert hb is not None and hb.custom_mode == COPTER_BRAKE and rig.stub.custom_mode == COPTER_GUIDED, hb
-        held = []
-        t_end = time.monotonic() + 2.0
-        while time.monotonic() < t_end:
-            held.append(rig.stub.position_ned.copy())
-            time.sleep(0.05)
-        held = np.array(held)
-        assert float(np.max(np.linalg.norm(held[:, :2] - held[0, :2], axis=1))) < 0.3
+        assert rig.held_spread(2.0) < 0.3
         assert rig.manager.state == "flying"
         n = len(rig.qgc.msgs)
         assert rig.qgc.flying() and rig.qgc.start_mission(), ("QGC: Unable to continue", rig.manager.events)
-        assert rig.qgc.wait(lambda m: m.get_type() == "MISSION_CURRENT"
-                            and m.mission_state == mavlink.MISSION_STATE_ACTIVE, 15, n) is not None
-        assert rig.manager.wait_state(["complete", "aborted"], 45), rig.manager.events
-        assert rig.manager.state == "complete", rig.manager.events
-        assert set(rig.manager.flight.tasks_done) == {"T1", "T2"}
-        texts = rig.qgc.texts()
-        assert any(t.startswith("resuming the mission") for t in texts), texts
-        assert not any("aborted" in t for t in texts), texts
+        rig.assert_resumed_to_the_end(n, {"T1", "T2"})
     finally:
         rig.close()
 

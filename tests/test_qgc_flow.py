@@ -236,6 +236,29 @@ class QgcRig:
             time.sleep(0.02)
         assert flying(), (self.stub.mode, self.manager.mode_view.phase, self.manager.events)
 
+    def held_spread(self, seconds: float) -> float:
+        """How far (m, horizontally) the vehicle moves from where it is over ``seconds`` wall s."""
+        held = []
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            held.append(self.stub.position_ned.copy())
+            time.sleep(0.05)
+        a = np.array(held)
+        return float(np.max(np.linalg.norm(a[:, :2] - a[0, :2], axis=1)))
+
+    def assert_resumed_to_the_end(self, since: int, tasks: set[str]) -> None:
+        """After Continue Mission (messages from ``since`` on): MISSION_CURRENT ACTIVE, the rest
+        flown to the end with ``tasks`` done, the resume said, nothing aborted."""
+        assert self.qgc.wait(lambda m: m.get_type() == "MISSION_CURRENT"
+                             and m.mission_state == mavlink.MISSION_STATE_ACTIVE, 15, since) is not None, \
+            self.manager.events
+        assert self.manager.wait_state(["complete", "aborted"], 45), self.manager.events
+        assert self.manager.state == "complete", self.manager.events
+        assert set(self.manager.flight.tasks_done) == tasks
+        texts = self.qgc.texts()
+        assert any(t.startswith("resuming the mission") for t in texts), texts
+        assert not any("aborted" in t for t in texts), texts
+
     def close(self) -> None:
         self.qgc.close()
         self.manager.stop()
@@ -388,26 +411,12 @@ def test_qgc_pause_holds_in_place_and_resume_replans_the_rest():
         time.sleep(1.0)  # braking (at 1 m/s^2 from at most ~1.5 m/s)
         # QGC sees Hold (and so offers Continue Mission); the vehicle is still in OFFBOARD
         assert rig.stub.mode == "OFFBOARD" and rig.qgc.custom_mode() == HOLD_MODE, rig.qgc.custom_mode()
-        held = []
-        t_end = time.monotonic() + 3.0
-        while time.monotonic() < t_end:
-            held.append(rig.stub.position_ned.copy())
-            time.sleep(0.05)
-        held = np.array(held)
-        spread = float(np.max(np.linalg.norm(held[:, :2] - held[0, :2], axis=1)))
+        spread = rig.held_spread(3.0)
         assert spread < 0.3, spread  # 12 vehicle seconds within a small radius
         assert rig.manager.state == "flying" and not rig.manager.flight.tasks_done.keys() >= {"T1", "T2"}
         n = len(rig.qgc.msgs)
         assert rig.qgc.start_mission(), ("QGC: Unable to resume", rig.manager.events)  # Continue Mission
-        active = rig.qgc.wait(lambda m: m.get_type() == "MISSION_CURRENT"
-                              and m.mission_state == mavlink.MISSION_STATE_ACTIVE, 15, n)
-        assert active is not None, rig.manager.events
-        assert rig.manager.wait_state(["complete", "aborted"], 45), rig.manager.events
-        assert rig.manager.state == "complete", rig.manager.events
-        assert set(rig.manager.flight.tasks_done) == {"T1", "T2"}
-        texts = rig.qgc.texts()
-        assert any(t.startswith("resuming the mission") for t in texts), texts
-        assert not any("aborted" in t for t in texts), texts
+        rig.assert_resumed_to_the_end(n, {"T1", "T2"})
     finally:
         rig.close()
 
