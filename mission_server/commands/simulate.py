@@ -73,6 +73,9 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                    help="deadline of each window replan, seconds (default 0.8 dt)")
     p.add_argument("--margin", type=non_negative_float, default=0.1, metavar="M",
                    help="planned inset into regions and clearance from obstacles, m (default 0.1)")
+    p.add_argument("--nominal-within", type=non_negative_float, default=None, metavar="M",
+                   help="start a window from the plan's own state while the vehicle is within M m of its plan "
+                        "(as the mission manager does with its margin; default: always from the measured state)")
     p.add_argument("--out", metavar="run.json", default=None, help="write the run file here")
     p.add_argument("--plot", metavar="run.png", default=None, help="write the plot here")
     p.add_argument("--quiet", action="store_true", help="no per-tick progress on stderr")
@@ -86,7 +89,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             window=args.window, replan_every=args.replan_every, plant=args.plant,
             disturbance=args.disturbance, obstacle_drift=args.obstacle_drift, seed=args.seed,
             backend=args.backend, time_limit=args.time_limit, deadline=args.deadline,
-            margin=args.margin,
+            margin=args.margin, nominal_within=args.nominal_within,
         )
     except SimulateSettingsError as exc:
         raise InputError(str(exc)) from None

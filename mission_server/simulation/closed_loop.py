@@ -109,7 +109,10 @@ class SimulateSettings:
     ``obstacle_drift`` m/s; ``time_limit`` seconds for the initial full plan; ``deadline``
     seconds per window replan (None: 0.8 dt); ``full_replan_deadline`` seconds for a replan of
     the whole remaining horizon (when the window cannot rejoin its reference); ``margin``
-    metres (the encoder's inset and clearance, initial plan and replans).
+    metres (the encoder's inset and clearance, initial plan and replans); ``nominal_within``
+    metres: a window starts from the plan's own state while the vehicle is that close to its
+    plan (:class:`~mission_server.planning.receding.RecedingSettings`; the mission manager
+    uses its margin), None: always from the measured state.
     """
 
     window: int = 20
@@ -126,6 +129,7 @@ class SimulateSettings:
     margin: float = 0.1
     gap: float = 0.02
     threads: int = 1
+    nominal_within: float | None = None
 
     def __post_init__(self) -> None:
         self.backend = str(self.backend).lower()
@@ -157,6 +161,8 @@ class SimulateSettings:
             problems.append(f"margin must be >= 0 metres, got {self.margin!r}")
         if not (_is_number(self.gap) and 0 <= self.gap < 1):
             problems.append(f"gap must be a relative gap in [0, 1), got {self.gap!r}")
+        if self.nominal_within is not None and not (_is_number(self.nominal_within) and self.nominal_within >= 0):
+            problems.append(f"nominal_within must be >= 0 metres (or None), got {self.nominal_within!r}")
         if not _is_count(self.threads, 1):
             problems.append(f"threads must be a whole number >= 1, got {self.threads!r}")
         if problems:
@@ -337,7 +343,8 @@ def run_closed_loop(
         RecedingSettings(window=settings.window, replan_every=settings.replan_every,
                          backend=settings.backend, deadline=settings.deadline,
                          full_replan_deadline=settings.full_replan_deadline, gap=settings.gap,
-                         threads=settings.threads, encoding=settings.encoder_options),
+                         threads=settings.threads, encoding=settings.encoder_options,
+                         nominal_within=settings.nominal_within),
         plan.states, plan.inputs,
     )
     controller = TrackingController(model, position_tolerance=max(settings.margin, 0.05))
