@@ -421,3 +421,17 @@ def test_a_flight_margin_that_leaves_no_point_of_a_region_is_refused_at_once_wit
         with_margin(sc, 0.6)
     plan, check = with_margin(sc, 0.3)
     assert plan.workspace.polygon.area < sc.workspace.polygon.area
+
+
+def test_a_mission_longer_than_the_largest_horizon_says_how_to_fly_it():
+    """50 areas over 2 km at the shipped quadrotor's 2 m/s is 20 000 steps of 0.5 s: refused
+    before any scenario is built, with the flight time and the two settings that fix it."""
+    from mission_server.missions.spec_settings import MissionSpecError
+    from mission_server.missions.survey_generator import HOME, generate_survey
+
+    mission, fence, rally = generate_survey(50, 2000.0, zones=6, seed=4)
+    with pytest.raises(MissionSpecError, match=r"about \d+ s of flight .* more than the largest horizon, 10000 "
+                                                r"steps.*vehicle_config.*mission_spec\.dt, e\.g\. \d"):
+        mission_to_scenario(mission, fence, rally, HOME)
+    fast = MissionSpecSettings(vehicle_config={"bounds": {"velocity": 8.0}}, dt=1.0)
+    assert mission_to_scenario(mission, fence, rally, HOME, fast).horizon <= 10000

@@ -120,6 +120,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -148,7 +149,7 @@ from mission_server.missions.plan_geometry import (
     short_number,
 )
 from mission_server.missions.spec_settings import MissionSpecError, MissionSpecSettings, MovingObstacle
-from mission_server.planning.scenario import Scenario, ScenarioError
+from mission_server.planning.scenario import MAX_HORIZON, Scenario, ScenarioError
 from vehicles import build_model
 from vehicles.base import ModelConfigError
 
@@ -490,9 +491,17 @@ def mission_to_scenario(
         end_point = None
         if end_region is not None:
             end_point = next(iter(rally.values()))[0] if rally else np.zeros(2)
-        horizon = estimate_horizon(start, [(t.center, t.dwell) for t in tasks], end_point,
-                                   s.speed_fraction * top_speed(model), s.dt,
+        speed = s.speed_fraction * top_speed(model)
+        horizon = estimate_horizon(start, [(t.center, t.dwell) for t in tasks], end_point, speed, s.dt,
                                    ordered=s.ordered or any(t.pass_through for t in tasks))
+        if horizon > MAX_HORIZON:
+            flight = horizon * s.dt
+            raise MissionSpecError(
+                f"the mission is about {flight:.0f} s of flight ({flight / 60:.0f} min) at {speed:.3g} m/s, "
+                f"{horizon} steps of {s.dt:g} s: more than the largest horizon, {MAX_HORIZON} steps. For this "
+                f"aircraft set its speed (mission_spec.vehicle_config: {{bounds: {{velocity: ...}}}}) or a longer "
+                f"step (mission_spec.dt, e.g. {s.dt * math.ceil(horizon / (0.8 * MAX_HORIZON)):g}); see "
+                "docs/serve.example.yaml", None, None)
 
     scen_name = name or s.name
     mapping: dict[str, Any] = {
