@@ -555,3 +555,29 @@ def test_sender_process_without_duration_stops_on_sigterm():
         if proc.poll() is None:
             proc.kill()
         proc.communicate(timeout=10)
+
+
+def test_a_task_under_a_parked_aircraft_is_named_as_why_no_plan_exists():
+    """The rest plan around traffic has no solution while a task lies under an aircraft that
+    does not move: that is said at once (the hold's reason), not found by a search that times
+    out; a moving one, or one beside the task, is left to the planner."""
+    from pathlib import Path
+
+    from encoders.mtl import parse
+    from encoders.regions import Region
+    from mission_server.flight.traffic_response import tasks_under_traffic
+    from mission_server.missions.files import load_mission_file
+    from mission_server.missions.translation import mission_to_scenario
+
+    mf = load_mission_file(Path(__file__).resolve().parents[1] / "mission_server" / "missions" / "ws1.plan")
+    sc = mission_to_scenario(mf.mission, mf.fence, mf.rally, mf.home)
+    b = sc.regions["T2"].polygon.centroid
+    disc = Region("ADSBABC123", b.buffer(1.5, 12))
+    spec = parse("F G[0,2] T1 & F G[0,2] T2 & G !ADSBABC123")
+    why = tasks_under_traffic(sc, spec, {"ADSBABC123": disc}, 0.2)
+    assert why == "task T2 lies inside the protection volume of ADSBABC123", why
+    assert tasks_under_traffic(sc, parse("F G[0,2] T1 & G !ADSBABC123"), {"ADSBABC123": disc}, 0.2) is None
+    moving = Region("ADSBABC123", b.buffer(1.5, 12), velocity=(0.0, 1.0))
+    assert tasks_under_traffic(sc, spec, {"ADSBABC123": moving}, 0.2) is None
+    beside = Region("ADSBABC123", Point(b.x + 2.5, b.y).buffer(1.5, 12))
+    assert tasks_under_traffic(sc, spec, {"ADSBABC123": beside}, 0.2) is None

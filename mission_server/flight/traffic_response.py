@@ -15,9 +15,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from shapely.ops import unary_union
 
 from encoders.encoding.problem import EncoderOptions
 from encoders.heuristics.staged import rest_at_end, staged_plan
+from encoders.mtl.syntax import atoms
 from encoders.regions import Region
 from mission_server.flight.cycles import (
     braking_states,
@@ -37,7 +39,7 @@ from mission_server.planning.verification import check_plan
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TrafficResponse", "RestJob", "TrafficMeter"]
+__all__ = ["TrafficResponse", "RestJob", "TrafficMeter", "tasks_under_traffic"]
 
 
 @dataclass
@@ -53,6 +55,7 @@ class RestJob:
     thread: Any = None
     result: tuple[np.ndarray, np.ndarray] | None = None
     error: str = ""
+    blocked: bool = False  # a task lies under traffic that does not move: no plan can exist now
 
 
 class TrafficMeter:
@@ -80,6 +83,24 @@ class TrafficMeter:
         c, who = traffic_clearance(intruders, settings.radius, heights, A[:, [2, 1]], A[:, 0], -A[:, 3])
         if c < rec.traffic_clearance:
             rec.traffic_clearance, rec.traffic_closest = c, who
+
+
+def tasks_under_traffic(truth: Any, spec: Any, traffic: Mapping[str, Region], margin: float) -> str | None:
+    """Why no plan of the rest can exist now, or None: a task still to do whose every point
+    ``margin`` inside it is within ``margin`` of an aircraft's protection volume that does not
+    move (a report of zero speed). A moving one may clear the task later, so it is left to the
+    planner."""
+    still = [a for a in atoms(spec) if a in getattr(truth, "task_dwell", {})]
+    parked = {n: r for n, r in traffic.items() if not r.is_moving}
+    if not still or not parked:
+        return None
+    cover = unary_union([r.polygon.buffer(margin) for r in parked.values()])
+    for name in sorted(still):
+        inner = truth.regions[name].polygon.buffer(-margin)
+        if not inner.is_empty and inner.difference(cover).is_empty:
+            who = ", ".join(sorted(n for n, r in parked.items() if r.polygon.buffer(margin).intersects(inner)))
+            return f"task {name} lies inside the protection volume of {who or 'the traffic'}"
+    return None
 
 
 def _rows(a: np.ndarray, n: int, zero: bool = False) -> np.ndarray:
@@ -209,6 +230,10 @@ class TrafficResponse:
         def work() -> None:
             w0 = time.monotonic()
             try:
+                why = tasks_under_traffic(leg.truth, spec, traffic, s.margin)
+                if why is not None:
+                    job.error, job.blocked = why, True
+                    return
                 r = staged_plan(plan_sc.problem(), options, s.backend, stage_time=max(0.2, min(s.stage_time, budget)),
                                 deadline=deadline, rest=rest)
                 if r is None:
@@ -269,6 +294,7 @@ class TrafficResponse:
             reason = f"the traffic moved while planning ({c[1]})"
         log.info("rest-of-cycle plan (%s, sample %d) not used: %s", job.kind, ks, reason)
         if job.kind == "dodge" or hold is None:
-            return self.begin_hold(leg, rec, pm, k, t_start, f"no plan around the traffic in time ({reason})")
+            what = "no plan around the traffic" if job.blocked else "no plan around the traffic in time"
+            return self.begin_hold(leg, rec, pm, k, t_start, f"{what} ({reason})")
         hold["retry"] = k + 1
         return hold
