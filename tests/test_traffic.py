@@ -581,3 +581,19 @@ def test_a_task_under_a_parked_aircraft_is_named_as_why_no_plan_exists():
     assert tasks_under_traffic(sc, spec, {"ADSBABC123": moving}, 0.2) is None
     beside = Region("ADSBABC123", Point(b.x + 2.5, b.y).buffer(1.5, 12))
     assert tasks_under_traffic(sc, spec, {"ADSBABC123": beside}, 0.2) is None
+
+
+def test_the_allowance_of_a_plan_round_traffic_follows_how_long_the_last_one_took():
+    from types import SimpleNamespace
+
+    from mission_server.flight.settings import ManagerSettings
+    from mission_server.flight.traffic_response import TrafficResponse
+
+    tr = TrafficResponse(ManagerSettings(), SimpleNamespace(speedup=1.0), lambda *a: None, lambda *a: None)
+    assert tr.allowance == 1.0 and tr.m_need(0.5) == 3
+    tr.note_plan_time(1.5)  # a loaded machine: the next one gets 1.95 s
+    assert tr.allowance == pytest.approx(1.95) and tr.m_need(0.5) == 5
+    tr.note_plan_time(30.0)  # at most 4 times the setting
+    assert tr.allowance == 4.0
+    tr.note_plan_time(0.3)  # never below the setting
+    assert tr.allowance == 1.0

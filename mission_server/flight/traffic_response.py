@@ -56,6 +56,7 @@ class RestJob:
     result: tuple[np.ndarray, np.ndarray] | None = None
     error: str = ""
     blocked: bool = False  # a task lies under traffic that does not move: no plan can exist now
+    started: float = 0.0   # monotonic start
 
 
 class TrafficMeter:
@@ -123,10 +124,18 @@ class TrafficResponse:
         self.telemetry = telemetry
         self._status = status
         self._set_reference = set_reference
+        self.allowance = float(settings.traffic_replan_time)
 
     def m_need(self, dt: float) -> int:
-        """Samples a rest-of-cycle plan gets (``traffic_replan_time`` wall seconds, + 1)."""
-        return int(math.ceil(self.settings.traffic_replan_time * max(self.telemetry.speedup, 1e-3) / dt)) + 1
+        """Samples a rest-of-cycle plan gets (``allowance`` wall seconds, + 1)."""
+        return int(math.ceil(self.allowance * max(self.telemetry.speedup, 1e-3) / dt)) + 1
+
+    def note_plan_time(self, seconds: float) -> None:
+        """A rest-of-cycle plan took ``seconds`` (or was still running then): the allowance of
+        the next one is ``traffic_replan_time``, or 1.3 times this when that is more (at most 4
+        times the setting), so that a loaded machine stops missing its budget and holding again."""
+        base = float(self.settings.traffic_replan_time)
+        self.allowance = max(base, min(4.0 * base, 1.3 * float(seconds)))
 
     def measured_state(self, leg: Leg, k: int, t_start: float) -> np.ndarray:
         model, dt = leg.base_plan.vehicle, leg.base_plan.dt
@@ -222,7 +231,7 @@ class TrafficResponse:
         check_sc = with_avoided(shift_moving(leg.base_check, ks * dt), traffic, 0.0, spec=spec) \
             .with_initial_state(x_s)
         job = RestJob(kind=kind, ks=ks, version=pic.version() if pic is not None else leg.version,
-                       names=tuple(sorted(traffic)), budget=budget)
+                       names=tuple(sorted(traffic)), budget=budget, started=time.monotonic())
         options = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
         rest = rest_at_end(plan_sc.vehicle, plan_sc.regions, leg.truth.end_region, pm.altitude)
         deadline = time.monotonic() + budget
@@ -266,6 +275,9 @@ class TrafficResponse:
         pos_idx = list(model.position_index)
         ks = job.ks
         reason = job.error or "late"
+        if not job.blocked:
+            running = job.thread is not None and job.thread.is_alive()
+            self.note_plan_time(time.monotonic() - job.started if running else job.elapsed)
         if job.result is not None and now < t_start + (ks - 0.1) * dt and ks > k:
             X, U = job.result
             states = np.vstack([_rows(leg.states, ks), X])
