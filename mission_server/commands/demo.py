@@ -75,6 +75,7 @@ from mission_server.mavlink.server_config import ServerConfig
 from mission_server.missions.mission_file import MissionFileError
 from mission_server.missions.plan_file import load_plan_file
 from mission_server.planning.plotting import plot_plan
+from mission_server.planning.receding import latency_stats
 
 __all__ = ["add_demo_arguments", "run_demo", "DemoError", "demo_config", "free_udp_port"]
 
@@ -437,9 +438,9 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
     lines.append(("flown spec", f"{verdict}: MTL monitor on the flown LOCAL_POSITION_NED at the {len(f.positions)} "
                                 f"samples, true regions"))
     acc = sum(1 for r in f.replans if r.accepted)
-    lat = [r.latency for r in f.replans if r.status != "skipped"]
-    pct = (f", latency p50 {np.percentile(lat, 50) * 1e3:.0f} ms p95 {np.percentile(lat, 95) * 1e3:.0f} ms"
-           if lat else "")
+    lat = latency_stats(f.replans)
+    ran = any(r.status != "skipped" for r in f.replans)
+    pct = f", latency p50 {lat['p50'] * 1e3:.0f} ms p95 {lat['p95'] * 1e3:.0f} ms" if ran else ""
     lines.append(("replans", f"{len(f.replans)} ({acc} accepted, {f.late} late) at speedup {args.speedup:g}, "
                              f"window {args.window}{pct}"))
     lines.append(("progress", f"MAVSDK mission progress {progress['current']}/{progress['total']}"))

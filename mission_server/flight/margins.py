@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import re
 from collections.abc import Mapping
 from typing import Any
 
 from shapely.ops import polylabel
 
+from encoders.mtl import atoms, parse
 from encoders.regions import Region
 
 #: bound keys of the vehicle blocks that ``derate`` scales (vehicles/*.py)
@@ -71,26 +71,21 @@ def _check_regions_keep_a_point(scenario: Any, margin: float) -> None:
     (the encoder asks the plan to be that deep in a region it visits): else ValueError naming
     the region, how deep it is, and what to change. Scenarios without task names (a plain
     FORMAT.md scenario) are left to the planner."""
-    tasks = list(getattr(scenario, "task_items", None) or ())
     regions = scenario.regions
-    for name in tasks:
+
+    def too_shallow(what: str, depth: float, fix: str) -> ValueError:
+        return ValueError(f"{what} is at most {depth:.2f} m deep, so no point of it is the flight margin {margin:g} m "
+                          f"inside; use a margin below {depth:.2f} m (mission_manager.margin) or {fix}")
+
+    for name, seq in (getattr(scenario, "task_items", None) or {}).items():
         r = regions.get(name)
         if r is None or r.is_moving:
             continue
         depth = inner_radius(r)
         if depth <= margin:
-            seq = scenario.task_items[name]
-            raise ValueError(
-                f"task {name} (mission item {seq}) is at most {depth:.2f} m deep, so no point of it is the flight "
-                f"margin {margin:g} m inside; use a margin below {depth:.2f} m (mission_manager.margin) or a larger "
-                "acceptance radius on the item")
+            raise too_shallow(f"task {name} (mission item {seq})", depth, "a larger acceptance radius on the item")
     end = getattr(scenario, "end_region", None)
     if end:
-        names = [n for n in re.findall(r"[A-Za-z_][A-Za-z0-9_]*", end) if n in regions]
-        depths = {n: inner_radius(regions[n]) for n in names}
-        if depths and max(depths.values()) <= margin:
-            best = max(depths.values())
-            raise ValueError(
-                f"the end region {end} is at most {best:.2f} m deep, so no point of it is the flight margin "
-                f"{margin:g} m inside; use a margin below {best:.2f} m (mission_manager.margin) or a larger "
-                "mission_spec.home_radius")
+        depths = [inner_radius(regions[n]) for n in atoms(parse(end)) if n in regions]
+        if depths and max(depths) <= margin:
+            raise too_shallow(f"the end region {end}", max(depths), "a larger mission_spec.home_radius")

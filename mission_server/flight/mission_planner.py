@@ -133,7 +133,7 @@ class MissionPlanner:
         altitude = self._altitude(mission, spec_settings)
         if altitude is not None:
             spec_settings = dataclasses.replace(spec_settings, altitude=altitude)
-        block, cost = self._vehicle_block(spec_settings)
+        block, cost = vehicle_block(spec_settings)
         try:
             truth = mission_to_scenario(
                 mission, fence, rally, home, dataclasses.replace(spec_settings, vehicle_config=block, cost=cost),
@@ -339,6 +339,3 @@ class MissionPlanner:
             if alt is None:
                 return None
         return float(alt)
-
-    def _vehicle_block(self, spec_settings: Any) -> tuple[dict, Any]:
-        return vehicle_block(spec_settings)

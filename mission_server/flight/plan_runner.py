@@ -112,9 +112,7 @@ class PlanRunner:
         for note in getattr(scenario, "notes", ()):
             if "kept, not acted on" in note:
                 log.info("%s", note)
-        plans = {int(MissionType.MISSION): "mission", int(MissionType.FENCE): "fence",
-                 int(MissionType.RALLY): "rally"}
-        listed = ", ".join(f"{plans.get(int(t), t)} {seq} {command_name(cmd)}" for t, seq, cmd in kept)
+        listed = ", ".join(f"{MissionType(t).name.lower()} {seq} {command_name(cmd)}" for t, seq, cmd in kept)
         self.reporter.status(mavlink.MAV_SEVERITY_INFO, f"{len(kept)} item{'s' if len(kept) > 1 else ''} "
                                                         f"kept, not acted on: {listed}")
 

@@ -92,14 +92,14 @@ def tasks_under_traffic(truth: Any, spec: Any, traffic: Mapping[str, Region], ma
     move (a report of zero speed). A moving one may clear the task later, so it is left to the
     planner."""
     still = [a for a in atoms(spec) if a in getattr(truth, "task_dwell", {})]
-    parked = {n: r for n, r in traffic.items() if not r.is_moving}
-    if not still or not parked:
+    grown = {n: r.polygon.buffer(margin) for n, r in traffic.items() if not r.is_moving}
+    if not still or not grown:
         return None
-    cover = unary_union([r.polygon.buffer(margin) for r in parked.values()])
+    cover = unary_union(list(grown.values()))
     for name in sorted(still):
         inner = truth.regions[name].polygon.buffer(-margin)
         if not inner.is_empty and inner.difference(cover).is_empty:
-            who = ", ".join(sorted(n for n, r in parked.items() if r.polygon.buffer(margin).intersects(inner)))
+            who = ", ".join(sorted(n for n, g in grown.items() if g.intersects(inner)))
             return f"task {name} lies inside the protection volume of {who or 'the traffic'}"
     return None
 

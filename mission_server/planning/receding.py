@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -311,11 +311,16 @@ class RecedingHorizonPlanner:
 
     # ---------------------------------------------------------------- figures
     def latency_stats(self) -> dict[str, float]:
-        lat = np.array([r.latency for r in self.records if r.status != "skipped"])
-        if lat.size == 0:
-            return {"p50": 0.0, "p95": 0.0, "max": 0.0}
-        return {
-            "p50": float(np.percentile(lat, 50)),
-            "p95": float(np.percentile(lat, 95)),
-            "max": float(lat.max()),
-        }
+        return latency_stats(self.records)
+
+
+def latency_stats(records: Sequence[ReplanRecord]) -> dict[str, float]:
+    """p50 / p95 / max latency (s) of the replan ``records`` that ran (zeros for none)."""
+    lat = np.array([r.latency for r in records if r.status != "skipped"])
+    if lat.size == 0:
+        return {"p50": 0.0, "p95": 0.0, "max": 0.0}
+    return {
+        "p50": float(np.percentile(lat, 50)),
+        "p95": float(np.percentile(lat, 95)),
+        "max": float(lat.max()),
+    }
