@@ -34,7 +34,16 @@ Cost, exact: sum_t w1 |u1(t)| + w2 |u2(t)| = sum over edges of w1 s + w2 |j| D /
 absolute speeds when reverse speeds are allowed).
 
 A start heading off the lattice: the first step turns from the exact start heading onto each
-lattice heading within w dt (an exact arc too); from then on the lattice. The lattice is a
+lattice heading within w dt (an exact arc too); from then on the lattice.
+
+A tube about a plan (``PlanningProblem.heading_guide``, headings g(t) of a plan over the
+window): the nodes of sample t are the headings g(t) + i D, i = -R..R (R = TUBE_SPREAD), unwrapped,
+and an edge joins two nodes of consecutive samples whose headings differ by at most w dt (the
+turn of its arc). The guide's own plan is the path i = 0 (its turns are within w dt), so a
+window about the current plan always has that plan among its solutions, and its hint drives the
+solver from the start (the receding windows and the improvement of a first plan that turns on
+the spot, :mod:`encoders.heuristics.stop_turn_go`, whose headings are on no fixed lattice). With
+a terminal heading (``terminal_state``) the nodes that cannot reach it are left out. The lattice is a
 subset of the unicycle's motions, so the MILP's bound holds for the lattice only (a
 ``subset_bound``, FORMAT.md), not for the exact model.
 """
@@ -52,6 +61,8 @@ from vehicles.unicycle import UnicycleModel, arc_step
 
 #: radians: a start heading this close to a lattice heading starts on the lattice
 ON_LATTICE_TOL = 1e-9
+#: lattice steps either side of a guide's heading in a tube (module docstring)
+TUBE_SPREAD = 2
 
 
 def is_arc_model(vehicle) -> bool:
@@ -154,6 +165,39 @@ def build_edges(theta0: float, steps: int, headings: int, turns: int, turn_reach
     return edges, len(ids) + 1
 
 
+def build_tube_edges(theta0: float, guide: np.ndarray, spread: int, D: float, turn_reach: float,
+                     terminal: float | None = None) -> tuple[Edges, int]:
+    """Edges of the tube of headings about ``guide`` (steps + 1,) from heading ``theta0``
+    (module docstring); (edges, node count), node 0 the start. ``terminal``: the heading the
+    last sample must have (nodes that cannot reach it are left out)."""
+    g = np.asarray(guide, dtype=float)
+    W = g.size - 1
+    offsets = np.arange(-spread, spread + 1) * D
+    layers = [np.array([float(theta0)])] + [g[t] + offsets for t in range(1, W + 1)]
+    tol = 1e-9
+    alive = [np.ones(layer.size, bool) for layer in layers]
+    if terminal is not None and math.isfinite(terminal):
+        alive[W] = np.abs(layers[W] - terminal) <= tol
+    for t in range(W - 1, -1, -1):  # backward: a node lives when an edge reaches a living node
+        reach = np.abs(layers[t + 1][None, :] - layers[t][:, None]) <= turn_reach + tol
+        alive[t] = np.any(reach & alive[t + 1][None, :], axis=1)
+    forward = [np.zeros(layer.size, bool) for layer in layers]
+    forward[0][:] = alive[0]
+    ids: dict[tuple[int, int], int] = {(0, 0): 0}
+    step, tail, head, alpha, phi = [], [], [], [], []
+    for t in range(W):
+        reach = np.abs(layers[t + 1][None, :] - layers[t][:, None]) <= turn_reach + tol
+        for a in np.flatnonzero(forward[t]):
+            for b in np.flatnonzero(reach[a] & alive[t + 1]):
+                forward[t + 1][b] = True
+                h = ids.setdefault((t + 1, int(b)), len(ids))
+                step.append(t), tail.append(ids[(t, int(a))]), head.append(h)
+                alpha.append(layers[t][a]), phi.append(layers[t + 1][b] - layers[t][a])
+    edges = Edges(np.array(step, dtype=np.int64), np.array(tail, dtype=np.int64), np.array(head, dtype=np.int64),
+                  np.array(alpha, dtype=float), np.array(phi, dtype=float))
+    return edges, len(ids)
+
+
 def _padded(groups: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
     """(index array (G, width) padded with 0, mask) of variable-length groups."""
     width = max((len(g) for g in groups), default=0)
@@ -185,7 +229,17 @@ class ArcLattice:
         self.headings = K = v.lattice_headings
         self.turns = J = lattice_turns(w, dt, K)
         self.x0 = x0 = np.asarray(ctx.problem.initial_state, dtype=float)
-        self.edges, n_nodes = build_edges(float(x0[2]), W, K, J, w * dt)
+        guide = ctx.problem.heading_guide
+        if guide is not None:
+            term = ctx.problem.terminal_state
+            term_heading = None if term is None or not np.isfinite(term[2]) else float(term[2])
+            self.edges, n_nodes = build_tube_edges(float(x0[2]), guide, TUBE_SPREAD, 2.0 * math.pi / K, w * dt,
+                                                   term_heading)
+        else:
+            self.edges, n_nodes = build_edges(float(x0[2]), W, K, J, w * dt)
+        if guide is not None and not all(np.any(self.edges.step == t) for t in range(W)):
+            raise EncodingError("no path of the heading tube about the guide reaches the terminal heading "
+                                f"(start heading {x0[2]:.4g} rad, turns of at most {w * dt:g} rad per step)")
         if self.edges.step.size == 0 or not np.any(self.edges.step == 0):
             raise EncodingError(f"no lattice heading (K = {K}) is within the first step's turn of {w * dt:g} rad "
                                 "from the start heading: use more lattice_headings")

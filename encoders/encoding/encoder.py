@@ -86,8 +86,15 @@ class Encoding:
         )
 
     def hint_from(self, trajectory_states: np.ndarray, trajectory_inputs: np.ndarray) -> np.ndarray:
-        """A partial solution hint: states and inputs given, everything else free (NaN)."""
+        """A partial solution hint: states and inputs given, everything else free (NaN); with an
+        arc lattice also its edges, speeds and copies when every step of the trajectory is one
+        of its edges (a plan about which a tube of headings was built, for instance)."""
         hint = np.full(self.model.num_variables, np.nan)
+        if (self.lattice is not None and len(trajectory_states) >= self.lattice.steps + 1
+                and len(trajectory_inputs) >= self.lattice.steps):
+            W = self.lattice.steps
+            if self.lattice.hint(hint, np.asarray(trajectory_states)[: W + 1], np.asarray(trajectory_inputs)[:W]):
+                return hint
         w = min(len(trajectory_states), self.states.shape[0])
         hint[self.states[:w].ravel()] = np.asarray(trajectory_states)[:w].ravel()
         wu = min(len(trajectory_inputs), self.inputs.shape[0])

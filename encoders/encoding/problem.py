@@ -109,6 +109,9 @@ class PlanningProblem:
     loop_position: np.ndarray | None = None  # where the loop must end (default: start position)
     tail_positions: np.ndarray | None = None  # (horizon - end, 2): positions after the window
     terminal_state: np.ndarray | None = None  # state at window_end when a tail is given (NaN: free)
+    #: the exact unicycle: the headings (end - start + 1,) of a plan its arc lattice follows (a
+    #: tube of headings about them, :mod:`encoders.encoding.arc_lattice`); None: the fixed lattice
+    heading_guide: np.ndarray | None = None
 
     @property
     def dt(self) -> float:
@@ -141,6 +144,11 @@ class PlanningProblem:
                     f"a reference tail needs {self.horizon - self.end} positions after the window "
                     "and the terminal state"
                 )
+        if self.heading_guide is not None:
+            guide = np.asarray(self.heading_guide, dtype=float)
+            if guide.shape != (self.end - self.start + 1,) or not np.all(np.isfinite(guide)):
+                raise EncodingError(f"a heading guide needs {self.end - self.start + 1} finite headings "
+                                    f"(samples {self.start}..{self.end}), got shape {guide.shape}")
         w = self.weights
         if w.shape != (self.vehicle.n_inputs,):
             raise EncodingError(

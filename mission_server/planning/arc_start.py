@@ -1,7 +1,17 @@
 """The exact unicycle's start: a bound valid for the model, a cost cut, and a first plan.
 
 For an encoding over the unicycle's arc lattice (:mod:`encoders.encoding.arc_lattice`),
-:func:`arc_first_hint`
+:func:`arc_tube_start` (tried first)
+
+1. drives the task route with turns on the spot
+   (:func:`encoders.heuristics.stop_turn_go.stop_turn_go_plan`, milliseconds), kept when it
+   fits the horizon and meets the specification;
+2. encodes the problem again over a tube of headings about that plan (``heading_guide``):
+   the plan is one of its solutions, completed by the spec's binaries and the speeds with its
+   edges fixed (:func:`completed_hint`), and the hint of the MILP that improves it;
+3. computes the chord relaxation's bound, as below, for that encoding.
+
+When that start does not apply, :func:`arc_first_hint`
 
 1. computes the task bound of the chord relaxation
    (:func:`encoders.bounds.chord_relaxation.chord_task_bound`), a lower bound valid for the
@@ -15,6 +25,7 @@ For an encoding over the unicycle's arc lattice (:mod:`encoders.encoding.arc_lat
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -23,12 +34,18 @@ import numpy as np
 from encoders.bounds.chord_relaxation import chord_task_bound, slow_task_plan
 from encoders.bounds.decomposition import add_cost_cut
 from encoders.bounds.relaxation import NotApplicable
-from encoders.encoding.encoder import Encoding
+from encoders.encoding.encoder import Encoding, encode
 from encoders.heuristics.arc_legs import leg_plan
+from encoders.heuristics.stop_turn_go import stop_turn_go_plan
+from encoders.mtl import holds
+from encoders.regions import labels
 from encoders.solvers.backends import SolveSettings, get_backend
 
 #: share of the budget for the chord relaxation's bound
 BOUND_SHARE = 0.3
+#: clearances (m) of the routes driven with turns on the spot that the tube start tries, after
+#: the encoding's own, until one fits the horizon and meets the specification
+ROUTE_CLEARANCES = (0.05, 0.1, 0.2)
 #: seconds at most for the slow point vehicle's dwell starts
 STARTS_TIME = 3.0
 #: the point vehicles whose dwell starts are tried, by their speed's share of the unicycle's
@@ -44,18 +61,59 @@ RESERVE = 2.0
 LEG_BACKEND = "highs"
 
 
-def arc_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | None:
-    """A hint for ``enc``'s lattice MILP within ``budget`` seconds (module docstring), or None;
-    sets ``enc.model_bound`` and the cost cut when the bound applies, and notes what was done."""
+def arc_tube_start(enc: Encoding, budget: float) -> tuple[Encoding, np.ndarray] | None:
+    """(the MILP of a tube of headings about the route driven with turns on the spot, its
+    complete hint) for the problem of ``enc`` (the module docstring's tube start), or None when
+    that plan does not fit the horizon or fails the monitor; the chord bound, when it applies,
+    is the new encoding's ``model_bound`` and its cost cut."""
     t0 = time.perf_counter()
+    p = enc.problem
+    for clearance in sorted({enc.options.clearance, *ROUTE_CLEARANCES}):
+        # a route farther from the obstacles can be quicker (a moving one passed sooner)
+        plan = stop_turn_go_plan(p, dataclasses.replace(enc.options, clearance=max(clearance, enc.options.clearance)),
+                                 max_steps=p.horizon)
+        if plan is None:
+            continue
+        X, U = plan
+        pad = p.horizon - U.shape[0]
+        X = np.vstack([X, np.repeat(X[-1:], pad, axis=0)])
+        U = np.vstack([U, np.zeros((pad, U.shape[1]))])
+        if holds(p.spec, labels(p.regions, X[:, :2], p.dt), p.dt):
+            break
+    else:
+        enc.notes.append("no route driven with turns on the spot meets the specification within the horizon")
+        return None
+    tube = encode(dataclasses.replace(p, heading_guide=X[:, 2].copy()), enc.options)
+    tube.notes = list(enc.notes) + [f"route driven with turns on the spot: cost "
+                                    f"{float(np.sum(np.abs(U) @ p.weights)):.6g} "
+                                    f"({time.perf_counter() - t0:.2f} s); MILP over a tube of headings about it"]
+    _chord_bound(tube, max(BOUND_SHARE * budget, 0.5))
+    hint = completed_hint(tube, tube.hint_from(X, U), get_backend(LEG_BACKEND),
+                          max(0.25 * (budget - (time.perf_counter() - t0)), 1.0))
+    return tube, hint
+
+
+def _chord_bound(enc: Encoding, time_limit: float):
+    """The chord relaxation's task bound as ``enc.model_bound`` and its cost cut (noted); the
+    bound's result, or None when it does not apply."""
     try:
-        tb = chord_task_bound(enc.problem, time_limit=max(BOUND_SHARE * budget, 0.5))
+        tb = chord_task_bound(enc.problem, time_limit=time_limit)
     except (NotApplicable, ValueError) as exc:
         enc.notes.append(f"chord bound not applicable: {exc}")
         return None
     enc.model_bound = float(tb.bound)
     add_cost_cut(enc.model, tb.bound)
     enc.notes.append(f"chord bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
+    return tb
+
+
+def arc_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | None:
+    """A hint for ``enc``'s lattice MILP within ``budget`` seconds (module docstring), or None;
+    sets ``enc.model_bound`` and the cost cut when the bound applies, and notes what was done."""
+    t0 = time.perf_counter()
+    tb = _chord_bound(enc, max(BOUND_SHARE * budget, 0.5))
+    if tb is None:
+        return None
     plan, best = None, math.inf
     weights = enc.problem.weights
     for scale in SPEED_SCALES:
@@ -79,10 +137,10 @@ def arc_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | N
     hint = np.full(enc.model.num_variables, np.nan)
     if not enc.lattice.hint(hint, *plan):
         return None
-    return _completed(enc, hint, get_backend(backend), max(budget - (time.perf_counter() - t0), 2.0))
+    return completed_hint(enc, hint, get_backend(backend), max(budget - (time.perf_counter() - t0), 2.0))
 
 
-def _completed(enc: Encoding, hint: np.ndarray, backend, time_limit: float) -> np.ndarray:
+def completed_hint(enc: Encoding, hint: np.ndarray, backend, time_limit: float) -> np.ndarray:
     """A complete solution of ``enc``'s MILP with the lattice's edges fixed to ``hint``'s (the
     spec's and obstacles' binaries solved for), or ``hint`` itself when there is none."""
     m = enc.model

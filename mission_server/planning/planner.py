@@ -49,7 +49,7 @@ from encoders.mtl.syntax import (
     Until,
 )
 from encoders.solvers.backends import BACKENDS, Progress, SolveResult, SolveSettings, get_backend, relative_gap
-from mission_server.planning.arc_start import arc_first_hint
+from mission_server.planning.arc_start import arc_first_hint, arc_tube_start
 from mission_server.planning.json_numbers import json_number, json_rows
 from mission_server.planning.strategies import guide_budget, guided_first_hint, needs_guide, solve
 from mission_server.planning.verification import VerificationReport, always_avoided_windows, check_plan
@@ -264,18 +264,34 @@ def plan_scenario(
     enc = encode_scenario(scenario, settings)
     if on_built is not None:
         on_built(enc)
-    if hint is None and needs_guide(enc):  # the car (mission_server.planning.strategies)
+    if hint is None:
         t0 = time.perf_counter()
-        hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
-        left = max(settings.time_limit - (time.perf_counter() - t0), 1.0)
-        settings = dataclasses.replace(settings, time_limit=left)
-    elif hint is None and enc.lattice is not None and not stop_at_first:  # the exact unicycle
-        t0 = time.perf_counter()
-        hint = arc_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
-        left = max(settings.time_limit - (time.perf_counter() - t0), 1.0)
-        settings = dataclasses.replace(settings, time_limit=left)
+        enc, hint = first_hint(enc, settings.backend, settings.time_limit, stop_at_first=stop_at_first)
+        spent = time.perf_counter() - t0
+        if spent > 1e-3:
+            settings = dataclasses.replace(settings, time_limit=max(settings.time_limit - spent, 1.0))
     return solve_encoding(scenario, settings, enc, progress, hint=hint, stop_at_first=stop_at_first,
                           progress_every=progress_every)
+
+
+def first_hint(enc: Encoding, backend: str, time_limit: float, *, stop_at_first: bool = False
+               ) -> tuple[Encoding, np.ndarray | None]:
+    """(the encoding to solve, a first solution hint for it or None) for models whose MILP
+    rarely finds a first plan alone, within a share of ``time_limit``
+    (:func:`mission_server.planning.strategies.guide_budget`): the car's guide
+    (:func:`mission_server.planning.strategies.guided_first_hint`); the exact unicycle's route
+    driven with turns on the spot, whose tube of headings is then the encoding
+    (:func:`mission_server.planning.arc_start.arc_tube_start`), else its leg-by-leg lattice
+    plan (:func:`mission_server.planning.arc_start.arc_first_hint`; not for ``stop_at_first``)."""
+    if needs_guide(enc):  # the car (mission_server.planning.strategies)
+        return enc, guided_first_hint(enc, backend, guide_budget(time_limit))
+    if enc.lattice is not None:  # the exact unicycle
+        start = arc_tube_start(enc, guide_budget(time_limit))
+        if start is not None:  # the route driven with turns on the spot, improved over a tube about it
+            return start
+        if not stop_at_first:
+            return enc, arc_first_hint(enc, backend, guide_budget(time_limit))
+    return enc, None
 
 
 def solve_encoding(

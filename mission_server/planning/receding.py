@@ -61,6 +61,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from encoders.encoding.arc_lattice import is_arc_model
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, EncodingError
 from encoders.mtl import holds
@@ -212,6 +213,9 @@ class RecedingHorizonPlanner:
             tail_positions=tail,
             terminal_state=self.plan_states[end] if use_tail else None,
             loop_position=self.plan_states[0, self._pos] if sc.loop else None,
+            # the exact unicycle: its lattice is a tube of headings about the current plan, which
+            # is then among the window's solutions (encoders.encoding.arc_lattice)
+            heading_guide=self.plan_states[k : end + 1, 2].copy() if is_arc_model(self.model) else None,
         )
         t0 = time.perf_counter()
         try:

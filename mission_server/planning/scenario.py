@@ -843,6 +843,10 @@ def load_scenario(path: str | Path) -> Scenario:
 # ----------------------------------------------------------------------------- shipped scenarios
 
 
+#: the sub-folder of the shipped scenarios with the exact unicycle's cases (as in shared/scenarios)
+UNICYCLE_FOLDER = "unicycle"
+
+
 def _embedded_dir():
     return resources.files("mission_server") / "scenarios"
 
@@ -873,6 +877,10 @@ def resolve_scenario(name_or_path: str | Path) -> Path:
     if stem in names and len(p.parts) == 1:
         res = _embedded_dir() / f"{stem}.yaml"
         return Path(str(res))
+    unicycle = _embedded_dir() / UNICYCLE_FOLDER
+    arcs = sorted(q.name[: -len(".yaml")] for q in unicycle.iterdir() if q.name.endswith(".yaml"))
+    if stem in arcs and len(p.parts) == 1:
+        return Path(str(unicycle / f"{stem}.yaml"))
     what = "is a directory" if is_dir else "no such file"
     raise ScenarioError(text, FILE_KEY, f"{what}, and not the name of a shipped scenario; "
-                                        f"shipped scenarios: {', '.join(names)}")
+                                        f"shipped scenarios: {', '.join(names + arcs)}")

@@ -5,9 +5,10 @@
 1. **Initial plan.** A full-horizon plan of the scenario, encoded with the closed-loop
    margins (``EncoderOptions(inset=margin, clearance=margin)``, default 0.1 m: "inside" a
    region is planned 0.1 m deep, "outside" 0.1 m clear), solved within ``time_limit`` and
-   checked by :func:`mission_server.planning.verification.check_plan`. For a piecewise-affine model
-   (the car) the solve is hinted with :func:`mission_server.planning.strategies.guided_first_hint`
-   (computed first, at most min(60 s, time_limit / 2) more). It is the first reference of
+   checked by :func:`mission_server.planning.verification.check_plan`. For the car and the
+   exact unicycle the solve starts from :func:`mission_server.planning.planner.first_hint`
+   (the car's guide; the unicycle's route driven with turns on the spot, then a tube of
+   headings about it), computed first within a share of the time limit. It is the first reference of
    the :class:`~mission_server.planning.receding.RecedingHorizonPlanner` (whose window problems use the
    same margins) and its objective is the ``reference_cost``.
 2. **Loop** k = 0 .. N-1, with x(k) the plant's state at sample k:
@@ -60,9 +61,8 @@ from encoders.mtl import holds, robustness
 from encoders.regions import Region, labels, margins
 from encoders.solvers.backends import BACKENDS
 from mission_server.planning.json_numbers import json_number, json_rows
-from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
+from mission_server.planning.planner import PlanResult, PlanSettings, first_hint, solve_encoding
 from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
-from mission_server.planning.strategies import guide_budget, guided_first_hint, needs_guide
 from mission_server.planning.verification import always_avoided_windows
 from mission_server.simulation.tracking import TrackingController
 from vehicles.plants import plant_for
@@ -277,9 +277,11 @@ def initial_plan(scenario, settings: SimulateSettings, *, stop_at_first: bool = 
     enc = encode(problem, dataclasses.replace(settings.encoder_options, task_bound="prove"))
     plan_settings = PlanSettings(backend=settings.backend, time_limit=settings.time_limit,
                                  gap=0.01, threads=max(settings.threads, 1), clearance=settings.margin)
-    hint = None
-    if needs_guide(enc):  # the car: see mission_server.planning.strategies
-        hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
+    t0 = time.perf_counter()
+    enc, hint = first_hint(enc, settings.backend, settings.time_limit, stop_at_first=stop_at_first)
+    spent = time.perf_counter() - t0
+    if spent > 1e-3:
+        plan_settings = dataclasses.replace(plan_settings, time_limit=max(settings.time_limit - spent, 1.0))
     return solve_encoding(scenario, plan_settings, enc, hint=hint, stop_at_first=stop_at_first)
 
 

@@ -25,6 +25,12 @@ Weights (Bryson's rule: each entry is 1 / (acceptable magnitude)^2):
 * R: ``1 / r^2`` with r half the width of the input's bound box when finite (thrust, torques,
   accelerations, speed, turn rate), else 1.
 
+The exact unicycle has no affine modes: its gain is the LQR gain of the exact step's
+linearization about the planned state and input, (A, B) = the Jacobians of
+:func:`vehicles.unicycle.arc_step` (central differences), with the planned speed raised to at
+least ``UNICYCLE_NOMINAL_SPEED`` (at zero speed, a turn on the spot, the sideways error cannot
+be steered within the step and the pair is not stabilizable).
+
 A mode whose (A, B) is not stabilizable (the DARE has no stabilizing solution; only possible
 for a user's ``linear`` model) gets K = 0, i.e. pure feedforward, and is listed in
 ``TrackingController.unstabilizable``.
@@ -38,11 +44,14 @@ import numpy as np
 import scipy.linalg
 
 from vehicles.base import VehicleModel
+from vehicles.unicycle import arc_step
 
 __all__ = ["TrackingController", "bryson_weights", "lqr_gain"]
 
 #: state names treated as positions (weighted by the position tolerance)
 POSITION_STATES = ("x", "y", "z")
+#: m/s: the least speed the unicycle's linearization is taken at (module docstring)
+UNICYCLE_NOMINAL_SPEED = 1.0
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -118,9 +127,24 @@ class TrackingController:
         self.lower = np.asarray(model.input_lower, dtype=float)
         self.upper = np.asarray(model.input_upper, dtype=float)
 
-    def gain_for(self, x_plan: np.ndarray) -> np.ndarray:
-        """The gain of the mode of the planned state."""
+    def gain_for(self, x_plan: np.ndarray, u_plan: np.ndarray | None = None) -> np.ndarray:
+        """The gain of the mode of the planned state (the exact unicycle: of its linearization
+        about the planned state and input, module docstring)."""
+        if not self.model.modes:
+            return self._unicycle_gain(np.asarray(x_plan, float), np.zeros(2) if u_plan is None else u_plan)
         return self.gains[self.model.mode_of(x_plan)]
+
+    def _unicycle_gain(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        dt = self.model.dt
+        v = max(float(u[0]), min(UNICYCLE_NOMINAL_SPEED, float(self.upper[0])))
+        u = np.array([v, float(u[1])])
+        h = 1e-6
+        A = np.column_stack([(arc_step(x + h * e, u, dt) - arc_step(x - h * e, u, dt)) / (2 * h) for e in np.eye(3)])
+        B = np.column_stack([(arc_step(x, u + h * e, dt) - arc_step(x, u - h * e, dt)) / (2 * h) for e in np.eye(2)])
+        try:
+            return lqr_gain(A, B, self.Q, self.R)
+        except (np.linalg.LinAlgError, ValueError):
+            return np.zeros((2, 3))
 
     def control(self, x: np.ndarray, x_plan: np.ndarray, u_plan: np.ndarray) -> np.ndarray:
         """The input to apply at the measured state ``x``, tracking (``x_plan``, ``u_plan``)."""
@@ -131,7 +155,7 @@ class TrackingController:
             raise ValueError(f"states must have shape ({self.model.n_states},)")
         if u_plan.shape != (self.model.n_inputs,):
             raise ValueError(f"u_plan must have shape ({self.model.n_inputs},)")
-        u = u_plan + self.gain_for(x_plan) @ (x_plan - x)
+        u = u_plan + self.gain_for(x_plan, u_plan) @ (x_plan - x)
         return np.clip(u, self.lower, self.upper)
 
     __call__ = control
