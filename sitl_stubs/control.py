@@ -32,11 +32,17 @@ bound is hit (damping ratio sqrt(kv / (4 kp))). Then, per model:
 - Car (unicycle x y theta; speed, turn rate): the horizontal v_cmd gives the heading to
   drive, theta_d = atan2(v_cmd), and
 
-      turn_rate = clip(kh wrap(theta_d - theta)),   speed = clip(|v_cmd| max(cos(err), 0)),
+      turn_rate = clip(kh wrap(theta_d - theta) + r_ff),   speed = clip(|v_cmd| max(cos(err), 0)),
 
   so the car turns on the spot when the target is behind it and never reverses (the
-  planner's speed bound is [0, 3]). Within ``arrive_radius`` of a position target with no
-  (or zero) velocity feed-forward it stops, turning to the requested yaw if one is given.
+  planner's speed bound is [0, 3]); a yaw rate in the setpoint is added to the turn rate as
+  its feed-forward (the arcs of an exact unicycle plan). Within ``arrive_radius`` of a
+  position target with no (or zero) velocity feed-forward it stops, turning to the requested
+  yaw if one is given (turn_rate = kh wrap(yaw - theta) + the yaw rate feed-forward). A pose
+  (a yaw with zero velocity feed-forward: a turn on the spot) farther than that is held the
+  same way, the position error closed only along the heading (speed = the forward part of
+  v_cmd): steering toward a point a few centimetres off would turn the car away from the
+  heading it must leave with.
 """
 
 from __future__ import annotations
@@ -163,19 +169,24 @@ class CarController:
         vcmd = velocity_command(p, sp, self.kp, vmax, 2)
         vcmd = np.where(np.isfinite(vcmd), vcmd, 0.0)  # a unicycle takes no accelerations
         vff = np.where(np.isfinite(sp.velocity[0:2]), sp.velocity[0:2], 0.0)
+        vff = np.where(np.abs(vff) < 1e-6, 0.0, vff)  # (a float's residue of a zero velocity is none)
         at_target = (np.all(np.isfinite(sp.position[0:2])) and not np.any(vff)
                      and math.hypot(*(sp.position[0:2] - p)) < self.arrive_radius)
         speed = math.hypot(vcmd[0], vcmd[1])
-        if at_target or speed < 1e-3:
-            turn = 0.0
+        rate_ff = sp.yaw_rate if math.isfinite(sp.yaw_rate) else 0.0
+        pose = math.isfinite(sp.yaw) and not np.any(vff)  # a pose to hold (a turn on the spot)
+        if at_target or speed < 1e-3 or pose:
+            turn = rate_ff
             if math.isfinite(sp.yaw):
-                turn = self.kh * wrap_pi(sp.yaw - th)
-            elif math.isfinite(sp.yaw_rate):
-                turn = sp.yaw_rate
+                turn += self.kh * wrap_pi(sp.yaw - th)
             turn = min(max(turn, -self.turn_max), self.turn_max)
-            return np.array([max(self.speed_lo, 0.0), turn])
+            fwd = max(self.speed_lo, 0.0)
+            if pose and not at_target:  # close the position error along the heading only
+                along = float(vcmd @ np.array([math.cos(th), math.sin(th)]))
+                fwd = min(max(along, self.speed_lo, 0.0), self.speed_hi)
+            return np.array([fwd, turn])
         err = wrap_pi(math.atan2(vcmd[1], vcmd[0]) - th)
-        turn = min(max(self.kh * err, -self.turn_max), self.turn_max)
+        turn = min(max(self.kh * err + rate_ff, -self.turn_max), self.turn_max)
         fwd = min(max(speed * max(math.cos(err), 0.0), self.speed_lo), self.speed_hi)
         return np.array([fwd, turn])
 

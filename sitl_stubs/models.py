@@ -28,8 +28,9 @@ from vehicles import build_model
 from vehicles.base import G, VehicleModel
 from vehicles.plants import DoubleIntegratorPlant, QuadrotorPlant, UnicyclePlant
 
-#: models the stub can fly
-MODEL_NAMES = ("quadrotor", "car", "double_integrator")
+#: models the stub can fly (``unicycle``: the ``car``'s exact unicycle, with the bounds of the
+#: unicycle's scenario)
+MODEL_NAMES = ("quadrotor", "car", "unicycle", "double_integrator")
 
 
 class Plant(Protocol):
@@ -103,7 +104,8 @@ def default_scenario(model: str) -> Path:
     """Path of the embedded scenario whose vehicle block is the default for ``model``."""
     if model not in MODEL_NAMES:
         raise ValueError(f"unknown model {model!r}; the stub flies {', '.join(MODEL_NAMES)}")
-    ref = resources.files("mission_server") / "scenarios" / f"ws1-{model}-phi1.yaml"
+    shipped = resources.files("mission_server") / "scenarios"
+    ref = shipped / "unicycle" / "ws1-unicycle-phi1.yaml" if model == "unicycle" else shipped / f"ws1-{model}-phi1.yaml"
     return Path(str(ref))
 
 
@@ -150,6 +152,6 @@ def load_stub_model(model: str, scenario: str | Path | None = None) -> StubModel
         bounds["torque_z"] = (-tx * inertia[2] / inertia[0], tx * inertia[2] / inertia[0])
         return StubModel("quadrotor", vm, QuadrotorYawPlant(base), bounds, aerial=True,
                          mass=mass, inertia=inertia, g=g)  # type: ignore[arg-type]
-    if model == "car":
+    if model in ("car", "unicycle"):  # the car is flown as what it is: the exact unicycle
         return StubModel("car", vm, UnicyclePlant(), bounds, aerial=False)
     return StubModel("double_integrator", vm, DoubleIntegratorPlant(), bounds, aerial=False)

@@ -214,6 +214,41 @@ def test_demo_command_mavsdk_uploads_starts_and_follows_the_ws1_mission_to_the_e
     assert f.satisfied and f.late <= len(f.replans)
 
 
+@pytest.mark.slow
+def test_demo_car_drives_the_exact_unicycle_plan_it_was_given(tmp_path, capsys):
+    """``demo --vehicle car``: the ground robot is planned as the exact unicycle (the route
+    driven with turns on the spot, improved over a tube of headings) and the stub's unicycle
+    drives it: every task done, the flown samples near the plan flown, the flown
+    LOCAL_POSITION_NED inside the inclusion fence and clear of the exclusion fences."""
+    from mission_server.commands.cli import main
+
+    out = tmp_path / "car"
+    rc = main(["demo", "--vehicle", "car", "--speedup", str(SPEEDUP), "--time-limit", "8", "--out", str(out),
+               "--timeout", "150"])
+    text = capsys.readouterr().out
+    print(text)
+    assert rc == 0, text[-3000:]
+    assert "NOT done" not in text and re.search(r"flown spec\s+satisfied", text)
+    assert re.search(r"inclusion fence\s+stayed inside", text)
+    log = json.loads((out / "demo_flight.json").read_text())
+    assert log["satisfied"] is True and set(log["tasks_done"]) == {"T1", "T2", "T3"}
+    flown, plan = np.array(log["positions"]), np.array(log["flown_plan_positions"])
+    n = min(len(flown), len(plan))
+    dev = np.linalg.norm(flown[:n] - plan[:n], axis=1)
+    print(f"car: flown samples within {dev.max():.3f} m of the plan, {log['late_replans']} late replans "
+          f"of {len(log['replans'])}")
+    assert dev.max() <= 0.3, f"the unicycle drove {dev.max():.2f} m off its plan"
+    assert re.search(rf"tracking\s+flown samples within {dev.max():.2f} m", text)
+    mf = load_plan_file(PLAN)
+    incl, excl = local_polygons(mf.fence, LocalFrame(*mf.home))
+    T = np.array(log["telemetry_ned"])
+    pts = shapely.points(T[:, 2], T[:, 1])  # (east, north)
+    for k, poly in enumerate(excl):
+        assert float(shapely.distance(poly, pts).min()) > 0.05, f"drove into exclusion fence {k}"
+    for poly in incl:
+        assert np.all(shapely.contains(poly, pts)), "left the inclusion fence"
+
+
 def _port_free(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         try:

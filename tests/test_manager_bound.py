@@ -70,14 +70,14 @@ def test_the_staged_plan_is_improved_by_its_obstacle_sides(monkeypatch):
     from mission_server.missions.plan_file import load_plan_file
 
     staged: list = []
-    real = mp.staged_plan
+    real = mp.task_by_task_plan
 
     def recording(*args, **kw):
         got = real(*args, **kw)
         staged.append(got)
         return got
 
-    monkeypatch.setattr(mp, "staged_plan", recording)
+    monkeypatch.setattr(mp, "task_by_task_plan", recording)
     mf = load_plan_file(str(resources.files("mission_server") / "missions" / "ws1.plan"))
     settings = ManagerSettings.from_config(demo_config())
     settings.moving_obstacles, settings.home = tuple(mf.moving_obstacles), tuple(mf.home)

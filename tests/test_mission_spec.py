@@ -330,8 +330,12 @@ def test_settings_from_config():
 def test_vehicle_choice_and_initial_state():
     sc = simple(vehicle="double_integrator", altitude=2.0)
     assert sc.vehicle.name == "double_integrator" and sc.vehicle.n_states == 4
-    sc = simple(vehicle="car")
+    sc = simple(vehicle="car")  # a ground robot drives what it plans: the exact unicycle
+    assert sc.vehicle.name == "unicycle"
+    sc = simple(vehicle="car_linearized")  # the seed paper's model, by its name
     assert sc.vehicle.name == "car"
+    sc = simple(vehicle="unicycle")
+    assert sc.vehicle.name == "unicycle" and sc.vehicle.lattice_headings == 16
     sc = simple(altitude=2.0)
     assert sc.initial_state[list(sc.vehicle.state_names).index("z")] == 2.0
     sc = mission_to_scenario([wp(0, 3, 3)], polygon(0, 5001, SQUARE), [], HOME, None,

@@ -108,8 +108,9 @@ def test_qgc_survey_flies_on_an_arducopter_shown_as_auto():
         assert rig.qgc.upload(survey_fence(), mavlink.MAV_MISSION_TYPE_FENCE) == mavlink.MAV_MISSION_ACCEPTED
         assert rig.qgc.upload(survey_rally(), mavlink.MAV_MISSION_TYPE_RALLY) == mavlink.MAV_MISSION_ACCEPTED
         rig.upload(survey_mission())
-        texts = rig.qgc.texts()
-        assert any("kept, not acted on" in t for t in texts), texts
+        # (the report follows "ready" on the ground link: waited for, not read at once)
+        kept = rig.qgc.wait(lambda m: m.get_type() == "STATUSTEXT" and "kept, not acted on" in m.text, 5.0, 0)
+        assert kept is not None, rig.qgc.texts()
         assert rig.qgc.start_mission(), ("QGC: Unable to start mission", rig.manager.events, rig.qgc.texts())
         wait_guided_flight(rig, 20)
         hb = next_heartbeat(rig)

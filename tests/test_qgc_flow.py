@@ -547,7 +547,9 @@ def test_qgc_survey_with_camera_items_fence_return_point_and_zero_holds_flies_on
         assert rig.qgc.upload(survey_fence(), mavlink.MAV_MISSION_TYPE_FENCE) == mavlink.MAV_MISSION_ACCEPTED
         assert rig.qgc.upload(survey_rally(), mavlink.MAV_MISSION_TYPE_RALLY) == mavlink.MAV_MISSION_ACCEPTED
         rig.upload(survey_mission())
-        assert any("kept, not acted on" in t for t in rig.qgc.texts()), rig.qgc.texts()
+        # (the report follows "ready" on the ground link: waited for, not read at once)
+        kept = rig.qgc.wait(lambda m: m.get_type() == "STATUSTEXT" and "kept, not acted on" in m.text, 5.0, 0)
+        assert kept is not None, rig.qgc.texts()
         assert rig.qgc.start_mission(), ("QGC: Unable to start mission", rig.manager.events)
         assert rig.manager.wait_state(["complete", "aborted"], 60), rig.manager.events
         assert rig.manager.state == "complete" and rig.manager.flight.satisfied, rig.manager.events

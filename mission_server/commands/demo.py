@@ -20,9 +20,9 @@
    prints the server's STATUSTEXTs and the mission progress until the mission is complete;
 4. prints a summary (tasks done and when, the smallest distance of the flown
    LOCAL_POSITION_NED to each obstacle and to the inclusion fence, the monitor's verdict on
-   the flown samples, replans, wall times) and writes the plot of the flown trajectory to
-   ``DIR/demo.png`` (:func:`mission_server.planning.plotting.plot_plan`) and the flight to
-   ``DIR/demo_flight.json``.
+   the flown samples, how far they were from the plan flown, replans, wall times) and writes
+   the plot of the flown trajectory to ``DIR/demo.png``
+   (:func:`mission_server.planning.plotting.plot_plan`) and the flight to ``DIR/demo_flight.json``.
 
 Everything started is stopped at the end, on an error and on Ctrl-C (SIGINT / SIGTERM): the
 MAVSDK instance is destroyed, the server and the manager stopped (their sockets closed), the
@@ -81,7 +81,10 @@ __all__ = ["add_demo_arguments", "run_demo", "DemoError", "demo_config", "free_u
 
 EXIT_FAILED = EXIT_INTERNAL  # the demo could not run to the end
 EXIT_REFUSED = EXIT_INFEASIBLE  # the server refused the mission
-VEHICLES = ("quadrotor", "double_integrator", "car")
+#: a car (the ground robot) is planned as the exact unicycle, car_linearized with the seed
+#: paper's linearization (mission_server.missions.spec_settings.VEHICLE_MODELS); the stub
+#: vehicle flies both as the exact unicycle
+VEHICLES = ("quadrotor", "double_integrator", "car", "unicycle", "car_linearized")
 
 
 class DemoError(RuntimeError):
@@ -113,7 +116,9 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="simulated seconds per wall second of the stub vehicle (default 4)")
     p.add_argument("--out", default="demo-out", metavar="DIR",
                    help="folder for demo.png and demo_flight.json (default ./demo-out)")
-    p.add_argument("--vehicle", choices=VEHICLES, default="quadrotor", help="vehicle model (default quadrotor)")
+    p.add_argument("--vehicle", choices=VEHICLES, default="quadrotor",
+                   help="vehicle (default quadrotor; car: the ground robot, planned as the exact unicycle; "
+                        "car_linearized: the seed paper's linearized car)")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
                    help="the autopilot the stub vehicle plays: px4 (default) or ardupilot (ArduCopter, quadrotor only)")
     p.add_argument("--time-limit", type=positive_float, default=20.0, metavar="S",
@@ -151,7 +156,8 @@ class _Stub:
         env = dict(os.environ)
         env["PYTHONPATH"] = str(root) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_stubs.vehicle", "--model", vehicle, "--mavlink", f"udpin:127.0.0.1:{port}",
+            [sys.executable, "-m", "sitl_stubs.vehicle", "--model", "car" if vehicle == "car_linearized" else vehicle,
+             "--mavlink", f"udpin:127.0.0.1:{port}",
              "--home", ",".join(repr(float(h)) for h in home), "--speedup", repr(float(speedup)),
              "--autopilot", autopilot],
             cwd=str(root), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -437,6 +443,13 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
         verdict += f" (robustness {f.robustness:.2f} m)"
     lines.append(("flown spec", f"{verdict}: MTL monitor on the flown LOCAL_POSITION_NED at the {len(f.positions)} "
                                 f"samples, true regions"))
+    flown_plan = np.asarray(f.plan_positions if f.plan_positions is not None else pm.plan.positions, dtype=float)
+    n_common = min(len(f.positions), len(flown_plan))
+    if n_common:
+        dev = np.linalg.norm(np.asarray(f.positions, dtype=float)[:n_common] - flown_plan[:n_common], axis=1)
+        worst = int(np.argmax(dev))
+        lines.append(("tracking", f"flown samples within {dev.max():.2f} m of the plan flown (farthest at "
+                                  f"t = {worst * truth.dt:g} s, mean {dev.mean():.2f} m)"))
     acc = sum(1 for r in f.replans if r.accepted)
     lat = latency_stats(f.replans)
     ran = any(r.status != "skipped" for r in f.replans)
@@ -458,6 +471,7 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
         "times": [float(x) for x in np.arange(len(flown)) * truth.dt], "positions": flown.tolist(),
         "telemetry_ned": [list(map(float, row)) for row in f.telemetry],
         "planned_positions": np.asarray(pm.plan.positions).tolist(),
+        "flown_plan_positions": flown_plan.tolist(),
         "replans": [r.to_json() for r in f.replans], "late_replans": f.late,
         "wall_time_s": time.monotonic() - wall0, "speedup": args.speedup,
     }

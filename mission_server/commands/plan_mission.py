@@ -3,7 +3,8 @@
 ::
 
     python -m mission_server plan-mission ws1.plan [--home LAT,LON,ALT] [--fence FENCEFILE]
-        [--ordered] [--vehicle quadrotor|car|double_integrator] [--horizon N] [--config server.yaml]
+        [--ordered] [--vehicle quadrotor|car|unicycle|car_linearized|double_integrator]
+        [--horizon N] [--config server.yaml]
         [--time-limit S] [--backend scip|highs|cpsat] [--out plan.json] [--plot plan.png]
         [--scenario-out mission.yaml] [--quiet]
         [--bare [--find-horizon] [--first-plan] [--encoding default|paper]]
@@ -87,13 +88,18 @@ from mission_server.flight.settings import ManagerSettings
 from mission_server.missions.files import load_mission_file
 from mission_server.missions.items import ItemError, MissionType, validate_plan
 from mission_server.missions.mission_file import MissionFile, MissionFileError
-from mission_server.missions.spec_settings import MissionSpecError, MissionSpecSettings, parse_mission_config
+from mission_server.missions.spec_settings import (
+    MISSION_VEHICLES,
+    MissionSpecError,
+    MissionSpecSettings,
+    parse_mission_config,
+)
 from mission_server.missions.translation import MissionScenario, mission_to_scenario
 from mission_server.planning.planner import PlanResult, PlanSettings, PlanSettingsError, plan_scenario, search_horizon
 
 __all__ = ["add_plan_mission_arguments", "run_plan_mission", "plan_file_json"]
 
-VEHICLES = ("quadrotor", "car", "double_integrator")
+VEHICLES = MISSION_VEHICLES
 RETRIES = 2  # an estimated horizon proven infeasible is doubled at most this many times
 
 #: the options of the bare plan when they are not given (serve's come from its settings)
@@ -126,7 +132,9 @@ def add_plan_mission_arguments(p: argparse.ArgumentParser) -> None:
                         "alone) instead of as serve would fly it")
     p.add_argument("--ordered", action="store_true", default=None,
                    help="keep the upload order: each task not entered before the previous one was")
-    p.add_argument("--vehicle", choices=VEHICLES, default=None, help="vehicle model (default quadrotor)")
+    p.add_argument("--vehicle", choices=VEHICLES, default=None,
+                   help="vehicle (default quadrotor; car: planned as the exact unicycle; car_linearized: the seed "
+                        "paper's linearized car)")
     p.add_argument("--default-radius", type=positive_float, default=None, metavar="M",
                    help="task radius when an item gives 0 (default 1.0 m)")
     p.add_argument("--spec", metavar="TEMPLATE", default=None,

@@ -28,11 +28,13 @@ from pymavlink.dialects.v20.common import (
 from encoders.bounds.decomposition import BOUND_GAP_SHARE, add_cost_cut
 from encoders.bounds.relaxation import NotApplicable
 from encoders.bounds.search import encoding_options, task_bound
+from encoders.encoding.arc_lattice import is_arc_model
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, EncodingError
-from encoders.heuristics.staged import rest_at_end, staged_plan
+from encoders.heuristics.first_plan import task_by_task_plan
+from encoders.heuristics.staged import rest_at_end
 from encoders.regions import Region
-from encoders.solvers.backends import relative_gap
+from encoders.solvers.backends import get_backend, relative_gap
 from mission_server.flight.cycles import rest_spec, shift_moving, with_avoided
 from mission_server.flight.margins import derate_bounds, with_margin
 from mission_server.flight.records import PlannedMission
@@ -40,6 +42,7 @@ from mission_server.flight.settings import ManagerSettings, finite_number
 from mission_server.missions.items import MissionItem
 from mission_server.missions.spec_settings import MissionSpecError
 from mission_server.missions.translation import mission_to_scenario, vehicle_block
+from mission_server.planning.arc_start import completed_hint
 from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
 from mission_server.planning.verification import always_avoided_windows, check_plan
 
@@ -199,10 +202,10 @@ class MissionPlanner:
         result = None
         rest = rest_at_end(planning.vehicle, planning.regions, truth.end_region, alt)
         if s.first_plan == "staged":  # it chooses the horizon (at most the user's)
-            staged = staged_plan(planning.problem(), options, s.backend, stage_time=s.stage_time,
-                                 deadline=t0 + max(s.time_limit - min(s.improve_time, STAGED_RESERVE),
-                                                   0.5 * s.time_limit), rest=rest,
-                                 max_horizon=planning.horizon if fixed_horizon else None)
+            staged = task_by_task_plan(planning.problem(), options, s.backend, stage_time=s.stage_time,
+                                       deadline=t0 + max(s.time_limit - min(s.improve_time, STAGED_RESERVE),
+                                                         0.5 * s.time_limit), rest=rest,
+                                       max_horizon=planning.horizon if fixed_horizon else None)
             log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
                      time.monotonic() - t0)
             if staged is not None:
@@ -290,8 +293,14 @@ class MissionPlanner:
         extra = {}
         if keep_end:  # keep the staged plan's stop at the end
             extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
+        hint = None
+        if is_arc_model(model):  # the exact unicycle: a tube of headings about the first plan
+            extra["heading_guide"] = X[:, 2].copy()
         enc = encode(planning.problem(**extra), options)
         best.build_time, best.model = enc.build_time, enc.model.summary()
+        if enc.lattice is not None:  # its spec's binaries and speeds solved for, its edges fixed
+            hint = completed_hint(enc, enc.hint_from(X, U), get_backend("highs"),
+                                  max(min(deadline - time.monotonic(), s.improve_time) / 4, 0.5))
         left = min(deadline - time.monotonic(), s.improve_time)
         bound = _task_bound(planning, n, min(max(left, 0.0) / 4, TASK_BOUND_TIME), s.gap, options)
         if bound is not None:
@@ -307,7 +316,8 @@ class MissionPlanner:
             settings = PlanSettings(backend=s.replan_backend, time_limit=left, gap=s.gap, threads=s.threads,
                                     clearance=max(s.margin, 1e-3))
             try:  # the staged plan's obstacle sides first (encoders.heuristics.side_search), then the full MILP
-                r = solve_encoding(check, settings, enc, hint=enc.hint_from(X, U), near=X, bound=bound)
+                r = solve_encoding(check, settings, enc, hint=hint if hint is not None else enc.hint_from(X, U),
+                                   near=X, bound=bound)
             except Exception:  # the staged plan stands
                 log.exception("improving the staged plan failed")
                 r = None

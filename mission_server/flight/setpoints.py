@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from mission_server.mavlink.links import mavlink
+from vehicles.unicycle import arc_step
 
 __all__ = [
     "TYPE_MASK_POSITION_VELOCITY",
@@ -65,6 +66,7 @@ __all__ = [
     "MAV_FRAME_LOCAL_NED",
     "Setpoint",
     "PlanReference",
+    "ArcReference",
     "plan_motion",
     "setpoint_message",
     "SetpointStreamer",
@@ -92,12 +94,15 @@ def _enu_to_ned(v: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class Setpoint:
     """A reference point: ``time`` (plan seconds), ENU ``position``, ``velocity`` and
-    ``acceleration`` (3,)."""
+    ``acceleration`` (3,); ``yaw`` (ENU heading, radians from east counter-clockwise) and
+    ``yaw_rate`` (rad/s, counter-clockwise) when the reference has them (NaN: none)."""
 
     time: float
     position: np.ndarray
     velocity: np.ndarray
     acceleration: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    yaw: float = math.nan
+    yaw_rate: float = math.nan
 
     @property
     def position_ned(self) -> np.ndarray:
@@ -162,7 +167,10 @@ class PlanReference:
 
     @classmethod
     def from_plan(cls, model: Any, states: np.ndarray, altitude: float = 0.0, t0: float = 0.0) -> PlanReference:
-        """The reference of a plan's states (see :func:`plan_motion`)."""
+        """The reference of a plan's states (see :func:`plan_motion`); for the exact unicycle
+        its arcs (:class:`ArcReference`)."""
+        if getattr(model, "name", None) == "unicycle":
+            return ArcReference(states, model.dt, t0, altitude)
         P, V, hermite = plan_motion(model, states, altitude)
         return cls(P, V, model.dt, t0, hermite=hermite)
 
@@ -201,6 +209,49 @@ class PlanReference:
         return Setpoint(t, pos, vel, acc)
 
 
+class ArcReference(PlanReference):
+    """The reference of an exact unicycle plan (states x, y, theta at t0 + k dt): on step k the
+    vehicle drives the arc of the step's inputs, u2 = (theta_k+1 - theta_k) / dt and u1 from
+    the chord c = |p_k+1 - p_k| = u1 dt sinc(u2 dt / 2), so at s dt into the step
+
+        theta(s) = theta_k + s dt u2,  p(s) = the arc from p_k (vehicles.unicycle.arc_step),
+        v(s) = u1 (cos theta(s), sin theta(s)),
+
+    with the heading theta(s) and the turn rate u2 in the setpoint (a turn on the spot is a
+    fixed position with a turning heading). Before t0 the first pose at rest, after the last
+    sample the last pose at rest."""
+
+    def __init__(self, states: np.ndarray, dt: float, t0: float = 0.0, altitude: float = 0.0) -> None:
+        X = np.asarray(states, dtype=float)
+        if X.ndim != 2 or X.shape[1] < 3 or X.shape[0] < 1:
+            raise ValueError(f"unicycle states must have shape (N + 1, 3), got {X.shape}")
+        P = np.column_stack([X[:, 0], X[:, 1], np.full(X.shape[0], float(altitude))])
+        super().__init__(P, np.zeros_like(P), dt, t0, hermite=False)
+        self.theta = X[:, 2].copy()
+        turn = np.diff(self.theta) / self.dt
+        half = 0.5 * turn * self.dt
+        sinc = np.where(np.abs(half) < 1e-4, 1.0 - half * half / 6.0, np.sin(half) / np.where(half == 0, 1.0, half))
+        chord = np.linalg.norm(np.diff(X[:, :2], axis=0), axis=1)
+        speed = chord / (self.dt * sinc) if chord.size else chord
+        self.speed = np.where(speed < 1e-9, 0.0, speed)  # a turn on the spot: at rest, not 1e-16 m/s
+        self.turn = turn
+
+    def sample(self, t: float) -> Setpoint:
+        u = (float(t) - self.t0) / self.dt
+        if not math.isfinite(u) or u < 0.0:
+            return Setpoint(float(t), self.positions[0].copy(), np.zeros(3), yaw=float(self.theta[0]), yaw_rate=0.0)
+        if u >= self.steps:
+            return Setpoint(float(t), self.positions[-1].copy(), np.zeros(3), yaw=float(self.theta[-1]),
+                            yaw_rate=0.0)
+        k = min(int(math.floor(u)), self.steps - 1)
+        tau = (u - k) * self.dt
+        u1, u2 = float(self.speed[k]), float(self.turn[k])
+        x = arc_step(np.array([self.positions[k, 0], self.positions[k, 1], self.theta[k]]), (u1, u2), tau)
+        pos = np.array([x[0], x[1], self.positions[k, 2]])
+        vel = np.array([u1 * math.cos(x[2]), u1 * math.sin(x[2]), 0.0])
+        return Setpoint(float(t), pos, vel, yaw=float(x[2]), yaw_rate=u2)
+
+
 def setpoint_message(sp: Setpoint, time_boot_ms: int, target_system: int = 1, target_component: int = 1,
                      type_mask: int = TYPE_MASK_POSITION_VELOCITY) -> Any:
     """SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED) of ``sp``, ENU converted to NED; the
@@ -212,10 +263,17 @@ def setpoint_message(sp: Setpoint, time_boot_ms: int, target_system: int = 1, ta
     n, e, d = sp.position_ned
     vn, ve, vd = sp.velocity_ned if type_mask != TYPE_MASK_POSITION else (0.0, 0.0, 0.0)
     an, ae, ad = sp.acceleration_ned if type_mask == TYPE_MASK_POSITION_VELOCITY_ACCELERATION else (0.0, 0.0, 0.0)
+    yaw = yaw_rate = 0.0
+    if math.isfinite(sp.yaw):  # a pose reference (the unicycle's): the heading is part of it
+        type_mask &= ~mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+        yaw = (math.pi / 2.0 - sp.yaw + math.pi) % (2.0 * math.pi) - math.pi  # ENU from east -> NED from north
+    if math.isfinite(sp.yaw_rate):
+        type_mask &= ~mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+        yaw_rate = -sp.yaw_rate  # counter-clockwise seen from above -> clockwise (about down)
     return mavlink.MAVLink_set_position_target_local_ned_message(
         int(time_boot_ms) & 0xFFFFFFFF, int(target_system), int(target_component), MAV_FRAME_LOCAL_NED,
         int(type_mask), float(n), float(e), float(d), float(vn), float(ve), float(vd),
-        float(an), float(ae), float(ad), 0.0, 0.0)
+        float(an), float(ae), float(ad), float(yaw), float(yaw_rate))
 
 
 class SetpointStreamer:

@@ -18,7 +18,8 @@ import numpy as np
 from shapely.ops import unary_union
 
 from encoders.encoding.problem import EncoderOptions
-from encoders.heuristics.staged import rest_at_end, staged_plan
+from encoders.heuristics.first_plan import task_by_task_plan
+from encoders.heuristics.staged import rest_at_end
 from encoders.mtl.syntax import atoms
 from encoders.regions import Region
 from mission_server.flight.cycles import (
@@ -243,8 +244,8 @@ class TrafficResponse:
                 if why is not None:
                     job.error, job.blocked = why, True
                     return
-                r = staged_plan(plan_sc.problem(), options, s.backend, stage_time=max(0.2, min(s.stage_time, budget)),
-                                deadline=deadline, rest=rest)
+                r = task_by_task_plan(plan_sc.problem(), options, s.backend,
+                                      stage_time=max(0.2, min(s.stage_time, budget)), deadline=deadline, rest=rest)
                 if r is None:
                     job.error = f"no plan within {budget:.1f} s"
                     return

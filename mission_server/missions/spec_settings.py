@@ -55,6 +55,19 @@ def _plan_name(mission_type: int | None) -> str:
         return f"type {mission_type}"
 
 
+#: the planning model of a mission's vehicle where it is not the vehicle's own name: a ground
+#: robot (``car``) drives what it plans only with the exact unicycle (FORMAT.md ``unicycle``);
+#: the seed paper's linearization (FORMAT.md ``car``) lets it slide sideways at zero cost
+VEHICLE_MODELS = {"car": "unicycle", "car_linearized": "car"}
+#: the vehicle names a mission takes
+MISSION_VEHICLES = tuple(MODEL_NAMES) + ("car_linearized",)
+
+
+def mission_model(vehicle: str) -> str:
+    """The model (vehicles.MODEL_NAMES) a mission's ``vehicle`` is planned with."""
+    return VEHICLE_MODELS.get(vehicle, vehicle)
+
+
 @dataclass
 class MissionSpecSettings:
     """How a mission becomes a scenario (the rules: :mod:`mission_server.missions.translation`).
@@ -62,8 +75,10 @@ class MissionSpecSettings:
     ``default_radius`` (m): task radius when the item gives 0. ``ordered``: add the
     precedence clauses. ``end_at_home``: add the end condition. ``home_radius`` (m): radius of
     HOME and RALLY regions. ``spec_template``: a formula replacing the default. ``vehicle``:
-    model name; ``vehicle_config``: the scenario ``vehicle`` block (default: the block of the
-    shipped ``ws1-<vehicle>-phi1.yaml``); ``cost``: ``cost.input_l1`` (default: that file's, else
+    model name (:data:`MISSION_VEHICLES`: a ``car`` is planned as the exact ``unicycle``, the
+    seed paper's linearized car is ``car_linearized``, :func:`mission_model`);
+    ``vehicle_config``: the scenario ``vehicle`` block (default: the block of the shipped
+    ``ws1-<model>-phi1.yaml``); ``cost``: ``cost.input_l1`` (default: that file's, else
     1.0). ``dt`` (s). ``horizon``: steps N (None:
     :func:`~mission_server.missions.horizon.estimate_horizon`). ``altitude``: the quadrotor's
     initial z (m above home; None: the vehicle block's). ``workspace_margin`` (m): margin of the
@@ -124,9 +139,9 @@ class MissionSpecSettings:
                     or not math.isfinite(self.altitude):
                 raise MissionSpecError(f"setting altitude must be a finite number of metres, got {self.altitude!r}")
             self.altitude = float(self.altitude)
-        if self.vehicle not in MODEL_NAMES:
+        if self.vehicle not in MISSION_VEHICLES:
             raise MissionSpecError(f"setting vehicle: unknown model {self.vehicle!r}; known models: "
-                                   f"{', '.join(MODEL_NAMES)}")
+                                   f"{', '.join(MISSION_VEHICLES)}")
         if self.vehicle_config is not None and not isinstance(self.vehicle_config, Mapping):
             raise MissionSpecError("setting vehicle_config must be a mapping (a scenario 'vehicle' block)")
         if self.spec_template is not None and (not isinstance(self.spec_template, str)

@@ -148,7 +148,7 @@ from mission_server.missions.plan_geometry import (
     regular_polygon,
     short_number,
 )
-from mission_server.missions.spec_settings import MissionSpecError, MissionSpecSettings, MovingObstacle
+from mission_server.missions.spec_settings import MissionSpecError, MissionSpecSettings, MovingObstacle, mission_model
 from mission_server.planning.scenario import MAX_HORIZON, Scenario, ScenarioError
 from vehicles import build_model
 from vehicles.base import ModelConfigError
@@ -214,11 +214,14 @@ class MissionScenario(Scenario):
 
 
 def default_vehicle_block(vehicle: str) -> tuple[dict[str, Any], Any, float]:
-    """(vehicle block, cost.input_l1, dt) of the shipped ``ws1-<vehicle>-phi1.yaml``.
+    """(vehicle block, cost.input_l1, dt) of the shipped ``ws1-<vehicle>-phi1.yaml`` (for the
+    ``unicycle``: ``unicycle/ws1-unicycle-phi1.yaml``).
 
     Raises MissionSpecError when there is no such file (give ``vehicle_config`` then)."""
-    res = resources.files("mission_server") / "scenarios" / f"ws1-{vehicle}-phi1.yaml"
-    try:
+    shipped = resources.files("mission_server") / "scenarios"
+    name = f"ws1-{vehicle}-phi1.yaml"
+    try:  # the nine case studies, then the exact unicycle's folder (as in shared/scenarios)
+        res = shipped / name if (shipped / name).is_file() else shipped / vehicle / name
         data = yaml.safe_load(res.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise MissionSpecError(f"no shipped vehicle configuration for {vehicle!r} (ws1-{vehicle}-phi1.yaml); "
@@ -236,21 +239,23 @@ def _merged(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
 
 def vehicle_block(s: MissionSpecSettings) -> tuple[dict[str, Any], Any]:
     """(vehicle block, cost.input_l1) of the settings: ``vehicle_config`` merged key by key over
-    the shipped block of ``vehicle`` (so ``{bounds: {velocity: 10}}`` changes the top speed
+    the shipped block of the vehicle's model (:func:`mission_model`: a ``car`` is the exact
+    ``unicycle``) (so ``{bounds: {velocity: 10}}`` changes the top speed
     alone), or as it is for a model without a shipped block; the cost is ``cost``, else the
     shipped one (1.0 without a shipped block)."""
+    model = mission_model(s.vehicle)
     try:
-        default, default_cost, _ = default_vehicle_block(s.vehicle)
+        default, default_cost, _ = default_vehicle_block(model)
     except MissionSpecError:
         if s.vehicle_config is None:
             raise
         default, default_cost = {}, 1.0
     if s.vehicle_config is not None:
         over = dict(s.vehicle_config)
-        if over.get("model", s.vehicle) != default.get("model", s.vehicle):
+        if over.get("model", model) != default.get("model", model):
             default, default_cost = {}, 1.0  # another model's block: nothing to merge with
         block = _merged(default, over)
-        block.setdefault("model", s.vehicle)
+        block.setdefault("model", model)
     else:
         block = default
     return block, (s.cost if s.cost is not None else default_cost)
@@ -300,11 +305,11 @@ def mission_to_scenario(
 
     # -- vehicle and start
     block, cost = vehicle_block(s)
-    if block.get("model") != s.vehicle:
+    if block.get("model") != mission_model(s.vehicle):
         raise MissionSpecError(f"vehicle_config.model is {block.get('model')!r} "
-                               f"but the vehicle setting is {s.vehicle!r}")
+                               f"but the vehicle setting {s.vehicle!r} is planned as {mission_model(s.vehicle)!r}")
     try:
-        model = build_model(s.vehicle, block, s.dt)
+        model = build_model(mission_model(s.vehicle), block, s.dt)
     except ModelConfigError as e:
         raise MissionSpecError(f"vehicle configuration: {('vehicle.' + e.key) if e.key else 'vehicle'}: "
                                f"{e.message}") from None
