@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from encoders.bounds.heading_turns import least_turning, turn_lower_bound
 from encoders.encoding.arc_lattice import TUBE_SPREAD, build_tube_edges
 from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, EncodingError
@@ -189,3 +190,55 @@ def test_shipped_unicycle_cases_are_the_shared_ones_and_named(name):
     assert shipped.parent.name == "unicycle"
     assert shipped.read_bytes() == (UNICYCLE_DIR / f"{name}.yaml").read_bytes()
     assert load_scenario(shipped).vehicle.name == "unicycle"
+
+
+# ------------------------------------------------------------------------ the turning bound
+def test_least_turning_of_the_shared_cases():
+    ws1 = load_scenario(UNICYCLE_DIR / "ws1-unicycle-phi1.yaml")
+    # east from (0.5, 0.5) to B, north to C, west to A: 0.059 + (pi - 0.29 - 0.059) rad at least
+    assert turn_lower_bound(ws1.problem()) == pytest.approx(math.pi - math.atan2(1.5, 5.0), abs=1e-9)
+    ws2 = load_scenario(UNICYCLE_DIR / "ws2-unicycle-phi3.yaml")
+    assert 4.0 < turn_lower_bound(ws2.problem()) < 4.5
+    assert least_turning(0.0, [None, None]) == 0.0
+    assert least_turning(0.0, [(math.pi / 2, 0.1)]) == pytest.approx(math.pi / 2)
+    assert least_turning(0.0, [(-0.5, 1.0)]) == 0.0  # the start heading lies in the arc
+
+
+def test_the_turning_bound_is_below_the_turning_of_random_exact_trajectories():
+    """Random exact unicycle trajectories (speeds >= 0) with small squares around some of their
+    samples as dwell regions: the bound over every order is at most the heading's total
+    variation, whatever the trajectory."""
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        n = 30
+        U = np.column_stack([rng.uniform(0.0, 3.0, n) * (rng.random(n) < 0.8), rng.uniform(-1.5, 1.5, n)])
+        X = [np.array([0.0, 0.0, rng.uniform(-math.pi, math.pi)])]
+        for u in U:
+            X.append(arc_step(X[-1], u, 0.5))
+        X = np.array(X)
+        picks = np.sort(rng.choice(np.arange(3, n + 1), size=3, replace=False))
+        half = rng.uniform(0.05, 0.4)
+        regions = {f"R{i}": {"polygon": [[X[k, 0] - half, X[k, 1] - half], [X[k, 0] + half, X[k, 1] - half],
+                                         [X[k, 0] + half, X[k, 1] + half], [X[k, 0] - half, X[k, 1] + half]]}
+                   for i, k in enumerate(picks)}
+        sc = Scenario.from_mapping({
+            "name": "random", "dt": 0.5, "horizon": n,
+            "workspace": {"polygon": [[-50, -50], [50, -50], [50, 50], [-50, 50]]},
+            "cost": {"input_l1": [1.0, 1.0]},
+            "vehicle": {"model": "unicycle", "initial_state": {"x": 0.0, "y": 0.0, "theta": float(X[0, 2])},
+                        "bounds": {"speed": [0.0, 3.0], "turn_rate": 1.5}},
+            "regions": regions, "spec": " & ".join(f"F G[0,0] R{i}" for i in range(3)),
+        })
+        tv = float(np.sum(np.abs(np.diff(X[:, 2]))))
+        assert turn_lower_bound(sc.problem()) <= tv + 1e-9, trial
+
+
+def test_a_car_case_as_the_exact_unicycle_keeps_its_states_bounds_and_spec():
+    car = load_scenario(resolve_scenario("ws1-car-phi1"))
+    uni = car.as_exact_unicycle()
+    assert car.vehicle.name == "car" and uni.vehicle.name == "unicycle"
+    assert uni.vehicle.state_names == car.vehicle.state_names and uni.vehicle.input_names == car.vehicle.input_names
+    np.testing.assert_array_equal(uni.initial_state, car.initial_state)
+    np.testing.assert_array_equal(uni.vehicle.input_upper, car.vehicle.input_upper)
+    assert uni.spec_text == car.spec_text and uni.regions is car.regions
+    assert uni.as_exact_unicycle() is uni

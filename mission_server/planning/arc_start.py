@@ -9,14 +9,16 @@ For an encoding over the unicycle's arc lattice (:mod:`encoders.encoding.arc_lat
 2. encodes the problem again over a tube of headings about that plan (``heading_guide``):
    the plan is one of its solutions, completed by the spec's binaries and the speeds with its
    edges fixed (:func:`completed_hint`), and the hint of the MILP that improves it;
-3. computes the chord relaxation's bound, as below, for that encoding.
+3. computes the bound of the exact model, as below, for that encoding.
 
 When that start does not apply, :func:`arc_first_hint`
 
 1. computes the task bound of the chord relaxation
-   (:func:`encoders.bounds.chord_relaxation.chord_task_bound`), a lower bound valid for the
-   exact unicycle, kept as ``Encoding.model_bound`` (the plan file's ``bound``) and added to the
-   lattice MILP as the row cost >= bound (valid for the lattice too, a subset of the model);
+   (:func:`encoders.bounds.chord_relaxation.chord_task_bound`, the speed part of the cost) plus
+   the least turning of every plan (:func:`encoders.bounds.heading_turns.turn_lower_bound`, the
+   turning part), a lower bound valid for the exact unicycle, kept as ``Encoding.model_bound``
+   (the plan file's ``bound``) and added to the lattice MILP as the row cost >= bound (valid for
+   the lattice too, a subset of the model);
 2. plans the lattice leg by leg (:func:`encoders.heuristics.arc_legs.leg_plan`) between the
    dwell starts of slower point vehicles (:func:`encoders.bounds.chord_relaxation.slow_task_plan`,
    timings that leave the unicycle time to turn) and of the relaxation, while the budget
@@ -33,6 +35,7 @@ import numpy as np
 
 from encoders.bounds.chord_relaxation import chord_task_bound, slow_task_plan
 from encoders.bounds.decomposition import add_cost_cut
+from encoders.bounds.heading_turns import turn_lower_bound
 from encoders.bounds.relaxation import NotApplicable
 from encoders.encoding.encoder import Encoding, encode
 from encoders.heuristics.arc_legs import leg_plan
@@ -94,16 +97,22 @@ def arc_tube_start(enc: Encoding, budget: float) -> tuple[Encoding, np.ndarray] 
 
 
 def _chord_bound(enc: Encoding, time_limit: float):
-    """The chord relaxation's task bound as ``enc.model_bound`` and its cost cut (noted); the
+    """The bound of the exact model as ``enc.model_bound`` and its cost cut (noted): the chord
+    relaxation's task bound (the speed part of the cost) plus w2 / dt times the least turning
+    of :func:`encoders.bounds.heading_turns.turn_lower_bound` (the turning part); the chord
     bound's result, or None when it does not apply."""
     try:
         tb = chord_task_bound(enc.problem, time_limit=time_limit)
     except (NotApplicable, ValueError) as exc:
         enc.notes.append(f"chord bound not applicable: {exc}")
         return None
-    enc.model_bound = float(tb.bound)
-    add_cost_cut(enc.model, tb.bound)
-    enc.notes.append(f"chord bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s)")
+    turns = turn_lower_bound(enc.problem)
+    turning = float(enc.problem.weights[1]) * turns / enc.problem.dt
+    bound = float(tb.bound) + turning
+    enc.model_bound = bound
+    add_cost_cut(enc.model, bound)
+    enc.notes.append(f"chord bound {tb.bound:.6g} ({tb.status}, {tb.nodes} boxes, {tb.time:.2f} s) + turning "
+                     f"{turning:.6g} (at least {turns:.4g} rad) = {bound:.6g}")
     return tb
 
 
