@@ -76,6 +76,9 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--nominal-within", type=non_negative_float, default=None, metavar="M",
                    help="start a window from the plan's own state while the vehicle is within M m of its plan "
                         "(as the mission manager does with its margin; default: always from the measured state)")
+    p.add_argument("--car-model", choices=("unicycle", "car"), default="unicycle",
+                   help="a car scenario on the nonlinear plant (the exact unicycle) is planned as: unicycle, "
+                        "the exact model it drives (default), or car, the seed paper's linearization")
     p.add_argument("--out", metavar="run.json", default=None, help="write the run file here")
     p.add_argument("--plot", metavar="run.png", default=None, help="write the plot here")
     p.add_argument("--quiet", action="store_true", help="no per-tick progress on stderr")
@@ -84,6 +87,11 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
 def run_simulate(args: argparse.Namespace) -> int:
     """Run ``simulate`` (module docstring); returns the exit code."""
     scenario = load_scenario(args.scenario)
+    if args.plant == "nonlinear" and args.car_model == "unicycle" and scenario.vehicle.name == "car":
+        scenario = scenario.as_exact_unicycle()  # plan what the plant drives (--car-model car: the paper's)
+        if not args.quiet:
+            eprint(f"{scenario.name}: the car is planned as the exact unicycle it drives (--car-model car: "
+                   "the seed paper's linearization)")
     try:
         settings = SimulateSettings(
             window=args.window, replan_every=args.replan_every, plant=args.plant,

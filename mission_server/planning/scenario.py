@@ -227,6 +227,18 @@ class Scenario:
         """A copy with another horizon N (a positive integer)."""
         return dataclasses.replace(self, horizon=_check_horizon(horizon, self.source))
 
+    def as_exact_unicycle(self) -> Scenario:
+        """The same case with the seed paper's linearized ``car`` replaced by the exact
+        ``unicycle`` of FORMAT.md (the same states x, y, theta, inputs and bounds), which is
+        what a car drives; a scenario of another vehicle is returned as it is."""
+        v = self.vehicle
+        if v.name != "car":
+            return self
+        cfg = {"model": "unicycle",
+               "bounds": {"speed": [float(v.input_lower[0]), float(v.input_upper[0])],
+                          "turn_rate": float(v.input_upper[1])}}
+        return dataclasses.replace(self, vehicle=build_model("unicycle", cfg, self.dt))
+
     def with_initial_state(self, state: np.ndarray | list[float]) -> Scenario:
         """A copy starting from another full state vector (ordered as vehicle.state_names)."""
         x0 = np.asarray(state, dtype=float)

@@ -50,13 +50,11 @@ from typing import Any
 from encoders.bounds.decomposition import encode_with_task_bound
 from encoders.encoding.problem import EncoderOptions, EncodingError
 from encoders.solvers.backends import BackendError, SolveSettings, get_backend, solve_lp_relaxation
-from mission_server.planning.planner import PlanSettings, plan_result, solve_encoding
+from mission_server.planning.planner import PlanSettings, first_hint, plan_result, solve_encoding
 from mission_server.planning.scenario import embedded_scenario_names, load_scenario, resolve_scenario
 from mission_server.planning.strategies import (
     TASK_BOUND,
     choose_strategy,
-    guide_budget,
-    guided_first_hint,
     needs_guide,
     run_strategy,
 )
@@ -69,6 +67,9 @@ PAPER_TIMES: dict[str, float] = {
     "ws1-car-phi1": 150.0,
     "ws2-quadrotor-phi3": 138.8,
     "ws2-car-phi3": 500.0,
+    # the exact unicycle's cases: the car cases' geometry and specs, so the paper's car times
+    "ws1-unicycle-phi1": 150.0,
+    "ws2-unicycle-phi3": 500.0,
 }
 
 GUARD_EXTRA_S = 120.0
@@ -168,6 +169,8 @@ class Cell:
     error: str | None = None
     options: str = ""
     root_bound: float | None = None  # LP relaxation of the MILP as built (with a cut if any)
+    subset_bound: float | None = None  # the exact unicycle: the bound of the motions searched only
+    solved_binaries: int | None = None  # binaries of the MILP solved when it is not the one built
     task_bound: float | None = None  # encoders.bounds.search lower bound, when used
     task_bound_s: float | None = None
     message: str = ""
@@ -205,14 +208,18 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
     """Steps 2 and 3 of the module docstring, filling ``out``."""
     prove = enc.options.task_bound == "prove"
     hint, guide_s = None, 0.0
-    if needs_guide(enc) and enc.options.encoding == "default":
-        # as `plan` does for piecewise-affine models (the car): the guided first plan as a
-        # complete hint; its time is counted in both solves' times (the paper's encoding stays
-        # the unaided reference)
+    if (needs_guide(enc) or enc.lattice is not None) and enc.options.encoding == "default":
+        # as `plan` does (planner.first_hint): the car's guided first plan as a complete hint,
+        # the exact unicycle's route driven with turns on the spot and the tube of headings
+        # about it as the MILP solved; its time is counted in both solves' times (the paper's
+        # encoding stays the unaided reference)
         t0 = time.perf_counter()
-        hint = guided_first_hint(enc, settings.backend, guide_budget(settings.time_limit))
+        solved, hint = first_hint(enc, settings.backend, settings.time_limit)
         guide_s = time.perf_counter() - t0
         out["guide_s"] = guide_s
+        if solved is not enc:
+            enc = solved
+            out["solved_binaries"] = enc.model.num_binaries
     proving = choose_strategy(enc, hint=hint, stop_at_first=False) == TASK_BOUND
     if proving:
         # the decomposition's own first plan (the restricted MILP's, after the bound) is the
@@ -240,7 +247,7 @@ def _solve_both(sc, settings, enc, out: dict) -> None:
         full = solve_encoding(sc, settings, enc, hint=hint)
         full.solve_time += guide_s
     out.update(status=full.status, solve_time_s=full.solve_time, time_to_first_s=full.time_to_first,
-               objective=full.objective, bound=full.bound, gap=full.gap)
+               objective=full.objective, bound=full.bound, gap=full.gap, subset_bound=full.subset_bound)
     if full.status == "optimal":
         out["optimum_s"] = full.solve_time
     if full.has_plan:
@@ -355,7 +362,7 @@ def _n(x: int | None) -> str:
 
 COLUMNS = ("scenario", "backend", "encoding", "binaries", "continuous", "constraints", "build s",
            "first verified plan s", "optimum (gap <= tol) s", "status", "objective", "gap",
-           "verified", "paper s", "paper enc / default", "root LP bound", "final bound")
+           "verified", "paper s", "paper enc / default", "root LP bound", "final bound", "subset bound")
 
 
 def _g(x: float | None) -> str:
@@ -376,7 +383,7 @@ def format_table(cells: list[Cell], settings: BenchSettings) -> str:
             err = c.error if len(c.error) <= 90 else c.error[:87] + "..."
             cols = [c.scenario, c.backend, c.encoding, _n(c.binaries), _n(c.continuous), _n(c.constraints),
                     "-" if c.build_time_s is None else f"{c.build_time_s:.2f}", "-", "-",
-                    f"error: {err}", "-", "-", "-", _t(c.paper_s, lim), "-", _g(c.root_bound), "-"]
+                    f"error: {err}", "-", "-", "-", _t(c.paper_s, lim), "-", _g(c.root_bound), "-", "-"]
             rows.append("| " + " | ".join(cols).replace("\n", " ") + " |")
             continue
         first_reached = c.first_verified_plan_s is not None or c.first_status == "infeasible"
@@ -394,11 +401,12 @@ def format_table(cells: list[Cell], settings: BenchSettings) -> str:
         if c.encoding.startswith("paper") and (c.scenario, c.backend, "default") in by_key:
             ratio = _ratio(c, by_key[(c.scenario, c.backend, "default")], lim)
         verified = {True: "yes", False: "NO", None: "-"}[c.verified if c.verified is not None else c.first_verified]
-        cols = [c.scenario, c.backend, c.encoding, str(c.binaries), str(c.continuous), str(c.constraints),
+        binaries = str(c.binaries) if c.solved_binaries is None else f"{c.binaries} (solved: {c.solved_binaries})"
+        cols = [c.scenario, c.backend, c.encoding, binaries, str(c.continuous), str(c.constraints),
                 _t(c.build_time_s, lim), first, opt, str(c.status),
                 "-" if c.objective is None else f"{c.objective:.4g}",
                 "-" if c.gap is None else f"{100 * c.gap:.1f}%",
-                verified, _t(c.paper_s, lim), ratio, _g(c.root_bound), _g(c.bound)]
+                verified, _t(c.paper_s, lim), ratio, _g(c.root_bound), _g(c.bound), _g(c.subset_bound)]
         rows.append("| " + " | ".join(cols) + " |")
     return "\n".join(rows)
 
