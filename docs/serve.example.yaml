@@ -10,7 +10,8 @@ server:
   state_dir: none                      # plans and flight records kept for a restart (default: XDG state dir)
 
 mission_spec:                          # how an uploaded mission becomes the MTL specification
-  vehicle: quadrotor                   # quadrotor, car, unicycle or double_integrator
+  vehicle: quadrotor                   # quadrotor, car (planned as the exact unicycle it drives),
+                                       # unicycle, car_linearized (the seed paper's) or double_integrator
   dt: 1.0                              # s per step (0.5): longer steps, fewer of them, for long flights
   default_radius: 2.0                  # m, a task's radius when the item gives none (1.0)
   ordered: false                       # true: the tasks in mission order (!T2 U T1 ...)

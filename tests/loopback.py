@@ -146,11 +146,11 @@ class Gcs:
 
 
 class Rig:
-    def __init__(self, settings: ManagerSettings, speedup: float = 4.0) -> None:
+    def __init__(self, settings: ManagerSettings, speedup: float = 4.0, model: str = "quadrotor") -> None:
         from sitl_stubs import StubVehicle
 
         def start(vp: int, gp: int) -> tuple[StubVehicle, MissionServer, int]:
-            stub = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
+            stub = StubVehicle(model, f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
             try:
                 server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
                 server.start()

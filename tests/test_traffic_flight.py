@@ -53,15 +53,19 @@ def test_adsb_from_the_vehicle_link_enters_the_picture_and_traffic_false_ignores
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("speedup, ahead", [(4.0, 10.0), (2.0, 12.0)])
-def test_an_intruder_crossing_the_path_is_kept_clear_of_and_the_cycle_completes(speedup, ahead):
+@pytest.mark.parametrize("speedup, ahead, vehicle", [(4.0, 10.0, "quadrotor"), (2.0, 12.0, "quadrotor"),
+                                                     (2.0, 5.0, "car")])
+def test_an_intruder_crossing_the_path_is_kept_clear_of_and_the_cycle_completes(speedup, ahead, vehicle):
     """``ahead``: seconds from the start of the traffic to the crossing of the plan. At speedup 4
     there is too little wall time to plan around it before the conflict on this machine (the
     vehicle holds, then goes on); at speedup 2 the manager usually plans around it in flight.
-    Both ways the vehicle must keep clear and finish."""
-    settings = ManagerSettings(**quick_flight(), time_limit=20, preplan_delay=0.2,
+    Both ways the vehicle must keep clear and finish. The car (planned as the exact unicycle,
+    driven by the stub's unicycle) stops or waits for it as its route's plans do."""
+    flight = quick_flight()
+    flight["spec"] = dict(flight["spec"], vehicle=vehicle)
+    settings = ManagerSettings(**flight, time_limit=20, preplan_delay=0.2,
                                traffic=TrafficSettings(radius=RADIUS, height=5.0), traffic_replan_time=1.0)
-    rig = Rig(settings, speedup=speedup)
+    rig = Rig(settings, speedup=speedup, model=vehicle)
     gcs_port = int(rig.server.config.gcs.rsplit(":", 1)[1])
     rig.gcs.close()
     rig.gcs = TimedGcs(gcs_port)  # the same ground station, with arrival times
@@ -87,7 +91,7 @@ def test_an_intruder_crossing_the_path_is_kept_clear_of_and_the_cycle_completes(
         assert rig.manager.wait_state(["complete", "aborted"], 120), rig.manager.events
         f = rig.manager.flight
         assert rig.manager.state == "complete", (f.outcome, f.message, rig.manager.events)
-        assert f.satisfied and "T1" in f.tasks_done
+        assert f.satisfied and "T1" in f.tasks_done, (f.message, f.robustness, rig.manager.events[-8:])
         all_texts = texts(rig.gcs)
         assert any(t.startswith("traffic: ADSBABC123 conflicts with the plan") for t in all_texts), all_texts
         assert f.traffic_replans + f.holds >= 1 and "ADSBABC123" in f.traffic_seen

@@ -46,13 +46,18 @@ __all__ = ["stop_turn_go_plan"]
 ROUTE_EXTRA = 0.02
 #: steps of waiting at most before one segment, for a moving region to pass
 MAX_WAIT = 60
+#: steps at rest in the end region after arriving there
+END_REST = 2
 
 
 def stop_turn_go_plan(problem: PlanningProblem, options: EncoderOptions, *, max_steps: int | None = None,
-                      route_time: float = 1.0) -> tuple[np.ndarray, np.ndarray] | None:
+                      route_time: float | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """States (N+1, 3) and inputs (N, 2) of the route driven with turns on the spot (module
     docstring), N chosen here (at most ``max_steps``, default 4 x the problem's horizon), or
-    None when there is no route. The plan is not checked against the specification."""
+    None when there is no route. With an end region the plan stays at rest there END_REST
+    steps more (within ``max_steps``). ``route_time``: seconds of the routing solver (default
+    0.2 + 0.02 per task, at most 2, as the staged plan's). The plan is not checked against the
+    specification."""
     v = problem.vehicle
     dt = float(problem.dt)
     speed = float(v.input_upper[0])
@@ -68,6 +73,8 @@ def stop_turn_go_plan(problem: PlanningProblem, options: EncoderOptions, *, max_
     end_names = [n for f in ends for n in sorted(atoms(f)) if n in regions and not regions[n].is_moving]
     end_point = nearest_target(regions, end_names, x0[:2], options.inset)
     clearance = options.clearance + ROUTE_EXTRA
+    if route_time is None:
+        route_time = min(0.2 + 0.02 * len(tasks), 2.0)
     route = route_of(regions, problem.workspace, problem.spec, tasks, x0[:2], end_point, clearance=clearance,
                      speed=speed, inset=options.inset, time_limit=route_time,
                      dwell=[formula_reach(t.arg, dt) for t in tasks])
@@ -88,6 +95,9 @@ def stop_turn_go_plan(problem: PlanningProblem, options: EncoderOptions, *, max_
             drive.dwell(dwell, None if nxt is None or len(nxt) < 2 else np.asarray(nxt[1], float))
     if drive.steps > limit:
         return None
+    if end_point is not None:  # at rest in the end region a little longer: a vehicle that lags
+        for _ in range(min(END_REST, limit - drive.steps)):  # its reference still ends inside it
+            drive.rest()
     return drive.result()
 
 
@@ -171,6 +181,10 @@ class _Drive:
             self._turn_to(math.atan2(toward[1] - p[1], toward[0] - p[0]))
         while self.steps - start < steps:
             self._step(0.0, 0.0)
+
+    def rest(self) -> None:
+        """One step at rest."""
+        self._step(0.0, 0.0)
 
     def result(self) -> tuple[np.ndarray, np.ndarray]:
         return np.array(self.X), np.array(self.U).reshape(-1, 2)
