@@ -67,6 +67,18 @@ def arc_step(x: Sequence[float], u: Sequence[float], dt: float) -> np.ndarray:
     return np.array([x[0] + chord * math.cos(mid), x[1] + chord * math.sin(mid), x[2] + w])
 
 
+def arc_inputs(states: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(u1 (N,), u2 (N,)): the inputs whose arcs (:func:`arc_step`) join consecutive
+    ``states`` (N+1, 3) of an exact plan: u2 = (theta(t+1) - theta(t)) / dt and, from the chord
+    c = |p(t+1) - p(t)| = u1 dt sinc(u2 dt / 2), u1 = c / (dt sinc) (u1 >= 0: a plan without
+    reverse speeds); a speed below 1e-9 m/s is 0 (a turn on the spot)."""
+    X = np.asarray(states, dtype=float)
+    u2 = np.diff(X[:, 2]) / dt
+    chord = np.linalg.norm(np.diff(X[:, :2], axis=0), axis=1)
+    u1 = chord / (dt * np.sinc(u2 * dt / (2.0 * math.pi)))  # np.sinc(t) = sin(pi t) / (pi t)
+    return np.where(u1 < 1e-9, 0.0, u1), u2
+
+
 @dataclass(frozen=True, eq=False)
 class UnicycleModel(VehicleModel):
     """The exact unicycle as a :class:`~vehicles.base.VehicleModel` without affine modes.

@@ -175,20 +175,20 @@ def build_tube_edges(theta0: float, guide: np.ndarray, spread: int, D: float, tu
     offsets = np.arange(-spread, spread + 1) * D
     layers = [np.array([float(theta0)])] + [g[t] + offsets for t in range(1, W + 1)]
     tol = 1e-9
+    # reach[t][a, b]: node a of sample t can turn onto node b of sample t + 1 within the step
+    reach = [np.abs(layers[t + 1][None, :] - layers[t][:, None]) <= turn_reach + tol for t in range(W)]
     alive = [np.ones(layer.size, bool) for layer in layers]
     if terminal is not None and math.isfinite(terminal):
         alive[W] = np.abs(layers[W] - terminal) <= tol
     for t in range(W - 1, -1, -1):  # backward: a node lives when an edge reaches a living node
-        reach = np.abs(layers[t + 1][None, :] - layers[t][:, None]) <= turn_reach + tol
-        alive[t] = np.any(reach & alive[t + 1][None, :], axis=1)
+        alive[t] = np.any(reach[t] & alive[t + 1][None, :], axis=1)
     forward = [np.zeros(layer.size, bool) for layer in layers]
     forward[0][:] = alive[0]
     ids: dict[tuple[int, int], int] = {(0, 0): 0}
     step, tail, head, alpha, phi = [], [], [], [], []
     for t in range(W):
-        reach = np.abs(layers[t + 1][None, :] - layers[t][:, None]) <= turn_reach + tol
         for a in np.flatnonzero(forward[t]):
-            for b in np.flatnonzero(reach[a] & alive[t + 1]):
+            for b in np.flatnonzero(reach[t][a] & alive[t + 1]):
                 forward[t + 1][b] = True
                 h = ids.setdefault((t + 1, int(b)), len(ids))
                 step.append(t), tail.append(ids[(t, int(a))]), head.append(h)

@@ -33,12 +33,11 @@ import math
 import numpy as np
 
 from encoders.encoding.problem import EncoderOptions, PlanningProblem
-from encoders.heuristics.staged import formula_reach
+from encoders.heuristics.staged import formula_reach, split_tasks
 from encoders.heuristics.task_route import avoided_regions, nearest_target, route_of
 from encoders.mtl import atoms
-from encoders.mtl.nnf import to_nnf
-from encoders.mtl.syntax import And, Eventually
 from encoders.regions import Region
+from vehicles.unicycle import arc_step
 
 __all__ = ["stop_turn_go_plan"]
 
@@ -64,10 +63,9 @@ def stop_turn_go_plan(problem: PlanningProblem, options: EncoderOptions, *, max_
     turn = float(v.input_upper[1])
     if not (speed > 0 and turn > 0 and math.isfinite(speed) and math.isfinite(turn)):
         return None
-    nnf = to_nnf(problem.spec)
-    conjuncts = list(nnf.args) if isinstance(nnf, And) else [nnf]
-    tasks = [c for c in conjuncts if isinstance(c, Eventually) and math.isfinite(formula_reach(c.arg, dt))]
-    ends = [c for c in conjuncts if isinstance(c, Eventually) and not math.isfinite(formula_reach(c.arg, dt))]
+    eventually, _ = split_tasks(problem.spec)
+    tasks = [c for c in eventually if math.isfinite(formula_reach(c.arg, dt))]
+    ends = [c for c in eventually if not math.isfinite(formula_reach(c.arg, dt))]
     regions = problem.regions
     x0 = np.asarray(problem.initial_state, dtype=float)
     end_names = [n for f in ends for n in sorted(atoms(f)) if n in regions and not regions[n].is_moving]
@@ -110,17 +108,14 @@ class _Drive:
         self.U: list[np.ndarray] = []
         self.dt, self.speed, self.turn = dt, speed, turn
         self.moving, self.clearance = moving, clearance
-        self.pending_turn = 0  # turn steps already done at the current point (during a dwell)
 
     @property
     def steps(self) -> int:
         return len(self.U)
 
     def _step(self, u1: float, u2: float) -> None:
-        x = self.X[-1]
-        th = x[2] + u2 * self.dt
-        self.X.append(np.array([x[0] + u1 * self.dt * math.cos(th), x[1] + u1 * self.dt * math.sin(th), th])
-                      if u2 == 0.0 else np.array([x[0], x[1], th]))
+        """One exact step (here a straight drive or a turn on the spot)."""
+        self.X.append(arc_step(self.X[-1], (u1, u2), self.dt))
         self.U.append(np.array([u1, u2]))
 
     def _turn_to(self, heading: float) -> None:

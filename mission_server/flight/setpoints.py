@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from mission_server.mavlink.links import mavlink
-from vehicles.unicycle import arc_step
+from vehicles.unicycle import arc_inputs, arc_step
 
 __all__ = [
     "TYPE_MASK_POSITION_VELOCITY",
@@ -228,13 +228,7 @@ class ArcReference(PlanReference):
         P = np.column_stack([X[:, 0], X[:, 1], np.full(X.shape[0], float(altitude))])
         super().__init__(P, np.zeros_like(P), dt, t0, hermite=False)
         self.theta = X[:, 2].copy()
-        turn = np.diff(self.theta) / self.dt
-        half = 0.5 * turn * self.dt
-        sinc = np.where(np.abs(half) < 1e-4, 1.0 - half * half / 6.0, np.sin(half) / np.where(half == 0, 1.0, half))
-        chord = np.linalg.norm(np.diff(X[:, :2], axis=0), axis=1)
-        speed = chord / (self.dt * sinc) if chord.size else chord
-        self.speed = np.where(speed < 1e-9, 0.0, speed)  # a turn on the spot: at rest, not 1e-16 m/s
-        self.turn = turn
+        self.speed, self.turn = arc_inputs(X, self.dt)  # a turn on the spot: exactly at rest
 
     def sample(self, t: float) -> Setpoint:
         u = (float(t) - self.t0) / self.dt

@@ -71,10 +71,10 @@ def arc_tube_start(enc: Encoding, budget: float) -> tuple[Encoding, np.ndarray] 
     is the new encoding's ``model_bound`` and its cost cut."""
     t0 = time.perf_counter()
     p = enc.problem
-    for clearance in sorted({enc.options.clearance, *ROUTE_CLEARANCES}):
+    own = enc.options.clearance
+    for clearance in sorted({own, *(c for c in ROUTE_CLEARANCES if c > own)}):
         # a route farther from the obstacles can be quicker (a moving one passed sooner)
-        plan = stop_turn_go_plan(p, dataclasses.replace(enc.options, clearance=max(clearance, enc.options.clearance)),
-                                 max_steps=p.horizon)
+        plan = stop_turn_go_plan(p, dataclasses.replace(enc.options, clearance=clearance), max_steps=p.horizon)
         if plan is None:
             continue
         X, U = plan
@@ -90,13 +90,13 @@ def arc_tube_start(enc: Encoding, budget: float) -> tuple[Encoding, np.ndarray] 
     tube.notes = list(enc.notes) + [f"route driven with turns on the spot: cost "
                                     f"{float(np.sum(np.abs(U) @ p.weights)):.6g} "
                                     f"({time.perf_counter() - t0:.2f} s); MILP over a tube of headings about it"]
-    _chord_bound(tube, max(BOUND_SHARE * budget, 0.5))
+    _model_bound(tube, max(BOUND_SHARE * budget, 0.5))
     hint = completed_hint(tube, tube.hint_from(X, U), get_backend(LEG_BACKEND),
                           max(0.25 * (budget - (time.perf_counter() - t0)), 1.0))
     return tube, hint
 
 
-def _chord_bound(enc: Encoding, time_limit: float):
+def _model_bound(enc: Encoding, time_limit: float):
     """The bound of the exact model as ``enc.model_bound`` and its cost cut (noted): the chord
     relaxation's task bound (the speed part of the cost) plus w2 / dt times the least turning
     of :func:`encoders.bounds.heading_turns.turn_lower_bound` (the turning part); the chord
@@ -120,7 +120,7 @@ def arc_first_hint(enc: Encoding, backend: str, budget: float) -> np.ndarray | N
     """A hint for ``enc``'s lattice MILP within ``budget`` seconds (module docstring), or None;
     sets ``enc.model_bound`` and the cost cut when the bound applies, and notes what was done."""
     t0 = time.perf_counter()
-    tb = _chord_bound(enc, max(BOUND_SHARE * budget, 0.5))
+    tb = _model_bound(enc, max(BOUND_SHARE * budget, 0.5))
     if tb is None:
         return None
     plan, best = None, math.inf
