@@ -183,12 +183,10 @@ def write_json(path: str, data: dict) -> Path:
 
 
 def write_plot(scenario: Any, result: Any, path: str) -> Path:
-    """The plot of a plan (obstacles: the regions the spec always avoids; car: headings)."""
-    from mission_server.planning.plotting import plot_plan
+    """The plot of a plan (obstacles: the regions the spec always avoids; car and unicycle: headings)."""
+    from mission_server.planning.plotting import headings_of, plot_plan
 
-    headings = None
-    if scenario.vehicle.name == "car":
-        headings = result.states[:, scenario.vehicle.state_index("theta")]
+    headings = headings_of(scenario.vehicle, result.states)
     title = (f"{scenario.name}: {result.status}, J = {fmt_num(result.objective)}"
              f"{'' if result.verified else ' (FAILED verification)'}")
     try:

@@ -52,6 +52,14 @@ def default_obstacles(regions: dict[str, Region]) -> set[str]:
     return {name for name, r in regions.items() if name[:1] in ("O", "M") or r.is_moving}
 
 
+def headings_of(vehicle, states: np.ndarray) -> np.ndarray | None:
+    """The headings to draw as arrows: theta of a ground vehicle (the car, the exact unicycle),
+    None for the others (a quadrotor's theta is its pitch)."""
+    if vehicle.name not in ("car", "unicycle"):
+        return None
+    return np.asarray(states)[:, vehicle.state_index("theta")]
+
+
 def _ring(poly) -> np.ndarray:
     return np.asarray(poly.exterior.coords)[:-1]
 

@@ -402,12 +402,10 @@ def run_closed_loop(
 
 def plot_result(scenario, result: SimulationResult, path: str):
     """The flown trajectory on the paper-like figure, with the TRUE obstacles."""
-    from mission_server.planning.plotting import plot_plan  # noqa: PLC0415 - matplotlib, only when a figure is drawn
+    from mission_server.planning.plotting import headings_of, plot_plan  # noqa: PLC0415 - matplotlib, only when a figure is drawn
 
     shown = dataclasses.replace(scenario, regions=result.regions)
-    headings = None
-    if scenario.vehicle.name == "car":
-        headings = result.states[:, scenario.vehicle.state_index("theta")]
+    headings = headings_of(scenario.vehicle, result.states)
     s = result.settings
     verdict = "satisfied" if result.satisfied else "VIOLATED"
     title = (f"{scenario.name}: closed loop, window {s.window}, {s.plant} plant, disturbance "
