@@ -24,14 +24,16 @@ What a client sees (see docs in :mod:`sitl_stubs.vehicle` for the command line):
   410 home position. Anything else: MAV_RESULT_UNSUPPORTED.
 - SET_POSITION_TARGET_LOCAL_NED (frames LOCAL_NED, LOCAL_OFFSET_NED, BODY_NED,
   BODY_OFFSET_NED) and SET_POSITION_TARGET_GLOBAL_INT; type_mask bits set = field ignored.
-- Parameters: a small table (MIS_TAKEOFF_ALT, COM_OF_LOSS_T, MPC_LAND_SPEED, all REAL32;
-  the failsafe choices NAV_DLL_ACT, COM_DLL_EXCEPT, COM_RCL_EXCEPT, COM_OBL_RC_ACT reported
-  at PX4's defaults and not acted on).
+- Parameters (:mod:`sitl_stubs.parameters`): every one QGroundControl's setup pages read for
+  a PX4 multicopter, at PX4's types, bytewise-encoded; the stub acts on MIS_TAKEOFF_ALT,
+  COM_OF_LOSS_T and MPC_LAND_SPEED and keeps the rest (the failsafe choices NAV_DLL_ACT,
+  COM_DLL_EXCEPT, COM_RCL_EXCEPT, COM_OBL_RC_ACT at PX4's defaults among them). MAVLink FTP
+  requests are answered as by a vehicle with no files (:mod:`sitl_stubs.ftp`).
 - ``autopilot="ardupilot"``: ArduCopter instead (:mod:`sitl_stubs.ardupilot_modes`):
   HEARTBEAT autopilot MAV_AUTOPILOT_ARDUPILOTMEGA with ArduCopter's mode numbers and base
   mode, its rules for modes, arming (GUIDED), take-off (param7 above home, in GUIDED),
   setpoints (GUIDED only, GUID_TIMEOUT hold), LAND / RTL / LOITER_UNLIM as mode changes,
-  MISSION_START FAILED (no on-board mission), and ArduCopter's parameters (typed).
+  MISSION_START FAILED (no on-board mission), and ArduCopter's parameters (typed, C-cast).
 - Missions: none on board (the mission server runs them): an upload of n > 0 mission items
   gets MISSION_ACK UNSUPPORTED, a download MISSION_COUNT 0. Fence and rally plans are taken
   and kept, as an autopilot keeps them for its failsafes (:mod:`sitl_stubs.onboard_plans`;
@@ -58,7 +60,6 @@ import select
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its dialect
@@ -69,9 +70,11 @@ from pymavlink import mavutil
 from sitl_stubs.ardupilot_modes import FLIGHT_SW_VERSION as ARDUCOPTER_SW_VERSION
 from sitl_stubs.ardupilot_modes import ArduCopterDialect
 from sitl_stubs.control import Setpoint
+from sitl_stubs.ftp import reply as ftp_reply
 from sitl_stubs.geo import LocalFrame, attitude_enu_to_ned, enu_to_ned, ned_to_enu, rates_flu_to_frd, yaw_ned_to_enu
 from sitl_stubs.models import load_stub_model
 from sitl_stubs.onboard_plans import KEPT_TYPES, OnboardPlans
+from sitl_stubs.parameters import ardupilot_parameters, px4_parameters
 from sitl_stubs.px4_modes import MANUAL_MAIN_MODES, custom_mode, decode_custom_mode, mode_from_px4
 from sitl_stubs.sim import FlightMode, Severity, VehicleSim
 
@@ -96,6 +99,10 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+
+#: how each dialect puts integer parameters in PARAM_VALUE (sitl_stubs.parameters), as each one says
+PARAM_ENCODING = {"px4": mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+                  "ardupilot": mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST}
 
 #: PX4 version reported in AUTOPILOT_VERSION: 1.15.0 release (major, minor, patch, type)
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
@@ -140,59 +147,6 @@ _MASK_ACC = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE, mavlink.POSITION_TARGET
              mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
 _MASK_YAW = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
 _MASK_YAW_RATE = mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-
-
-@dataclass
-class _Param:
-    name: str
-    value: float
-    apply: Callable[[VehicleSim, float], None]
-    ptype: int = mavlink.MAV_PARAM_TYPE_REAL32
-
-
-def _keep(sim: VehicleSim, value: float) -> None:
-    """A parameter the stub reports and stores but does not act on."""
-
-
-def _px4_params(sim: VehicleSim) -> list[_Param]:
-    return [
-        _Param("MIS_TAKEOFF_ALT", sim.takeoff_altitude, lambda s, v: setattr(s, "takeoff_altitude", v)),
-        _Param("COM_OF_LOSS_T", sim.offboard_timeout, lambda s, v: setattr(s, "offboard_timeout", max(v, 0.01))),
-        _Param("MPC_LAND_SPEED", sim.land_speed, lambda s, v: setattr(s, "land_speed", max(v, 0.05))),
-        _Param("NAV_DLL_ACT", 0.0, _keep),     # data link loss action: disabled
-        _Param("COM_DLL_EXCEPT", 0.0, _keep),  # modes exempt from the data link loss action
-        _Param("COM_RCL_EXCEPT", 0.0, _keep),  # modes exempt from the RC loss action (bit 2: offboard)
-        _Param("COM_OBL_RC_ACT", 0.0, _keep),  # offboard loss action: position mode
-    ]
-
-
-def _ardupilot_params(sim: VehicleSim) -> list[_Param]:
-    i8, i16, i32, f = (mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_INT32,
-                       mavlink.MAV_PARAM_TYPE_REAL32)
-    modes = (0, 2, 5, 6, 9, 4)  # FLTMODE1..6: STABILIZE ALT_HOLD LOITER RTL LAND GUIDED
-    return [
-        _Param("SYSID_THISMAV", 1, _keep, i16),
-        _Param("SYSID_MYGCS", 255, _keep, i16),
-        _Param("FRAME_CLASS", 1, _keep, i8),  # quad
-        _Param("FRAME_TYPE", 1, _keep, i8),   # X
-        _Param("FLTMODE_CH", 5, _keep, i8),
-        *(_Param(f"FLTMODE{k + 1}", m, _keep, i8) for k, m in enumerate(modes)),
-        _Param("FS_GCS_ENABLE", 0, _keep, i8),
-        _Param("FS_GCS_TIMEOUT", 5.0, _keep, f),
-        _Param("FS_THR_ENABLE", 1, _keep, i8),
-        _Param("FS_OPTIONS", 0, _keep, i32),
-        _Param("GUID_TIMEOUT", sim.offboard_timeout, lambda s, v: setattr(s, "offboard_timeout", max(v, 0.1)), f),
-        _Param("GUID_OPTIONS", 0, _keep, i32),
-        _Param("PILOT_TKOFF_ALT", 0.0, _keep, f),
-        _Param("WPNAV_SPEED", 1000.0, _keep, f),
-        _Param("LAND_SPEED", sim.land_speed * 100.0, lambda s, v: setattr(s, "land_speed", max(v / 100.0, 0.05)),
-               i16),
-        _Param("RTL_ALT", 1500, _keep, i32),
-        _Param("ARMING_CHECK", 1, _keep, i32),
-        _Param("DISARM_DELAY", 10, _keep, i8),
-        _Param("BATT_MONITOR", 4, _keep, i8),
-        _Param("FENCE_ENABLE", 0, _keep, i8),
-    ]
 
 
 def _normalize_url(url: str) -> str:
@@ -259,7 +213,7 @@ class StubVehicle:
         self.mav_autopilot = AUTOPILOTS[autopilot]
         self._ardu = ArduCopterDialect(self.sim) if autopilot == "ardupilot" else None
         self.onboard = OnboardPlans()  # fence and rally uploads (the mission server's push)
-        self._params = _ardupilot_params(self.sim) if self._ardu is not None else _px4_params(self.sim)
+        self._params = (ardupilot_parameters if self._ardu is not None else px4_parameters)(self.sim, self.system_id)
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -559,7 +513,7 @@ class StubVehicle:
         uid = 0x5354554200000000 | (self.system_id << 8) | self.component_id  # "STUB"
         version = FLIGHT_SW_VERSION if self._ardu is None else ARDUCOPTER_SW_VERSION
         return self._conn.mav.autopilot_version_encode(
-            CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
+            CAPABILITIES | PARAM_ENCODING[self.autopilot], version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
 
     # ---- receiving --------------------------------------------------------------------------
     def _for_me(self, msg, component: bool = True) -> bool:
@@ -809,17 +763,7 @@ class StubVehicle:
     def _param_value(self, index: int):
         prm = self._params[index]
         return self._conn.mav.param_value_encode(
-            prm.name.encode("ascii"), float(prm.value), prm.ptype, len(self._params), index)
-
-    def _find_param(self, param_id, index: int) -> int | None:
-        if index >= 0:
-            return index if index < len(self._params) else None
-        name = param_id.decode("ascii", "replace") if isinstance(param_id, bytes) else param_id
-        name = name.rstrip("\x00")
-        for i, prm in enumerate(self._params):
-            if prm.name == name:
-                return i
-        return None
+            prm.name.encode("ascii"), self._params.wire_value(index), prm.ptype, len(self._params), index)
 
     def _on_param_request_list(self, msg) -> None:
         if not self._for_me(msg):
@@ -830,21 +774,29 @@ class StubVehicle:
     def _on_param_request_read(self, msg) -> None:
         if not self._for_me(msg):
             return
-        i = self._find_param(msg.param_id, msg.param_index)
+        i = self._params.find(msg.param_id, msg.param_index)
         if i is not None:
             self._send(self._param_value(i))
 
     def _on_param_set(self, msg) -> None:
         if not self._for_me(msg):
             return
-        i = self._find_param(msg.param_id, -1)
-        if i is None or not math.isfinite(msg.param_value):
+        i = self._params.find(msg.param_id, -1)
+        if i is None:
             return
-        prm = self._params[i]
         with self._lock:
-            prm.apply(self.sim, float(msg.param_value))
-            prm.value = float(msg.param_value)
-        self._send(self._param_value(i))
+            taken = self._params.set(i, float(msg.param_value), self.sim)
+        if taken:
+            self._send(self._param_value(i))
+
+    def _on_file_transfer_protocol(self, msg) -> None:
+        """MAVLink FTP: the stub has no files (:func:`sitl_stubs.ftp.reply`)."""
+        if not self._for_me(msg):
+            return
+        payload = ftp_reply(bytes(msg.payload))
+        if payload is not None:
+            self._send(self._conn.mav.file_transfer_protocol_encode(
+                0, msg.get_srcSystem(), msg.get_srcComponent(), list(payload)))
 
     # missions: none on board; fence and rally kept (sitl_stubs.onboard_plans)
     def _on_mission_request_list(self, msg) -> None:
