@@ -101,6 +101,9 @@ class RecedingSettings:
     warm_cuts: str | None = "off"
     warm_heuristics: str | None = "off"
     warm_presolve: str | None = "low"
+    #: the MILP solver that completes the warm point (its step 1, every continuous value fixed):
+    #: on 200 captured windows HiGHS found the same points as SCIP 6-12 ms sooner (less setup)
+    warm_backend: str = "highs"
     #: a measured position within this many metres of the plan's is a tracking error, left to
     #: the tracking controller: the window starts from the plan's own state (None: always from
     #: the measured one). The flight margin is the natural value: every plan keeps it clear.
@@ -307,7 +310,8 @@ class RecedingHorizonPlanner:
         the continuous part is then re-solved as an LP from the measured state with those
         binaries fixed. The point is made for this model only: nothing is kept between ticks.
         """
-        return complete_point(enc.model, hint, relax=enc.states[0], time_limit=max(0.25 * budget, 0.01))
+        return complete_point(enc.model, hint, relax=enc.states[0], time_limit=max(0.25 * budget, 0.01),
+                              backend=self.settings.warm_backend)
 
     def _plan_holds(self, k: int, history: np.ndarray) -> bool:
         positions = np.vstack([np.asarray(history).reshape(k, 2), self.plan_positions()[k:]])
