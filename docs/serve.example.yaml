@@ -32,6 +32,7 @@ mission_manager:                       # how the mission is planned and flown
   backend: scip                        # solver of the staged plan's windows (scip)
   replan_backend: scip                 # solver of the in-flight window replans (scip)
   window: 20                           # steps of an in-flight replan window (10)
+  window_milp: background              # its MILP after the replan (background) or inside it (inline)
   resurvey: false                      # true or a number: fly the survey again and again
   push_geofence: true                  # give the fence and rally plans to the autopilot too (false)
 

@@ -222,7 +222,8 @@ def test_off_the_plan_a_costly_unproven_window_plan_is_refused(corridor, monkeyp
 
     sc, plan = corridor
     k = 3
-    planner = RecedingHorizonPlanner(sc, RecedingSettings(window=8, deadline=10.0), plan.states, plan.inputs)
+    planner = RecedingHorizonPlanner(sc, RecedingSettings(window=8, deadline=10.0, improvement="inline"),
+                                     plan.states, plan.inputs)
     before = planner.plan_states.copy()
     planned = float(np.sum(np.abs(plan.inputs[k:k + 8]) @ sc.cost_weights.reshape(-1)))
     real = planner.backend.solve

@@ -74,7 +74,7 @@ def test_complete_point_rejects_a_partial_point_of_another_model():
 def _step_both(sc, plan, ks, window: int, dy: float = 0.03):
     """Windows k in ``ks`` off the plan, solved warm and cold at a tight gap; the cold planner is
     given the warm planner's plan after every tick, so both see the same tail."""
-    tight = dict(window=window, deadline=30.0, gap=1e-6)
+    tight = dict(window=window, deadline=30.0, gap=1e-6, improvement="inline")
     warm = RecedingHorizonPlanner(sc, RecedingSettings(**tight), plan.states, plan.inputs)
     cold = RecedingHorizonPlanner(sc, RecedingSettings(**tight, warm_start=False), plan.states, plan.inputs)
     out = []
@@ -100,6 +100,42 @@ def test_warm_windows_give_the_cold_windows_plans(text, window):
         assert rw.objective == pytest.approx(rc.objective, rel=1e-5, abs=1e-7), k
         positions = flown_and_planned(planner, history, k)
         assert holds(sc.spec, labels(sc.regions, positions, sc.dt), sc.dt)
+
+
+@pytest.mark.parametrize("text, window", [(CORRIDOR, 8), (CLUTTERED, 10)])
+def test_the_milp_after_a_tick_reaches_the_windows_optimum_and_starts_the_next_tick(text, window):
+    """Improvement "background": each tick's plan is its warm point (no solve in the tick), the
+    window MILP after it reaches the same optimum as the MILP inside a cold tick, and the next
+    tick starts from what it found; every plan passes the monitor."""
+    sc = scenario(text)
+    plan = full_plan(sc)
+    tight = dict(window=window, deadline=30.0, gap=1e-6)
+    after = RecedingHorizonPlanner(sc, RecedingSettings(**tight), plan.states, plan.inputs)
+    cold = RecedingHorizonPlanner(sc, RecedingSettings(**tight, warm_start=False, improvement="inline"),
+                                  plan.states, plan.inputs)
+    optima, ran_inline = [], []
+    for k in range(1, 7):
+        x = nudged(after.plan_states[k], dy=0.03)
+        history = after.plan_positions()[:k]
+        cold.plan_states, cold.plan_inputs = after.plan_states.copy(), after.plan_inputs.copy()
+        rc = cold.make_step(k, x, history)
+        rb = after.make_step(k, x, history)
+        assert rc.accepted and rc.status == "optimal", rc
+        assert rb.accepted and rb.kind == "window" and rb.warm_time > 0, rb
+        assert rb.objective >= rc.objective * (1 - 1e-5) - 1e-7  # a warm point, not below the optimum
+        ran_inline.append(rb.solve_time > 0)  # a warm point refused as too costly: the MILP in the tick
+        positions = flown_and_planned(after, history, k)
+        assert holds(sc.spec, labels(sc.regions, positions, sc.dt), sc.dt)
+        optima.append(rc.objective)
+    after.close()
+    ticks = after.records
+    assert not all(ran_inline), "precondition: some ticks end with their warm point"
+    for r, optimum, inline in zip(ticks, optima, ran_inline):
+        assert (r.improve_time > 0) != inline, r
+        best = r.improved_objective if r.improved else r.objective
+        assert best == pytest.approx(optimum, rel=1e-5, abs=1e-7), r
+    assert any(r.improved for r in ticks) or all(r.objective == pytest.approx(o, rel=1e-5, abs=1e-7)
+                                                 for r, o in zip(ticks, optima))
 
 
 def test_a_change_of_structure_between_windows_gets_a_point_of_its_own(monkeypatch):

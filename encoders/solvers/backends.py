@@ -17,6 +17,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -73,6 +74,9 @@ class SolveSettings:
     #: when a callback is registered). A ``progress`` callback, or an objective limit the
     #: solver lacks, registers them anyway.
     callbacks: bool = True
+    #: an ``ortools.util.python.pybind_solve_interrupter.PySolveInterrupter``: its ``interrupt()``
+    #: (from another thread) ends the solve soon, with the best solution found so far
+    interrupter: Any = None
 
 
 @dataclass
@@ -263,7 +267,7 @@ class Backend:
                 on_message,
                 reg,
                 user_cb,
-                None,
+                settings.interrupter,
             )
         except Exception as exc:  # the C++ layer raises StatusNotOk subclasses
             raise BackendError(f"{self.name}: solver failed: {exc}") from exc

@@ -24,6 +24,7 @@ from mission_server.commands.common import (
     positive_int,
     write_json,
 )
+from mission_server.planning.receding import IMPROVEMENTS
 from mission_server.simulation.bench import (
     RECEDING_CONFIGS,
     BenchSettings,
@@ -69,6 +70,9 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--receding", action="store_true",
                    help="run the receding-horizon section instead: closed-loop simulate per scenario "
                         "(quadrotor, double integrator), window 10/20/30, linear and nonlinear plant")
+    p.add_argument("--improvement", choices=IMPROVEMENTS, default="background",
+                   help="--receding: where each window's MILP runs, background (after the tick) or inline "
+                        "(inside it); default background")
     p.add_argument("--missions", action="store_true",
                    help="run the missions section instead: generated QGC surveys (3-50 tasks, 10 m - 2 km) "
                         "planned as serve plans them; --time-limit per survey (default there 60 s)")
@@ -88,6 +92,7 @@ def run_bench(args: argparse.Namespace) -> int:
         threads=args.threads,
         quiet=args.quiet,
         receding=args.receding,
+        receding_improvement=args.improvement,
         options=list(args.options),
     )
     if settings.receding:

@@ -75,7 +75,7 @@ from mission_server.mavlink.server_config import ServerConfig
 from mission_server.missions.mission_file import MissionFileError
 from mission_server.missions.plan_file import load_plan_file
 from mission_server.planning.plotting import plot_plan
-from mission_server.planning.receding import latency_stats
+from mission_server.planning.receding import describe_improvement, latency_stats
 
 __all__ = ["add_demo_arguments", "run_demo", "DemoError", "demo_config", "free_udp_port"]
 
@@ -99,12 +99,13 @@ def free_udp_port() -> int:
 
 
 def demo_config(vehicle: str = "quadrotor", time_limit: float = 20.0, ordered: bool = False,
-                name: str = "ws1", window: int = 10) -> dict[str, Any]:
+                name: str = "ws1", window: int = 10, window_milp: str = "background") -> dict[str, Any]:
     """The configuration mapping of the demo's server (``mission_spec`` + ``mission_manager``)."""
     return {
         "mission_spec": {"dt": 1.0, "vehicle": vehicle, "ordered": bool(ordered), "name": name},
         "mission_manager": {"backend": "scip", "time_limit": float(time_limit), "margin": 0.2, "derate": 0.75,
-                            "replan_backend": "scip", "window": int(window), "preplan_delay": 1.0},
+                            "replan_backend": "scip", "window": int(window), "window_milp": window_milp,
+                            "preplan_delay": 1.0},
     }
 
 
@@ -126,6 +127,9 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ordered", action="store_true", help="tasks in upload order (A, B, C)")
     p.add_argument("--window", type=positive_int, default=10, metavar="W",
                    help="steps of each in-flight replan window (default 10)")
+    p.add_argument("--window-milp", choices=("background", "inline"), default="background",
+                   help="where each window's MILP runs: background (after the replan, which flies its warm "
+                        "start) or inline (inside the replan); default background")
     p.add_argument("--mission", default=None, metavar="PLAN",
                    help="a QGroundControl .plan file instead of the workspace 1 mission")
     p.add_argument("--timeout", type=positive_float, default=240.0, metavar="S",
@@ -302,7 +306,7 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> int:
     try:
         settings = ManagerSettings.from_config(demo_config(args.vehicle, args.time_limit, args.ordered,
                                                            "ws1" if not args.mission else plan_path.stem,
-                                                           args.window))
+                                                           args.window, args.window_milp))
         settings.moving_obstacles = tuple(mf.moving_obstacles)
         settings.home = tuple(home)  # type: ignore[assignment]
     except ManagerSettingsError as exc:
@@ -456,6 +460,8 @@ def _summary(say: _Console, manager: Any, plan_path: Path, out: Path, wall0: flo
     pct = f", latency p50 {lat['p50'] * 1e3:.0f} ms p95 {lat['p95'] * 1e3:.0f} ms" if ran else ""
     lines.append(("replans", f"{len(f.replans)} ({acc} accepted, {f.late} late) at speedup {args.speedup:g}, "
                              f"window {args.window}{pct}"))
+    if (after := describe_improvement(f.replans)) is not None:
+        lines.append(("window MILP", after))
     lines.append(("progress", f"MAVSDK mission progress {progress['current']}/{progress['total']}"))
     png = out / "demo.png"
     flown = f.flown

@@ -32,7 +32,7 @@ from mission_server.commands.common import (
     print_summary,
     write_json,
 )
-from mission_server.planning.receding import ReplanRecord
+from mission_server.planning.receding import IMPROVEMENTS, ReplanRecord, describe_improvement
 from mission_server.simulation.closed_loop import (
     PLANTS,
     SimulateSettings,
@@ -73,6 +73,10 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                    help="deadline of each window replan, seconds (default 0.8 dt)")
     p.add_argument("--margin", type=non_negative_float, default=0.1, metavar="M",
                    help="planned inset into regions and clearance from obstacles, m (default 0.1)")
+    p.add_argument("--improvement", choices=IMPROVEMENTS, default="background",
+                   help="where each window's MILP runs: background (after the tick, which flies its warm "
+                        "point; what it finds starts the next tick) or inline (inside the tick); default "
+                        "background")
     p.add_argument("--nominal-within", type=non_negative_float, default=None, metavar="M",
                    help="start a window from the plan's own state while the vehicle is within M m of its plan "
                         "(as the mission manager does with its margin; default: always from the measured state)")
@@ -97,7 +101,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             window=args.window, replan_every=args.replan_every, plant=args.plant,
             disturbance=args.disturbance, obstacle_drift=args.obstacle_drift, seed=args.seed,
             backend=args.backend, time_limit=args.time_limit, deadline=args.deadline,
-            margin=args.margin, nominal_within=args.nominal_within,
+            margin=args.margin, nominal_within=args.nominal_within, improvement=args.improvement,
         )
     except SimulateSettingsError as exc:
         raise InputError(str(exc)) from None
@@ -144,6 +148,7 @@ def run_simulate(args: argparse.Namespace) -> int:
                     f"{result.count('full_attempts')} full replans tried"),
         ("latency", f"p50 {1000 * lat['p50']:.1f} ms, p95 {1000 * lat['p95']:.1f} ms, max "
                     f"{1000 * lat['max']:.1f} ms (control period {1000 * scenario.dt:g} ms)"),
+        *([("window MILP", after)] if (after := describe_improvement(result.replans)) else []),
         ("cost", f"flown {result.flown_cost:.4g}, initial plan {plan.objective:.4g}"),
         ("verdict", f"{'satisfied' if result.satisfied else 'VIOLATED'} (robustness "
                     f"{result.robustness:.4g} m; inside the workspace: "

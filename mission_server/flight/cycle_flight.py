@@ -135,7 +135,8 @@ class CycleRun:
             return None
         return RecedingHorizonPlanner(
             sc, RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1, nominal_within=s.margin,
-                                 full_replan_deadline=0.05, threads=1, encoding=self.encoding),
+                                 full_replan_deadline=0.05, threads=1, encoding=self.encoding,
+                                 improvement=s.window_milp),
             self.leg.states, self.leg.inputs)
 
     # -- the mode's life

@@ -41,7 +41,10 @@ class ManagerSettings:
     :func:`encoders.heuristics.side_search.solve_near`; stages of at most ``stage_time`` s) or ``milp``
     (the full MILP alone). ``margin`` (m) and ``derate``
     (factor in (0, 1]): the flight margins. ``replan`` with ``replan_backend`` and ``window``
-    (steps). ``speedup``: vehicle seconds per wall second (None: measured). ``setpoint_rate``:
+    (steps); ``window_milp``: where each window's MILP runs, ``background`` (after the replan,
+    which flies its warm start; what it finds starts the next one) or ``inline`` (inside it),
+    :class:`~mission_server.planning.receding.RecedingSettings` ``improvement``. ``speedup``:
+    vehicle seconds per wall second (None: measured). ``setpoint_rate``:
     setpoints per vehicle second. ``type_mask``: 3072 (position, velocity, acceleration; the
     default: without the acceleration feed-forward a position controller lags a / (kp kv)
     behind an accelerating reference), 3520 (position, velocity) or 3576 (position).
@@ -91,6 +94,7 @@ class ManagerSettings:
     replan: bool = True
     replan_backend: str = "scip"
     window: int = 10
+    window_milp: str = "background"
     measured_attitude: bool = False
     speedup: float | None = None
     setpoint_rate: float = 20.0
@@ -144,6 +148,8 @@ class ManagerSettings:
             if v not in BACKENDS:
                 raise ManagerSettingsError(f"{name}: unknown backend {_show(v)}; choose one of {', '.join(BACKENDS)}")
             setattr(self, name, v)
+        if self.window_milp not in ("background", "inline"):
+            raise ManagerSettingsError(f"window_milp must be 'background' or 'inline', got {_show(self.window_milp)}")
         if self.first_plan not in ("staged", "milp"):
             raise ManagerSettingsError(f"first_plan must be 'staged' or 'milp', got {_show(self.first_plan)}")
         for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout", "stage_time"):

@@ -50,11 +50,26 @@ from that incumbent with its root cuts and heuristics off and light presolve (th
 ``warm_*``), which proves the small window's gap by branching much sooner; if it returns
 nothing better, the warm point itself is the candidate plan, checked like any other. A warm
 point that is not ready by the deadline is dropped, and without one the solve runs as before.
+
+Improvement off the tick (``RecedingSettings.improvement``, default "background"): the tick
+itself ends with the warm point. Encoded, completed and checked by the monitor like any other
+plan, it is the tick's plan (or, on the plan and no cheaper, the current plan stays); the
+window MILP that looks for a better one then runs in a thread of its own, from that point, with
+the same settings and deadline, while the vehicle flies. What it finds, checked by the monitor
+against the history it was planned with, is the next tick's starting point: that tick takes
+its discrete choices, re-solves the continuous part from the new state (the same warm start)
+and checks the result again, falling back on the current plan's choices when they do not fit.
+A tick therefore costs the encoding, the warm start and the monitor, not the branch and bound
+(p95 of the solve alone at W = 20: 95-127 ms on the paper's quadrotor windows); the better
+choices arrive one tick later. Without a warm point (off the plan's choices, or none in time)
+the MILP runs inside the tick as before, and full replans always do. "inline" keeps the MILP
+inside every tick.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -66,7 +81,7 @@ from encoders.encoding.encoder import encode
 from encoders.encoding.problem import EncoderOptions, EncodingError
 from encoders.mtl import holds
 from encoders.regions import Region, labels
-from encoders.solvers.backends import SolveSettings, get_backend
+from encoders.solvers.backends import BackendError, SolveResult, SolveSettings, get_backend
 from encoders.solvers.warm_start import WarmStart, complete_point
 
 #: off the current plan, a window plan that is not proven optimal and costs more than this
@@ -108,6 +123,18 @@ class RecedingSettings:
     #: the tracking controller: the window starts from the plan's own state (None: always from
     #: the measured one). The flight margin is the natural value: every plan keeps it clear.
     nominal_within: float | None = None
+    #: "background": a tick's plan is its warm point, the window MILP runs after the tick and
+    #: what it finds starts the next tick; "inline": the MILP runs inside the tick (module
+    #: docstring, "Improvement off the tick")
+    improvement: str = "background"
+
+    def __post_init__(self) -> None:
+        if self.improvement not in IMPROVEMENTS:
+            raise ValueError(f"improvement must be one of {', '.join(IMPROVEMENTS)}, got {self.improvement!r}")
+
+
+#: the values of RecedingSettings.improvement
+IMPROVEMENTS = ("background", "inline")
 
 
 @dataclass
@@ -125,6 +152,11 @@ class ReplanRecord:
     message: str = ""
     plan_still_valid: bool = False  # not accepted, but the current plan is as good from here
     warm_time: float = 0.0  # seconds spent completing the warm start (before the solve)
+    #: the window MILP run after the tick (improvement "background"): its seconds, and whether
+    #: it found a better plan (checked by the monitor), which the next tick started from
+    improve_time: float = 0.0
+    improved: bool = False
+    improved_objective: float | None = None
 
     @property
     def latency(self) -> float:
@@ -143,8 +175,26 @@ class ReplanRecord:
             "objective": self.objective,
             "accepted": self.accepted,
             "plan_still_valid": self.plan_still_valid,
+            "improve_time_s": self.improve_time,
+            "improved": self.improved,
+            "improved_objective": self.improved_objective,
             "message": self.message,
         }
+
+
+#: seconds past its time limit that the MILP after a tick is waited for before it is stopped
+IMPROVEMENT_GRACE = 0.05
+
+
+@dataclass
+class _Improvement:
+    """The window MILP running after a tick: its thread, the tick's record, its plan if better."""
+
+    record: ReplanRecord
+    interrupter: object
+    until: float  # monotonic time after which it is stopped
+    thread: threading.Thread | None = None
+    plan: tuple[np.ndarray, np.ndarray] | None = None
 
 
 class RecedingHorizonPlanner:
@@ -164,6 +214,7 @@ class RecedingHorizonPlanner:
         self.backend = get_backend(settings.backend)
         ix, iy = self.model.position_index
         self._pos = [ix, iy]
+        self._improving: _Improvement | None = None
 
     # ------------------------------------------------------------ predictions
     def update_predictions(self, regions: Mapping[str, Region]) -> None:
@@ -176,6 +227,7 @@ class RecedingHorizonPlanner:
     # ------------------------------------------------------------------- step
     def make_step(self, k: int, x_meas: np.ndarray, history: np.ndarray) -> ReplanRecord:
         """Replan at sample k from the measured state; ``history`` = positions 0..k-1."""
+        better = self._collect()
         if k >= self.N:
             rec = ReplanRecord(k, k * self.dt, "skipped", "kept", 0.0, 0.0, None, False, "horizon reached")
             self.records.append(rec)
@@ -186,7 +238,8 @@ class RecedingHorizonPlanner:
         if tol is not None and off <= tol:
             x_meas = self.plan_states[k].copy()  # a tracking error: the controller's (module docstring)
         end = min(k + self.settings.window, self.N)
-        rec = self._solve(k, x_meas, history, end, use_tail=end < self.N, deadline=deadline, kind="window")
+        rec = self._solve(k, x_meas, history, end, use_tail=end < self.N, deadline=deadline, kind="window",
+                          better=better)
         if (not rec.accepted and not rec.plan_still_valid and end < self.N
                 and self.N - k <= self.settings.full_replan_max_steps):
             full = self._solve(
@@ -203,7 +256,10 @@ class RecedingHorizonPlanner:
         self.records.append(rec)
         return rec
 
-    def _solve(self, k, x_meas, history, end, use_tail, deadline, kind) -> ReplanRecord:
+    def _solve(self, k, x_meas, history, end, use_tail, deadline, kind, better=None) -> ReplanRecord:
+        """One window (or full, ``use_tail`` False) replan from sample k. ``better``: the states
+        and inputs of a plan the last tick's background MILP found, whose discrete choices are
+        tried first for the warm start."""
         sc = self.scenario
         tail = self.plan_positions()[end + 1 :] if use_tail else None
         problem = sc.problem(
@@ -241,7 +297,10 @@ class RecedingHorizonPlanner:
         warm, warm_time = None, 0.0
         if self.settings.warm_start and deadline - build > 0:
             t_warm = time.perf_counter()
-            warm = self._warm_start(enc, hint, deadline - build)
+            if better is not None:
+                warm = self._warm_start(enc, enc.hint_from(better[0][k : end + 1], better[1][k:end]), deadline - build)
+            if warm is None:
+                warm = self._warm_start(enc, hint, deadline - build)
             warm_time = time.perf_counter() - t_warm
             if build + warm_time > deadline:
                 warm = None  # past the deadline: the tick is as late as a solve that missed it
@@ -263,7 +322,16 @@ class RecedingHorizonPlanner:
             heuristics=None if warm is None else self.settings.warm_heuristics,
             presolve=None if warm is None else self.settings.warm_presolve,
         )
-        res = self.backend.solve(enc.model, settings)
+        # off the plan, a warm point that costs more than COSTLIER times the plan over the window
+        # would be refused unproven (see _take): the MILP runs inside the tick, as "inline"
+        background = (self.settings.improvement == "background" and kind == "window" and warm is not None
+                      and (on_plan or warm.objective <= COSTLIER * planned))
+        if background:
+            res = SolveResult(status="feasible", x=warm.x, objective=warm.objective, bound=None, solve_time=0.0,
+                              backend=self.backend.name, message="the warm start (the tick's plan; the MILP "
+                              "runs after the tick)")
+        else:
+            res = self.backend.solve(enc.model, settings)
         if warm is not None and (not res.has_solution or warm.objective < res.objective - 1e-9):
             # the solver returned nothing better than its starting point: that point is the plan
             res = dataclasses.replace(
@@ -271,11 +339,21 @@ class RecedingHorizonPlanner:
                 message="the warm start (the current plan's choices from the measured state)"
                 + (f"; solver: {res.message}" if res.message else ""),
             )
+        rec, plan = self._take(res, enc, k, end, history, use_tail, on_plan, current, planned, record)
+        if background:
+            base = (self.plan_states, self.plan_inputs) if plan is None else plan
+            self._improve_after(rec, enc, settings, k, end, history, base,
+                                baseline=current if plan is None and current is not None else warm.objective)
+        return rec
+
+    def _take(self, res, enc, k, end, history, use_tail, on_plan, current, planned, record):
+        """The tick's record for the solve result ``res``, and the new plan (states, inputs) when
+        it is taken (then also the planner's current plan), else None."""
         if on_plan and (not res.has_solution or res.objective >= current * (1 - 1e-6)):
             return record(res.status, res.solve_time, current, False, "no better plan than the current one",
-                          still_valid=True)
+                          still_valid=True), None
         if not res.has_solution:
-            return record(res.status, res.solve_time, None, False, res.message)
+            return record(res.status, res.solve_time, None, False, res.message), None
         if not on_plan and res.status != "optimal" and res.objective > COSTLIER * planned:
             # off the plan, a solve cut short by its deadline can return a plan far from any
             # optimum (the demo: 0.16 where the plan's window costs about 0.01, flown fast
@@ -285,21 +363,80 @@ class RecedingHorizonPlanner:
                 res.status, res.solve_time, res.objective, False,
                 f"a plan of cost {res.objective:.4g}, not proven optimal, where the current one costs "
                 f"{planned:.4g} over the window; kept the current plan", still_valid=True,
-            )
-        traj = enc.decode(res.x)
-        states = self.plan_states.copy()
-        inputs = self.plan_inputs.copy()
+            ), None
+        states, inputs = self._spliced(enc, res.x, k, end, self.plan_states, self.plan_inputs)
+        if not use_tail and end < self.N:
+            return record(res.status, res.solve_time, res.objective, False, "no tail"), None
+        if not self._holds(states, k, history, self.regions):
+            return record(res.status, res.solve_time, res.objective, False,
+                          "BUG: the window plan failed its own monitor; kept the last verified plan"), None
+        self.plan_states, self.plan_inputs = states, inputs
+        return record(res.status, res.solve_time, res.objective, True), (states, inputs)
+
+    def _spliced(self, enc, x, k, end, states, inputs) -> tuple[np.ndarray, np.ndarray]:
+        """The plan ``states``, ``inputs`` with samples k..end replaced by the window solution ``x``."""
+        traj = enc.decode(x)
+        states, inputs = states.copy(), inputs.copy()
         states[k : end + 1] = traj.states
         inputs[k:end] = traj.inputs
+        return states, inputs
+
+    def _holds(self, states: np.ndarray, k: int, history: np.ndarray, regions) -> bool:
+        """The monitor's verdict on ``history`` then the plan ``states`` from sample k."""
         positions = np.vstack([np.asarray(history).reshape(k, 2), states[k:, self._pos]])
-        if not use_tail and end < self.N:
-            return record(res.status, res.solve_time, res.objective, False, "no tail")
-        ok = holds(sc.spec, labels(self.regions, positions, self.dt), self.dt)
-        if not ok:
-            return record(res.status, res.solve_time, res.objective, False,
-                          "BUG: the window plan failed its own monitor; kept the last verified plan")
-        self.plan_states, self.plan_inputs = states, inputs
-        return record(res.status, res.solve_time, res.objective, True)
+        return holds(self.scenario.spec, labels(regions, positions, self.dt), self.dt)
+
+    # ------------------------------------------------------- the MILP off the tick
+    def _improve_after(self, rec, enc, settings, k, end, history, base, baseline: float) -> None:
+        """Run the window MILP of tick k in a thread of its own (module docstring, "Improvement
+        off the tick"); a plan cheaper than ``baseline`` that the monitor accepts is kept for
+        the next tick (:meth:`_collect`), spliced into ``base`` (the plan after the tick)."""
+        from ortools.util.python.pybind_solve_interrupter import PySolveInterrupter  # noqa: PLC0415 - heavy
+
+        interrupter = PySolveInterrupter()
+        job = _Improvement(record=rec, interrupter=interrupter,
+                           until=time.monotonic() + settings.time_limit + IMPROVEMENT_GRACE)
+        regions = dict(self.regions)
+        history = np.asarray(history, dtype=float).copy()
+        base = (base[0].copy(), base[1].copy())
+        settings = dataclasses.replace(settings, interrupter=interrupter)
+
+        def work() -> None:
+            t0 = time.perf_counter()
+            try:
+                res = self.backend.solve(enc.model, settings)
+            except BackendError:
+                res = None
+            rec.improve_time = time.perf_counter() - t0
+            if res is None or not res.has_solution or res.objective >= baseline * (1 - 1e-6):
+                return
+            states, inputs = self._spliced(enc, res.x, k, end, *base)
+            if self._holds(states, k, history, regions):
+                job.plan = (states, inputs)
+                rec.improved, rec.improved_objective = True, res.objective
+
+        job.thread = threading.Thread(target=work, name="window-milp", daemon=True)
+        self._improving = job
+        job.thread.start()
+
+    def _collect(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The plan the last tick's MILP found (None: none better, or none ran). It is given
+        until its time limit (a real-time tick comes later than that); past it, it is stopped."""
+        job, self._improving = self._improving, None
+        if job is None:
+            return None
+        job.thread.join(max(job.until - time.monotonic(), 0.0))
+        if job.thread.is_alive():
+            job.interrupter.interrupt()
+            job.thread.join()
+        return job.plan
+
+    def close(self) -> None:
+        """Stop the MILP running after the last tick (its record is complete afterwards)."""
+        job, self._improving = self._improving, None
+        if job is not None:
+            job.interrupter.interrupt()
+            job.thread.join()
 
     def _warm_start(self, enc, hint: np.ndarray, budget: float) -> WarmStart | None:
         """A complete feasible point of the window from the current plan (or None).
@@ -314,16 +451,19 @@ class RecedingHorizonPlanner:
                               backend=self.settings.warm_backend)
 
     def _plan_holds(self, k: int, history: np.ndarray) -> bool:
-        positions = np.vstack([np.asarray(history).reshape(k, 2), self.plan_positions()[k:]])
-        return holds(self.scenario.spec, labels(self.regions, positions, self.dt), self.dt)
+        return self._holds(self.plan_states, k, history, self.regions)
 
     # ---------------------------------------------------------------- figures
     def latency_stats(self) -> dict[str, float]:
         return latency_stats(self.records)
 
+    def improvement_stats(self) -> dict[str, float]:
+        return improvement_stats(self.records)
+
 
 def latency_stats(records: Sequence[ReplanRecord]) -> dict[str, float]:
-    """p50 / p95 / max latency (s) of the replan ``records`` that ran (zeros for none)."""
+    """p50 / p95 / max latency (s) of the replan ``records`` that ran (zeros for none): the
+    tick's encoding, warm start and solve, not the MILP run after the tick."""
     lat = np.array([r.latency for r in records if r.status != "skipped"])
     if lat.size == 0:
         return {"p50": 0.0, "p95": 0.0, "max": 0.0}
@@ -332,3 +472,23 @@ def latency_stats(records: Sequence[ReplanRecord]) -> dict[str, float]:
         "p95": float(np.percentile(lat, 95)),
         "max": float(lat.max()),
     }
+
+
+def improvement_stats(records: Sequence[ReplanRecord]) -> dict[str, float]:
+    """The window MILPs run after their ticks (improvement "background"): how many ran, how many
+    found a better plan, their p50 / p95 / max seconds (zeros for none)."""
+    t = np.array([r.improve_time for r in records if r.improve_time > 0])
+    out = {"ran": float(t.size), "improved": float(sum(1 for r in records if r.improved))}
+    if t.size == 0:
+        return {**out, "p50": 0.0, "p95": 0.0, "max": 0.0}
+    return {**out, "p50": float(np.percentile(t, 50)), "p95": float(np.percentile(t, 95)), "max": float(t.max())}
+
+
+def describe_improvement(records: Sequence[ReplanRecord]) -> str | None:
+    """One line on the MILPs after the ticks, or None when none ran."""
+    st = improvement_stats(records)
+    if not st["ran"]:
+        return None
+    return (f"after {st['ran']:.0f} of {len(records)} ticks, off the tick: p50 {1000 * st['p50']:.0f} ms, "
+            f"p95 {1000 * st['p95']:.0f} ms; {st['improved']:.0f} found a better plan, which the next tick "
+            "started from")

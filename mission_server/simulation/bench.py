@@ -91,6 +91,7 @@ class BenchSettings:
     guard: float | None = None  # wall-clock seconds per cell; default 2 x limit + 120
     receding: bool = False  # run the receding-horizon section instead (see its section below)
     receding_windows: tuple[int, ...] = (10, 20, 30)
+    receding_improvement: str = "background"  # RecedingSettings.improvement of the closed loops
     options: list[str] = field(default_factory=lambda: [""])  # encoder option variants
 
     def __post_init__(self) -> None:
@@ -497,8 +498,9 @@ def _clean(x: Any) -> Any:
 # and plant configuration, instead of the full-horizon table. One spawned subprocess per
 # scenario: one initial full-horizon plan (with the closed-loop margins, ``time_limit``
 # seconds), then every window x configuration flown from it. Figures per run: satisfied,
-# robustness, replan latency p50 / p95 / max (build + solve of each tick), ticks accepted /
-# full replans / fallbacks, flown cost against the initial full-horizon plan's cost.
+# robustness, replan latency p50 / p95 / max (build, warm start and solve of each tick), ticks
+# accepted / full replans / fallbacks, the window MILPs run after their ticks (how many, how many
+# found a better plan, p95 seconds), flown cost against the initial full-horizon plan's cost.
 
 #: (plant, disturbance sigma) flown per scenario and window
 RECEDING_CONFIGS: tuple[tuple[str, float], ...] = (("linear", 0.0), ("nonlinear", 0.02))
@@ -509,7 +511,7 @@ RECEDING_MODELS = ("quadrotor", "double_integrator")
 
 
 def _measure_receding(path: str, windows: list[int], configs: list[tuple[str, float]],
-                      time_limit: float, backend: str) -> dict:
+                      time_limit: float, backend: str, improvement: str = "background") -> dict:
     sc = load_scenario(path)
     base = SimulateSettings(backend=backend, time_limit=time_limit)
     plan = initial_plan(sc, base)
@@ -521,7 +523,7 @@ def _measure_receding(path: str, windows: list[int], configs: list[tuple[str, fl
     for w in windows:
         for plant, sigma in configs:
             s = SimulateSettings(window=w, plant=plant, disturbance=sigma, backend=backend,
-                                 time_limit=time_limit)
+                                 time_limit=time_limit, improvement=improvement)
             try:
                 r = run_closed_loop(sc, s, plan=plan)
             except InitialPlanError as exc:  # pragma: no cover - checked above
@@ -537,6 +539,9 @@ def _measure_receding(path: str, windows: list[int], configs: list[tuple[str, fl
                 "full": r.count("full_attempts"),
                 "fallback": r.count("fallback"),
                 "flown_cost": r.flown_cost, "reference_cost": r.reference_cost, "wall_s": r.wall_time,
+                "improvement": improvement, "milp_after_tick_ran": int(r.improvement["ran"]),
+                "milp_after_tick_improved": int(r.improvement["improved"]),
+                "milp_after_tick_p95_s": r.improvement["p95"],
             })
     return out
 
@@ -558,7 +563,8 @@ def _run_receding_scenario(path: str, name: str, settings: BenchSettings) -> dic
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_receding_worker, name=f"bench-receding-{name}",
-                       args=(child, path, windows, configs, settings.time_limit, backend),
+                       args=(child, path, windows, configs, settings.time_limit, backend,
+                             settings.receding_improvement),
                        daemon=True)
     t0 = time.perf_counter()
     proc.start()
@@ -592,7 +598,7 @@ def _run_receding_scenario(path: str, name: str, settings: BenchSettings) -> dic
 
 RECEDING_COLUMNS = ("scenario", "plant", "sigma m", "window", "satisfied", "robustness m",
                     "latency p50 ms", "p95 ms", "max ms", "ticks accepted / full / fallback",
-                    "flown cost", "full-horizon plan cost", "flown / plan")
+                    "MILP after the tick: ran / better, p95 ms", "flown cost", "full-horizon plan cost", "flown / plan")
 
 
 def format_receding_table(results: list[dict]) -> str:
@@ -602,14 +608,14 @@ def format_receding_table(results: list[dict]) -> str:
     for res in results:
         if res.get("error") or not res.get("runs"):
             why = res.get("error") or f"initial plan: {res.get('plan_status')}"
-            rows.append("| " + " | ".join([res["scenario"], "-", "-", "-", f"no run: {why}"] + ["-"] * 8) + " |")
+            rows.append("| " + " | ".join([res["scenario"], "-", "-", "-", f"no run: {why}"] + ["-"] * 9) + " |")
             continue
         ref = res.get("plan_objective")
         ref_txt = "-" if ref is None else f"{ref:.4g} ({res.get('plan_status')})"
         for r in res["runs"]:
             if "error" in r:
                 rows.append("| " + " | ".join([res["scenario"], r["plant"], f"{r['disturbance']:g}",
-                                               str(r["window"]), f"error: {r['error']}"] + ["-"] * 8) + " |")
+                                               str(r["window"]), f"error: {r['error']}"] + ["-"] * 9) + " |")
                 continue
             rho = "-" if r["robustness"] is None else f"{r['robustness']:.3g}"
             ratio = "-" if not ref else f"{r['flown_cost'] / ref:.3f}"
@@ -617,6 +623,8 @@ def format_receding_table(results: list[dict]) -> str:
                 res["scenario"], r["plant"], f"{r['disturbance']:g}", str(r["window"]),
                 "yes" if r["satisfied"] else "NO", rho, ms(r["latency_p50_s"]), ms(r["latency_p95_s"]),
                 ms(r["latency_max_s"]), f"{r['ticks']}: {r['accepted']} / {r['full']} / {r['fallback']}",
+                (f"{r['milp_after_tick_ran']} / {r['milp_after_tick_improved']}, {ms(r['milp_after_tick_p95_s'])}"
+                 if r.get("milp_after_tick_ran") else "-"),
                 f"{r['flown_cost']:.4g}", ref_txt, ratio]) + " |")
     return "\n".join(rows)
 

@@ -62,7 +62,7 @@ from encoders.regions import Region, labels, margins
 from encoders.solvers.backends import BACKENDS
 from mission_server.planning.json_numbers import json_number, json_rows
 from mission_server.planning.planner import PlanResult, PlanSettings, first_hint, solve_encoding
-from mission_server.planning.receding import RecedingHorizonPlanner, RecedingSettings, ReplanRecord
+from mission_server.planning.receding import IMPROVEMENTS, RecedingHorizonPlanner, RecedingSettings, ReplanRecord
 from mission_server.planning.verification import always_avoided_windows
 from mission_server.simulation.tracking import TrackingController
 from vehicles.plants import plant_for
@@ -112,7 +112,9 @@ class SimulateSettings:
     metres (the encoder's inset and clearance, initial plan and replans); ``nominal_within``
     metres: a window starts from the plan's own state while the vehicle is that close to its
     plan (:class:`~mission_server.planning.receding.RecedingSettings`; the mission manager
-    uses its margin), None: always from the measured state.
+    uses its margin), None: always from the measured state. ``improvement``: where each
+    window's MILP runs, "background" (after the tick; the tick flies its warm point) or
+    "inline" (inside the tick), as RecedingSettings.improvement.
     """
 
     window: int = 20
@@ -130,6 +132,7 @@ class SimulateSettings:
     gap: float = 0.02
     threads: int = 1
     nominal_within: float | None = None
+    improvement: str = "background"
 
     def __post_init__(self) -> None:
         self.backend = str(self.backend).lower()
@@ -165,6 +168,8 @@ class SimulateSettings:
             problems.append(f"nominal_within must be >= 0 metres (or None), got {self.nominal_within!r}")
         if not _is_count(self.threads, 1):
             problems.append(f"threads must be a whole number >= 1, got {self.threads!r}")
+        if self.improvement not in IMPROVEMENTS:
+            problems.append(f"improvement must be one of {', '.join(IMPROVEMENTS)}, got {self.improvement!r}")
         if problems:
             raise SimulateSettingsError("; ".join(problems))
 
@@ -186,6 +191,7 @@ class SimulationResult:
     inputs: np.ndarray  # (N, m) applied
     replans: list[ReplanRecord]
     latency: dict[str, float]
+    improvement: dict[str, float]  # receding.improvement_stats of the replans
     satisfied: bool
     robustness: float
     inside_workspace: bool
@@ -226,6 +232,7 @@ class SimulationResult:
             "inputs": json_rows(self.inputs),
             "replans": [r.to_json() for r in self.replans],
             "latency": {k: float(v) for k, v in self.latency.items()},
+            "window_milp_after_tick": {k: float(v) for k, v in self.improvement.items()},
             "satisfied": bool(self.satisfied),
             "robustness": json_number(self.robustness),
             "inside_workspace": bool(self.inside_workspace),
@@ -346,7 +353,7 @@ def run_closed_loop(
                          backend=settings.backend, deadline=settings.deadline,
                          full_replan_deadline=settings.full_replan_deadline, gap=settings.gap,
                          threads=settings.threads, encoding=settings.encoder_options,
-                         nominal_within=settings.nominal_within),
+                         nominal_within=settings.nominal_within, improvement=settings.improvement),
         plan.states, plan.inputs,
     )
     controller = TrackingController(model, position_tolerance=max(settings.margin, 0.05))
@@ -369,6 +376,7 @@ def run_closed_loop(
                 progress(k, rec)
         U[k] = controller.control(X[k], planner.plan_states[k], planner.plan_inputs[k])
         X[k + 1] = plant.step(X[k], U[k])
+    planner.close()
 
     P = X[:, [ix, iy]]
     ok = bool(holds(scenario.spec, labels(truth, P, dt), dt))
@@ -385,6 +393,7 @@ def run_closed_loop(
         inputs=U,
         replans=list(planner.records),
         latency=planner.latency_stats(),
+        improvement=planner.improvement_stats(),
         satisfied=ok,
         robustness=rho,
         inside_workspace=inside,
