@@ -73,6 +73,27 @@ def on_free_ports(start: Callable[..., T], count: int = 1, tries: int = 5) -> T:
     raise AssertionError("unreachable")
 
 
+def start_stub_and_server(model: str = "quadrotor", speedup: float = 4.0, autopilot: str | None = None):
+    """A stub vehicle (``sitl_stubs.StubVehicle``, looked up at the call: tests patch it; its own
+    default dialect unless ``autopilot``) and a mission server in front of it on free loopback
+    ports: (stub, server, the server's ground-station port, udpin: a ground station speaks first)."""
+    import sitl_stubs
+
+    dialect = {} if autopilot is None else {"autopilot": autopilot}
+
+    def start(vp: int, gp: int):
+        stub = sitl_stubs.StubVehicle(model, f"udpin:127.0.0.1:{vp}", HOME, speedup, **dialect).start()
+        try:
+            server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
+            server.start()
+        except BaseException:
+            stub.stop()
+            raise
+        return stub, server, gp
+
+    return on_free_ports(start, 2)
+
+
 FRAME = LocalFrame(*HOME)
 
 
@@ -147,19 +168,7 @@ class Gcs:
 
 class Rig:
     def __init__(self, settings: ManagerSettings, speedup: float = 4.0, model: str = "quadrotor") -> None:
-        from sitl_stubs import StubVehicle
-
-        def start(vp: int, gp: int) -> tuple[StubVehicle, MissionServer, int]:
-            stub = StubVehicle(model, f"udpin:127.0.0.1:{vp}", HOME, speedup).start()
-            try:
-                server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
-                server.start()
-            except BaseException:
-                stub.stop()
-                raise
-            return stub, server, gp
-
-        self.stub, self.server, gp = on_free_ports(start, 2)
+        self.stub, self.server, gp = start_stub_and_server(model, speedup)
         self.manager = MissionManager(self.server, settings).attach().start()
         self.armed_ever = False
         self._stop = threading.Event()

@@ -23,11 +23,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from mission_server.mavlink.links import mavlink  # noqa: E402
-from mission_server.mavlink.server import MissionServer  # noqa: E402
-from mission_server.mavlink.server_config import ServerConfig  # noqa: E402
-from sitl_stubs import StubVehicle  # noqa: E402
 from sitl_stubs.parameters import decode_value  # noqa: E402
-from tests.loopback import HOME, on_free_ports  # noqa: E402
+from tests.loopback import start_stub_and_server  # noqa: E402
 from tests.test_stub_vehicle import command, connect, wait_msg  # noqa: E402
 
 RC_PX4 = [f"RC{n}_{k}" for n in range(1, 9) for k in ("MIN", "MAX", "TRIM", "REV")]
@@ -87,17 +84,7 @@ FTP_HEADER = struct.Struct("<HBBBBBBI")
 def gcs(request):
     """A ground station on the server's ground-station port, the stub behind the server."""
 
-    def start(vp: int, gp: int):
-        stub = StubVehicle("quadrotor", f"udpin:127.0.0.1:{vp}", HOME, 4.0, autopilot=request.param).start()
-        try:
-            server = MissionServer(ServerConfig(vehicle=f"udpout:127.0.0.1:{vp}", gcs=f"udpin:127.0.0.1:{gp}"))
-            server.start()
-        except BaseException:
-            stub.stop()
-            raise
-        return stub, server, gp
-
-    stub, server, gp = on_free_ports(start, 2)
+    stub, server, gp = start_stub_and_server(autopilot=request.param)
     conn = None
     try:
         assert server.vehicle_seen.wait(10), "no heartbeat from the stub through the server"
