@@ -163,7 +163,8 @@ def _run_receding(settings: BenchSettings, json_path: str | None) -> int:
     results = run_receding_benchmark(settings, json_path, on_start=started, on_result=flown)
     print(format_receding_table(results))
     print(f"\nclosed loop (mission_server.simulation.closed_loop): margin 0.1 m, deadline 0.8 dt per window "
-          f"replan, full replan 10 s; latency = model build + solve per tick; full-horizon plan: one solve "
+          f"replan, full replan 10 s; window MILP {settings.receding_improvement}; latency = model build, "
+          f"warm start and solve inside each tick (not the MILP after it); full-horizon plan: one solve "
           f"with the margins, time limit {settings.time_limit:g} s (its status in brackets); "
           f"total {time.perf_counter() - t_start:.0f} s")
     sys.stdout.flush()
