@@ -13,6 +13,7 @@ mission_spec:                          # how an uploaded mission becomes the MTL
   vehicle: quadrotor                   # quadrotor, car (planned as the exact unicycle it drives),
                                        # unicycle, car_linearized (the seed paper's) or double_integrator
   dt: 1.0                              # s per step (0.5): longer steps, fewer of them, for long flights
+  auto_dt: true                        # a mission too long for dt: planned at a longer step, with a note
   default_radius: 2.0                  # m, a task's radius when the item gives none (1.0)
   ordered: false                       # true: the tasks in mission order (!T2 U T1 ...)
   end_at_home: true                    # end at the rally point (else home)

@@ -427,15 +427,43 @@ def test_a_flight_margin_that_leaves_no_point_of_a_region_is_refused_at_once_wit
     assert plan.workspace.polygon.area < sc.workspace.polygon.area
 
 
-def test_a_mission_longer_than_the_largest_horizon_says_how_to_fly_it():
-    """50 areas over 2 km at the shipped quadrotor's 2 m/s is 20 000 steps of 0.5 s: refused
-    before any scenario is built, with the flight time and the two settings that fix it."""
-    from mission_server.missions.spec_settings import MissionSpecError
+def test_a_mission_longer_than_the_largest_horizon_is_planned_at_a_longer_step():
+    """50 areas over 2 km at the shipped quadrotor's 2 m/s is 20 000 steps of 0.5 s. With
+    mission_spec.auto_dt (the default) it is planned at the first longer step that brings it
+    under AUTO_HORIZON steps, and a note says so; without, it is refused before any scenario is
+    built, with the flight time and the two settings that fix it."""
+    from mission_server.missions.spec_settings import AUTO_HORIZON, AUTO_STEPS, MissionSpecError
     from mission_server.missions.survey_generator import HOME, generate_survey
+    from mission_server.missions.translation import STEP_NOTE
 
     mission, fence, rally = generate_survey(50, 2000.0, zones=6, seed=4)
+    sc = mission_to_scenario(mission, fence, rally, HOME)
+    assert sc.dt in AUTO_STEPS and sc.horizon <= AUTO_HORIZON
+    assert all(sc.horizon * sc.dt / dt > AUTO_HORIZON for dt in AUTO_STEPS if dt < sc.dt)  # the first that fits
+    (note,) = [n for n in sc.notes if n.startswith(STEP_NOTE)]
+    assert f"steps of {sc.dt:g} s ({sc.horizon} steps), not mission_spec.dt = 0.5 s" in note
+    assert "auto_dt: false" in note
     with pytest.raises(MissionSpecError, match=r"about \d+ s of flight .* more than the largest horizon, 10000 "
                                                 r"steps.*vehicle_config.*mission_spec\.dt, e\.g\. \d"):
-        mission_to_scenario(mission, fence, rally, HOME)
+        mission_to_scenario(mission, fence, rally, HOME, MissionSpecSettings(auto_dt=False))
     fast = MissionSpecSettings(vehicle_config={"bounds": {"velocity": 8.0}}, dt=1.0)
-    assert mission_to_scenario(mission, fence, rally, HOME, fast).horizon <= 10000
+    quick = mission_to_scenario(mission, fence, rally, HOME, fast)
+    assert quick.horizon <= 10000 and quick.dt == 1.0
+    assert not any(n.startswith(STEP_NOTE) for n in quick.notes)  # short enough: the step as given
+
+
+def test_the_manager_plans_a_long_mission_and_checks_it_at_one_step():
+    """A mission that fits the largest horizon at the full speed but not at the manager's derated
+    speed: the planning scenario chooses the longer step, and the truth it is checked against is
+    translated at the same step, with the note."""
+    from mission_server.flight.mission_planner import truth_and_planning
+    from mission_server.missions.survey_generator import HOME, generate_survey
+    from mission_server.missions.translation import STEP_NOTE
+
+    mission, fence, rally = generate_survey(15, 1500.0, zones=3, seed=1)  # 8912 steps of 0.5 s
+    full = mission_to_scenario(mission, fence, rally, HOME)
+    assert full.dt == 0.5 and full.horizon > 0.75 * 10000, "precondition: fits only at the full speed"
+    truth, planning = truth_and_planning((mission, fence, rally), HOME, MissionSpecSettings(), 0.75, (), (0.0, 0.0))
+    assert truth.dt == planning.dt > 0.5
+    assert truth.horizon < planning.horizon
+    assert any(n.startswith(STEP_NOTE) for n in truth.notes)

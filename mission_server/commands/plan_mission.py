@@ -82,7 +82,7 @@ from mission_server.commands.common import (
     write_json,
     write_plot,
 )
-from mission_server.flight.mission_planner import MissionPlanner
+from mission_server.flight.mission_planner import MissionPlanner, truth_and_planning
 from mission_server.flight.records import PlannedMission
 from mission_server.flight.settings import ManagerSettings
 from mission_server.missions.files import load_mission_file
@@ -213,8 +213,12 @@ def run_plan_mission(args: argparse.Namespace) -> int:
     if home is None:
         raise InputError(f"{args.mission_file}: the file has no home position; give --home LAT,LON,ALT")
     try:
-        scenario = mission_to_scenario(mf.mission, mf.fence, mf.rally, home, spec, obstacles,
-                                       name=Path(args.mission_file).stem)
+        if manager is None:
+            scenario = mission_to_scenario(mf.mission, mf.fence, mf.rally, home, spec, obstacles,
+                                           name=Path(args.mission_file).stem)
+        else:  # the truth serve checks its plan against (its step chosen with the derated speeds)
+            scenario, _ = truth_and_planning((mf.mission, mf.fence, mf.rally), home, spec, manager.derate, obstacles,
+                                             (0.0, 0.0), name=Path(args.mission_file).stem)
     except MissionSpecError as e:
         raise InputError(f"{args.mission_file}: {e}") from None
     if args.horizon is not None:

@@ -41,7 +41,7 @@ from mission_server.flight.records import PlannedMission
 from mission_server.flight.settings import ManagerSettings, finite_number
 from mission_server.missions.items import MissionItem
 from mission_server.missions.spec_settings import MissionSpecError
-from mission_server.missions.translation import mission_to_scenario, vehicle_block
+from mission_server.missions.translation import STEP_NOTE, mission_to_scenario, vehicle_block
 from mission_server.planning.arc_start import completed_hint
 from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
 from mission_server.planning.verification import always_avoided_windows, check_plan
@@ -99,6 +99,28 @@ def _task_bound(planning: Any, horizon: int, budget: float, gap: float, options:
     return float(tb.bound) if np.isfinite(tb.bound) else None
 
 
+def truth_and_planning(items: tuple, home: Any, spec_settings: Any, derate: float, moving_obstacles: Any,
+                       start: Any, name: str | None = None) -> tuple[Any, Any]:
+    """The mission's scenario as the vehicle flies it (the truth) and the one it is planned on (the
+    velocity bounds derated by ``derate``), both from ``start`` (x, y) and at one step. The
+    planning scenario is translated first: its horizon is the longer one, so mission_spec.auto_dt
+    chooses the step there, and its note goes to the truth too. Raises MissionSpecError."""
+    mission, fence, rally = items
+    block, cost = vehicle_block(spec_settings)
+    at = {"x": float(start[0]), "y": float(start[1])}
+    derated = dataclasses.replace(spec_settings, vehicle_config=derate_bounds(block, derate), cost=cost)
+    planning = mission_to_scenario(mission, fence, rally, home, derated, moving_obstacles, initial_state=at,
+                                   name=name)
+    truth = mission_to_scenario(
+        mission, fence, rally, home,
+        dataclasses.replace(spec_settings, vehicle_config=block, cost=cost, dt=planning.dt, auto_dt=False),
+        moving_obstacles, initial_state=at, name=name)
+    step_notes = tuple(n for n in planning.notes if n.startswith(STEP_NOTE))
+    if step_notes:
+        truth = dataclasses.replace(truth, notes=(*truth.notes, *step_notes))
+    return truth, planning
+
+
 class MissionPlanner:
     """Plans the current plans of a mission manager (its :meth:`plan`).
 
@@ -136,14 +158,8 @@ class MissionPlanner:
         altitude = self._altitude(mission, spec_settings)
         if altitude is not None:
             spec_settings = dataclasses.replace(spec_settings, altitude=altitude)
-        block, cost = vehicle_block(spec_settings)
         try:
-            truth = mission_to_scenario(
-                mission, fence, rally, home, dataclasses.replace(spec_settings, vehicle_config=block, cost=cost),
-                s.moving_obstacles, initial_state={"x": float(start[0]), "y": float(start[1])})
-            derated = dataclasses.replace(spec_settings, vehicle_config=derate_bounds(block, s.derate), cost=cost)
-            planning = mission_to_scenario(mission, fence, rally, home, derated, s.moving_obstacles,
-                                           initial_state={"x": float(start[0]), "y": float(start[1])})
+            truth, planning = truth_and_planning(items, home, spec_settings, s.derate, s.moving_obstacles, start)
         except MissionSpecError as e:
             return PlannedMission(key, "refused", MAV_RESULT_DENIED, f"mission refused: {e}", start, items=items)
         z_names = list(truth.vehicle.state_names)

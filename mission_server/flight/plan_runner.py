@@ -23,6 +23,7 @@ from mission_server.flight.status_reporter import StatusReporter
 from mission_server.mavlink.links import mavlink
 from mission_server.missions.items import MissionItem, MissionType
 from mission_server.missions.plan_geometry import command_name
+from mission_server.missions.translation import STEP_NOTE
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +87,7 @@ class PlanRunner:
             self.reporter.write_plan_record(pm, cycle)
             return
         if not in_flight:
-            self._report_kept(pm)
+            self._report_notes(pm)
         if pm.ok:
             r = pm.plan
             what = f"cycle {cycle} plan" if cycle is not None else "plan found"
@@ -101,11 +102,15 @@ class PlanRunner:
             self.reporter.status(severity, pm.message)
         self.reporter.write_plan_record(pm, cycle)
 
-    def _report_kept(self, pm: PlannedMission) -> None:
-        """One STATUSTEXT for the items stored but not acted on (camera, gimbal, speed, payload
-        items, the fence return point: ``N items kept, not acted on: mission 2 SET_CAMERA_MODE,
-        ...``), each also in the log with its reason."""
+    def _report_notes(self, pm: PlannedMission) -> None:
+        """The step mission_spec.auto_dt chose, if it lengthened it; one STATUSTEXT for the items
+        stored but not acted on (camera, gimbal, speed, payload items, the fence return point:
+        ``N items kept, not acted on: mission 2 SET_CAMERA_MODE, ...``), each also in the log with
+        its reason."""
         scenario = pm.scenario
+        for note in getattr(scenario, "notes", ()):
+            if note.startswith(STEP_NOTE):  # mission_spec.auto_dt lengthened the step
+                self.reporter.status(mavlink.MAV_SEVERITY_NOTICE, note)
         kept = getattr(scenario, "kept_items", ())
         if not kept:
             return

@@ -28,7 +28,14 @@ __all__ = [
     "parse_mission_config",
 ]
 
-_BOOL_KEYS = ("ordered", "end_at_home", "waypoints_as_tasks")
+_BOOL_KEYS = ("ordered", "end_at_home", "waypoints_as_tasks", "auto_dt")
+
+
+#: the steps (s) a mission too long for its ``dt`` may be planned at (``auto_dt``), and the horizon
+#: it is brought under. Longer steps than 2 s are not tried: at 3 s the staged plan of a 50-task
+#: 2 km survey found nothing in 60 s (docs/benchmarks.md, "Long missions at a longer step")
+AUTO_STEPS = (1.0, 1.5, 2.0)
+AUTO_HORIZON = 8000
 
 
 class MissionSpecError(ValueError):
@@ -79,7 +86,9 @@ class MissionSpecSettings:
     seed paper's linearized car is ``car_linearized``, :func:`mission_model`);
     ``vehicle_config``: the scenario ``vehicle`` block (default: the block of the shipped
     ``ws1-<model>-phi1.yaml``); ``cost``: ``cost.input_l1`` (default: that file's, else
-    1.0). ``dt`` (s). ``horizon``: steps N (None:
+    1.0). ``dt`` (s). ``auto_dt``: a mission whose estimated horizon at ``dt`` exceeds the largest
+    horizon is planned at the shortest longer step of :data:`AUTO_STEPS` that brings it under
+    :data:`AUTO_HORIZON` steps (a note says so; false: it is refused). ``horizon``: steps N (None:
     :func:`~mission_server.missions.horizon.estimate_horizon`). ``altitude``: the quadrotor's
     initial z (m above home; None: the vehicle block's). ``workspace_margin`` (m): margin of the
     bounding-box workspace. ``task_sides`` / ``circle_sides``: polygon sides of task / HOME /
@@ -99,6 +108,7 @@ class MissionSpecSettings:
     vehicle_config: Mapping[str, Any] | None = None
     cost: Any = None
     dt: float = 0.5
+    auto_dt: bool = True
     horizon: int | None = None
     altitude: float | None = None
     workspace_margin: float = 2.0

@@ -148,7 +148,14 @@ from mission_server.missions.plan_geometry import (
     regular_polygon,
     short_number,
 )
-from mission_server.missions.spec_settings import MissionSpecError, MissionSpecSettings, MovingObstacle, mission_model
+from mission_server.missions.spec_settings import (
+    AUTO_HORIZON,
+    AUTO_STEPS,
+    MissionSpecError,
+    MissionSpecSettings,
+    MovingObstacle,
+    mission_model,
+)
 from mission_server.planning.scenario import MAX_HORIZON, Scenario, ScenarioError
 from vehicles import build_model
 from vehicles.base import ModelConfigError
@@ -296,6 +303,35 @@ def mission_to_scenario(
     block (and ``settings.altitude`` for the quadrotor's z). Raises :class:`MissionSpecError`.
     """
     s = settings or MissionSpecSettings()
+    args = (mission_items, fence_items, rally_items, home, moving_obstacles, initial_state, name)
+    try:
+        return _mission_to_scenario(s, *args)
+    except _TooLong as exc:
+        long = exc
+    steps = [dt for dt in AUTO_STEPS if dt > s.dt and long.flight / dt <= AUTO_HORIZON]
+    if not s.auto_dt or not steps:
+        raise long.error from None
+    sc = _mission_to_scenario(dataclasses.replace(s, dt=steps[0]), *args)
+    note = (f"{STEP_NOTE} {sc.dt:g} s ({sc.horizon} steps), not mission_spec.dt = {s.dt:g} s: the "
+            f"mission is about {long.flight:.0f} s of flight, {long.horizon} steps of {s.dt:g} s, more than the "
+            f"largest horizon ({MAX_HORIZON}); set mission_spec.auto_dt: false to refuse it instead")
+    return dataclasses.replace(sc, notes=(*sc.notes, note))
+
+
+#: how the note on a step lengthened by mission_spec.auto_dt begins
+STEP_NOTE = "planned with steps of"
+
+
+class _TooLong(Exception):
+    """The estimated horizon exceeds MAX_HORIZON (``error``: the refusal, when nothing is done)."""
+
+    def __init__(self, error: MissionSpecError, horizon: int, flight: float) -> None:
+        super().__init__(str(error))
+        self.error, self.horizon, self.flight = error, horizon, flight
+
+
+def _mission_to_scenario(s: MissionSpecSettings, mission_items, fence_items, rally_items, home,
+                         moving_obstacles, initial_state, name) -> MissionScenario:
     if home is None:
         raise MissionSpecError("no home position: the local frame needs home (lat, lon, alt)")
     tr = PlanReader(home, s)
@@ -501,12 +537,12 @@ def mission_to_scenario(
                                    ordered=s.ordered or any(t.pass_through for t in tasks))
         if horizon > MAX_HORIZON:
             flight = horizon * s.dt
-            raise MissionSpecError(
+            raise _TooLong(MissionSpecError(
                 f"the mission is about {flight:.0f} s of flight ({flight / 60:.0f} min) at {speed:.3g} m/s, "
                 f"{horizon} steps of {s.dt:g} s: more than the largest horizon, {MAX_HORIZON} steps. For this "
                 f"aircraft set its speed (mission_spec.vehicle_config: {{bounds: {{velocity: ...}}}}) or a longer "
                 f"step (mission_spec.dt, e.g. {s.dt * math.ceil(horizon / (0.8 * MAX_HORIZON)):g}); see "
-                "docs/serve.example.yaml", None, None)
+                "docs/serve.example.yaml", None, None), int(horizon), flight)
 
     scen_name = name or s.name
     mapping: dict[str, Any] = {
