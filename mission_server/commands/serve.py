@@ -74,7 +74,7 @@ STOP_WAIT = 3.0
 #: wall seconds ``serve`` then waits for the threads that may be inside a solver
 SOLVER_WAIT = 1.0
 #: the names of the mission manager's threads that may be inside a native solver
-SOLVER_THREADS = frozenset({"mission-manager", "mission-flight", "replan", "traffic-replan"})
+SOLVER_THREADS = frozenset({"mission-manager", "mission-flight", "replan", "traffic-replan", "window-milp"})
 
 
 # --------------------------------------------------------------------------- the server alone

@@ -175,7 +175,9 @@ class CycleRun:
 
     def on_inactivation(self) -> None:
         """A replan (or a rest-of-cycle plan) still running when the cycle ends: no new one
-        until it returns."""
+        until it returns. The window MILP after the last replan is stopped."""
+        if self.leg.planner is not None:
+            self.leg.planner.close(wait=False)
         if self.rj is not None and self.rj.thread.is_alive():
             self.flight.replan_stuck = self.rj.thread
         if self.job is not None and self.job.thread is not None and self.job.thread.is_alive():

@@ -431,12 +431,14 @@ class RecedingHorizonPlanner:
             job.thread.join()
         return job.plan
 
-    def close(self) -> None:
-        """Stop the MILP running after the last tick (its record is complete afterwards)."""
+    def close(self, wait: bool = True) -> None:
+        """Stop the MILP running after the last tick; with ``wait``, until it has returned (its
+        record is complete then). The thread is named ``window-milp`` (serve waits for it)."""
         job, self._improving = self._improving, None
         if job is not None:
             job.interrupter.interrupt()
-            job.thread.join()
+            if wait:
+                job.thread.join()
 
     def _warm_start(self, enc, hint: np.ndarray, budget: float) -> WarmStart | None:
         """A complete feasible point of the window from the current plan (or None).
