@@ -9,6 +9,8 @@ its binaries gone) never meets a point made for another model.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -166,3 +168,38 @@ def test_a_change_of_structure_between_windows_gets_a_point_of_its_own(monkeypat
     lab = labels(sc.regions, flown_and_planned(planner, history, k), sc.dt)
     assert holds(sc.spec, lab, sc.dt)
     assert not lab["A"][done + 1:].any()  # the task done in the history is not asked again
+
+
+def test_the_milp_after_a_tick_is_stopped_past_its_limit_and_by_close(monkeypatch):
+    """A MILP after a tick that runs on (here a solve that only returns when interrupted) is
+    stopped by the next tick once its time limit and the grace have passed, and by close(); a
+    stopped MILP gives the next tick nothing."""
+    sc = scenario(CORRIDOR)
+    plan = full_plan(sc)
+    planner = RecedingHorizonPlanner(sc, RecedingSettings(window=8, deadline=0.2), plan.states, plan.inputs)
+    real = planner.backend.solve
+    interrupted = []
+
+    def hangs(model, settings):
+        if settings.interrupter is None:  # a solve inside a tick: as it is
+            return real(model, settings)
+        t0 = time.monotonic()
+        while not settings.interrupter.interrupted:
+            assert time.monotonic() - t0 < 10, "never interrupted"
+            time.sleep(0.005)
+        interrupted.append(time.monotonic() - t0)
+        return real(model, settings)
+
+    monkeypatch.setattr(planner.backend, "solve", hangs)
+    # on the plan: the tick keeps it (its warm point), the MILP looks for a cheaper one after it
+    first = planner.make_step(1, plan.states[1].copy(), plan.positions[:1])
+    assert first.solve_time == 0.0 and planner._improving is not None, first
+    t0 = time.monotonic()
+    second = planner.make_step(2, planner.plan_states[2].copy(), planner.plan_positions()[:2])
+    waited = time.monotonic() - t0
+    assert interrupted and interrupted[0] <= 0.2 + receding.IMPROVEMENT_GRACE + 0.5, interrupted
+    assert waited < 2.0 and first.improve_time > 0
+    t1 = time.monotonic()
+    planner.close()
+    assert time.monotonic() - t1 < 2.0 and len(interrupted) == 2
+    assert planner._improving is None and second.improve_time > 0

@@ -69,6 +69,7 @@ inside every tick.
 from __future__ import annotations
 
 import dataclasses
+import logging
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -83,6 +84,8 @@ from encoders.mtl import holds
 from encoders.regions import Region, labels
 from encoders.solvers.backends import BackendError, SolveResult, SolveSettings, get_backend
 from encoders.solvers.warm_start import WarmStart, complete_point
+
+log = logging.getLogger(__name__)
 
 #: off the current plan, a window plan that is not proven optimal and costs more than this
 #: many times the current plan over the same window is refused (the current plan is kept)
@@ -405,15 +408,18 @@ class RecedingHorizonPlanner:
             t0 = time.perf_counter()
             try:
                 res = self.backend.solve(enc.model, settings)
+                rec.improve_time = time.perf_counter() - t0
+                if not res.has_solution or res.objective >= baseline * (1 - 1e-6):
+                    return
+                states, inputs = self._spliced(enc, res.x, k, end, *base)
+                if self._holds(states, k, history, regions):
+                    job.plan = (states, inputs)
+                    rec.improved, rec.improved_objective = True, res.objective
             except BackendError:
-                res = None
-            rec.improve_time = time.perf_counter() - t0
-            if res is None or not res.has_solution or res.objective >= baseline * (1 - 1e-6):
-                return
-            states, inputs = self._spliced(enc, res.x, k, end, *base)
-            if self._holds(states, k, history, regions):
-                job.plan = (states, inputs)
-                rec.improved, rec.improved_objective = True, res.objective
+                rec.improve_time = time.perf_counter() - t0
+            except Exception:  # a fault here must not end anything: the tick's plan stands
+                rec.improve_time = time.perf_counter() - t0
+                log.exception("the window MILP after tick %d failed", k)
 
         job.thread = threading.Thread(target=work, name="window-milp", daemon=True)
         self._improving = job
