@@ -100,10 +100,6 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 
-#: how each dialect puts integer parameters in PARAM_VALUE (sitl_stubs.parameters), as each one says
-PARAM_ENCODING = {"px4": mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
-                  "ardupilot": mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST}
-
 #: PX4 version reported in AUTOPILOT_VERSION: 1.15.0 release (major, minor, patch, type)
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255
 
@@ -513,7 +509,7 @@ class StubVehicle:
         uid = 0x5354554200000000 | (self.system_id << 8) | self.component_id  # "STUB"
         version = FLIGHT_SW_VERSION if self._ardu is None else ARDUCOPTER_SW_VERSION
         return self._conn.mav.autopilot_version_encode(
-            CAPABILITIES | PARAM_ENCODING[self.autopilot], version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
+            CAPABILITIES | self._params.capability, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid)
 
     # ---- receiving --------------------------------------------------------------------------
     def _for_me(self, msg, component: bool = True) -> bool:

@@ -88,6 +88,12 @@ class ParameterTable:
     def __len__(self) -> int:
         return len(self.params)
 
+    @property
+    def capability(self) -> int:
+        """The MAV_PROTOCOL_CAPABILITY bit that announces this table's encoding (AUTOPILOT_VERSION)."""
+        return (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if self.bytewise
+                else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
+
     def __getitem__(self, index: int) -> Parameter:
         return self.params[index]
 

@@ -23,7 +23,6 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 from mission_server.mavlink.links import mavlink  # noqa: E402
-from sitl_stubs.parameters import decode_value  # noqa: E402
 from tests.loopback import start_stub_and_server  # noqa: E402
 from tests.test_stub_vehicle import command, connect, wait_msg  # noqa: E402
 
@@ -77,6 +76,8 @@ QGC_ARDUCOPTER = [
     "ATC_RAT_PIT_D", "ATC_RAT_YAW_P", "ATC_RAT_YAW_I", "ATC_ANG_RLL_P", "ATC_ANG_PIT_P", "ATC_ANG_YAW_P",
 ]
 INT_TYPES = {mavlink.MAV_PARAM_TYPE_INT8, mavlink.MAV_PARAM_TYPE_INT16, mavlink.MAV_PARAM_TYPE_INT32}
+#: the bytes of each integer type at the start of param_value (MAVLink's mavlink_param_union_t)
+UNION = {mavlink.MAV_PARAM_TYPE_INT8: "<b", mavlink.MAV_PARAM_TYPE_INT16: "<h", mavlink.MAV_PARAM_TYPE_INT32: "<i"}
 FTP_HEADER = struct.Struct("<HBBBBBBI")
 
 
@@ -119,6 +120,14 @@ def load_all(conn, timeout: float = 10.0) -> dict[str, tuple[float, int]]:
     (n,) = counts
     assert sorted(seen) == list(range(n)), f"indices {len(seen)} of {n}"
     return {pv.param_id: (pv.param_value, pv.param_type) for pv in seen.values()}
+
+
+def decode_value(wire: float, ptype: int, bytewise: bool) -> float:
+    """The number a PARAM_VALUE carries, as a ground station decodes it (not the stub's code)."""
+    if ptype not in UNION or not bytewise:
+        return float(wire)
+    fmt = UNION[ptype]
+    return float(struct.unpack(fmt, struct.pack("<f", wire)[: struct.calcsize(fmt)])[0])
 
 
 def bytewise_of(conn) -> bool:

@@ -75,7 +75,7 @@ from mission_server.mavlink.server_config import ServerConfig
 from mission_server.missions.mission_file import MissionFileError
 from mission_server.missions.plan_file import load_plan_file
 from mission_server.planning.plotting import plot_plan
-from mission_server.planning.receding import describe_improvement, latency_stats
+from mission_server.planning.receding import IMPROVEMENTS, describe_improvement, latency_stats
 
 __all__ = ["add_demo_arguments", "run_demo", "DemoError", "demo_config", "free_udp_port"]
 
@@ -127,7 +127,7 @@ def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ordered", action="store_true", help="tasks in upload order (A, B, C)")
     p.add_argument("--window", type=positive_int, default=10, metavar="W",
                    help="steps of each in-flight replan window (default 10)")
-    p.add_argument("--window-milp", choices=("background", "inline"), default="background",
+    p.add_argument("--window-milp", choices=IMPROVEMENTS, default="background",
                    help="where each window's MILP runs: background (after the replan, which flies its warm "
                         "start) or inline (inside the replan); default background")
     p.add_argument("--mission", default=None, metavar="PLAN",

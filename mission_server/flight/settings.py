@@ -20,6 +20,7 @@ from mission_server.missions.spec_settings import (
     MovingObstacle,
     parse_mission_config,
 )
+from mission_server.planning.receding import IMPROVEMENTS
 
 __all__ = ["ManagerSettings", "ManagerSettingsError"]
 
@@ -148,8 +149,9 @@ class ManagerSettings:
             if v not in BACKENDS:
                 raise ManagerSettingsError(f"{name}: unknown backend {_show(v)}; choose one of {', '.join(BACKENDS)}")
             setattr(self, name, v)
-        if self.window_milp not in ("background", "inline"):
-            raise ManagerSettingsError(f"window_milp must be 'background' or 'inline', got {_show(self.window_milp)}")
+        if self.window_milp not in IMPROVEMENTS:
+            raise ManagerSettingsError(f"window_milp must be one of {', '.join(IMPROVEMENTS)}, "
+                                       f"got {_show(self.window_milp)}")
         if self.first_plan not in ("staged", "milp"):
             raise ManagerSettingsError(f"first_plan must be 'staged' or 'milp', got {_show(self.first_plan)}")
         for name in ("time_limit", "setpoint_rate", "command_timeout", "takeoff_timeout", "stage_time"):

@@ -158,8 +158,11 @@ class ReplanRecord:
     #: the window MILP run after the tick (improvement "background"): its seconds, and whether
     #: it found a better plan (checked by the monitor), which the next tick started from
     improve_time: float = 0.0
-    improved: bool = False
     improved_objective: float | None = None
+
+    @property
+    def improved(self) -> bool:
+        return self.improved_objective is not None
 
     @property
     def latency(self) -> float:
@@ -342,21 +345,20 @@ class RecedingHorizonPlanner:
                 message="the warm start (the current plan's choices from the measured state)"
                 + (f"; solver: {res.message}" if res.message else ""),
             )
-        rec, plan = self._take(res, enc, k, end, history, use_tail, on_plan, current, planned, record)
-        if background:
-            base = (self.plan_states, self.plan_inputs) if plan is None else plan
-            self._improve_after(rec, enc, settings, k, end, history, base,
-                                baseline=current if plan is None and current is not None else warm.objective)
+        rec = self._take(res, enc, k, end, history, use_tail, on_plan, current, planned, record)
+        if background:  # from the plan after the tick, for a plan cheaper than the tick's
+            self._improve_after(rec, enc, settings, k, end, history,
+                                baseline=current if not rec.accepted and current is not None else warm.objective)
         return rec
 
-    def _take(self, res, enc, k, end, history, use_tail, on_plan, current, planned, record):
-        """The tick's record for the solve result ``res``, and the new plan (states, inputs) when
-        it is taken (then also the planner's current plan), else None."""
+    def _take(self, res, enc, k, end, history, use_tail, on_plan, current, planned, record) -> ReplanRecord:
+        """The tick's record for the solve result ``res``; a plan taken (``accepted``) becomes the
+        planner's current plan."""
         if on_plan and (not res.has_solution or res.objective >= current * (1 - 1e-6)):
             return record(res.status, res.solve_time, current, False, "no better plan than the current one",
-                          still_valid=True), None
+                          still_valid=True)
         if not res.has_solution:
-            return record(res.status, res.solve_time, None, False, res.message), None
+            return record(res.status, res.solve_time, None, False, res.message)
         if not on_plan and res.status != "optimal" and res.objective > COSTLIER * planned:
             # off the plan, a solve cut short by its deadline can return a plan far from any
             # optimum (the demo: 0.16 where the plan's window costs about 0.01, flown fast
@@ -366,15 +368,15 @@ class RecedingHorizonPlanner:
                 res.status, res.solve_time, res.objective, False,
                 f"a plan of cost {res.objective:.4g}, not proven optimal, where the current one costs "
                 f"{planned:.4g} over the window; kept the current plan", still_valid=True,
-            ), None
+            )
         states, inputs = self._spliced(enc, res.x, k, end, self.plan_states, self.plan_inputs)
         if not use_tail and end < self.N:
-            return record(res.status, res.solve_time, res.objective, False, "no tail"), None
+            return record(res.status, res.solve_time, res.objective, False, "no tail")
         if not self._holds(states, k, history, self.regions):
             return record(res.status, res.solve_time, res.objective, False,
-                          "BUG: the window plan failed its own monitor; kept the last verified plan"), None
+                          "BUG: the window plan failed its own monitor; kept the last verified plan")
         self.plan_states, self.plan_inputs = states, inputs
-        return record(res.status, res.solve_time, res.objective, True), (states, inputs)
+        return record(res.status, res.solve_time, res.objective, True)
 
     def _spliced(self, enc, x, k, end, states, inputs) -> tuple[np.ndarray, np.ndarray]:
         """The plan ``states``, ``inputs`` with samples k..end replaced by the window solution ``x``."""
@@ -390,10 +392,10 @@ class RecedingHorizonPlanner:
         return holds(self.scenario.spec, labels(regions, positions, self.dt), self.dt)
 
     # ------------------------------------------------------- the MILP off the tick
-    def _improve_after(self, rec, enc, settings, k, end, history, base, baseline: float) -> None:
+    def _improve_after(self, rec, enc, settings, k, end, history, baseline: float) -> None:
         """Run the window MILP of tick k in a thread of its own (module docstring, "Improvement
         off the tick"); a plan cheaper than ``baseline`` that the monitor accepts is kept for
-        the next tick (:meth:`_collect`), spliced into ``base`` (the plan after the tick)."""
+        the next tick (:meth:`_collect`), spliced into the current plan (the one after the tick)."""
         from ortools.util.python.pybind_solve_interrupter import PySolveInterrupter  # noqa: PLC0415 - heavy
 
         interrupter = PySolveInterrupter()
@@ -401,24 +403,25 @@ class RecedingHorizonPlanner:
                            until=time.monotonic() + settings.time_limit + IMPROVEMENT_GRACE)
         regions = dict(self.regions)
         history = np.asarray(history, dtype=float).copy()
-        base = (base[0].copy(), base[1].copy())
+        base = (self.plan_states.copy(), self.plan_inputs.copy())
         settings = dataclasses.replace(settings, interrupter=interrupter)
 
         def work() -> None:
             t0 = time.perf_counter()
             try:
-                res = self.backend.solve(enc.model, settings)
-                rec.improve_time = time.perf_counter() - t0
+                try:
+                    res = self.backend.solve(enc.model, settings)
+                finally:
+                    rec.improve_time = time.perf_counter() - t0
                 if not res.has_solution or res.objective >= baseline * (1 - 1e-6):
                     return
                 states, inputs = self._spliced(enc, res.x, k, end, *base)
                 if self._holds(states, k, history, regions):
                     job.plan = (states, inputs)
-                    rec.improved, rec.improved_objective = True, res.objective
+                    rec.improved_objective = res.objective
             except BackendError:
-                rec.improve_time = time.perf_counter() - t0
+                pass  # no plan from it: the tick's stands
             except Exception:  # a fault here must not end anything: the tick's plan stands
-                rec.improve_time = time.perf_counter() - t0
                 log.exception("the window MILP after tick %d failed", k)
 
         job.thread = threading.Thread(target=work, name="window-milp", daemon=True)
