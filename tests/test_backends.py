@@ -19,6 +19,7 @@ from encoders.solvers.backends import (
     STATUSES,
     Backend,
     CpSatBackend,
+    HighsBackend,
     SolveResult,
     SolveSettings,
     get_backend,
@@ -200,6 +201,27 @@ def test_polish_makes_continuous_values_exact_and_restores_bounds():
     assert np.array_equal(out[:2], [0.0, 1.0])  # integers exactly rounded
     np.testing.assert_array_equal(model.lower_bounds, lb)
     np.testing.assert_array_equal(model.upper_bounds, ub)
+
+
+def test_polish_falls_back_to_glop_when_highs_has_no_optimum(monkeypatch):
+    # HiGHS's presolve can loop on a window LP (encoders.solvers.backends.polish_continuous): a
+    # HiGHS LP stopped by its time limit must not leave the polish without a point
+    calls = []
+    real = HighsBackend._solve_proto
+
+    def stalled(self, model, proto, settings):
+        calls.append(settings.presolve)
+        res = real(self, model, proto, settings)
+        return SolveResult(status="unknown", x=None, objective=None, bound=None, solve_time=settings.time_limit,
+                           backend=res.backend, message="time limit")
+
+    monkeypatch.setattr(HighsBackend, "_solve_proto", stalled)
+    model = mixed_model()
+    rough = MIXED_X + np.array([1e-7, -1e-7, 3e-4, -2e-4, 1e-3])
+    out = polish_continuous(model, rough, time_limit=0.5)
+    assert calls == ["off"]  # HiGHS first, without its presolve
+    assert out is not None  # then GLOP
+    np.testing.assert_allclose(out, MIXED_X, rtol=0, atol=1e-9)
 
 
 def test_polish_of_an_impossible_integer_assignment_fails_cleanly():

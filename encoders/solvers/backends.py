@@ -482,18 +482,46 @@ class _CpSatIntegerProgram(CpSatBackend):
         params.cp_sat.mip_max_bound = float(MAX_BOUND)
 
 
-def polish_continuous(model: MilpModel, x: np.ndarray) -> np.ndarray | None:
-    """Fix the integer variables of ``x`` and re-solve the continuous rest as an LP (HiGHS)."""
+class GlopBackend(Backend):
+    """GLOP, OR-Tools' own simplex, for LPs only (not a MILP backend: not in :data:`BACKENDS`)."""
+
+    name = "glop"
+    supports_threads = False
+    supports_callbacks = False
+    supports_objective_limit = False
+    supports_cuts = False
+    description = "GLOP through OR-Tools MathOpt (LP only)"
+
+    def _solver_type(self):
+        return _mathopt()[3].SOLVER_TYPE_GLOP
+
+
+#: seconds at most for each LP of :func:`polish_continuous` (its LPs take milliseconds)
+POLISH_TIME_LIMIT = 1.0
+
+
+def polish_continuous(model: MilpModel, x: np.ndarray, time_limit: float = POLISH_TIME_LIMIT) -> np.ndarray | None:
+    """Fix the integer variables of ``x`` and re-solve the continuous rest as an LP: HiGHS
+    without presolve, then GLOP if HiGHS has no optimum within ``time_limit`` s.
+
+    HiGHS's presolve (as OR-Tools 9.x ships it) can loop without end on such an LP: a 429-column
+    window LP of a survey ran past 300 s with it, 0.01 s without it (GLOP 0.015 s)."""
     ints = model.integrality
     lb = model.lower_bounds.copy()
     ub = model.upper_bounds.copy()
     vals = np.round(x[ints])
     model.set_bounds(np.flatnonzero(ints), vals, vals)
+    res = None
     try:
-        res = HighsBackend()._solve_proto(model, to_model_proto(model, integer=False), SolveSettings())
+        proto = to_model_proto(model, integer=False)
+        for backend, settings in ((HighsBackend(), SolveSettings(time_limit=time_limit, presolve="off")),
+                                  (GlopBackend(), SolveSettings(time_limit=time_limit))):
+            res = backend._solve_proto(model, proto, settings)
+            if res.x is not None and res.status == "optimal":
+                break
     finally:
         model.set_bounds(np.arange(model.num_variables), lb, ub)
-    if res.x is None or res.status not in ("optimal", "feasible"):
+    if res is None or res.x is None or res.status not in ("optimal", "feasible"):
         return None
     out = res.x
     out[ints] = vals

@@ -95,7 +95,7 @@ def complete_point(
             start = first.x
         else:
             start = np.where(np.isfinite(partial), partial, 0.0)
-        x = polish_continuous(model, start)
+        x = polish_continuous(model, start, time_limit=max(2.0 * time_limit, 0.1))
     except BackendError:
         return None
     if x is None or model.violation(x) > tolerance:
