@@ -63,17 +63,25 @@ def _traces(
     what: str,
     convert: Callable[[str, np.ndarray], np.ndarray],
 ) -> tuple[dict[str, np.ndarray], int]:
-    """Validated 1-D arrays (one per name) and their common length n = N + 1."""
+    """Validated 1-D arrays of the formula's atoms and their common length n = N + 1 (the
+    arrays of other names are not read: a formula over a few of many regions reads a few)."""
     if not isinstance(formula, Formula):
         raise MTLError(f"expected a Formula, got {type(formula).__name__} (use parse() on text)")
+    needed = atoms(formula)
     arrays: dict[str, np.ndarray] = {}
     lengths: dict[int, str] = {}
-    for name, value in traces.items():
-        arr = np.asarray(value)
+    for name in sorted(needed & traces.keys()):
+        arr = np.asarray(traces[name])
         if arr.ndim != 1:
             raise MTLError(f"{what} of {name!r} must be a 1-D array (one value per sample), got shape {arr.shape}")
         arrays[name] = convert(name, arr)
         lengths.setdefault(len(arr), name)
+    if not lengths and traces:  # a formula without atoms: the samples of any trace
+        name, value = next(iter(traces.items()))
+        arr = np.asarray(value)
+        if arr.ndim != 1:
+            raise MTLError(f"{what} of {name!r} must be a 1-D array (one value per sample), got shape {arr.shape}")
+        lengths[len(arr)] = name
     if len(lengths) > 1:
         detail = ", ".join(f"{name!r} has {n}" for n, name in sorted(lengths.items()))
         raise MTLError(f"all {what} arrays must have the same length (N + 1 samples): {detail}")
@@ -90,9 +98,9 @@ def _traces(
         raise MTLError(f"no {what} given, so the number of samples is unknown: pass horizon=N")
     if n < 1:
         raise MTLError(f"{what} arrays are empty: need at least one sample")
-    missing = sorted(atoms(formula) - arrays.keys())
+    missing = sorted(needed - arrays.keys())
     if missing:
-        have = ", ".join(sorted(arrays)) or "none"
+        have = ", ".join(sorted(traces)) or "none"
         raise MTLError(f"no {what} for atom(s) {', '.join(missing)} (given: {have})")
     return arrays, n
 
