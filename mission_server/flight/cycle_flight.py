@@ -38,7 +38,17 @@ from mission_server.planning.verification import always_avoided_windows
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CycleFlight", "CycleRun"]
+__all__ = ["CycleFlight", "CycleRun", "flight_receding_settings"]
+
+
+def flight_receding_settings(s: Any) -> RecedingSettings:
+    """The receding planner's settings in flight, from the manager's ``s``
+    (:class:`~mission_server.flight.settings.ManagerSettings`): its window, backend and window
+    MILP, 0.1 s a window, the flight margin as the tube of tracking errors and as the encoding's
+    inset and clearance."""
+    return RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1, nominal_within=s.margin,
+                            full_replan_deadline=0.05, threads=1, improvement=s.window_milp,
+                            encoding=EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3)))
 
 
 class CycleFlight:
@@ -94,7 +104,6 @@ class CycleRun:
         self.leg = leg = self._leg(pm, 0.0 if pm.t0 is None else t_start - pm.t0)
         rec.truth = leg.truth
         m.reference.set(PlanReference.from_plan(self.model, leg.states, pm.altitude), t_start)
-        self.encoding = EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3))
         leg.planner = self.planner_for(leg.planning)
         self.aerial = "z" in self.model.state_names
         truth = leg.truth
@@ -133,11 +142,7 @@ class CycleRun:
         s = self.m.settings
         if not s.replan:
             return None
-        return RecedingHorizonPlanner(
-            sc, RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1, nominal_within=s.margin,
-                                 full_replan_deadline=0.05, threads=1, encoding=self.encoding,
-                                 improvement=s.window_milp),
-            self.leg.states, self.leg.inputs)
+        return RecedingHorizonPlanner(sc, flight_receding_settings(s), self.leg.states, self.leg.inputs)
 
     # -- the mode's life
     def on_active(self) -> bool:

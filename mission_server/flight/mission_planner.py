@@ -45,6 +45,7 @@ from mission_server.missions.translation import STEP_NOTE, mission_to_scenario, 
 from mission_server.planning.arc_start import completed_hint
 from mission_server.planning.planner import PlanResult, PlanSettings, solve_encoding
 from mission_server.planning.verification import always_avoided_windows, check_plan
+from mission_server.planning.window_sweep import sweep_windows
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +67,9 @@ TASK_BOUND_TIME = 5.0
 #: (and its task bound) of the whole mission takes longer to build than the plan took
 #: (docs/benchmarks.md, missions); the receding horizon improves the plan in flight
 IMPROVE_MAX_STEPS = 200
+#: seconds an improvement of the staged plan (the MILP, the window sweep) leaves before the time
+#: limit for the verification of its plan
+VERIFY_RESERVE = 0.5
 #: missions of at most this many (estimated) steps are encoded whole before the staged plan, for
 #: the encoder's infeasibility reasons; longer ones only when the staged plan fails
 EARLY_ENCODE_MAX_STEPS = 400
@@ -218,9 +222,10 @@ class MissionPlanner:
         result = None
         rest = rest_at_end(planning.vehicle, planning.regions, truth.end_region, alt)
         if s.first_plan == "staged":  # it chooses the horizon (at most the user's)
+            # a mission too long for the full MILP has no plan but the staged one: all the time is its
+            reserve = 0.0 if planning.horizon > IMPROVE_MAX_STEPS else min(s.improve_time, STAGED_RESERVE)
             staged = task_by_task_plan(planning.problem(), options, s.backend, stage_time=s.stage_time,
-                                       deadline=t0 + max(s.time_limit - min(s.improve_time, STAGED_RESERVE),
-                                                         0.5 * s.time_limit), rest=rest,
+                                       deadline=t0 + max(s.time_limit - reserve, 0.5 * s.time_limit), rest=rest,
                                        max_horizon=planning.horizon if fixed_horizon else None)
             log.info("staged first plan: %s in %.1f s", "found" if staged is not None else "none",
                      time.monotonic() - t0)
@@ -301,11 +306,9 @@ class MissionPlanner:
             log.info("a start waits: the staged plan (cost %.4g) is flown without improvement", cost)
             best.solve_time = time.monotonic() - t0
             return best, planning, check
-        if report.ok and n > IMPROVE_MAX_STEPS:  # the full MILP of a long mission finds nothing better in time
-            log.info("the staged plan (cost %.4g, %d steps) is flown as it is: the full MILP is tried up to %d steps",
-                     cost, n, IMPROVE_MAX_STEPS)
-            best.solve_time = time.monotonic() - t0
-            return best, planning, check
+        if report.ok and n > IMPROVE_MAX_STEPS:  # too long for one MILP: MILP windows swept along it
+            return self._swept(best, planning, check, options, windows,
+                               min(deadline - VERIFY_RESERVE, t0 + s.improve_time), t0), planning, check
         extra = {}
         if keep_end:  # keep the staged plan's stop at the end
             extra = {"tail_positions": np.zeros((0, 2)), "terminal_state": X[-1].copy()}
@@ -317,7 +320,7 @@ class MissionPlanner:
         if enc.lattice is not None:  # its spec's binaries and speeds solved for, its edges fixed
             hint = completed_hint(enc, enc.hint_from(X, U), get_backend("highs"),
                                   max(min(deadline - time.monotonic(), s.improve_time) / 4, 0.5))
-        left = min(deadline - time.monotonic(), s.improve_time)
+        left = min(deadline - VERIFY_RESERVE - time.monotonic(), s.improve_time)
         bound = _task_bound(planning, n, min(max(left, 0.0) / 4, TASK_BOUND_TIME), s.gap, options)
         if bound is not None:
             best.bound = bound
@@ -327,7 +330,7 @@ class MissionPlanner:
                 left = 0.0
             else:
                 add_cost_cut(enc.model, bound)  # the MILP's root bound is the bound, not ~0
-                left = min(deadline - time.monotonic(), s.improve_time)
+                left = min(deadline - VERIFY_RESERVE - time.monotonic(), s.improve_time)
         if left >= 1.0:
             settings = PlanSettings(backend=s.replan_backend, time_limit=left, gap=s.gap, threads=s.threads,
                                     clearance=max(s.margin, 1e-3))
@@ -347,6 +350,30 @@ class MissionPlanner:
                 best = r
         best.solve_time = time.monotonic() - t0 if best.solve_time == 0.0 else best.solve_time
         return best, planning, check
+
+    def _swept(self, best: Any, planning: Any, check: Any, options: Any, windows: Any, until: float,
+               t0: float) -> Any:
+        """The verified staged plan ``best`` of a mission too long for one MILP, improved until
+        ``until`` by MILP windows swept along it
+        (:func:`~mission_server.planning.window_sweep.sweep_windows`); the swept plan replaces it
+        only when cheaper and verified as a whole (:func:`check_plan`)."""
+        s = self.settings
+        sweep = sweep_windows(planning, best.states, best.inputs, until=until, encoding=options,
+                              backend=s.replan_backend, stop=self._hurry)
+        log.info("the staged plan of %d steps swept: %s", best.horizon, sweep.describe())
+        if sweep.improved:
+            report = check_plan(check, sweep.states, sweep.inputs, avoided=windows)
+            if report.ok:
+                ix, iy = planning.vehicle.position_index
+                best = dataclasses.replace(
+                    best, objective=sweep.cost_after, states=sweep.states, inputs=sweep.inputs,
+                    positions=sweep.states[:, [ix, iy]].copy(), verification=report,
+                    backend=f"{best.backend} + windows/{s.replan_backend}",
+                    message=f"the staged plan improved by {sweep.describe()}")
+            else:  # the staged plan stands
+                log.error("BUG: the swept plan failed its verification: %s", "; ".join(report.problems))
+        best.solve_time = time.monotonic() - t0
+        return best
 
     def _altitude(self, mission: Sequence[MissionItem], spec_settings: Any) -> float | None:
         """Take-off altitude (m above home) for the quadrotor (see ManagerSettings)."""

@@ -130,6 +130,9 @@ class RecedingSettings:
     #: what it finds starts the next tick; "inline": the MILP runs inside the tick (module
     #: docstring, "Improvement off the tick")
     improvement: str = "background"
+    #: a window that reaches the horizon ends in the plan's own final state (a stop at the end is
+    #: kept); False: its final state is free, as the specification leaves it
+    keep_end: bool = False
 
     def __post_init__(self) -> None:
         if self.improvement not in IMPROVEMENTS:
@@ -276,7 +279,7 @@ class RecedingHorizonPlanner:
             history=np.asarray(history, dtype=float).reshape(k, 2),
             window_end=end,
             tail_positions=tail,
-            terminal_state=self.plan_states[end] if use_tail else None,
+            terminal_state=self.plan_states[end] if use_tail or self.settings.keep_end else None,
             loop_position=self.plan_states[0, self._pos] if sc.loop else None,
             # the exact unicycle: its lattice is a tube of headings about the current plan, which
             # is then among the window's solutions (encoders.encoding.arc_lattice)
