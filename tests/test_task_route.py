@@ -150,10 +150,14 @@ def test_generated_twenty_task_survey_gets_a_verified_plan(tmp_path):
 
 @pytest.mark.solo
 def test_missions_benchmark_plans_a_generated_survey():
-    run = run_mission_case(MissionCase(5, 14.0, seed=1), time_limit=30.0)
+    run = run_mission_case(MissionCase(5, 14.0, seed=1), time_limit=8.0)
     assert run.ok and run.verified and run.steps is not None and run.steps > 0
-    table = format_mission_table([run], 30.0)
-    assert "| 5 | 14 m | 3 | 1 |" in table and "verified" in table
+    # the upload first: the plan at the limit, at most as costly, with the task bound (<= 200 steps)
+    assert run.planned_verified and run.planned_s is not None and run.planned_cost <= run.cost + 1e-9
+    assert run.bound is not None and 0.0 <= run.bound <= run.planned_cost and run.gap is not None
+    assert run.latency_p50 is not None and 0.0 < run.latency_p50 <= run.latency_p95
+    table = format_mission_table([run], 8.0)
+    assert "| 5 | 14 m | 3 | 1 |" in table and "NOT verified" not in table and " / " in table
 
 
 def test_vehicle_config_is_merged_over_the_shipped_block():

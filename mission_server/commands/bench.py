@@ -79,6 +79,8 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=positive_int, default=1, metavar="N",
                    help="--missions: surveys per size (seeds 0..N-1, default 1)")
     p.add_argument("--plot", metavar="PNG", default=None, help="--missions: plot the time against the tasks here")
+    p.add_argument("--fly", action="store_true",
+                   help="--missions: also fly each survey of at most 900 s of flight with demo --mission (speedup 6)")
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -175,18 +177,24 @@ def _run_receding(settings: BenchSettings, json_path: str | None) -> int:
 
 def _run_missions(args: argparse.Namespace) -> int:
     """``bench --missions``: 0 when every survey got a verified plan, else 1."""
-    limit = args.time_limit if args.time_limit != 300.0 else 60.0
+    limit = args.time_limit if args.time_limit != 300.0 else None  # None: each case's target
     cases = [dataclasses.replace(c, seed=seed) for c in MISSION_CASES for seed in range(args.seeds)]
     if not args.quiet:
-        eprint(f"bench --missions: {len(cases)} generated surveys, time limit {limit:g} s each")
+        eprint(f"bench --missions: {len(cases)} generated surveys, "
+               + (f"time limit {limit:g} s each" if limit is not None else "time limits 10 / 60 s (issue 18)")
+               + (", flown by demo" if args.fly else ""))
 
     def done(i: int, n: int, run: MissionRun) -> None:
         if not args.quiet:
             what = f"verified plan in {run.seconds:.2f} s, cost {run.cost:.4g}, {run.steps} steps" if run.ok \
                 else f"no plan ({run.message})"
+            if run.planned_s is not None:
+                what += f"; at the limit {run.planned_cost:.4g} in {run.planned_s:.2f} s"
+            if run.flown is not None:
+                what += f"; flown: {run.flown['outcome']}, {run.flown['tasks']}/{run.case.k} tasks"
             eprint(f"[{i}/{n}] {run.case.k} tasks, {run.case.size:g} m, seed {run.case.seed}: {what}")
 
-    runs = run_mission_benchmark(cases, limit, progress=done)
+    runs = run_mission_benchmark(cases, limit, progress=done, fly=args.fly)
     print(format_mission_table(runs, limit))
     if args.json:
         write_json(args.json, {"machine": platform.platform(), "time_limit_s": limit,
@@ -195,7 +203,8 @@ def _run_missions(args: argparse.Namespace) -> int:
         _plot_missions(runs, args.plot)
         eprint(f"plot {args.plot}")
     sys.stdout.flush()
-    return 0 if all(r.ok and r.verified for r in runs) else 1
+    return 0 if all(r.ok and r.verified and (r.planned_s is None or r.planned_verified)
+                   and (r.flown is None or r.flown["outcome"] == "complete") for r in runs) else 1
 
 
 def _plot_missions(runs: list[MissionRun], path: str) -> None:
@@ -211,6 +220,9 @@ def _plot_missions(runs: list[MissionRun], path: str) -> None:
         ax.scatter([r.case.k for r in rs], [r.seconds for r in rs], label=f"{size:g} m")
     ax.set_xscale("log")
     ax.set_yscale("log")
+    ks = sorted({r.case.k for r in runs})
+    ax.set_xticks(ks, [str(k) for k in ks])
+    ax.set_xticks([], minor=True)
     ax.set_xlabel("tasks")
     ax.set_ylabel("first verified plan (s)")
     ax.legend(title="square")
