@@ -45,9 +45,11 @@ def flight_receding_settings(s: Any) -> RecedingSettings:
     """The receding planner's settings in flight, from the manager's ``s``
     (:class:`~mission_server.flight.settings.ManagerSettings`): its window, backend and window
     MILP, 0.1 s a window, the flight margin as the tube of tracking errors and as the encoding's
-    inset and clearance."""
+    inset and clearance. The last windows end in the plan's final state: the manager's plans end
+    at rest in the end region, and a window that dropped the rest would end the flight at speed
+    there, the hold after it braking beyond the plan."""
     return RecedingSettings(window=s.window, backend=s.replan_backend, deadline=0.1, nominal_within=s.margin,
-                            full_replan_deadline=0.05, threads=1, improvement=s.window_milp,
+                            full_replan_deadline=0.05, threads=1, improvement=s.window_milp, keep_end=True,
                             encoding=EncoderOptions(inset=s.margin, clearance=max(s.margin, 1e-3)))
 
 
