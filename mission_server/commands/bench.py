@@ -75,7 +75,8 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
                         "(inside it); default background")
     p.add_argument("--missions", action="store_true",
                    help="run the missions section instead: generated QGC surveys (3-50 tasks, 10 m - 2 km) "
-                        "planned as serve plans them; --time-limit per survey (default there 60 s)")
+                        "planned as serve plans them, then their window replans; --time-limit per survey "
+                        "(default there: 10 s up to 20 tasks over 500 m, 60 s beyond)")
     p.add_argument("--seeds", type=positive_int, default=1, metavar="N",
                    help="--missions: surveys per size (seeds 0..N-1, default 1)")
     p.add_argument("--plot", metavar="PNG", default=None, help="--missions: plot the time against the tasks here")
