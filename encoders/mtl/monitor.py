@@ -70,18 +70,14 @@ def _traces(
     needed = atoms(formula)
     arrays: dict[str, np.ndarray] = {}
     lengths: dict[int, str] = {}
-    for name in sorted(needed & traces.keys()):
+    # a formula without atoms reads the number of samples off any trace
+    for name in sorted(needed & traces.keys()) or list(traces)[:1]:
         arr = np.asarray(traces[name])
         if arr.ndim != 1:
             raise MTLError(f"{what} of {name!r} must be a 1-D array (one value per sample), got shape {arr.shape}")
-        arrays[name] = convert(name, arr)
+        if name in needed:
+            arrays[name] = convert(name, arr)
         lengths.setdefault(len(arr), name)
-    if not lengths and traces:  # a formula without atoms: the samples of any trace
-        name, value = next(iter(traces.items()))
-        arr = np.asarray(value)
-        if arr.ndim != 1:
-            raise MTLError(f"{what} of {name!r} must be a 1-D array (one value per sample), got shape {arr.shape}")
-        lengths[len(arr)] = name
     if len(lengths) > 1:
         detail = ", ".join(f"{name!r} has {n}" for n, name in sorted(lengths.items()))
         raise MTLError(f"all {what} arrays must have the same length (N + 1 samples): {detail}")

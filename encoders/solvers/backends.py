@@ -511,7 +511,6 @@ def polish_continuous(model: MilpModel, x: np.ndarray, time_limit: float = POLIS
     ub = model.upper_bounds.copy()
     vals = np.round(x[ints])
     model.set_bounds(np.flatnonzero(ints), vals, vals)
-    res = None
     try:
         proto = to_model_proto(model, integer=False)
         for backend, settings in ((HighsBackend(), SolveSettings(time_limit=time_limit, presolve="off")),
@@ -521,7 +520,7 @@ def polish_continuous(model: MilpModel, x: np.ndarray, time_limit: float = POLIS
                 break
     finally:
         model.set_bounds(np.arange(model.num_variables), lb, ub)
-    if res is None or res.x is None or res.status not in ("optimal", "feasible"):
+    if res.x is None or res.status not in ("optimal", "feasible"):
         return None
     out = res.x
     out[ints] = vals

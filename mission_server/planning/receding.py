@@ -265,6 +265,12 @@ class RecedingHorizonPlanner:
         self.records.append(rec)
         return rec
 
+    def make_step_on_plan(self, k: int) -> ReplanRecord:
+        """:meth:`make_step` at sample k as if the vehicle had flown the current plan exactly: its
+        state at k measured, its positions before k the history (a plan improved ahead of time,
+        or the replans' latency measured along a plan)."""
+        return self.make_step(k, self.plan_states[k].copy(), self.plan_states[:k, self._pos])
+
     def _solve(self, k, x_meas, history, end, use_tail, deadline, kind, better=None) -> ReplanRecord:
         """One window (or full, ``use_tail`` False) replan from sample k. ``better``: the states
         and inputs of a plan the last tick's background MILP found, whose discrete choices are

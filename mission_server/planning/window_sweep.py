@@ -8,7 +8,7 @@ long for one MILP, but every window of it is small. :func:`sweep_windows` re-pla
     k .. k + W,   k = o, o + W/2, o + W, ...   (one pass; the offset o is 0, then W/4, 0, ...)
 
 one after the other, each with the receding planner's own machinery
-(:class:`~mission_server.planning.receding.RecedingHorizonPlanner`, ``make_step`` on the plan):
+(:meth:`~mission_server.planning.receding.RecedingHorizonPlanner.make_step_on_plan`):
 the window starts in the current plan's state at k, ends in its state at k + W (the plan after
 the window is the reference tail; the last window ends in the plan's final state, its stop),
 the samples before k are history, and the window MILP starts from the plan's own choices. A
@@ -97,22 +97,22 @@ def sweep_windows(scenario, states: np.ndarray, inputs: np.ndarray, *, until: fl
                          full_replan_max_steps=0, keep_end=True,
                          encoding=encoding if encoding is not None else EncoderOptions()),
         states, inputs)
-    ix, iy = planner.model.position_index
     step = max(window // 2, 1)
     windows = accepted = passes = 0
     offsets = (0, max(step // 2, 1))
     out_of_time = False
     while not out_of_time:
-        taken, pass_before = 0, _cost(planner.plan_inputs, weights)
-        starts = np.arange(offsets[passes % 2], n - 1, step)
+        taken = 0
         per_step = np.abs(planner.plan_inputs) @ weights
+        pass_before = float(per_step.sum())
+        starts = np.arange(offsets[passes % 2], n - 1, step)
         load = np.array([per_step[k : k + window].sum() for k in starts])
         for k in starts[np.argsort(-load, kind="stable")]:  # the costliest windows first
             k = int(k)
             if time.monotonic() + deadline > until or (stop is not None and stop()):
                 out_of_time = True
                 break
-            rec = planner.make_step(k, planner.plan_states[k].copy(), planner.plan_states[:k, [ix, iy]])
+            rec = planner.make_step_on_plan(k)
             windows += 1
             taken += bool(rec.accepted)
         passes += 1

@@ -115,13 +115,12 @@ def window_latency(pm: Any, settings: ManagerSettings, ticks: int = LATENCY_TICK
     X, U = np.asarray(r.states, dtype=float), np.asarray(r.inputs, dtype=float)
     n = U.shape[0]
     sc = pm.planning.with_horizon(n)
-    ix, iy = sc.vehicle.position_index
     records = []
     for first in sorted({int(n * q) for q in (0.0, 0.25, 0.5, 0.75)}):
         planner = RecedingHorizonPlanner(sc, flight_receding_settings(settings), X, U)
         try:
             for k in range(first, min(first + ticks, n - 1)):
-                records.append(planner.make_step(k, planner.plan_states[k].copy(), planner.plan_states[:k, [ix, iy]]))
+                records.append(planner.make_step_on_plan(k))
         finally:
             planner.close()
     return latency_stats(records)
